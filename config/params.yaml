@@ -1,0 +1,35 @@
+# Parameters of triangulation_node, with their defaults.
+#   ros2 run tri_node triangulation_node --ros-args --params-file config/params.yaml
+# Every value here can also be changed at run time (ros2 param set /triangulation_node ...);
+# invalid values are rejected with a reason. See docs/node.md for the full description.
+triangulation_node:
+  ros__parameters:
+    # Triangulation method: polynomial (Hartley & Sturm's optimal, default), poly_abs,
+    # linear_eigen, linear_ls, iterative_eigen, iterative_ls, midpoint or lindstrom.
+    method: polynomial
+    # Pairing of matches with camera_info: exact (same stamp), approximate (nearest stamp
+    # within sync_slop seconds) or latest (most recent camera_info, for a static rig).
+    camera_sync: exact
+    sync_slop: 0.01
+    # camera_info messages kept per camera, and matches kept waiting for their camera_info.
+    queue_size: 10
+    # Output frame; empty = the left camera_info's frame_id.
+    frame_id: ""
+    # Points above this RMS reprojection error (pixels) are invalid; 0.0 = no limit.
+    max_reprojection_error: 0.0
+    # Points whose rays meet at a smaller angle (degrees) are invalid; 0.0 = no limit.
+    min_parallax_deg: 0.0
+    # true: publish invalid points as NaN (one point per match); false: drop them.
+    keep_invalid: true
+    # Camera matrices (12 numbers, row-major 3x4, pixels) used instead of camera_info, e.g.
+    #   left_p: [700.0, 0.0, 320.0, 0.0, 0.0, 700.0, 240.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+    # Empty = use left/camera_info and right/camera_info.
+    left_p: []
+    right_p: []
+    # Matches are raw distorted pixels: undistort them with each camera_info's K, D, R, P.
+    undistort: false
+    # Add the covariance fields cov_xx ... cov_zz, for pixel_sigma pixels of noise per axis.
+    publish_covariance: false
+    pixel_sigma: 1.0
+    # Frames with more matches are dropped with a warning; 0 = unlimited.
+    max_points: 0

@@ -1,0 +1,71 @@
+"""``sensor_msgs/CameraInfo`` -> projection matrix."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from msg_adapters._protocols import CameraInfoLike
+from msg_adapters.errors import CameraInfoError
+
+__all__ = ["projection_from_camera_info"]
+
+
+def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
+    """Return the validated 3x4 projection matrix stored in a CameraInfo message.
+
+    Parameters
+    ----------
+    msg : CameraInfoLike
+        An rclpy ``sensor_msgs.msg.CameraInfo`` or a rosbags CameraInfo dataclass. Only its
+        field ``p`` is read: the row-major 3x4 projection matrix of the *rectified* image,
+        mapping homogeneous points in the camera's (stereo-rectified) frame, metres, to pixels.
+
+    Returns
+    -------
+    P : ndarray, shape (3, 4), float64
+        A fresh copy of ``p`` (never a view on the message).
+
+    Raises
+    ------
+    CameraInfoError
+        If ``p`` is missing or not numeric, does not hold 12 numbers, holds NaN or inf, is all
+        zeros (an uncalibrated camera), or has rank < 3 (no camera has such a projection).
+    """
+    try:
+        raw = msg.p
+    except AttributeError as err:
+        raise CameraInfoError(
+            f"{type(msg).__name__} has no field 'p'; expected a sensor_msgs/CameraInfo"
+        ) from err
+    try:
+        p = np.array(raw, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise CameraInfoError(
+            f"camera_info.p must be 12 numbers, got {type(raw).__name__} {raw!r:.80}"
+        ) from err
+    if p.shape not in ((12,), (3, 4)):
+        raise CameraInfoError(
+            "camera_info.p must hold 12 numbers (a row-major 3x4 matrix), got "
+            f"{p.size} (shape {p.shape})"
+        )
+    P = p.reshape(3, 4)
+    if not np.isfinite(P).all():
+        bad = [int(i) for i in np.flatnonzero(~np.isfinite(P))]
+        raise CameraInfoError(
+            f"camera_info.p has non-finite entries at flat indices {bad}: {P.ravel().tolist()}"
+        )
+    if not P.any():
+        raise CameraInfoError(
+            "camera_info.p is all zeros: the camera is uncalibrated; calibrate it or set the "
+            "left_p/right_p parameters"
+        )
+    singular_values = np.linalg.svd(P, compute_uv=False)
+    tolerance = singular_values[0] * max(P.shape) * np.finfo(np.float64).eps
+    rank = int(np.count_nonzero(singular_values > tolerance))
+    if rank < 3:
+        raise CameraInfoError(
+            f"camera_info.p has rank {rank} but a projection matrix needs rank 3 "
+            f"(singular values {singular_values.tolist()}): {P.ravel().tolist()}"
+        )
+    return P

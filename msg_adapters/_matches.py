@@ -1,0 +1,211 @@
+"""The matches schema: stereo correspondences carried in a ``sensor_msgs/PointCloud2``.
+
+One point per match, ``height = 1``, fields ``u0, v0`` (pixel in the left image, camera 0) and
+``u1, v1`` (pixel in the right image, camera 1), each FLOAT32 or FLOAT64 with count 1. Any
+further fields (an ``id``, a ``score``, ...) ride along untouched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Final, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+from msg_adapters._point_cloud import (
+    DEFAULT_MAX_BYTES,
+    describe_field_dtype,
+    pack_cloud,
+    read_points,
+)
+from msg_adapters._protocols import PointCloud2Like
+from msg_adapters.errors import MatchesError, PointCloudError
+
+__all__ = ["MATCH_FIELDS", "Matches", "create_matches", "read_matches"]
+
+CloudT = TypeVar("CloudT")
+
+#: Names of the coordinate fields, in the order they are written.
+MATCH_FIELDS: Final = ("u0", "v0", "u1", "v1")
+
+
+@dataclass(frozen=True, eq=False)
+class Matches:
+    """Stereo correspondences read from a matches cloud.
+
+    Attributes
+    ----------
+    x0 : ndarray, shape (N, 2), float64
+        ``(u0, v0)``: pixels in image 0 (left camera).
+    x1 : ndarray, shape (N, 2), float64
+        ``(u1, v1)``: pixels in image 1 (right camera).
+    extra : ndarray, shape (N,), structured dtype
+        Every other field of the cloud, names and dtypes preserved (a dtype with no fields if
+        there are none); a read-only view on the message buffer.
+    """
+
+    x0: npt.NDArray[np.float64]
+    x1: npt.NDArray[np.float64]
+    extra: npt.NDArray[np.void]
+
+
+def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Matches:
+    """Read a matches cloud into pixel arrays.
+
+    Parameters
+    ----------
+    msg : PointCloud2Like
+        An rclpy or rosbags PointCloud2 following the matches schema.
+    max_bytes : int, optional
+        Largest cloud accepted, in bytes, as in `read_points`.
+
+    Returns
+    -------
+    Matches
+        ``x0, x1`` as fresh float64 arrays of shape (N, 2) (pixels; cast, so copied) and
+        ``extra``, a zero-copy view of the remaining fields.
+
+    Raises
+    ------
+    MatchesError
+        If the cloud is malformed (any `read_points` failure), its height is not 1, a
+        coordinate field is missing, or one is not FLOAT32/FLOAT64 with count 1.
+    """
+    try:
+        cloud = read_points(msg, max_bytes=max_bytes)
+    except PointCloudError as err:
+        raise MatchesError(f"malformed matches cloud: {err}") from err
+    height = msg.height  # an integer, validated by read_points
+    if height != 1:
+        raise MatchesError(
+            f"a matches cloud must have height 1 (one point per match), got height {height}"
+        )
+    fields: Mapping[str, tuple[Any, ...]] = cloud.dtype.fields or {}
+    present = list(cloud.dtype.names or ())
+    missing = [name for name in MATCH_FIELDS if name not in fields]
+    if missing:
+        raise MatchesError(
+            f"matches cloud is missing field(s) {missing}; fields present: {present}; "
+            "expected u0, v0, u1, v1 (FLOAT32 or FLOAT64)"
+        )
+    for name in MATCH_FIELDS:
+        field_dtype = fields[name][0]
+        if field_dtype.shape != () or field_dtype.kind != "f":
+            raise MatchesError(
+                f"matches field {name!r} must be FLOAT32 or FLOAT64 with count 1, "
+                f"got {describe_field_dtype(field_dtype)}"
+            )
+    x0 = np.empty((cloud.shape[0], 2), dtype=np.float64)
+    x1 = np.empty((cloud.shape[0], 2), dtype=np.float64)
+    x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
+    x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
+    others = [name for name in present if name not in MATCH_FIELDS]
+    extra_dtype: np.dtype[np.void] = np.dtype(
+        {
+            "names": others,
+            "formats": [fields[name][0] for name in others],
+            "offsets": [fields[name][1] for name in others],
+            "itemsize": cloud.dtype.itemsize,
+        }
+    )
+    return Matches(x0=x0, x1=x1, extra=cloud.view(extra_dtype))
+
+
+def _pixel_array(x: npt.ArrayLike, name: str) -> npt.NDArray[Any]:
+    """Check that ``x`` is a real (N, 2) array."""
+    try:
+        array = np.asarray(x)
+    except (TypeError, ValueError) as err:
+        raise MatchesError(f"{name} must be an array of shape (N, 2), got {x!r:.60}") from err
+    if array.ndim != 2 or array.shape[1] != 2:
+        raise MatchesError(f"{name} must have shape (N, 2), got {array.shape}")
+    if array.dtype.kind not in "biuf":
+        raise MatchesError(f"{name} must hold real numbers, got dtype {array.dtype}")
+    return array
+
+
+def create_matches(
+    header: object,
+    x0: npt.ArrayLike,
+    x1: npt.ArrayLike,
+    extra: npt.NDArray[np.void] | None = None,
+    *,
+    msg_class: Callable[..., CloudT],
+    field_class: Callable[..., Any],
+    dtype: npt.DTypeLike = np.float32,
+) -> CloudT:
+    """Pack stereo correspondences into a matches cloud.
+
+    Parameters
+    ----------
+    header : std_msgs/Header
+        Header of the same flavour as ``msg_class`` (usually the left image's header).
+    x0 : array_like, shape (N, 2)
+        Pixels in image 0 (left camera), ``(u, v)`` per row; any real dtype.
+    x1 : array_like, shape (N, 2)
+        Matching pixels in image 1 (right camera).
+    extra : ndarray, shape (N,), structured dtype, optional
+        Further per-match fields (e.g. ``id`` uint32, ``score`` float32), appended after the
+        coordinates; their names must not be one of ``u0, v0, u1, v1``.
+    msg_class, field_class : callable
+        PointCloud2 and PointField classes of one library, as in `create_cloud`.
+    dtype : float32 or float64, optional
+        Storage type of the coordinate fields. Default float32.
+
+    Returns
+    -------
+    msg : instance of ``msg_class``
+        ``height = 1``, ``width = N``, fields ``u0, v0, u1, v1`` then the fields of ``extra``,
+        packed; ``is_dense`` False if any float value is NaN. Inputs are not modified.
+
+    Raises
+    ------
+    MatchesError
+        If ``x0``/``x1`` are not real (N, 2) arrays of equal N, ``dtype`` is not float32 or
+        float64, ``extra`` is not a structured (N,) array, reuses a coordinate name, or has a
+        field dtype PointField cannot carry.
+    """
+    try:
+        coord_dtype = np.dtype(dtype)
+    except TypeError as err:
+        raise MatchesError(f"dtype must be float32 or float64, got {dtype!r}") from err
+    if coord_dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise MatchesError(f"dtype must be float32 or float64, got {coord_dtype}")
+    a0, a1 = _pixel_array(x0, "x0"), _pixel_array(x1, "x1")
+    if a0.shape != a1.shape:
+        raise MatchesError(f"x0 and x1 must have the same shape, got {a0.shape} and {a1.shape}")
+    layout: list[tuple[str, Any]] = [(name, coord_dtype) for name in MATCH_FIELDS]
+    if extra is not None:
+        if not isinstance(extra, np.ndarray) or extra.dtype.names is None:
+            raise MatchesError(
+                f"extra must be a numpy structured array of shape (N,), got {type(extra).__name__}"
+                + (f" of dtype {extra.dtype}" if isinstance(extra, np.ndarray) else "")
+            )
+        if extra.shape != (a0.shape[0],):
+            raise MatchesError(
+                f"extra must have shape ({a0.shape[0]},) to match x0, got {extra.shape}"
+            )
+        clash = [name for name in extra.dtype.names if name in MATCH_FIELDS]
+        if clash:
+            raise MatchesError(f"extra must not contain the coordinate field(s) {clash}")
+        extra_fields: Mapping[str, tuple[Any, ...]] = extra.dtype.fields or {}
+        layout += [(name, extra_fields[name][0].newbyteorder("=")) for name in extra.dtype.names]
+    try:
+        points = np.zeros(a0.shape[0], dtype=layout)
+        points["u0"], points["v0"] = a0[:, 0], a0[:, 1]
+        points["u1"], points["v1"] = a1[:, 0], a1[:, 1]
+        if extra is not None:
+            for name in extra.dtype.names or ():
+                points[name] = extra[name]
+        return pack_cloud(
+            header,
+            points,
+            msg_class=msg_class,
+            field_class=field_class,
+            is_dense=None,
+            owned=True,
+        )
+    except (TypeError, ValueError) as err:  # PointCloudError is a ValueError
+        raise MatchesError(f"cannot build a matches cloud: {err}") from err

@@ -1,0 +1,25 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>tri_node</name>
+  <version>0.1.0</version>
+  <description>
+    Optimal stereo point triangulation (Hartley and Sturm, "Triangulation", CVIU 1997) as a
+    ROS 2 node: matched pixel pairs and two calibrated cameras in, a PointCloud2 of 3D points out.
+  </description>
+  <maintainer email="tri-node-maintainers@example.com">tri_node maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,49 @@
+"""Setuptools script of the tri_node ament_python package.
+
+Name, version, description, maintainer and license are read from package.xml, the one place
+they are written, so that colcon, pip and ``tri_node --version`` cannot disagree.
+"""
+
+import xml.etree.ElementTree as ET
+from glob import glob
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+HERE = Path(__file__).resolve().parent
+MANIFEST = ET.parse(HERE / "package.xml").getroot()
+PACKAGE = MANIFEST.findtext("name", "").strip()
+MAINTAINER = MANIFEST.find("maintainer")
+
+
+def _text(tag: str) -> str:
+    """Return the whitespace-normalised text of the first ``tag`` element of package.xml."""
+    return " ".join(MANIFEST.findtext(tag, "").split())
+
+
+setup(
+    name=PACKAGE,
+    version=_text("version"),
+    description=_text("description"),
+    maintainer=_text("maintainer"),
+    maintainer_email=MAINTAINER.get("email", "") if MAINTAINER is not None else "",
+    license=_text("license"),
+    python_requires=">=3.11",
+    packages=find_packages(exclude=["test", "test.*"]),
+    package_data={"": ["py.typed"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py", root_dir=HERE))),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml", root_dir=HERE))),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    entry_points={
+        "console_scripts": [
+            "triangulation_node = tri_node.node:main",
+            "feature_matcher_node = tri_node.matcher_node:main",
+            "tri_node = tri_node.cli:main",
+        ],
+    },
+)

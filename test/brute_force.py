@@ -1,0 +1,579 @@
+"""Brute-force two-view correction, independent of the core's formulas (test helper).
+
+The problem (Hartley & Sturm 1997, eq. 2 and 3): given measured pixels ``x0 <-> x1`` and a
+fundamental matrix ``F`` (``x1^T F x0 = 0``), find the pair of corresponding epipolar lines
+``(l0, l1)`` minimising ``d(x0, l0)^2 + d(x1, l1)^2`` (``"l2"``) or ``d(x0, l0) + d(x1, l1)``
+(``"l1"``); the corrected points are the orthogonal projections of the measurements onto the
+optimal lines.
+
+This module deliberately does not use the paper's ``t`` parametrisation, its rigid
+transformations or its polynomials. Instead:
+
+1. Each image is moved by a similarity (translate the measurement to the origin, scale by
+   ``1 / s``, the same ``s`` in both images) -- distances scale by ``1 / s`` and nothing else
+   changes. ``s`` is the cheap upper bound ``min(d(x1, F x0), d(x0, F^T x1))`` on both
+   distances at the optimum, so in the new frame the optimal lines pass within distance 1 of
+   the origin and the pencils are well conditioned.
+2. The pencil of lines through the epipole ``e0`` (right null vector of ``F``; it may be at
+   infinity) is parametrised by an angle: ``l0(theta) = cos(theta) b1 + sin(theta) b2`` with
+   ``(b1, b2)`` an orthonormal basis of the orthogonal complement of ``e0``;
+   ``theta in [0, pi)`` covers every line once. The corresponding line in image 1 is
+   ``l1 = F (e0 x l0)``: ``e0 x l0`` is a point of ``l0`` other than ``e0``. The same is done
+   the other way round (``phi`` for the pencil through ``e1``, ``l0 = F^T (e1 x l1)``).
+3. A uniform grid of ``samples`` angles in each pencil is evaluated (a dip that is narrow in
+   one parametrisation is wide in the other, so one of the two grids resolves it); the best few
+   sampled local minima of each grid are refined by golden-section search between their grid
+   neighbours, in that grid's own angle, to about 1e-16 rad. The two lines through the
+   measurements themselves (the kinks of the l1 cost) are candidates too, and the smallest
+   cost wins.
+
+Because every value it reports is the exact cost of an actual pair of corresponding lines, the
+brute-force minimum can only err upwards (a missed narrow dip), never below the true minimum, up
+to rounding. Everything is vectorised over ``N`` independent cases, each with its own ``F``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "BruteForce",
+    "CostKind",
+    "brute_force_correct",
+    "cost_curve",
+    "cost_of",
+    "epipolar_distance",
+    "epipolar_residual",
+    "local_minima_count",
+    "reference_fundamental",
+]
+
+FloatArray = NDArray[np.float64]
+CostKind = Literal["l2", "l1"]
+
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+
+
+@dataclass(frozen=True)
+class BruteForce:
+    """Result of :func:`brute_force_correct`.
+
+    Attributes
+    ----------
+    cost : ndarray, shape (N,)
+        Minimum of ``d0^2 + d1^2`` (pixels^2, ``"l2"``) or ``d0 + d1`` (pixels, ``"l1"``).
+    x0_hat, x1_hat : ndarray, shape (N, 2)
+        Corrected points: orthogonal projections of ``x0`` / ``x1`` onto the optimal lines
+        (pixels).
+    l0, l1 : ndarray, shape (N, 3)
+        The optimal corresponding epipolar lines in pixel coordinates, scaled so that
+        ``l[:2]`` has unit norm.
+    """
+
+    cost: FloatArray
+    x0_hat: FloatArray
+    x1_hat: FloatArray
+    l0: FloatArray
+    l1: FloatArray
+
+
+# --------------------------------------------------------------------------------------------
+# Residuals and costs of given corrected points
+# --------------------------------------------------------------------------------------------
+
+
+def _homog(x: FloatArray) -> FloatArray:
+    return np.concatenate([x, np.ones((*x.shape[:-1], 1))], axis=-1)
+
+
+def _as_points(name: str, x: ArrayLike) -> FloatArray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (N, 2), got {a.shape}")
+    return a
+
+
+def _as_fundamental(F: ArrayLike, n: int) -> FloatArray:
+    a = np.asarray(F, dtype=np.float64)
+    if a.shape == (3, 3):
+        return np.broadcast_to(a, (n, 3, 3)).copy()
+    if a.shape == (n, 3, 3):
+        return a.copy()
+    raise ValueError(f"F must have shape (3, 3) or ({n}, 3, 3), got {a.shape}")
+
+
+def epipolar_residual(F: ArrayLike, x0: ArrayLike, x1: ArrayLike) -> FloatArray:
+    """Scale-free algebraic epipolar residual.
+
+    ``|x1^T F x0| / (||F||_F ||x0|| ||x1||)`` with ``x0``, ``x1`` the homogeneous pixel vectors
+    ``(u, v, 1)``. It is invariant to the scale and sign of ``F``, is 0 for an exact match and
+    at most 1. For pixel coordinates of magnitude ``m`` a value ``r`` corresponds roughly to a
+    point-to-epipolar-line distance of ``r * m`` pixels or less.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3) or (N, 3, 3)
+        Fundamental matrix, ``x1^T F x0 = 0``.
+    x0, x1 : ndarray, shape (N, 2)
+        Points in image 0 and image 1 (pixels).
+
+    Returns
+    -------
+    residual : ndarray, shape (N,)
+        Dimensionless residual.
+    """
+    a0, a1 = _as_points("x0", x0), _as_points("x1", x1)
+    Fs = _as_fundamental(F, a0.shape[0])
+    h0, h1 = _homog(a0), _homog(a1)
+    num = np.abs(np.einsum("ni,nij,nj->n", h1, Fs, h0))
+    den = np.linalg.norm(Fs, axis=(1, 2)) * np.linalg.norm(h0, axis=1) * np.linalg.norm(h1, axis=1)
+    return np.asarray(num / den, dtype=np.float64)
+
+
+def epipolar_distance(F: ArrayLike, x0: ArrayLike, x1: ArrayLike) -> FloatArray:
+    """Larger of the two point-to-epipolar-line distances (pixels).
+
+    ``max(d(x1, F x0), d(x0, F^T x1))``; 0 for an exact match.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3) or (N, 3, 3)
+        Fundamental matrix, ``x1^T F x0 = 0``.
+    x0, x1 : ndarray, shape (N, 2)
+        Points in image 0 and image 1 (pixels).
+
+    Returns
+    -------
+    distance : ndarray, shape (N,)
+        Pixels; ``nan`` where a point is an epipole (its epipolar line is undefined).
+    """
+    a0, a1 = _as_points("x0", x0), _as_points("x1", x1)
+    Fs = _as_fundamental(F, a0.shape[0])
+    h0, h1 = _homog(a0), _homog(a1)
+    line1 = np.einsum("nij,nj->ni", Fs, h0)
+    line0 = np.einsum("nji,nj->ni", Fs, h1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = np.abs(np.sum(line1 * h1, axis=1)) / np.linalg.norm(line1[:, :2], axis=1)
+        d0 = np.abs(np.sum(line0 * h0, axis=1)) / np.linalg.norm(line0[:, :2], axis=1)
+    return np.asarray(np.maximum(d0, d1), dtype=np.float64)
+
+
+def cost_of(
+    F: ArrayLike,
+    x0: ArrayLike,
+    x1: ArrayLike,
+    x0_hat: ArrayLike,
+    x1_hat: ArrayLike,
+    *,
+    cost: CostKind = "l2",
+    feasibility_tol: float | None = None,
+) -> FloatArray:
+    """Cost of given corrected points.
+
+    ``|x0 - x0_hat|^2 + |x1 - x1_hat|^2`` (``"l2"``, pixels^2) or
+    ``|x0 - x0_hat| + |x1 - x1_hat|`` (``"l1"``, pixels).
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3) or (N, 3, 3)
+        Fundamental matrix; used only when ``feasibility_tol`` is given.
+    x0, x1 : ndarray, shape (N, 2)
+        Measured points (pixels).
+    x0_hat, x1_hat : ndarray, shape (N, 2)
+        Corrected points (pixels).
+    cost : {"l2", "l1"}, optional
+        Which cost.
+    feasibility_tol : float, optional
+        If given, rows whose :func:`epipolar_residual` exceeds it get cost ``inf``, so that an
+        infeasible pair can never look better than the constrained optimum.
+
+    Returns
+    -------
+    value : ndarray, shape (N,)
+        The cost per row.
+    """
+    a0, a1 = _as_points("x0", x0), _as_points("x1", x1)
+    h0, h1 = _as_points("x0_hat", x0_hat), _as_points("x1_hat", x1_hat)
+    d0 = np.linalg.norm(a0 - h0, axis=1)
+    d1 = np.linalg.norm(a1 - h1, axis=1)
+    if cost == "l2":
+        value = d0**2 + d1**2
+    elif cost == "l1":
+        value = d0 + d1
+    else:
+        raise ValueError(f"cost must be 'l2' or 'l1', got {cost!r}")
+    if feasibility_tol is not None:
+        value = np.where(epipolar_residual(F, h0, h1) <= feasibility_tol, value, np.inf)
+    return np.asarray(value, dtype=np.float64)
+
+
+def reference_fundamental(P0: ArrayLike, P1: ArrayLike) -> FloatArray:
+    """Fundamental matrix of two cameras, ``F = [e1]_x P1 P0^+`` (HZ eq. 9.1).
+
+    Computed independently of the core (pseudo-inverse construction), normalised to unit
+    Frobenius norm; the sign is whatever the construction gives.
+
+    Parameters
+    ----------
+    P0, P1 : ndarray, shape (3, 4)
+        Camera matrices of rank 3 with distinct centres.
+
+    Returns
+    -------
+    F : ndarray, shape (3, 3)
+        ``x1^T F x0 = 0`` for corresponding pixels ``x0`` (image 0) and ``x1`` (image 1).
+    """
+    A0 = np.asarray(P0, dtype=np.float64)
+    A1 = np.asarray(P1, dtype=np.float64)
+    C0 = np.linalg.svd(A0)[2][-1]
+    e1 = A1 @ C0
+    ex = np.array([[0.0, -e1[2], e1[1]], [e1[2], 0.0, -e1[0]], [-e1[1], e1[0], 0.0]])
+    F = ex @ A1 @ np.linalg.pinv(A0)
+    return np.asarray(F / np.linalg.norm(F), dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# The brute force
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """Per-case normalised frame: both measurements at the origin, common scale ``s``.
+
+    ``l0(theta) = cos(theta) b[0] + sin(theta) b[1]`` and its partner
+    ``l1(theta) = Fn (e0 x l0(theta)) = cos(theta) g[0] + sin(theta) g[1]``;
+    ``l1(phi) = cos(phi) c[0] + sin(phi) c[1]`` and ``l0(phi) = Fn^T (e1 x l1(phi))
+    = cos(phi) h[0] + sin(phi) h[1]``.
+    """
+
+    Fn: FloatArray  # (N, 3, 3) F in the normalised frames, unit Frobenius norm
+    e0: FloatArray  # (N, 3) unit right null vector of Fn
+    e1: FloatArray  # (N, 3) unit left null vector of Fn
+    b: FloatArray  # (N, 2, 3) orthonormal basis of e0's complement
+    c: FloatArray  # (N, 2, 3) orthonormal basis of e1's complement
+    g: FloatArray  # (N, 2, 3) Fn (e0 x b[i])
+    h: FloatArray  # (N, 2, 3) Fn^T (e1 x c[i])
+
+
+def _line_distance(line: FloatArray) -> FloatArray:
+    """Distance from the origin to lines ``(..., 3)``; ``inf`` for the line at infinity."""
+    a, b, c = line[..., 0], line[..., 1], line[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.abs(c) / np.sqrt(a * a + b * b)
+    return np.asarray(np.where(np.isnan(d), np.inf, d), dtype=np.float64)
+
+
+def _bound(Fs: FloatArray, x0: FloatArray, x1: FloatArray) -> FloatArray:
+    """``min(d(x1, F x0), d(x0, F^T x1))`` (pixels); ``nan`` if both points are epipoles."""
+    h0, h1 = _homog(x0), _homog(x1)
+    line1 = np.einsum("nij,nj->ni", Fs, h0)
+    line0 = np.einsum("nji,nj->ni", Fs, h1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = np.abs(np.sum(line1 * h1, axis=1)) / np.hypot(line1[:, 0], line1[:, 1])
+        d0 = np.abs(np.sum(line0 * h0, axis=1)) / np.hypot(line0[:, 0], line0[:, 1])
+    return np.asarray(np.fmin(d0, d1), dtype=np.float64)
+
+
+def _frame(Fs: FloatArray, x0: FloatArray, x1: FloatArray, s: FloatArray) -> _Frame:
+    n = Fs.shape[0]
+    # Inverse similarities: x_pixel = Tinv @ x_normalised.
+    T0inv = np.zeros((n, 3, 3))
+    T1inv = np.zeros((n, 3, 3))
+    for Tinv, x in ((T0inv, x0), (T1inv, x1)):
+        Tinv[:, 0, 0] = s
+        Tinv[:, 1, 1] = s
+        Tinv[:, :2, 2] = x
+        Tinv[:, 2, 2] = 1.0
+    Fn = np.einsum("nji,njk,nkl->nil", T1inv, Fs, T0inv)
+    Fn /= np.linalg.norm(Fn, axis=(1, 2))[:, None, None]
+    U, _, Vt = np.linalg.svd(Fn)
+    e0, e1 = Vt[:, 2, :], U[:, :, 2]
+    b = Vt[:, :2, :]
+    c = np.transpose(U[:, :, :2], (0, 2, 1))
+    g = np.einsum("nij,nkj->nki", Fn, np.cross(e0[:, None, :], b))
+    h = np.einsum("nji,nkj->nki", Fn, np.cross(e1[:, None, :], c))
+    return _Frame(Fn=Fn, e0=e0, e1=e1, b=b, c=c, g=g, h=h)
+
+
+def _combine(vectors: FloatArray, angle: FloatArray) -> FloatArray:
+    """``cos(angle) v[0] + sin(angle) v[1]`` for ``vectors (N, 2, 3)``, ``angle (N, K)``."""
+    return np.asarray(
+        np.cos(angle)[..., None] * vectors[:, None, 0, :]
+        + np.sin(angle)[..., None] * vectors[:, None, 1, :],
+        dtype=np.float64,
+    )
+
+
+def _lines_from_theta(fr: _Frame, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Lines ``(l0, l1)`` for angles ``theta (N, K)`` in the pencil through ``e0``."""
+    return _combine(fr.b, theta), _combine(fr.g, theta)
+
+
+def _lines_from_phi(fr: _Frame, phi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Lines ``(l0, l1)`` for angles ``phi (N, K)`` in the pencil through ``e1``."""
+    return _combine(fr.h, phi), _combine(fr.c, phi)
+
+
+def _own_angle(line: FloatArray, basis: FloatArray) -> FloatArray:
+    """Angle in ``[0, pi)`` of lines ``(N, 3)`` in the orthonormal ``basis (N, 2, 3)``."""
+    u = np.sum(line * basis[:, 0, :], axis=1)
+    v = np.sum(line * basis[:, 1, :], axis=1)
+    return np.asarray(np.mod(np.arctan2(v, u), np.pi)[:, None], dtype=np.float64)
+
+
+def _cost(d0: FloatArray, d1: FloatArray, kind: CostKind) -> FloatArray:
+    if kind == "l2":
+        return np.asarray(d0 * d0 + d1 * d1, dtype=np.float64)
+    return np.asarray(d0 + d1, dtype=np.float64)
+
+
+def _cost_of_lines(l0: FloatArray, l1: FloatArray, kind: CostKind) -> FloatArray:
+    return _cost(_line_distance(l0), _line_distance(l1), kind)
+
+
+def _golden(
+    func: Callable[[FloatArray], FloatArray], lo: FloatArray, hi: FloatArray, iterations: int
+) -> tuple[FloatArray, FloatArray]:
+    """Vectorised golden-section minimisation of ``func`` on ``[lo, hi]`` (elementwise)."""
+    a, b = lo.copy(), hi.copy()
+    x1 = b - _GOLDEN * (b - a)
+    x2 = a + _GOLDEN * (b - a)
+    f1, f2 = func(x1), func(x2)
+    for _ in range(iterations):
+        left = f1 <= f2  # the minimum is in [a, x2]: drop (x2, b]
+        a = np.where(left, a, x1)
+        b = np.where(left, x2, b)
+        nx1 = np.where(left, b - _GOLDEN * (b - a), x2)
+        nx2 = np.where(left, x1, a + _GOLDEN * (b - a))
+        fe = func(np.where(left, nx1, nx2))
+        f1, f2 = np.where(left, fe, f2), np.where(left, f1, fe)
+        x1, x2 = nx1, nx2
+    return np.where(f1 <= f2, x1, x2), np.minimum(f1, f2)
+
+
+def _check_inputs(
+    F: ArrayLike, x0: ArrayLike, x1: ArrayLike, cost: str
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    a0, a1 = _as_points("x0", x0), _as_points("x1", x1)
+    if a0.shape != a1.shape:
+        raise ValueError(f"x0 and x1 must have the same shape, got {a0.shape} and {a1.shape}")
+    if cost not in ("l2", "l1"):
+        raise ValueError(f"cost must be 'l2' or 'l1', got {cost!r}")
+    Fs = _as_fundamental(F, a0.shape[0])
+    if not (np.all(np.isfinite(a0)) and np.all(np.isfinite(a1)) and np.all(np.isfinite(Fs))):
+        raise ValueError("brute force needs finite F, x0 and x1")
+    return Fs, a0, a1
+
+
+def _solve(
+    Fs: FloatArray,
+    x0: FloatArray,
+    x1: FloatArray,
+    kind: CostKind,
+    samples: int,
+    candidates: int,
+    iterations: int,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    r = _bound(Fs, x0, x1)
+    trivial = ~(r > 0.0)  # exact match, or a point at its epipole: the minimum is 0
+    s = np.where(trivial, 1.0, r)
+    fr = _frame(Fs, x0, x1, s)
+
+    step = np.pi / samples
+    grid = np.arange(samples) * step
+    cos, sin = np.cos(grid), np.sin(grid)
+
+    def grid_cost(v0: FloatArray, v1: FloatArray) -> FloatArray:
+        """Cost of ``cos(grid) v[0] + sin(grid) v[1]`` line pairs, shape (N, samples)."""
+        d = []
+        for v in (v0, v1):
+            comp = [cos * v[:, 0, j, None] + sin * v[:, 1, j, None] for j in range(3)]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dist = np.abs(comp[2]) / np.sqrt(comp[0] ** 2 + comp[1] ** 2)
+            d.append(np.where(np.isnan(dist), np.inf, dist))
+        return _cost(d[0], d[1], kind)
+
+    def best_local_minima(values: FloatArray) -> NDArray[np.intp]:
+        """Return indices (N, k) of the smallest sampled local minima on the circle."""
+        prev, nxt = np.roll(values, 1, axis=1), np.roll(values, -1, axis=1)
+        masked = np.where((values <= prev) & (values <= nxt), values, np.inf)
+        k = min(candidates, samples)
+        return np.argpartition(masked, k - 1, axis=1)[:, :k]
+
+    # Each pencil's own uniform grid resolves the dips that are narrow in the other one; every
+    # sampled local minimum is bracketed by its two grid neighbours and refined in that
+    # parametrisation.
+    t_mid = np.asarray(best_local_minima(grid_cost(fr.b, fr.g)) * step, dtype=np.float64)
+    p_mid = np.asarray(best_local_minima(grid_cost(fr.h, fr.c)) * step, dtype=np.float64)
+
+    def f_theta(t: FloatArray) -> FloatArray:
+        return _cost_of_lines(*_lines_from_theta(fr, t), kind)
+
+    def f_phi(q: FloatArray) -> FloatArray:
+        return _cost_of_lines(*_lines_from_phi(fr, q), kind)
+
+    t_best, _ = _golden(f_theta, t_mid - step, t_mid + step, iterations)
+    p_best, _ = _golden(f_phi, p_mid - step, p_mid + step, iterations)
+    # The two lines through the measurements themselves (the kinks of the l1 cost).
+    origin = np.array([0.0, 0.0, 1.0])
+    theta_c = _own_angle(np.cross(fr.e0, origin), fr.b)
+    phi_d = _own_angle(np.cross(fr.e1, origin), fr.c)
+    t_mid = np.concatenate([t_mid, theta_c], axis=1)
+    p_mid = np.concatenate([p_mid, phi_d], axis=1)
+    cand_t = _lines_from_theta(fr, np.concatenate([t_best, t_mid], axis=1))
+    cand_p = _lines_from_phi(fr, np.concatenate([p_best, p_mid], axis=1))
+    c0 = np.concatenate([cand_t[0], cand_p[0]], axis=1)
+    c1 = np.concatenate([cand_t[1], cand_p[1]], axis=1)
+    cvals = _cost_of_lines(c0, c1, kind)
+    win = np.argmin(cvals, axis=1)[:, None]
+    best0 = np.take_along_axis(c0, win[:, :, None], axis=1)[:, 0, :]
+    best1 = np.take_along_axis(c1, win[:, :, None], axis=1)[:, 0, :]
+    cost_n = np.take_along_axis(cvals, win, axis=1)[:, 0]
+
+    # Back to pixels: orthogonal projections of the origin, scaled by s and shifted by x.
+    def foot(line: FloatArray) -> FloatArray:
+        nrm2 = line[:, 0] ** 2 + line[:, 1] ** 2
+        return np.asarray(-line[:, 2:3] * line[:, :2] / nrm2[:, None], dtype=np.float64)
+
+    def to_pixels(line: FloatArray, x: FloatArray) -> FloatArray:
+        unit = line / np.hypot(line[:, 0], line[:, 1])[:, None]
+        off = unit[:, 2] * s - unit[:, 0] * x[:, 0] - unit[:, 1] * x[:, 1]
+        return np.column_stack([unit[:, 0], unit[:, 1], off])
+
+    x0_hat = x0 + s[:, None] * foot(best0)
+    x1_hat = x1 + s[:, None] * foot(best1)
+    cost = cost_n * (s * s if kind == "l2" else s)
+    l0_pix, l1_pix = to_pixels(best0, x0), to_pixels(best1, x1)
+
+    if np.any(trivial):
+        h0, h1 = _homog(x0[trivial]), _homog(x1[trivial])
+        Ft = Fs[trivial]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g1 = np.einsum("nij,nj->ni", Ft, h0)
+            g0 = np.einsum("nji,nj->ni", Ft, h1)
+            g1 /= np.hypot(g1[:, 0], g1[:, 1])[:, None]
+            g0 /= np.hypot(g0[:, 0], g0[:, 1])[:, None]
+        x0_hat[trivial], x1_hat[trivial] = x0[trivial], x1[trivial]
+        cost[trivial] = 0.0
+        l0_pix[trivial], l1_pix[trivial] = g0, g1
+    return cost, x0_hat, x1_hat, l0_pix, l1_pix
+
+
+def brute_force_correct(
+    F: ArrayLike,
+    x0: ArrayLike,
+    x1: ArrayLike,
+    *,
+    cost: CostKind = "l2",
+    samples: int = 2048,
+    candidates: int = 4,
+    iterations: int = 64,
+    chunk: int = 512,
+) -> BruteForce:
+    """Globally minimise the two-view correction cost by dense search plus refinement.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3) or (N, 3, 3)
+        Fundamental matrix (rank 2), one for all cases or one per case; ``x1^T F x0 = 0``.
+    x0, x1 : ndarray, shape (N, 2)
+        Measured points in image 0 and image 1 (pixels), finite.
+    cost : {"l2", "l1"}, optional
+        ``d0^2 + d1^2`` (eq. 3) or ``d0 + d1`` (section 5.4).
+    samples : int, optional
+        Angles sampled uniformly in each of the two pencils (``2 * samples`` line pairs).
+    candidates : int, optional
+        Number of best sampled local minima refined per case and pencil.
+    iterations : int, optional
+        Golden-section iterations; 64 shrink a bracket of ``pi / 2048`` below 1e-16 rad.
+    chunk : int, optional
+        Cases processed at once (bounds memory at about ``chunk * samples * 200`` bytes).
+
+    Returns
+    -------
+    BruteForce
+        Minimum cost, corrected points and optimal lines per case. Rows whose minimum is 0
+        because the match is exact or a point is its epipole return the measurements unchanged
+        (their lines are ``nan`` where undefined).
+    """
+    Fs, a0, a1 = _check_inputs(F, x0, x1, cost)
+    kind: CostKind = "l2" if cost == "l2" else "l1"
+    n = a0.shape[0]
+    out_cost = np.zeros(n)
+    out0, out1 = np.zeros((n, 2)), np.zeros((n, 2))
+    lines0, lines1 = np.zeros((n, 3)), np.zeros((n, 3))
+    for start in range(0, n, chunk):
+        sl = slice(start, min(n, start + chunk))
+        res = _solve(Fs[sl], a0[sl], a1[sl], kind, samples, candidates, iterations)
+        out_cost[sl], out0[sl], out1[sl], lines0[sl], lines1[sl] = res
+    return BruteForce(cost=out_cost, x0_hat=out0, x1_hat=out1, l0=lines0, l1=lines1)
+
+
+def cost_curve(
+    F: ArrayLike, x0: ArrayLike, x1: ArrayLike, theta: ArrayLike, *, cost: CostKind = "l2"
+) -> FloatArray:
+    """Evaluate the cost along the pencil angle ``theta`` (pixels^2 for l2, pixels for l1).
+
+    ``theta`` is the angle of :func:`brute_force_correct`'s parametrisation of the pencil
+    through ``e0`` in the normalised frame of each case; ``theta`` and ``theta + pi`` are the
+    same line. Useful to count local minima (paper section 4.4, Fig. 1 and 2).
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3) or (N, 3, 3)
+        Fundamental matrix.
+    x0, x1 : ndarray, shape (N, 2)
+        Measured points (pixels).
+    theta : ndarray, shape (K,)
+        Angles (radians).
+    cost : {"l2", "l1"}, optional
+        Which cost.
+
+    Returns
+    -------
+    values : ndarray, shape (N, K)
+        Cost of the line pair at each angle; ``inf`` where a line is the line at infinity.
+    """
+    Fs, a0, a1 = _check_inputs(F, x0, x1, cost)
+    kind: CostKind = "l2" if cost == "l2" else "l1"
+    r = _bound(Fs, a0, a1)
+    s = np.where(r > 0.0, r, 1.0)
+    fr = _frame(Fs, a0, a1, s)
+    t = np.broadcast_to(np.asarray(theta, dtype=np.float64), (a0.shape[0], np.size(theta)))
+    values = _cost_of_lines(*_lines_from_theta(fr, t), kind)
+    scale = s * s if kind == "l2" else s
+    return np.asarray(values * scale[:, None], dtype=np.float64)
+
+
+def local_minima_count(
+    F: ArrayLike, x0: ArrayLike, x1: ArrayLike, *, cost: CostKind = "l2", samples: int = 20000
+) -> NDArray[np.int64]:
+    """Count the strict local minima of the cost over the whole pencil (sampled).
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3) or (N, 3, 3)
+        Fundamental matrix.
+    x0, x1 : ndarray, shape (N, 2)
+        Measured points (pixels).
+    cost : {"l2", "l1"}, optional
+        Which cost.
+    samples : int, optional
+        Uniform angles in ``[0, pi)``; minima narrower than ``pi / samples`` may be missed.
+
+    Returns
+    -------
+    count : ndarray of int, shape (N,)
+        Local minima on the circle of lines (the count does not depend on the
+        parametrisation).
+    """
+    theta = np.arange(samples) * (np.pi / samples)
+    v = cost_curve(F, x0, x1, theta, cost=cost)
+    is_min = (v < np.roll(v, 1, axis=1)) & (v < np.roll(v, -1, axis=1))
+    return np.asarray(np.sum(is_min, axis=1), dtype=np.int64)

@@ -1,0 +1,178 @@
+"""Tests of ``tri_node bench core``: it runs every case, reports sane numbers, uses OpenCV right.
+
+No test asserts a timing: only that each case ran and produced a positive throughput.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tri_node import bench
+from tri_node.triangulation import METHODS, fundamental_from_projections
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, object]]:
+    """Run ``tri_node bench core --quick --sizes 200`` once; return its stdout and JSON."""
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    env = {k: v for k, v in os.environ.items() if k not in bench._THREAD_VARS}
+    done = subprocess.run(
+        [sys.executable, "-m", "tri_node", "bench", "core", "--quick", "--sizes", "200",
+         "--json", str(out)],
+        capture_output=True, text=True, timeout=300, check=False, cwd=ROOT, env=env,
+    )  # fmt: skip
+    assert done.returncode == 0, f"bench failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
+    return done.stdout, json.loads(out.read_text())
+
+
+def _table_rows(stdout: str) -> dict[str, list[str]]:
+    """Map each case label of the Markdown tables to its cells."""
+    rows = {}
+    for line in stdout.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) == 7 and cells[0] != "method":
+            rows[cells[0]] = cells
+    return rows
+
+
+def test_quick_run_has_a_row_per_case_with_positive_throughput(
+    quick_run: tuple[str, dict[str, object]],
+) -> None:
+    stdout, _ = quick_run
+    assert "### N = 200 points" in stdout
+    assert "N = 1,000 points" not in stdout, "--sizes must override the --quick sizes"
+    rows = _table_rows(stdout)
+    for case in bench.CASES:
+        label = bench.CASE_LABELS.get(case, case)
+        assert label in rows, f"no table row for {label}:\n{stdout}"
+        points_per_s = float(rows[label][4].replace(",", ""))
+        assert points_per_s > 0
+        assert rows[label][6].endswith("×")
+
+
+def test_quick_run_json_has_every_method(quick_run: tuple[str, dict[str, object]]) -> None:
+    _, report = quick_run
+    results = report["results"]
+    assert isinstance(results, list)
+    assert [r["case"] for r in results] == [*METHODS, bench.OPENCV_OPTIMAL, bench.OPENCV_LINEAR]
+    for r in results:
+        assert r["n"] == 200
+        assert r["note"] == ""
+        assert len(r["times_s"]) == bench.DEFAULT_REPEATS
+        assert r["points_per_s"] > 0
+        assert r["median_s"] == pytest.approx(float(np.median(r["times_s"])))
+        assert r["us_per_point"] == pytest.approx(1e6 * r["median_s"] / 200)
+        assert r["valid_fraction"] > 0.9  # the scene is benign: almost every point is valid
+
+
+def test_quick_run_reports_machine_and_single_thread(
+    quick_run: tuple[str, dict[str, object]],
+) -> None:
+    stdout, report = quick_run
+    machine = report["machine"]
+    assert isinstance(machine, dict)
+    assert machine["numpy"] == np.__version__
+    assert machine["opencv"] == bench.cv2.__version__
+    assert machine["blas_threads_limited"] is True
+    assert machine["cpu"] and machine["cpu"] in stdout
+    convention = report["opencv_convention"]
+    assert isinstance(convention, dict) and convention["ok"] is True
+
+
+def test_opencv_uses_the_same_fundamental_matrix_convention() -> None:
+    scene = bench.make_scene(500, rng=np.random.default_rng(3))
+    F = fundamental_from_projections(scene.P0, scene.P1)
+    # As the benchmark calls it: points1 = x0, points2 = x1, F with x1^T F x0 = 0.
+    x0_hat, x1_hat = bench.opencv_correct(F, scene.x0, scene.x1)
+    assert bench.epipolar_residual(F, x0_hat, x1_hat).max() < 1e-10
+    assert np.median(np.hypot(*(x0_hat - scene.x0).T)) < 3.0  # moved by about the noise
+    # The transposed matrix would be the wrong convention: its output violates our F.
+    y0, y1 = bench.opencv_correct(F.T, scene.x0, scene.x1)
+    assert bench.epipolar_residual(F, y0, y1).max() > 1e-6
+    check = bench.check_opencv_convention(scene)
+    assert check.ok
+    assert check.residual_transposed > 1e3 * check.residual_as_used
+
+
+def test_scene_matches_its_description() -> None:
+    scene = bench.make_scene(2000, rng=np.random.default_rng(1))
+    again = bench.make_scene(2000, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(scene.x0, again.x0)
+    assert scene.x0.shape == scene.x1.shape == (2000, 2)
+    assert scene.x0.flags.c_contiguous and scene.x1.flags.c_contiguous
+    depth = scene.X[:, 2]
+    assert depth.min() >= 2.0 and depth.max() <= 20.0
+    X_h = np.column_stack((scene.X, np.ones(len(scene.X))))
+    true0 = X_h @ scene.P0.T
+    true0 = true0[:, :2] / true0[:, 2:]
+    assert (true0 >= 0).all() and (true0[:, 0] <= 640).all() and (true0[:, 1] <= 480).all()
+    noise = scene.x0 - true0
+    assert 0.9 < noise.std() < 1.1  # 1 px Gaussian noise per coordinate
+    centre1 = np.linalg.svd(scene.P1)[2][-1]
+    np.testing.assert_allclose(centre1[:3] / centre1[3], [0.2, 0.0, 0.0], atol=1e-12)
+    head = scene.head(10)
+    assert head.x0.shape == (10, 2) and np.shares_memory(head.x0, scene.x0)
+
+
+def test_speedup_is_opencv_optimal_time_over_method_time() -> None:
+    results = [
+        bench.CaseResult("polynomial", 1000, (0.001, 0.002, 0.003), 1.0),
+        bench.CaseResult(bench.OPENCV_OPTIMAL, 1000, (0.008, 0.008, 0.009), 1.0),
+        bench.CaseResult("lindstrom", 1000, note="skipped: too slow"),
+    ]
+    rows = _table_rows(bench.format_tables(results, repeats=3))
+    # Medians 2 ms and 8 ms: polynomial is 4x faster than OpenCV's optimal pipeline.
+    assert rows["polynomial"][6] == "4.00×"
+    assert rows["polynomial"][3] == "2"  # µs/point
+    assert rows["polynomial"][4] == "500,000"  # points/s
+    assert rows[bench.CASE_LABELS[bench.OPENCV_OPTIMAL]][6] == "1.00×"
+    assert rows["lindstrom"][1] == "0" and "skipped" in rows["lindstrom"][2]
+
+
+def test_case_predicted_too_slow_is_skipped_without_running() -> None:
+    scene = bench.make_scene(50, rng=np.random.default_rng(0))
+    F = fundamental_from_projections(scene.P0, scene.P1)
+    result = bench.run_case("polynomial", scene, F, repeats=5, max_seconds=1.0, predicted_s=100.0)
+    assert not result.measured and result.note.startswith("skipped")
+    ran = bench.run_case("polynomial", scene, F, repeats=2, max_seconds=1.0, predicted_s=0.5)
+    assert len(ran.times_s) == 2 and ran.points_per_s > 0
+
+
+def test_failing_case_is_reported_not_raised() -> None:
+    scene = bench.make_scene(20, rng=np.random.default_rng(0))
+    bad = bench.StereoScene(scene.P0, scene.P1, scene.x0, scene.x1[:10], scene.X)
+    F = fundamental_from_projections(scene.P0, scene.P1)
+    result = bench.run_case("polynomial", bad, F, repeats=1, max_seconds=1.0, predicted_s=None)
+    assert not result.measured
+    assert result.note.startswith("failed: ValueError")
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"), [("1000", 1000), ("1e5", 100_000), ("10_000", 10_000)]
+)
+def test_size_argument_accepts_scientific_notation(text: str, expected: int) -> None:
+    assert bench._size(text) == expected
+
+
+@pytest.mark.parametrize("text", ["0", "-5", "1.5", "1e-3", "many"])
+def test_size_argument_rejects_non_counts(text: str) -> None:
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(repr(text))):
+        bench._size(text)
+
+
+def test_bench_rejects_bad_options(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench.main(["core", "--repeats", "0"]) == 2
+    assert "--repeats must be >= 1, got 0" in capsys.readouterr().err
+    assert bench.main(["core", "--methods", "no_such_method"]) == 2
+    assert bench.main([]) == 2

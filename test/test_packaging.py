@@ -1,0 +1,309 @@
+"""Packaging tests: package.xml, the colcon (ament_python) install, and the ROS-free core.
+
+The colcon test builds a copy of the package in a temporary workspace with the environment's
+colcon, exactly as ``colcon build`` does in a ROS 2 workspace, and runs what it installed.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+import tri_node
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "tri_node"
+#: What colcon needs of the source tree (the package's own files, nothing else).
+SOURCES = (
+    "package.xml",
+    "setup.py",
+    "setup.cfg",
+    "resource",
+    "tri_node",
+    "msg_adapters",
+    "launch",
+    "config",
+)
+REQUIRED_EXEC_DEPENDS = {
+    "rclpy",
+    "sensor_msgs",
+    "std_msgs",
+    "diagnostic_msgs",
+    "python3-numpy",
+    "python3-opencv",
+}
+SITE_PACKAGES = f"lib/python{sys.version_info.major}.{sys.version_info.minor}/site-packages"
+
+
+def _manifest() -> ET.Element:
+    return ET.parse(ROOT / "package.xml").getroot()
+
+
+# --- package.xml -----------------------------------------------------------------------------
+
+
+def test_package_xml_is_format_3_ament_python() -> None:
+    manifest = _manifest()
+    assert manifest.tag == "package"
+    assert manifest.get("format") == "3"
+    assert manifest.findtext("name") == PACKAGE
+    assert manifest.findtext("license") == "Apache-2.0"
+    assert manifest.findtext("export/build_type") == "ament_python"
+    maintainer = manifest.find("maintainer")
+    assert maintainer is not None and maintainer.get("email"), "a maintainer needs an email"
+
+
+def test_package_xml_declares_required_depends() -> None:
+    manifest = _manifest()
+    exec_depends = {e.text for e in manifest.findall("exec_depend")}
+    missing = REQUIRED_EXEC_DEPENDS - exec_depends
+    assert not missing, f"package.xml lacks exec_depend {sorted(missing)}"
+    assert "python3-pytest" in {e.text for e in manifest.findall("test_depend")}
+
+
+def test_versions_agree() -> None:
+    version = _manifest().findtext("version")
+    assert version == tri_node.__version__
+    # The installed distribution (pip install -e . by .ci/bootstrap) reads package.xml too.
+    assert importlib.metadata.version(PACKAGE) == version
+
+
+def test_console_scripts_are_declared() -> None:
+    scripts = {
+        ep.name: ep.value
+        for ep in importlib.metadata.distribution(PACKAGE).entry_points
+        if ep.group == "console_scripts"
+    }
+    assert scripts["triangulation_node"] == "tri_node.node:main"
+    assert scripts["tri_node"] == "tri_node.cli:main"
+    assert scripts["feature_matcher_node"] == "tri_node.matcher_node:main"
+
+
+def test_environment_has_the_console_scripts() -> None:
+    bin_dir = Path(sys.executable).parent
+    for script in ("tri_node", "triangulation_node"):
+        assert (bin_dir / script).is_file(), f"{bin_dir / script} is missing (run .ci/bootstrap)"
+
+
+# --- colcon build of the ament_python package ------------------------------------------------
+
+
+def _colcon() -> Path:
+    colcon = Path(sys.executable).parent / "colcon"
+    if not colcon.is_file():
+        pytest.fail(f"{colcon} is missing: install .ci/requirements.txt (bash .ci/bootstrap)")
+    return colcon
+
+
+def _installed_env(install: Path) -> dict[str, str]:
+    """Environment in which the colcon-installed package shadows the editable checkout."""
+    env = dict(os.environ)
+    site = install / PACKAGE / SITE_PACKAGES
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(site), env.get("PYTHONPATH")]))
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join(
+        filter(None, [str(install / PACKAGE), env.get("AMENT_PREFIX_PATH")])
+    )
+    return env
+
+
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Build a copy of the package with colcon; yield the workspace's install/ directory."""
+    ws = tmp_path_factory.mktemp("colcon_ws")
+    src = ws / "src" / PACKAGE
+    src.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    for name in SOURCES:
+        path = ROOT / name
+        if path.is_dir():
+            shutil.copytree(path, src / name, ignore=ignore)
+        elif path.is_file():
+            shutil.copy2(path, src / name)
+    env = dict(os.environ, COLCON_HOME=str(ws / ".colcon"))
+    command = [
+        str(_colcon()),
+        "--log-base",
+        str(ws / "log"),
+        "build",
+        "--base-paths",
+        str(ws / "src"),
+        "--build-base",
+        str(ws / "build"),
+        "--install-base",
+        str(ws / "install"),
+    ]
+    done = subprocess.run(
+        command, cwd=ws, env=env, capture_output=True, text=True, timeout=300, check=False
+    )
+    assert done.returncode == 0, f"colcon build failed:\n{done.stdout}\n{done.stderr}"
+    yield ws / "install"
+
+
+def test_colcon_installs_ament_layout(colcon_install: Path) -> None:
+    prefix = colcon_install / PACKAGE
+    executable = prefix / "lib" / PACKAGE / "triangulation_node"
+    assert executable.is_file() and os.access(executable, os.X_OK)
+    assert (prefix / "lib" / PACKAGE / "tri_node").is_file()
+    assert (prefix / "share" / PACKAGE / "package.xml").is_file()
+    marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
+    assert marker.is_file(), "ros2 run finds packages through this ament index marker"
+    site = prefix / SITE_PACKAGES
+    for module in (
+        "tri_node/__init__.py",
+        "tri_node/triangulation/__init__.py",
+        "msg_adapters/__init__.py",
+    ):
+        assert (site / module).is_file(), f"{module} was not installed"
+    assert not (site / "test").exists(), "the test directory must not be installed as a package"
+
+
+def test_colcon_installs_launch_and_config_files(colcon_install: Path) -> None:
+    share = colcon_install / PACKAGE / "share" / PACKAGE
+    expected = sorted(ROOT.glob("launch/*.launch.py")) + sorted(ROOT.glob("config/*.yaml"))
+    if not expected:
+        pytest.skip("no launch/*.launch.py or config/*.yaml in the source tree yet")
+    for path in expected:
+        installed = share / path.relative_to(ROOT)
+        assert installed.is_file(), f"{path.relative_to(ROOT)} was not installed to {installed}"
+        assert installed.read_bytes() == path.read_bytes()
+
+
+def test_colcon_installed_cli_runs_the_installed_copy(colcon_install: Path) -> None:
+    env = _installed_env(colcon_install)
+    script = colcon_install / PACKAGE / "lib" / PACKAGE / "tri_node"
+    done = subprocess.run(
+        [str(script), "--version"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"tri_node {tri_node.__version__}"
+    where = subprocess.run(
+        [sys.executable, "-c", "import tri_node; print(tri_node.__file__)"],
+        env=env,
+        cwd=colcon_install,  # not the checkout: `python -c` puts the cwd first on sys.path
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    assert Path(where.stdout.strip()).is_relative_to(colcon_install)
+
+
+def _wait_for_node(name: str, process: subprocess.Popen[str], timeout_s: float) -> bool:
+    """Whether a node called ``name`` joins the ROS graph before ``timeout_s`` or an exit."""
+    import rclpy
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        probe = rclpy.create_node("packaging_probe", context=context)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and process.poll() is None:
+                if name in {n for n, _ in probe.get_node_names_and_namespaces()}:
+                    return True
+                time.sleep(0.1)
+            return False
+        finally:
+            probe.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+
+
+def test_colcon_installed_node_starts_and_stops(colcon_install: Path) -> None:
+    if not (ROOT / "tri_node" / "node.py").is_file():
+        pytest.skip("tri_node/node.py does not exist yet (written by another part of the team)")
+    executable = colcon_install / PACKAGE / "lib" / PACKAGE / "triangulation_node"
+    env = _installed_env(colcon_install)
+    env["ROS_LOG_DIR"] = str(colcon_install.parent / "ros_log")
+    process = subprocess.Popen(
+        [str(executable)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        joined = _wait_for_node("triangulation_node", process, timeout_s=30)
+        running = process.poll() is None
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert running, f"the node exited on its own ({process.returncode}):\n{stdout}\n{stderr}"
+    assert joined, f"triangulation_node never appeared in the ROS graph:\n{stderr}"
+    assert process.returncode == 0, f"exit status {process.returncode} on SIGINT:\n{stderr}"
+    assert "Traceback" not in stderr, stderr
+
+
+# --- the ROS-free core -----------------------------------------------------------------------
+
+_CORE_WITHOUT_ROS = textwrap.dedent(
+    """
+    import json, sys
+
+    BLOCKED = ("rclpy", "rosbags", "cv2", "sensor_msgs", "std_msgs", "builtin_interfaces",
+               "rosidl_runtime_py", "mcap", "mcap_ros2", "matplotlib", "msg_adapters")
+    for name in BLOCKED:
+        sys.modules[name] = None  # `import name` now raises ImportError
+    before = set(sys.modules)
+
+    import numpy as np
+    from tri_node.triangulation import (
+        METHODS, correct_matches, fundamental_from_projections, triangulate)
+
+    # Call everything once, so imports hidden inside functions are exercised too.
+    K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
+    P0 = K @ np.eye(3, 4)
+    P1 = K @ np.hstack((np.eye(3), [[-0.2], [0.0], [0.0]]))
+    X = np.array([[0.1, -0.2, 4.0, 1.0], [-0.5, 0.3, 9.0, 1.0], [0.0, 0.0, 2.5, 1.0]])
+    x0 = (X @ P0.T)[:, :2] / (X @ P0.T)[:, 2:] + 0.3
+    x1 = (X @ P1.T)[:, :2] / (X @ P1.T)[:, 2:] - 0.3
+    F = fundamental_from_projections(P0, P1)
+    correct_matches(F, x0, x1, cost="l2")
+    correct_matches(F, x0, x1, cost="l1")
+    valid = {m: bool(triangulate(P0, P1, x0, x1, method=m).valid.all()) for m in METHODS}
+    import tri_node.triangulation as core
+    if hasattr(core, "triangulate_views"):
+        for method in ("optimal", "linear_eigen"):
+            result = core.triangulate_views(np.stack((P0, P1)), np.stack((x0, x1)), method=method)
+            valid[f"views/{method}"] = bool(result.valid.all())
+
+    stdlib = sys.stdlib_module_names
+    new = {name.split(".")[0] for name in set(sys.modules) - before}
+    foreign = sorted(n for n in new if n not in stdlib and n not in ("numpy", "tri_node"))
+    print(json.dumps({"foreign": foreign, "valid": valid}))
+    """
+)
+
+
+def test_core_imports_and_runs_without_ros_opencv_or_rosbags() -> None:
+    done = subprocess.run(
+        [sys.executable, "-c", _CORE_WITHOUT_ROS],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, (
+        f"the core failed with ROS, OpenCV and rosbags blocked:\n{done.stderr}"
+    )
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["foreign"] == [], f"the core imported non-stdlib modules {report['foreign']}"
+    assert all(report["valid"].values()), report["valid"]

@@ -1,0 +1,653 @@
+"""``tri_node bench core``: throughput of every triangulation method against OpenCV.
+
+All cases run in one process, one after the other, with BLAS limited to one thread and OpenCV
+to one thread, on one seeded stereo scene: a 640x480 rig with f = 700 px, a 0.2 m baseline and a
+slight rotation, points 2-20 m in front, 1 px Gaussian noise on every coordinate. For each size N
+and each case the wall time of one call is measured ``--repeats`` times and the median reported,
+as µs per point, points per second and the speed-up over OpenCV's optimal pipeline
+(``cv2.correctMatches`` then ``cv2.triangulatePoints``): ``t_opencv_optimal / t_method``.
+
+The thread limits must be in the environment before numpy loads its BLAS, so this module sets
+them before importing numpy; when numpy was already imported with other settings (say, by a
+test runner calling :func:`main`), :func:`main` runs the benchmark in a child process instead.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+if "numpy" not in sys.modules:
+    for _var in _THREAD_VARS:
+        os.environ[_var] = "1"
+#: Whether the BLAS loaded by this process is limited to one thread.
+THREADS_LIMITED = all(os.environ.get(var) == "1" for var in _THREAD_VARS)
+
+import argparse  # noqa: E402  (imports follow the thread limits on purpose)
+import contextlib  # noqa: E402
+import gc  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
+from dataclasses import asdict, dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+
+from tri_node.triangulation import (  # noqa: E402
+    METHODS,
+    fundamental_from_projections,
+    triangulate,
+)
+
+#: The two OpenCV reference cases, after the methods of :data:`METHODS`.
+OPENCV_OPTIMAL = "opencv_optimal"
+OPENCV_LINEAR = "opencv_linear"
+CASES: tuple[str, ...] = (*METHODS, OPENCV_OPTIMAL, OPENCV_LINEAR)
+CASE_LABELS = {
+    OPENCV_OPTIMAL: "OpenCV correctMatches + triangulatePoints",
+    OPENCV_LINEAR: "OpenCV triangulatePoints alone",
+}
+
+DEFAULT_SIZES = (1_000, 10_000, 100_000, 1_000_000)
+QUICK_SIZES = (1_000, 10_000)
+DEFAULT_REPEATS = 5
+DEFAULT_MAX_SECONDS = 30.0
+WARMUP_POINTS = 1_000
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StereoScene:
+    """A seeded stereo rig with noisy correspondences.
+
+    Attributes
+    ----------
+    P0, P1 : ndarray, shape (3, 4)
+        Camera matrices ``K [I | 0]`` and ``K R [I | -c]``, world frame = camera 0's frame.
+    x0, x1 : ndarray, shape (N, 2)
+        Noisy pixels in images 0 and 1 (C-contiguous float64).
+    X : ndarray, shape (N, 3)
+        True points in metres, in camera 0's frame.
+    """
+
+    P0: Array
+    P1: Array
+    x0: Array
+    x1: Array
+    X: Array
+
+    def head(self, n: int) -> StereoScene:
+        """Return the scene restricted to its first ``n`` points (views, no copy)."""
+        return StereoScene(self.P0, self.P1, self.x0[:n], self.x1[:n], self.X[:n])
+
+
+def _rotation(rotvec: Array) -> Array:
+    """Rotation matrix, shape (3, 3), of the rotation vector ``rotvec`` (radians)."""
+    R, _ = cv2.Rodrigues(rotvec.reshape(3, 1))
+    return np.asarray(R, dtype=np.float64)
+
+
+def make_scene(n: int, *, rng: np.random.Generator, sigma_px: float = 1.0) -> StereoScene:
+    """Build the benchmark's stereo scene.
+
+    Parameters
+    ----------
+    n : int
+        Number of points N.
+    rng : numpy.random.Generator
+        Source of the points and of the pixel noise.
+    sigma_px : float, optional
+        Standard deviation of the Gaussian noise on each pixel coordinate, in pixels.
+
+    Returns
+    -------
+    StereoScene
+        Cameras of a 640x480 rig (f = 700 px, principal point at the centre), camera 1 0.2 m to
+        the right of camera 0 and rotated by about 2 degrees; points uniform in image 0 at
+        depths uniform in 2-20 m.
+    """
+    K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
+    R = _rotation(np.array([0.01, -0.03, 0.005]))
+    centre1 = np.array([0.2, 0.0, 0.0])
+    P0 = K @ np.hstack((np.eye(3), np.zeros((3, 1))))
+    P1 = K @ R @ np.hstack((np.eye(3), -centre1[:, None]))
+    pixels = np.column_stack((rng.uniform(0, 640, n), rng.uniform(0, 480, n), np.ones(n)))
+    depth = rng.uniform(2.0, 20.0, n)
+    X = (pixels @ np.linalg.inv(K).T) * depth[:, None]
+    X_h = np.column_stack((X, np.ones(n)))
+
+    def project(P: Array) -> Array:
+        x = X_h @ P.T
+        return x[:, :2] / x[:, 2:]
+
+    x0 = project(P0) + rng.normal(0.0, sigma_px, (n, 2))
+    x1 = project(P1) + rng.normal(0.0, sigma_px, (n, 2))
+    return StereoScene(P0, P1, np.ascontiguousarray(x0), np.ascontiguousarray(x1), X)
+
+
+def opencv_correct(F: Array, x0: Array, x1: Array) -> tuple[Array, Array]:
+    """Correct matches with ``cv2.correctMatches`` in tri_node's convention.
+
+    OpenCV's F satisfies ``points2^T F points1 = 0``, so with ``points1 = x0`` and
+    ``points2 = x1`` it is the same matrix as tri_node's ``x1^T F x0 = 0``.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3)
+        Fundamental matrix with ``x1^T F x0 = 0``.
+    x0, x1 : ndarray, shape (N, 2)
+        Pixels in images 0 and 1, N >= 1.
+
+    Returns
+    -------
+    x0_hat, x1_hat : ndarray, shape (N, 2)
+        Corrected pixels (NaN where OpenCV failed).
+    """
+    new0, new1 = cv2.correctMatches(F, x0.reshape(1, -1, 2), x1.reshape(1, -1, 2))
+    return new0.reshape(-1, 2), new1.reshape(-1, 2)
+
+
+def opencv_optimal(P0: Array, P1: Array, F: Array, x0: Array, x1: Array) -> Array:
+    """OpenCV's optimal pipeline: correctMatches, then triangulatePoints.
+
+    Returns
+    -------
+    ndarray, shape (4, N)
+        Homogeneous points as ``cv2.triangulatePoints`` returns them.
+    """
+    x0_hat, x1_hat = opencv_correct(F, x0, x1)
+    return np.asarray(cv2.triangulatePoints(P0, P1, x0_hat.T, x1_hat.T))
+
+
+def opencv_linear(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
+    """``cv2.triangulatePoints`` alone (OpenCV's linear method); returns shape (4, N)."""
+    return np.asarray(cv2.triangulatePoints(P0, P1, x0.T, x1.T))
+
+
+def epipolar_residual(F: Array, x0: Array, x1: Array) -> Array:
+    """Normalised epipolar residual ``|x1^T F x0| / (||F|| ||x0|| ||x1||)``, shape (N,).
+
+    ``x0`` and ``x1`` (shape (N, 2), pixels) are taken homogeneous with last coordinate 1.
+    """
+    h0 = np.column_stack((x0, np.ones(len(x0))))
+    h1 = np.column_stack((x1, np.ones(len(x1))))
+    num = np.abs(np.einsum("ni,ij,nj->n", h1, F, h0))
+    den = np.linalg.norm(F) * np.linalg.norm(h0, axis=1) * np.linalg.norm(h1, axis=1)
+    return np.asarray(num / den)
+
+
+@dataclass(frozen=True)
+class ConventionCheck:
+    """Evidence that the benchmark feeds OpenCV the right F (``x1^T F x0 = 0``).
+
+    Attributes
+    ----------
+    residual_as_used : float
+        Largest normalised residual ``|x1^T F x0|`` of OpenCV's corrected points.
+    residual_transposed : float
+        The same with ``F^T``: large when the convention is as used.
+    median_shift_px : float
+        Median distance (pixels) between measured and corrected points; about the noise level
+        when F is right, far larger when OpenCV was given the transposed matrix.
+    """
+
+    residual_as_used: float
+    residual_transposed: float
+    median_shift_px: float
+
+    @property
+    def ok(self) -> bool:
+        """Whether the corrected points satisfy our F and not its transpose."""
+        return self.residual_as_used < 1e-9 and self.residual_transposed > 1e3 * max(
+            self.residual_as_used, 1e-15
+        )
+
+
+def check_opencv_convention(scene: StereoScene) -> ConventionCheck:
+    """Run ``cv2.correctMatches`` on ``scene`` and measure which F its output satisfies."""
+    F = fundamental_from_projections(scene.P0, scene.P1)
+    x0_hat, x1_hat = opencv_correct(F, scene.x0, scene.x1)
+    finite = np.isfinite(x0_hat).all(axis=1) & np.isfinite(x1_hat).all(axis=1)
+    x0_hat, x1_hat = x0_hat[finite], x1_hat[finite]
+    shift = np.hypot(*(x0_hat - scene.x0[finite]).T) + np.hypot(*(x1_hat - scene.x1[finite]).T)
+    return ConventionCheck(
+        residual_as_used=float(epipolar_residual(F, x0_hat, x1_hat).max()),
+        residual_transposed=float(epipolar_residual(F.T, x0_hat, x1_hat).max()),
+        median_shift_px=float(np.median(shift)),
+    )
+
+
+@dataclass(frozen=True)
+class CaseResult:
+    """Timing of one case (a method at one size N).
+
+    Attributes
+    ----------
+    case : str
+        A name of :data:`CASES`.
+    n : int
+        Number of points per call.
+    times_s : tuple of float
+        Wall time of each timed call, in seconds (empty when skipped or failed).
+    valid_fraction : float
+        Fraction of points returned valid (finite and not at infinity for OpenCV), or NaN.
+    note : str
+        Why the case was skipped or failed; empty otherwise.
+    """
+
+    case: str
+    n: int
+    times_s: tuple[float, ...] = ()
+    valid_fraction: float = float("nan")
+    note: str = ""
+
+    @property
+    def measured(self) -> bool:
+        """Whether at least one call was timed."""
+        return bool(self.times_s)
+
+    @property
+    def median_s(self) -> float:
+        """Median wall time of one call in seconds (NaN if not measured)."""
+        return statistics.median(self.times_s) if self.times_s else float("nan")
+
+    @property
+    def us_per_point(self) -> float:
+        """Median time per point in microseconds."""
+        return 1e6 * self.median_s / self.n
+
+    @property
+    def points_per_s(self) -> float:
+        """Median throughput in points per second."""
+        return self.n / self.median_s
+
+
+def _runner(case: str, scene: StereoScene, F: Array) -> Callable[[], float]:
+    """Return a callable that runs ``case`` once on ``scene`` and returns its valid fraction."""
+    P0, P1, x0, x1 = scene.P0, scene.P1, scene.x0, scene.x1
+
+    def homogeneous_valid(X_h: Array) -> float:
+        w = X_h[3]
+        ok = np.isfinite(X_h).all(axis=0) & (np.abs(w) > 1e-12 * np.linalg.norm(X_h, axis=0))
+        return float(ok.mean())
+
+    if case == OPENCV_OPTIMAL:
+        return lambda: homogeneous_valid(opencv_optimal(P0, P1, F, x0, x1))
+    if case == OPENCV_LINEAR:
+        return lambda: homogeneous_valid(opencv_linear(P0, P1, x0, x1))
+    return lambda: float(triangulate(P0, P1, x0, x1, method=case).valid.mean())
+
+
+def _time_once(run: Callable[[], float]) -> tuple[float, float]:
+    """Time one call of ``run`` with the garbage collector paused; return (seconds, result)."""
+    gc.collect()
+    gc.disable()
+    try:
+        start = time.perf_counter()
+        result = run()
+        elapsed = time.perf_counter() - start
+    finally:
+        gc.enable()
+    return elapsed, result
+
+
+def run_case(
+    case: str,
+    scene: StereoScene,
+    F: Array,
+    *,
+    repeats: int,
+    max_seconds: float,
+    predicted_s: float | None,
+) -> CaseResult:
+    """Time ``case`` on ``scene``: up to ``repeats`` calls within ``max_seconds``.
+
+    Parameters
+    ----------
+    case : str
+        A name of :data:`CASES`.
+    scene : StereoScene
+        Cameras and N correspondences.
+    F : ndarray, shape (3, 3)
+        Fundamental matrix of the scene (for OpenCV's pipeline).
+    repeats : int
+        Number of timed calls wanted.
+    max_seconds : float
+        Time budget of the case: the case is skipped when ``predicted_s`` exceeds it, and no
+        further call starts once the calls so far have used it.
+    predicted_s : float or None
+        Expected duration of one call (from the previous size), or None if unknown.
+
+    Returns
+    -------
+    CaseResult
+        The timings, or the reason the case was skipped or failed.
+    """
+    n = len(scene.x0)
+    if predicted_s is not None and predicted_s > max_seconds:
+        note = f"skipped: one call would take ~{predicted_s:.0f} s > {max_seconds:g} s"
+        return CaseResult(case, n, note=note)
+    run = _runner(case, scene, F)
+    times: list[float] = []
+    valid = float("nan")
+    try:
+        while len(times) < repeats and sum(times) < max_seconds:
+            elapsed, valid = _time_once(run)
+            times.append(elapsed)
+    except Exception as err:  # report the failure in the table, do not lose the other cases
+        return CaseResult(case, n, note=f"failed: {type(err).__name__}: {err}")
+    return CaseResult(case, n, tuple(times), valid)
+
+
+@dataclass(frozen=True)
+class MachineInfo:
+    """Where the benchmark ran."""
+
+    cpu: str
+    cpu_count: int
+    python: str
+    numpy: str
+    opencv: str
+    platform: str
+    blas_threads_limited: bool
+
+    @classmethod
+    def collect(cls) -> MachineInfo:
+        """Describe this machine and the library versions."""
+        return cls(
+            cpu=_cpu_model(),
+            cpu_count=len(os.sched_getaffinity(0)),
+            python=platform.python_version(),
+            numpy=np.__version__,
+            opencv=cv2.__version__,
+            platform=platform.platform(),
+            blas_threads_limited=THREADS_LIMITED,
+        )
+
+
+def _cpu_model() -> str:
+    """Return the CPU model from /proc/cpuinfo, or what :mod:`platform` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _label(case: str) -> str:
+    return CASE_LABELS.get(case, case)
+
+
+def format_tables(results: Sequence[CaseResult], *, repeats: int) -> str:
+    """Render the results as one Markdown table per size N.
+
+    Parameters
+    ----------
+    results : sequence of CaseResult
+        Every case at every size, as :func:`run_benchmark` returns them.
+    repeats : int
+        Number of calls requested per case (for the table captions).
+
+    Returns
+    -------
+    str
+        Markdown text; the speed-up column is ``t_opencv_optimal / t_method`` per point.
+    """
+    lines: list[str] = []
+    for n in sorted({r.n for r in results}):
+        rows = [r for r in results if r.n == n]
+        reference = next((r for r in rows if r.case == OPENCV_OPTIMAL and r.measured), None)
+        lines += [
+            f"### N = {n:,} points (median of up to {repeats} calls)",
+            "",
+            "| method | calls | median [ms] | µs/point | points/s | valid | speed-up vs OpenCV "
+            "optimal |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in rows:
+            if not r.measured:
+                note = r.note if len(r.note) <= 80 else r.note[:77] + "..."
+                lines.append(f"| {_label(r.case)} | 0 | {note} | | | | |")
+                continue
+            speedup = f"{reference.median_s / r.median_s:.2f}×" if reference else "n/a"
+            lines.append(
+                f"| {_label(r.case)} | {len(r.times_s)} | {1e3 * r.median_s:.3f} "
+                f"| {r.us_per_point:.3g} | {r.points_per_s:,.0f} | {100 * r.valid_fraction:.1f}% "
+                f"| {speedup} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def run_benchmark(
+    sizes: Sequence[int],
+    *,
+    cases: Sequence[str] = CASES,
+    repeats: int = DEFAULT_REPEATS,
+    max_seconds: float = DEFAULT_MAX_SECONDS,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[list[CaseResult], StereoScene]:
+    """Time every case at every size on one seeded scene.
+
+    Parameters
+    ----------
+    sizes : sequence of int
+        Numbers of points N, each >= 1; run in increasing order so that a slow case can be
+        skipped at the larger sizes from its time at the smaller ones.
+    cases : sequence of str, optional
+        Names from :data:`CASES`.
+    repeats : int, optional
+        Timed calls per case (the median is reported).
+    max_seconds : float, optional
+        Time budget per case, in seconds (see :func:`run_case`).
+    seed : int, optional
+        Seed of the scene.
+    progress : callable, optional
+        Called with one line of text after each case.
+
+    Returns
+    -------
+    results : list of CaseResult
+        One per (size, case).
+    scene : StereoScene
+        The scene of the largest size (every size uses its first N points).
+    """
+    sizes = sorted(sizes)
+    scene = make_scene(sizes[-1], rng=np.random.default_rng(seed))
+    F = fundamental_from_projections(scene.P0, scene.P1)
+    warm = scene.head(min(WARMUP_POINTS, sizes[0]))
+    for case in cases:  # first calls pay for imports and caches; keep them out of the timings
+        with contextlib.suppress(Exception):  # a failing case is reported by its timed run
+            _runner(case, warm, F)()
+    per_point: dict[str, float] = {}
+    results: list[CaseResult] = []
+    for n in sizes:
+        sub = scene.head(n)
+        for case in cases:
+            predicted = per_point[case] * n if case in per_point else None
+            result = run_case(
+                case, sub, F, repeats=repeats, max_seconds=max_seconds, predicted_s=predicted
+            )
+            if result.measured:
+                per_point[case] = result.median_s / n
+            elif case in per_point and not result.note.startswith("skipped"):
+                del per_point[case]
+            results.append(result)
+            if progress is not None:
+                status = f"{1e3 * result.median_s:.2f} ms" if result.measured else result.note
+                progress(f"N={n:>9,} {_label(case):<44} {status}")
+    return results, scene
+
+
+def _size(text: str) -> int:
+    """Parse a size such as ``1000``, ``1e5`` or ``10_000`` (argparse type)."""
+    try:
+        value = float(text.replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of points, got {text!r}") from None
+    if not value.is_integer() or value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return int(value)
+
+
+def _positive(text: str) -> float:
+    """Parse a positive number (argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tri_node bench", description="Benchmarks of tri_node (see `tri_node bench core`)."
+    )
+    sub = parser.add_subparsers(dest="suite", metavar="SUITE", required=True)
+    core = sub.add_parser(
+        "core",
+        help="throughput of every triangulation method vs OpenCV",
+        description="Throughput of every triangulation method of the core and of OpenCV's "
+        "pipelines on one seeded stereo scene, one thread, median of --repeats calls.",
+    )
+    core.add_argument(
+        "--sizes",
+        type=_size,
+        nargs="+",
+        metavar="N",
+        help=f"numbers of points (default {' '.join(f'{s:g}' for s in DEFAULT_SIZES)}; "
+        f"with --quick {' '.join(f'{s:g}' for s in QUICK_SIZES)})",
+    )
+    core.add_argument("--quick", action="store_true", help="only the two smallest sizes")
+    core.add_argument(
+        "--repeats",
+        type=int,
+        default=DEFAULT_REPEATS,
+        help=f"timed calls per case; the median is reported (default {DEFAULT_REPEATS})",
+    )
+    core.add_argument(
+        "--max-seconds-per-case",
+        type=_positive,
+        default=DEFAULT_MAX_SECONDS,
+        metavar="S",
+        help="skip a case predicted to take longer than S seconds per call and stop repeating "
+        f"once a case has used S seconds (default {DEFAULT_MAX_SECONDS:g})",
+    )
+    core.add_argument(
+        "--methods",
+        nargs="+",
+        choices=CASES,
+        default=list(CASES),
+        metavar="CASE",
+        help="cases to run (default: all): " + ", ".join(CASES),
+    )
+    core.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
+    core.add_argument("--json", type=Path, metavar="PATH", help="also write the results here")
+    return parser
+
+
+def _rerun_with_thread_limits(argv: Sequence[str]) -> int:
+    """Run ``tri_node bench ARGV`` in a child process whose BLAS is limited to one thread."""
+    env = dict(os.environ)
+    env.update({var: "1" for var in _THREAD_VARS})
+    command = [sys.executable, "-m", "tri_node", "bench", *argv]
+    return subprocess.run(command, env=env, check=False).returncode
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run ``tri_node bench``; see ``tri_node bench core --help``.
+
+    Parameters
+    ----------
+    argv : sequence of str
+        Arguments after ``tri_node bench``.
+
+    Returns
+    -------
+    int
+        0 on success; 1 if a case failed or OpenCV's F convention check did not pass;
+        2 for a usage error.
+    """
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(list(argv))
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.repeats < 1:
+        print(f"tri_node bench: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
+        return 2
+    if not THREADS_LIMITED:
+        return _rerun_with_thread_limits(argv)
+    cv2.setNumThreads(1)
+    sizes = args.sizes or (QUICK_SIZES if args.quick else DEFAULT_SIZES)
+
+    machine = MachineInfo.collect()
+    print("# tri_node bench core\n")
+    print(
+        f"CPU: {machine.cpu} ({machine.cpu_count} usable cores; 1 thread used)  \n"
+        f"Python {machine.python}, numpy {machine.numpy}, OpenCV {machine.opencv}  \n"
+        f"Platform: {machine.platform}  \n"
+        f"Scene: seed {args.seed}, f = 700 px, 640x480, baseline 0.2 m, depth 2-20 m, "
+        "1 px noise\n"
+    )
+    sys.stdout.flush()
+    results, scene = run_benchmark(
+        sizes,
+        cases=args.methods,
+        repeats=args.repeats,
+        max_seconds=args.max_seconds_per_case,
+        seed=args.seed,
+        progress=lambda line: print(f"[bench] {line}", file=sys.stderr, flush=True),
+    )
+    check = check_opencv_convention(scene.head(min(len(scene.x0), 10_000)))
+    print(format_tables(results, repeats=args.repeats))
+    print(
+        "OpenCV F convention (points1 = x0, points2 = x1, x1^T F x0 = 0): "
+        f"{'confirmed' if check.ok else 'NOT CONFIRMED'}; max residual with F "
+        f"{check.residual_as_used:.1e}, with F^T {check.residual_transposed:.1e}, "
+        f"median correction {check.median_shift_px:.2f} px"
+    )
+    if args.json is not None:
+        payload = {
+            "machine": asdict(machine),
+            "settings": {
+                "sizes": list(sizes),
+                "repeats": args.repeats,
+                "max_seconds_per_case": args.max_seconds_per_case,
+                "seed": args.seed,
+            },
+            "opencv_convention": {**asdict(check), "ok": check.ok},
+            "results": [
+                {
+                    "case": r.case,
+                    "label": _label(r.case),
+                    "n": r.n,
+                    "times_s": list(r.times_s),
+                    "median_s": r.median_s if r.measured else None,
+                    "us_per_point": r.us_per_point if r.measured else None,
+                    "points_per_s": r.points_per_s if r.measured else None,
+                    "valid_fraction": r.valid_fraction if r.measured else None,
+                    "note": r.note,
+                }
+                for r in results
+            ],
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+    failed = {r.case: r for r in reversed(results) if r.note.startswith("failed")}
+    for r in failed.values():
+        print(f"tri_node bench: {_label(r.case)} (N={r.n}): {r.note}", file=sys.stderr)
+    return 1 if failed or not check.ok else 0

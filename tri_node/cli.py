@@ -1,0 +1,138 @@
+"""The ``tri_node`` command line: one entry point, subcommands loaded lazily.
+
+Each subcommand lives in its own module ``tri_node.<module>`` exposing
+``main(argv: list[str]) -> int``; the module is imported only when its subcommand runs, so
+``tri_node --help`` needs neither numpy nor rclpy, and a subcommand whose module has not been
+written yet fails with a clear message instead of an ImportError.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import cast
+
+from tri_node import __version__
+
+
+@dataclass(frozen=True)
+class Subcommand:
+    """A ``tri_node`` subcommand and the module that implements it.
+
+    Attributes
+    ----------
+    name : str
+        What the user types after ``tri_node``.
+    module : str
+        Name of the implementing module inside the ``tri_node`` package.
+    summary : str
+        One line for ``tri_node --help``.
+    """
+
+    name: str
+    module: str
+    summary: str
+
+    @property
+    def qualified_module(self) -> str:
+        """Fully qualified name of the implementing module, e.g. ``tri_node.bench``."""
+        return f"tri_node.{self.module}"
+
+    def is_available(self) -> bool:
+        """Whether the implementing module exists (checked without importing it)."""
+        return importlib.util.find_spec(self.qualified_module) is not None
+
+
+SUBCOMMANDS: tuple[Subcommand, ...] = (
+    Subcommand("demo", "demo", "run the main job on the bundled data and print a summary"),
+    Subcommand("bench", "bench", "benchmarks; `tri_node bench core`: every method vs OpenCV"),
+    Subcommand("replay", "replay", "triangulate the matches of a recorded bag offline"),
+    Subcommand("simulate", "simulate", "write a synthetic stereo bag with known ground truth"),
+    Subcommand("experiments", "experiments", "reproduce the experiments of Hartley & Sturm"),
+    Subcommand("play", "play", "play a bag into the live node"),
+    Subcommand("record", "record", "record the node's output to a bag"),
+    Subcommand("soak", "soak", "run the live node under sustained load and check it stays up"),
+)
+
+_BY_NAME = {command.name: command for command in SUBCOMMANDS}
+
+#: Exit status of a subcommand whose module is missing or malformed.
+EXIT_UNAVAILABLE = 1
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    lines = []
+    for command in SUBCOMMANDS:
+        note = "" if command.is_available() else " (not implemented yet)"
+        lines.append(f"  {command.name:<12} {command.summary}{note}")
+    parser = argparse.ArgumentParser(
+        prog="tri_node",
+        description="Optimal stereo point triangulation (Hartley & Sturm, 1997) for ROS 2.",
+        epilog="subcommands:\n" + "\n".join(lines) + "\n\n"
+        "Run `tri_node COMMAND --help` for the options of a subcommand.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"tri_node {__version__}")
+    parser.add_argument(
+        "command",
+        choices=[command.name for command in SUBCOMMANDS],
+        metavar="COMMAND",
+        help="the subcommand to run (listed below)",
+    )
+    parser.add_argument("args", nargs=argparse.REMAINDER, help="arguments of the subcommand")
+    return parser
+
+
+def _load(command: Subcommand) -> Callable[[list[str]], int] | None:
+    """Import the module of ``command`` and return its ``main``, or None if it is missing.
+
+    Only the absence of the module itself counts as "not implemented yet"; an ImportError
+    raised from inside an existing module (a broken dependency) propagates unchanged.
+    """
+    try:
+        module = importlib.import_module(command.qualified_module)
+    except ModuleNotFoundError as err:
+        if err.name == command.qualified_module:
+            return None
+        raise
+    entry = getattr(module, "main", None)
+    if not callable(entry):
+        return None
+    return cast(Callable[[list[str]], int], entry)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``tri_node`` command line.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments after the program name; ``sys.argv[1:]`` when omitted.
+
+    Returns
+    -------
+    int
+        Exit status: that of the subcommand, ``EXIT_UNAVAILABLE`` (1) when its module does not
+        exist yet, 2 for a usage error.
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    parser = _build_parser()
+    try:
+        namespace = parser.parse_args(args)
+    except SystemExit as exc:  # --help, --version and usage errors
+        return exc.code if isinstance(exc.code, int) else EXIT_UNAVAILABLE
+    command = _BY_NAME[namespace.command]
+    entry = _load(command)
+    if entry is None:
+        print(
+            f"tri_node {command.name}: not implemented yet "
+            f"(module {command.qualified_module} with a main(argv) function is missing)",
+            file=sys.stderr,
+        )
+        return EXIT_UNAVAILABLE
+    status = entry(list(namespace.args))
+    return int(status) if status is not None else 0

@@ -1,0 +1,246 @@
+"""Two-view triangulation: method dispatch and exact triangulation of corrected matches."""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._fundamental import BASELINE_TOL, _fundamental_raw
+from ._lindstrom import lindstrom_columns
+from ._polynomial import Cost, correct_columns, prepare_fundamental
+from ._result import Triangulation, build_result
+from ._validate import as_camera, as_point_pair
+
+Array = NDArray[np.float64]
+
+Method = Literal[
+    "polynomial",
+    "poly_abs",
+    "linear_eigen",
+    "linear_ls",
+    "iterative_eigen",
+    "iterative_ls",
+    "midpoint",
+    "lindstrom",
+]
+#: The two-view methods, by name: the paper's seven (section 5) and Lindstrom's.
+METHODS: tuple[str, ...] = get_args(Method)
+
+
+def intersect_corrected(
+    P0: Array, P1: Array, F: Array, u0: Array, v0: Array, u1: Array, v1: Array
+) -> tuple[Array, NDArray[np.bool_]]:
+    """Intersect the rays of exactly corresponding points.
+
+    The ray of ``x0`` is where the planes ``u0 p3 - p1`` and ``v0 p3 - p2`` of camera 0 meet
+    (``p_i`` the rows of ``P0``, eq. 8); it is cut by the plane through the ray of ``x1`` that
+    projects to the line through ``x1`` perpendicular to its epipolar line ``l1 = F x0``. Planes
+    map covariantly under a change of frame, so the construction is projective invariant, and it
+    yields points at infinity as such.
+
+    Parameters
+    ----------
+    P0, P1 : ndarray, shape (3, 4)
+        Camera matrices.
+    F : ndarray, shape (3, 3)
+        Their fundamental matrix, ``x1^T F x0 = 0``, unit norm.
+    u0, v0, u1, v1 : ndarray, shape (N,)
+        Pixel coordinates of corresponding points (on corresponding epipolar lines).
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Homogeneous points (not normalised).
+    degenerate : ndarray of bool, shape (N,)
+        Rows where the construction does not fix a point: ``x0`` on the epipole, where
+        ``F x0 = 0`` (the point is then camera 1's centre). Callers solve those rows linearly.
+    """
+    # Perpendicular to l1 through x1: normal (-l1_y, l1_x); the plane is
+    # -l1_y (u1 q3 - q1) + l1_x (v1 q3 - q2) with q_i the rows of P1.
+    lx = F[0, 0] * u0 + F[0, 1] * v0 + F[0, 2]
+    ly = F[1, 0] * u0 + F[1, 1] * v0 + F[1, 2]
+    k3 = lx * v1 - ly * u1
+    p = [u0 * P0[2, j] - P0[0, j] for j in range(4)]
+    q = [v0 * P0[2, j] - P0[1, j] for j in range(4)]
+    r = [k3 * P1[2, j] + (ly * P1[0, j] - lx * P1[1, j]) for j in range(4)]
+    m01 = p[0] * q[1] - p[1] * q[0]
+    m02 = p[0] * q[2] - p[2] * q[0]
+    m03 = p[0] * q[3] - p[3] * q[0]
+    m12 = p[1] * q[2] - p[2] * q[1]
+    m13 = p[1] * q[3] - p[3] * q[1]
+    m23 = p[2] * q[3] - p[3] * q[2]
+    X = np.empty((u0.shape[0], 4))
+    X[:, 0] = r[1] * m23 - r[2] * m13 + r[3] * m12
+    X[:, 1] = r[2] * m03 - r[0] * m23 - r[3] * m02
+    X[:, 2] = r[0] * m13 - r[1] * m03 + r[3] * m01
+    X[:, 3] = r[1] * m02 - r[0] * m12 - r[2] * m01
+    with np.errstate(invalid="ignore"):
+        # |F x0|^2 against |x0|^2 (|F| = 1): x0 on the epipole leaves l1 undefined.
+        degenerate = ~(lx * lx + ly * ly > 1e-24 * (u0 * u0 + v0 * v0 + 1.0))
+    return X, degenerate
+
+
+def _dlt(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
+    """Linear-Eigen by SVD, for the few rows the fast paths cannot take; shape (N, 4)."""
+    A = np.empty((x0.shape[0], 4, 4))
+    A[:, 0] = x0[:, :1] * P0[2] - P0[0]
+    A[:, 1] = x0[:, 1:] * P0[2] - P0[1]
+    A[:, 2] = x1[:, :1] * P1[2] - P1[0]
+    A[:, 3] = x1[:, 1:] * P1[2] - P1[1]
+    return np.linalg.svd(A)[2][:, 3, :]
+
+
+def triangulate_corrected(
+    P0: Array, P1: Array, F: Array, u0: Array, v0: Array, u1: Array, v1: Array
+) -> Array:
+    """Homogeneous points (N, 4) of corresponding pixels, with the linear fallback."""
+    X, degenerate = intersect_corrected(P0, P1, F, u0, v0, u1, v1)
+    if degenerate.any():
+        rows = np.flatnonzero(
+            degenerate & np.isfinite(u0) & np.isfinite(v0) & np.isfinite(u1) & np.isfinite(v1)
+        )
+        if rows.size:
+            x0 = np.stack((u0[rows], v0[rows]), axis=1)
+            x1 = np.stack((u1[rows], v1[rows]), axis=1)
+            X[rows] = _dlt(P0, P1, x0, x1)
+    return X
+
+
+#: Rows per block on the optimal path: small enough for the temporaries to stay in cache.
+BLOCK = 16384
+
+
+def _optimal(
+    P0: Array, P1: Array, F: Array, x0: Array, x1: Array, method: str
+) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Corrected-then-intersected methods; returns (X, ok, converged)."""
+    n = x0.shape[0]
+    X = np.empty((n, 4))
+    ok = np.empty(n, dtype=bool)
+    converged = np.ones(n, dtype=bool)
+    cost: Cost = "l1" if method == "poly_abs" else "l2"
+    for lo in range(0, n, BLOCK):
+        hi = min(n, lo + BLOCK)
+        u0 = np.ascontiguousarray(x0[lo:hi, 0])
+        v0 = np.ascontiguousarray(x0[lo:hi, 1])
+        u1 = np.ascontiguousarray(x1[lo:hi, 0])
+        v1 = np.ascontiguousarray(x1[lo:hi, 1])
+        if method == "lindstrom":
+            c0, d0, c1, d1, good = lindstrom_columns(F, u0, v0, u1, v1)
+            converged[lo:hi] = good
+            if not good.all():
+                bad = np.flatnonzero(~good)
+                fix = correct_columns(F, u0[bad], v0[bad], u1[bad], v1[bad], cost="l2")
+                c0[bad], d0[bad], c1[bad], d1[bad], good[bad] = fix[:5]
+        else:
+            c0, d0, c1, d1, good, _ = correct_columns(F, u0, v0, u1, v1, cost=cost)
+        X[lo:hi] = triangulate_corrected(P0, P1, F, c0, d0, c1, d1)
+        ok[lo:hi] = good
+    return X, ok, converged
+
+
+def _solve(
+    P0: Array, P1: Array, F: Array, x0: Array, x1: Array, method: str
+) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Dispatch one method on finite rows; returns (X (N, 4), ok (N,), converged (N,))."""
+    if method in ("polynomial", "poly_abs", "lindstrom"):
+        return _optimal(P0, P1, F, x0, x1, method)
+    from . import _linear
+
+    n = x0.shape[0]
+    converged = np.ones(n, dtype=bool)
+    if method == "linear_eigen":
+        X = _linear.linear_eigen(P0, P1, x0, x1)
+    elif method == "linear_ls":
+        X = _linear.linear_ls(P0, P1, x0, x1)
+    elif method == "midpoint":
+        X = _linear.midpoint(P0, P1, x0, x1)
+    else:
+        solver = _linear.iterative_eigen if method == "iterative_eigen" else _linear.iterative_ls
+        X, converged = solver(P0, P1, x0, x1, max_iter=10)
+        converged = np.asarray(converged, dtype=bool)
+        if not converged.all():
+            # Section 5.2: the Polynomial method backs up iterations that did not converge.
+            bad = np.flatnonzero(~converged)
+            Xb, okb, _ = _optimal(P0, P1, F, x0[bad], x1[bad], "polynomial")
+            X = X.copy()
+            X[bad] = np.where(okb[:, None], Xb, np.nan)
+    ok = np.isfinite(X).all(axis=1)
+    return X, ok, converged
+
+
+def triangulate(
+    P0: ArrayLike,
+    P1: ArrayLike,
+    x0: ArrayLike,
+    x1: ArrayLike,
+    *,
+    method: Method = "polynomial",
+    sigma_px: float | None = None,
+) -> Triangulation:
+    """Triangulate matched points seen by two cameras.
+
+    Parameters
+    ----------
+    P0, P1 : array_like, shape (3, 4)
+        Camera matrices of images 0 and 1 in any common frame (Euclidean, affine or projective),
+        rank 3.
+    x0, x1 : array_like, shape (N, 2)
+        Matched pixels (u, v) in images 0 and 1, any real dtype (computed in float64). Rows with
+        NaN or inf come back invalid.
+    method : str
+        One of :data:`METHODS`. ``"polynomial"`` (default) is the optimal method of section 4:
+        the global minimum of the squared reprojection error, eq. 2, projective invariant.
+        ``"poly_abs"`` minimises the sum of distances (section 5.4). ``"lindstrom"`` reaches the
+        Polynomial minimiser by two fast iterations (falling back to it where a step has no real
+        solution). ``"linear_eigen"``, ``"linear_ls"`` (section 5.1), ``"iterative_eigen"``,
+        ``"iterative_ls"`` (section 5.2; rows not converged within 10 iterations are solved by
+        the Polynomial method and flagged in ``converged``) and ``"midpoint"`` (section 5.3;
+        needs cameras ``(M | -Mc)`` with M invertible).
+    sigma_px : float, optional
+        Isotropic image noise (pixels per axis). When given, the result carries the first-order
+        covariance of each point.
+
+    Returns
+    -------
+    Triangulation
+        Points and quality measures; see :class:`Triangulation`.
+
+    Raises
+    ------
+    ValueError
+        On wrong shapes, a camera with non-finite entries or rank < 3, an unknown method, or a
+        midpoint camera that is not of the form (M | -Mc).
+
+    Notes
+    -----
+    Cameras that share their centre (zero baseline, pure rotation) give no depth: every row is
+    returned invalid.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    A = as_camera(P0, "P0")
+    B = as_camera(P1, "P1")
+    p0, p1 = as_point_pair(x0, x1)
+    n = p0.shape[0]
+    cameras = np.stack((A, B))
+    observations = np.stack((p0, p1))
+    X = np.full((n, 4), np.nan)
+    ok = np.zeros(n, dtype=bool)
+    converged = np.ones(n, dtype=bool)
+    F_raw = _fundamental_raw(A, B)
+    if np.linalg.norm(F_raw) > BASELINE_TOL and n:
+        F = prepare_fundamental(F_raw)
+        finite = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
+        if finite.all():
+            X, ok, converged = _solve(A, B, F, p0, p1, method)
+        elif finite.any():
+            rows = np.flatnonzero(finite)
+            X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method)
+    elif method == "midpoint":
+        from . import _linear
+
+        _linear.midpoint(A, B, p0[:0], p1[:0])  # raises for cameras of the wrong form
+    return build_result(cameras, observations, X, ok=ok, converged=converged, sigma_px=sigma_px)

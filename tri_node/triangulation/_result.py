@@ -1,0 +1,227 @@
+"""The result type shared by every triangulation method, and its builder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: |w| / ||X|| below which a homogeneous point counts as lying at infinity.
+INFINITY_TOL = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class Triangulation:
+    """Triangulated points with their quality measures; N points seen in V >= 2 views.
+
+    The derived quantities (``points``, ``reprojection_error``, ``in_front``, ``parallax_deg``)
+    are computed on first access and then cached, so callers pay only for what they read.
+
+    Attributes
+    ----------
+    points_h : ndarray, shape (N, 4)
+        Homogeneous points in the cameras' frame, unit norm (rows of an invalid input are NaN).
+    valid : ndarray of bool, shape (N,)
+        The point was computed from finite, non-degenerate data and is finite (not at infinity).
+    converged : ndarray of bool, shape (N,)
+        False where an iterative method did not converge (those rows hold the Polynomial
+        method's answer) or where a fast path had to fall back; True for closed-form methods.
+    covariance : ndarray, shape (N, 3, 3), or None
+        First-order covariance of each Euclidean point (world units squared) under isotropic
+        Gaussian image noise of ``sigma_px`` pixels per axis; None unless ``sigma_px`` was given.
+        NaN rows where the point is invalid or the Jacobian is singular.
+    cameras : ndarray, shape (V, 3, 4)
+        The camera matrices used.
+    observations : ndarray, shape (V, N, 2)
+        The measured pixels (NaN where a view did not observe the point).
+    """
+
+    points_h: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+    converged: NDArray[np.bool_]
+    covariance: NDArray[np.float64] | None
+    cameras: NDArray[np.float64] = field(repr=False)
+    observations: NDArray[np.float64] = field(repr=False)
+
+    def __len__(self) -> int:
+        """Return the number of points N."""
+        return int(self.points_h.shape[0])
+
+    @cached_property
+    def points(self) -> NDArray[np.float64]:
+        """ndarray, shape (N, 3): Euclidean points, NaN where invalid or at infinity."""
+        out = np.full((len(self), 3), np.nan)
+        rows = self.valid
+        out[rows] = self.points_h[rows, :3] / self.points_h[rows, 3:]
+        return out
+
+    @cached_property
+    def _projections(self) -> NDArray[np.float64]:
+        """Homogeneous reprojections, shape (V, N, 3)."""
+        return np.einsum("vij,nj->vni", self.cameras, self.points_h)
+
+    @cached_property
+    def reprojection_error(self) -> NDArray[np.float64]:
+        """ndarray, shape (N,): RMS pixel distance between measured and reprojected points.
+
+        The mean of the squared distances is taken over the views that observed the point; NaN
+        for invalid points.
+        """
+        proj = self._projections
+        with np.errstate(divide="ignore", invalid="ignore"):
+            du = proj[..., 0] / proj[..., 2] - self.observations[..., 0]
+            dv = proj[..., 1] / proj[..., 2] - self.observations[..., 1]
+        sq = du * du + dv * dv
+        seen = np.isfinite(self.observations).all(axis=2)
+        count = seen.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.sqrt(np.where(seen, sq, 0.0).sum(axis=0) / count)
+        return np.where(self.valid, rms, np.nan)
+
+    @cached_property
+    def in_front(self) -> NDArray[np.bool_]:
+        """ndarray of bool, shape (N,): positive depth in every camera (cheirality).
+
+        Depth sign is ``sign(det M) * w * X4`` for ``P = (M | p4)`` and ``P X = w (u, v, 1)``
+        (Hartley & Zisserman, section 6.2.3). It needs no decomposition of P, so it applies to
+        cameras in any frame; there it tells on which side of each camera's principal plane the
+        point lies relative to the frame's plane at infinity.
+        """
+        det_sign = np.sign(np.linalg.det(self.cameras[:, :, :3]))
+        depth = det_sign[:, None] * self._projections[..., 2] * self.points_h[:, 3][None, :]
+        seen = np.isfinite(self.observations).all(axis=2)
+        ok = np.where(seen, depth > 0, True).all(axis=0)
+        return ok & self.valid
+
+    @cached_property
+    def parallax_deg(self) -> NDArray[np.float64]:
+        """ndarray, shape (N,): largest angle in degrees between the rays to the point.
+
+        Rays run from each finite camera centre that observed the point to the point; NaN where
+        a camera centre is at infinity, the point is invalid, or fewer than two views saw it.
+        """
+        centres = np.array([_null_vector(P) for P in self.cameras])
+        if np.any(np.abs(centres[:, 3]) <= INFINITY_TOL):
+            return np.full(len(self), np.nan)
+        c = centres[:, :3] / centres[:, 3:]
+        rays = self.points[None, :, :] - c[:, None, :]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+        seen = np.isfinite(self.observations).all(axis=2)
+        rays[~seen] = np.nan
+        best = np.full(len(self), np.nan)
+        views = len(self.cameras)
+        for i in range(views):
+            for j in range(i + 1, views):
+                cosang = np.clip(np.einsum("nk,nk->n", rays[i], rays[j]), -1.0, 1.0)
+                angle = np.degrees(np.arccos(cosang))
+                best = np.fmax(best, angle)
+        return best
+
+
+def _null_vector(P: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Right null vector of a (3, 4) matrix from its 3x3 minors (not normalised)."""
+    return np.array([(-1.0) ** i * np.linalg.det(np.delete(P, i, axis=1)) for i in range(4)])
+
+
+def _covariance(
+    cameras: NDArray[np.float64],
+    observations: NDArray[np.float64],
+    points: NDArray[np.float64],
+    sigma_px: float,
+) -> NDArray[np.float64]:
+    """First-order covariance sigma^2 (J^T J)^-1 of Euclidean points, shape (N, 3, 3).
+
+    J stacks, over the observing views, the 2x3 Jacobians of the pixel projection with respect
+    to the Euclidean point, evaluated at the estimate.
+    """
+    n = points.shape[0]
+    xh = np.concatenate((points, np.ones((n, 1))), axis=1)
+    proj = np.einsum("vij,nj->vni", cameras, xh)  # (V, N, 3)
+    seen = np.isfinite(observations).all(axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_w = 1.0 / proj[..., 2]
+        u = proj[..., 0] * inv_w
+        v = proj[..., 1] * inv_w
+    M = cameras[:, :, :3]  # (V, 3, 3)
+    # d(u)/dX = (m1 - u m3) / w, d(v)/dX = (m2 - v m3) / w; rows (V, N, 3).
+    ju = (M[:, None, 0, :] - u[..., None] * M[:, None, 2, :]) * inv_w[..., None]
+    jv = (M[:, None, 1, :] - v[..., None] * M[:, None, 2, :]) * inv_w[..., None]
+    ju = np.where(seen[..., None], ju, 0.0)
+    jv = np.where(seen[..., None], jv, 0.0)
+    info = np.einsum("vni,vnj->nij", ju, ju) + np.einsum("vni,vnj->nij", jv, jv)
+    out = np.full((n, 3, 3), np.nan)
+    finite = np.isfinite(info).all(axis=(1, 2))
+    if np.any(finite):
+        sub = info[finite]
+        scale = np.abs(sub).max(axis=(1, 2))
+        cond_ok = np.linalg.cond(sub) < 1e14
+        inv = np.full_like(sub, np.nan)
+        good = cond_ok & (scale > 0)
+        inv[good] = np.linalg.inv(sub[good])
+        out[finite] = sigma_px**2 * inv
+    return out
+
+
+def build_result(
+    cameras: NDArray[np.float64],
+    observations: NDArray[np.float64],
+    points_h: NDArray[np.float64],
+    *,
+    ok: NDArray[np.bool_],
+    converged: NDArray[np.bool_] | None = None,
+    sigma_px: float | None = None,
+) -> Triangulation:
+    """Assemble a :class:`Triangulation` from a solver's output.
+
+    Parameters
+    ----------
+    cameras : ndarray, shape (V, 3, 4)
+        Camera matrices.
+    observations : ndarray, shape (V, N, 2)
+        Measured pixels, NaN where a view did not observe the point.
+    points_h : ndarray, shape (N, 4)
+        Homogeneous solutions (any scale; rows where ``ok`` is False are ignored).
+    ok : ndarray of bool, shape (N,)
+        Where the solver produced a usable answer.
+    converged : ndarray of bool, shape (N,), optional
+        Convergence flags (all True if omitted).
+    sigma_px : float, optional
+        Image noise (pixels, per axis) for the first-order covariance.
+
+    Returns
+    -------
+    Triangulation
+        ``valid`` is ``ok`` and a finite point not at infinity; invalid rows of ``points_h`` are
+        NaN.
+    """
+    n = points_h.shape[0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        norm = np.linalg.norm(points_h, axis=1)
+        unit = points_h / norm[:, None]
+    finite = np.isfinite(unit).all(axis=1) & (norm > 0)
+    ok = np.asarray(ok, dtype=bool) & finite
+    # Deterministic sign: w >= 0 (finite points get w > 0).
+    flip = unit[:, 3] < 0
+    unit[flip] *= -1.0
+    unit[~ok] = np.nan
+    valid = ok & (np.abs(unit[:, 3]) > INFINITY_TOL)
+    conv = np.ones(n, dtype=bool) if converged is None else np.asarray(converged, dtype=bool)
+    covariance = None
+    if sigma_px is not None:
+        if not (np.isfinite(sigma_px) and sigma_px > 0):
+            raise ValueError(f"sigma_px must be a positive finite number of pixels, got {sigma_px}")
+        covariance = np.full((n, 3, 3), np.nan)
+        if np.any(valid):
+            eucl = unit[valid, :3] / unit[valid, 3:]
+            covariance[valid] = _covariance(cameras, observations[:, valid], eucl, sigma_px)
+    return Triangulation(
+        points_h=unit,
+        valid=valid,
+        converged=conv,
+        covariance=covariance,
+        cameras=cameras,
+        observations=observations,
+    )
