@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 from typing import Literal
 
 import numpy as np
@@ -577,3 +578,171 @@ def local_minima_count(
     v = cost_curve(F, x0, x1, theta, cost=cost)
     is_min = (v < np.roll(v, 1, axis=1)) & (v < np.roll(v, -1, axis=1))
     return np.asarray(np.sum(is_min, axis=1), dtype=np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# Seeded case sets shared by the optimality, Lindstrom and OpenCV tests
+# --------------------------------------------------------------------------------------------
+
+#: Pixel noise levels of the case sets (pixels per axis), the paper's range.
+NOISE_LEVELS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0, 10.0)
+
+#: Families of :func:`case_blocks`; the well-conditioned ones have no point near an epipole.
+FAMILIES: tuple[str, ...] = (
+    "c1_near",
+    "c1_far",
+    "c2",
+    "random_pose",
+    "rectified",
+    "c1_near_projective",
+    "c2_projective",
+    "random_pose_projective",
+    "outliers",
+)
+WELL_CONDITIONED: tuple[str, ...] = ("c2", "random_pose", "rectified", "c2_projective")
+
+
+@dataclass(frozen=True)
+class Block:
+    """One scene of a case set: cameras, their reference ``F`` and the measured matches.
+
+    Attributes
+    ----------
+    family : str
+        One of :data:`FAMILIES`.
+    sigma : float
+        Pixel noise of the scene (pixels per axis).
+    P0, P1 : ndarray, shape (3, 4)
+        Cameras (moved into a random projective frame for the ``*_projective`` families).
+    F : ndarray, shape (3, 3)
+        :func:`reference_fundamental` of the cameras.
+    x0, x1 : ndarray, shape (n, 2)
+        Measured pixels.
+    H : ndarray, shape (4, 4)
+        Frame change applied to the scene's cameras (identity if none).
+    """
+
+    family: str
+    sigma: float
+    P0: FloatArray
+    P1: FloatArray
+    F: FloatArray
+    x0: FloatArray
+    x1: FloatArray
+    H: FloatArray
+
+
+def _scene_for(
+    family: str, rng: np.random.Generator, n: int, sigma: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    from tri_node import scenes
+
+    H = np.eye(4)
+    if family.startswith("c1_near"):
+        sc = scenes.configuration_1(rng, n=n, distance=0.15, sigma=sigma)
+    elif family == "c1_far":
+        sc = scenes.configuration_1(rng, n=n, distance=0.55, sigma=sigma)
+    elif family.startswith("c2"):
+        sc = scenes.configuration_2(rng, n=n, sigma=sigma)
+    elif family.startswith("random_pose") or family == "outliers":
+        sc = scenes.random_pose(rng, n=n, sigma=sigma)
+    elif family == "rectified":
+        sc = scenes.rectified(rng, n=n, sigma=sigma)
+    else:  # pragma: no cover - guarded by FAMILIES
+        raise ValueError(f"unknown family {family!r}")
+    P0, P1 = sc.P0, sc.P1
+    if family.endswith("_projective"):
+        H = scenes.random_projective_frame(rng)
+        P0, P1 = scenes.transform_cameras(P0, P1, H)
+    x0, x1 = sc.x0.copy(), sc.x1.copy()
+    if family == "outliers":
+        # Gross mismatches: image-1 points 100..500 px off in a random direction.
+        angle = rng.uniform(0.0, 2.0 * np.pi, n)
+        x1 += rng.uniform(100.0, 500.0, n)[:, None] * np.column_stack(
+            [np.cos(angle), np.sin(angle)]
+        )
+    return P0, P1, x0, x1, H
+
+
+@cache
+def case_blocks(
+    scenes_per_level: int = 10, points: int = 25, seed: int = 20240611
+) -> tuple[Block, ...]:
+    """Build the seeded case set: every family x noise level x ``scenes_per_level`` scenes.
+
+    With the defaults: 9 families x 5 noise levels x 10 scenes x 25 points = 11,250 cases.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for family in FAMILIES:
+        for sigma in NOISE_LEVELS:
+            for _ in range(scenes_per_level):
+                P0, P1, x0, x1, H = _scene_for(family, rng, points, sigma)
+                F = reference_fundamental(P0, P1)
+                out.append(Block(family, sigma, P0, P1, F, x0, x1, H))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Stacked:
+    """All blocks of a case set concatenated (one row per case)."""
+
+    family: NDArray[np.str_]
+    block: NDArray[np.intp]
+    F: FloatArray
+    x0: FloatArray
+    x1: FloatArray
+
+
+@cache
+def stacked_cases() -> Stacked:
+    """Concatenate :func:`case_blocks` into per-case arrays."""
+    blocks = case_blocks()
+    sizes = [b.x0.shape[0] for b in blocks]
+    return Stacked(
+        family=np.repeat(np.array([b.family for b in blocks]), sizes),
+        block=np.repeat(np.arange(len(blocks)), sizes),
+        F=np.repeat(np.stack([b.F for b in blocks]), sizes, axis=0),
+        x0=np.concatenate([b.x0 for b in blocks]),
+        x1=np.concatenate([b.x1 for b in blocks]),
+    )
+
+
+@cache
+def reference_minima(cost: CostKind) -> BruteForce:
+    """Brute-force minima of every case of :func:`stacked_cases` (computed once per run)."""
+    st = stacked_cases()
+    return brute_force_correct(st.F, st.x0, st.x1, cost=cost)
+
+
+def rounding_allowance(
+    reference_cost: FloatArray, x0: FloatArray, x1: FloatArray, *, cost: CostKind = "l2"
+) -> FloatArray:
+    """Cost change caused by storing corrected points as float64 pixels (pixels^2 or pixels).
+
+    A corrected coordinate of magnitude ``m`` is only representable to about ``m * eps``, and any
+    implementation that moves the points into a translated and rotated frame and back loses a
+    few such ulps more; moving a point by ``delta`` changes ``d^2`` by up to
+    ``2 d delta + delta^2`` and ``d`` by ``delta``. This uses
+    ``delta = 32 eps (max |coordinate| + 1)`` per case (about 7e-12 px at 1000 px), with ``d``
+    bounded by ``sqrt(reference_cost)`` (l2) or ``reference_cost`` (l1).
+
+    Parameters
+    ----------
+    reference_cost : ndarray, shape (N,)
+        Brute-force minimum per case.
+    x0, x1 : ndarray, shape (N, 2)
+        Measured points (pixels).
+    cost : {"l2", "l1"}, optional
+        Which cost.
+
+    Returns
+    -------
+    allowance : ndarray, shape (N,)
+        Non-negative slack to add to the optimality tolerance.
+    """
+    m = np.maximum(np.abs(x0).max(axis=1), np.abs(x1).max(axis=1)) + 1.0
+    delta = 32.0 * np.finfo(np.float64).eps * m
+    if cost == "l2":
+        return np.asarray(4.0 * np.sqrt(reference_cost) * delta + 2.0 * delta**2, dtype=np.float64)
+    return np.asarray(2.0 * delta, dtype=np.float64)

@@ -17,7 +17,7 @@ import os
 import random
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import rclpy
@@ -31,13 +31,15 @@ from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from msg_adapters import create_matches, read_points
-from tri_node.node import POINTS_QOS
+from tri_node.node import points_qos
 from tri_node.pipeline import ns_to_stamp
 
 #: Default time to wait for a message (seconds); generous, tests normally take milliseconds.
 TIMEOUT = 5.0
 #: How long to wait for something that must *not* happen (seconds).
 QUIET = 0.3
+
+NodeT = TypeVar("NodeT", bound=Node)
 
 _stamps = itertools.count(1_700_000_000_000_000_000, 100_000_000)
 
@@ -97,17 +99,18 @@ class RosSession:
         self.executor = SingleThreadedExecutor(context=self.context)
         self._nodes: list[Node] = []
 
-    def add(self, node: Node) -> Node:
+    def add(self, node: NodeT) -> NodeT:
         """Spin ``node`` with this session's executor; it is destroyed by :meth:`close`."""
         self._nodes.append(node)
         self.executor.add_node(node)
         return node
 
     def remove(self, node: Node) -> None:
-        """Stop spinning ``node`` and destroy it."""
-        self.executor.remove_node(node)
-        self._nodes.remove(node)
-        node.destroy_node()
+        """Stop spinning ``node`` and destroy it (nothing happens if it is already gone)."""
+        if node in self._nodes:
+            self.executor.remove_node(node)
+            self._nodes.remove(node)
+            node.destroy_node()
 
     def spin_until(self, predicate: Callable[[], bool], timeout: float = TIMEOUT) -> bool:
         """Spin until ``predicate()`` is true or ``timeout`` seconds pass; return its value."""
@@ -156,7 +159,7 @@ class Feeder:
         self.matches = self.node.create_publisher(PointCloud2, matches_topic, 10)
         self.clouds: list[PointCloud2] = []
         self.logs: list[Log] = []
-        self.node.create_subscription(PointCloud2, "points", self.clouds.append, POINTS_QOS)
+        self.node.create_subscription(PointCloud2, "points", self.clouds.append, points_qos())
         self.node.create_subscription(
             Log,
             "/rosout",

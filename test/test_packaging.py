@@ -6,6 +6,7 @@ colcon, exactly as ``colcon build`` does in a ROS 2 workspace, and runs what it 
 
 from __future__ import annotations
 
+import importlib.machinery
 import importlib.metadata
 import json
 import os
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import types
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,6 +24,7 @@ from pathlib import Path
 import pytest
 
 import tri_node
+from tri_node import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "tri_node"
@@ -63,6 +66,16 @@ def test_package_xml_is_format_3_ament_python() -> None:
     assert manifest.findtext("export/build_type") == "ament_python"
     maintainer = manifest.find("maintainer")
     assert maintainer is not None and maintainer.get("email"), "a maintainer needs an email"
+
+
+def test_package_xml_passes_catkin_pkg_validation() -> None:
+    # catkin_pkg is the parser colcon and rosdep use; validate() raises on a malformed manifest.
+    from catkin_pkg.package import parse_package
+
+    package = parse_package(str(ROOT / "package.xml"))
+    package.validate()
+    assert package.get_build_type() == "ament_python"
+    assert {d.name for d in package.exec_depends} >= REQUIRED_EXEC_DEPENDS
 
 
 def test_package_xml_declares_required_depends() -> None:
@@ -249,6 +262,88 @@ def test_colcon_installed_node_starts_and_stops(colcon_install: Path) -> None:
     assert joined, f"triangulation_node never appeared in the ROS graph:\n{stderr}"
     assert process.returncode == 0, f"exit status {process.returncode} on SIGINT:\n{stderr}"
     assert "Traceback" not in stderr, stderr
+
+
+# --- the command line ------------------------------------------------------------------------
+
+
+def test_python_m_tri_node_prints_version() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "tri_node", "--version"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"tri_node {tri_node.__version__}"
+
+
+def test_cli_help_lists_subcommands_without_importing_numpy_or_rclpy() -> None:
+    probe = (
+        "import sys\n"
+        "from tri_node.cli import main\n"
+        "status = main(['--help'])\n"
+        "print('heavy:', sorted({'numpy', 'rclpy', 'cv2'} & set(sys.modules)), status)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert done.returncode == 0, done.stderr
+    for name in ("demo", "bench", "replay", "simulate", "experiments", "play", "record", "soak"):
+        assert f"  {name} " in done.stdout
+    assert done.stdout.strip().endswith("heavy: [] 0")
+
+
+def _fake_subcommand(monkeypatch: pytest.MonkeyPatch, module: str) -> None:
+    fake = cli.Subcommand("fake", module, "a subcommand for this test")
+    monkeypatch.setattr(cli, "SUBCOMMANDS", (*cli.SUBCOMMANDS, fake))
+    monkeypatch.setitem(cli._BY_NAME, "fake", fake)
+
+
+def test_cli_dispatches_arguments_and_exit_status(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[list[str]] = []
+
+    def fake_main(argv: list[str]) -> int:
+        calls.append(argv)
+        return 7
+
+    module = types.ModuleType("tri_node._fake_command")
+    module.__spec__ = importlib.machinery.ModuleSpec(module.__name__, None)
+    module.main = fake_main  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "tri_node._fake_command", module)
+    _fake_subcommand(monkeypatch, "_fake_command")
+    assert cli.main(["fake", "--flag", "value", "-x"]) == 7
+    assert calls == [["--flag", "value", "-x"]]
+
+
+def test_cli_reports_a_missing_subcommand_module(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _fake_subcommand(monkeypatch, "_no_such_module")
+    assert cli.main(["fake"]) == cli.EXIT_UNAVAILABLE
+    err = capsys.readouterr().err
+    assert "tri_node fake: not implemented yet" in err
+    assert "tri_node._no_such_module" in err
+
+
+def test_cli_does_not_hide_a_broken_import_inside_a_subcommand(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    _fake_subcommand(monkeypatch, "_broken")
+
+    def import_module(name: str) -> types.ModuleType:
+        raise ModuleNotFoundError("No module named 'some_dependency'", name="some_dependency")
+
+    monkeypatch.setattr(cli.importlib, "import_module", import_module)
+    with pytest.raises(ModuleNotFoundError, match="some_dependency"):
+        cli.main(["fake"])
+
+
+def test_cli_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["no_such_command"]) == 2
+    assert "invalid choice: 'no_such_command'" in capsys.readouterr().err
+    assert cli.main([]) == 2
 
 
 # --- the ROS-free core -----------------------------------------------------------------------

@@ -35,6 +35,7 @@ import time  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import cast  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -42,6 +43,7 @@ from numpy.typing import NDArray  # noqa: E402
 
 from tri_node.triangulation import (  # noqa: E402
     METHODS,
+    Method,
     fundamental_from_projections,
     triangulate,
 )
@@ -58,7 +60,7 @@ CASE_LABELS = {
 DEFAULT_SIZES = (1_000, 10_000, 100_000, 1_000_000)
 QUICK_SIZES = (1_000, 10_000)
 DEFAULT_REPEATS = 5
-DEFAULT_MAX_SECONDS = 30.0
+DEFAULT_MAX_SECONDS = 60.0
 WARMUP_POINTS = 1_000
 
 Array = NDArray[np.float64]
@@ -152,7 +154,10 @@ def opencv_correct(F: Array, x0: Array, x1: Array) -> tuple[Array, Array]:
         Corrected pixels (NaN where OpenCV failed).
     """
     new0, new1 = cv2.correctMatches(F, x0.reshape(1, -1, 2), x1.reshape(1, -1, 2))
-    return new0.reshape(-1, 2), new1.reshape(-1, 2)
+    return (
+        np.asarray(new0, dtype=np.float64).reshape(-1, 2),
+        np.asarray(new1, dtype=np.float64).reshape(-1, 2),
+    )
 
 
 def opencv_optimal(P0: Array, P1: Array, F: Array, x0: Array, x1: Array) -> Array:
@@ -283,7 +288,8 @@ def _runner(case: str, scene: StereoScene, F: Array) -> Callable[[], float]:
         return lambda: homogeneous_valid(opencv_optimal(P0, P1, F, x0, x1))
     if case == OPENCV_LINEAR:
         return lambda: homogeneous_valid(opencv_linear(P0, P1, x0, x1))
-    return lambda: float(triangulate(P0, P1, x0, x1, method=case).valid.mean())
+    method = cast(Method, case)
+    return lambda: float(triangulate(P0, P1, x0, x1, method=method).valid.mean())
 
 
 def _time_once(run: Callable[[], float]) -> tuple[float, float]:
@@ -512,6 +518,15 @@ def _positive(text: str) -> float:
     return value
 
 
+def _sizes_text(sizes: Sequence[int]) -> str:
+    """Render sizes such as 1000 and 1000000 as ``1e3 1e6`` (powers of ten) for the help."""
+    texts = []
+    for size in sizes:
+        exponent = len(str(size)) - 1
+        texts.append(f"1e{exponent}" if size == 10**exponent else str(size))
+    return " ".join(texts)
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tri_node bench", description="Benchmarks of tri_node (see `tri_node bench core`)."
@@ -528,10 +543,13 @@ def _build_parser() -> argparse.ArgumentParser:
         type=_size,
         nargs="+",
         metavar="N",
-        help=f"numbers of points (default {' '.join(f'{s:g}' for s in DEFAULT_SIZES)}; "
-        f"with --quick {' '.join(f'{s:g}' for s in QUICK_SIZES)})",
+        help=f"numbers of points, e.g. 1e5 (default {_sizes_text(DEFAULT_SIZES)})",
     )
-    core.add_argument("--quick", action="store_true", help="only the two smallest sizes")
+    core.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"only N = {_sizes_text(QUICK_SIZES)} (--sizes, when given, wins)",
+    )
     core.add_argument(
         "--repeats",
         type=int,

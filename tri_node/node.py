@@ -14,6 +14,7 @@ what to fix, and the next valid frame is processed.
 
 from __future__ import annotations
 
+import copy
 import sys
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -30,7 +31,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -65,19 +66,39 @@ from tri_node.pipeline import (
 )
 from tri_node.triangulation import METHODS
 
-__all__ = ["NODE_NAME", "PARAMETER_NAMES", "WARN_THROTTLE_SEC", "TriangulationNode", "main"]
+__all__ = [
+    "NODE_NAME",
+    "PARAMETER_NAMES",
+    "POINTS_QOS",
+    "WARN_THROTTLE_SEC",
+    "TriangulationNode",
+    "main",
+    "points_qos",
+    "sensor_qos",
+]
 
 #: Default name of the node (``ros2 run tri_node triangulation_node``).
 NODE_NAME = "triangulation_node"
 #: Each kind of problem is logged at most once per this many seconds.
 WARN_THROTTLE_SEC = 5.0
-#: QoS of the ``points`` publisher: reliable, keep last 10, volatile.
+#: QoS of the ``points`` publisher: reliable, keep last 10, volatile. Never hand this object to
+#: rclpy with QoS overrides enabled (they are written into the profile): use :func:`points_qos`.
 POINTS_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=10,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
+
+
+def points_qos() -> QoSProfile:
+    """Return a fresh copy of :data:`POINTS_QOS` (rclpy applies QoS overrides in place)."""
+    return copy.copy(POINTS_QOS)
+
+
+def sensor_qos() -> QoSProfile:
+    """Return a fresh copy of rclpy's sensor-data profile (best effort, keep last 5)."""
+    return copy.copy(qos_profile_sensor_data)
 
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -205,21 +226,21 @@ class TriangulationNode(Node):
 
         overrides = QoSOverridingOptions.with_default_policies()
         self._points_pub = self.create_publisher(
-            PointCloud2, "points", POINTS_QOS, qos_overriding_options=overrides
+            PointCloud2, "points", points_qos(), qos_overriding_options=overrides
         )
         for camera, topic in ((LEFT, "left/camera_info"), (RIGHT, "right/camera_info")):
             self.create_subscription(
                 CameraInfo,
                 topic,
                 self._camera_info_callback(camera),
-                qos_profile_sensor_data,
+                sensor_qos(),
                 qos_overriding_options=overrides,
             )
         self.create_subscription(
             PointCloud2,
             "matches",
             self._on_matches,
-            qos_profile_sensor_data,
+            sensor_qos(),
             qos_overriding_options=overrides,
         )
         self.get_logger().info(
@@ -389,16 +410,25 @@ def main(args: list[str] | None = None) -> int:
     """
     rclpy.init(args=args)
     node: TriangulationNode | None = None
+    executor: SingleThreadedExecutor | None = None
     status = 0
     try:
+        executor = SingleThreadedExecutor()
         node = TriangulationNode()
-        rclpy.spin(node)
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ParameterException as err:
         rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid parameter: {err}")
         status = 2
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM shut ROS down while the node was starting: a normal exit.
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

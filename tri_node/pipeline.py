@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, projection_from_camera_info, read_matches
-from tri_node.triangulation import METHODS, triangulate
+from tri_node.triangulation import METHODS, Method, triangulate
 
 __all__ = [
     "COVARIANCE_FIELDS",
@@ -119,6 +119,8 @@ class Problem(StrEnum):
     TRIANGULATION_FAILED = "triangulation_failed"
     #: A carried-through field of the matches has the name of an output field.
     FIELD_COLLISION = "field_collision"
+    #: No point of a frame with finite matches came out valid (swapped or coincident cameras?).
+    NO_VALID_POINTS = "no_valid_points"
 
 
 @dataclass(frozen=True)
@@ -212,7 +214,7 @@ class PipelineConfig:
 
     Attributes
     ----------
-    method : str
+    method : Method
         Triangulation method, one of ``tri_node.triangulation.METHODS``.
     camera_sync : {"exact", "approximate", "latest"}
         How matches find their camera_info: same stamp, nearest stamp within ``sync_slop``, or
@@ -243,8 +245,8 @@ class PipelineConfig:
         Frames with more matches are dropped; 0 means unlimited.
     """
 
-    method: str = "polynomial"
-    camera_sync: str = "exact"
+    method: Method = "polynomial"
+    camera_sync: SyncMode = "exact"
     sync_slop: float = 0.01
     queue_size: int = 10
     frame_id: str = ""
@@ -281,8 +283,8 @@ class PipelineConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         fixed = (
-            projection_from_values(self.left_p, "left_p"),
-            projection_from_values(self.right_p, "right_p"),
+            projection_from_values(_as_number_tuple("left_p", self.left_p), "left_p"),
+            projection_from_values(_as_number_tuple("right_p", self.right_p), "right_p"),
         )
         if self.undistort and any(P is not None for P in fixed):
             raise ValueError(
@@ -293,6 +295,9 @@ class PipelineConfig:
             if P is not None:
                 P.setflags(write=False)
         object.__setattr__(self, "_fixed", fixed)
+        # Store the cameras as tuples of floats whatever sequence was given (keeps it hashable).
+        object.__setattr__(self, "left_p", _as_number_tuple("left_p", self.left_p))
+        object.__setattr__(self, "right_p", _as_number_tuple("right_p", self.right_p))
 
     @property
     def fixed_projections(self) -> tuple[FloatArray | None, FloatArray | None]:
@@ -792,8 +797,8 @@ def read_frame_matches(stamp_ns: int, cloud: Any) -> MatchesLike:
         raise FrameError(
             Problem.MALFORMED_MATCHES,
             stamp_ns,
-            f"dropped matches with stamp {stamp_ns} ns: {err}. Publish a PointCloud2 of height 1 "
-            f"with FLOAT32 or FLOAT64 fields u0, v0, u1, v1 (pixels in the left and right image)",
+            f"dropped matches with stamp {stamp_ns} ns: {err}. The matches topic carries a "
+            f"PointCloud2 of height 1 with FLOAT32/FLOAT64 fields u0, v0, u1, v1 (pixels)",
         ) from err
 
 
@@ -1023,9 +1028,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         x1 = undistort_pixels(x1, frame.camera_infos[RIGHT], stamp_ns=stamp)
     sigma = config.pixel_sigma if config.publish_covariance else None
     try:
-        result = triangulate(
-            frame.P0, frame.P1, x0, x1, method=cast(Any, config.method), sigma_px=sigma
-        )
+        result = triangulate(frame.P0, frame.P1, x0, x1, method=config.method, sigma_px=sigma)
     except ValueError as err:
         raise FrameError(
             Problem.TRIANGULATION_FAILED,
@@ -1087,10 +1090,24 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
                 f"of output fields and are not carried through; rename them upstream",
             )
         )
+    n_valid = int(np.count_nonzero(valid))
+    if n_valid == 0 and n > n_nonfinite:
+        reports.append(
+            Report(
+                Problem.NO_VALID_POINTS,
+                stamp,
+                f"frame with stamp {stamp} ns: none of its {n - n_nonfinite} finite matches gave "
+                f"a valid point ({n_behind} behind a camera or degenerate, "
+                f"{int(np.count_nonzero(high_error))} above max_reprojection_error, "
+                f"{int(np.count_nonzero(low_parallax))} below min_parallax_deg). Check that the "
+                f"cameras have distinct centres, that left and right are not swapped, and the "
+                f"thresholds",
+            )
+        )
     published_error = error[valid]
     stats = FrameStats(
         n_matches=n,
-        n_valid=int(np.count_nonzero(valid)),
+        n_valid=n_valid,
         n_published=int(out.shape[0]),
         n_nonfinite=n_nonfinite,
         n_behind=n_behind,

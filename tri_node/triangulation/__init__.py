@@ -16,18 +16,16 @@ fundamental_from_projections
 
 from ._core import METHODS, Method, triangulate
 from ._fundamental import fundamental_from_projections
+from ._multiview import VIEW_METHODS, ViewMethod, triangulate_views
 from ._polynomial import correct_matches
 from ._result import Triangulation
 
-try:  # TEMPORARY while _multiview.py is being written
-    from ._multiview import triangulate_views
-except ImportError:  # pragma: no cover
-    pass
-
 __all__ = [
     "METHODS",
+    "VIEW_METHODS",
     "Method",
     "Triangulation",
+    "ViewMethod",
     "correct_matches",
     "fundamental_from_projections",
     "triangulate",

@@ -160,14 +160,13 @@ def _solve(
     else:
         solver = _linear.iterative_eigen if method == "iterative_eigen" else _linear.iterative_ls
         X, converged = solver(P0, P1, x0, x1, max_iter=10)
-        converged = np.asarray(converged, dtype=bool)
         if not converged.all():
             # Section 5.2: the Polynomial method backs up iterations that did not converge.
             bad = np.flatnonzero(~converged)
             Xb, okb, _ = _optimal(P0, P1, F, x0[bad], x1[bad], "polynomial")
             X = X.copy()
             X[bad] = np.where(okb[:, None], Xb, np.nan)
-    ok = np.isfinite(X).all(axis=1)
+    ok = np.asarray(np.isfinite(X).all(axis=1), dtype=bool)
     return X, ok, converged
 
 

@@ -54,7 +54,8 @@ def normalise_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
     """
     flat = F.ravel()
     pivot = flat[int(np.argmax(np.abs(flat)))]
-    return F / (np.linalg.norm(F) * np.sign(pivot))
+    out: NDArray[np.float64] = F / (np.linalg.norm(F) * np.sign(pivot))
+    return out
 
 
 def fundamental_from_projections(P0: ArrayLike, P1: ArrayLike) -> NDArray[np.float64]:
@@ -95,7 +96,7 @@ def fundamental_from_projections(P0: ArrayLike, P1: ArrayLike) -> NDArray[np.flo
 
 
 def epipoles(F: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Unit epipoles ``e0`` (``F @ e0 = 0``, image 0) and ``e1`` (``e1 @ F = 0``, image 1).
+    """Return the unit epipoles ``e0`` (``F @ e0 = 0``) and ``e1`` (``e1 @ F = 0``).
 
     Parameters
     ----------

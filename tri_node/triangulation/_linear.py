@@ -43,7 +43,8 @@ _Rows = list[list[Array]]
 
 _EPS = float(np.finfo(np.float64).eps)
 
-#: Points per block: keeps the working arrays in cache (about 3x faster than whole arrays).
+#: Points per block: keeps the working arrays in cache (element-wise operations on blocks of
+#: this size run about 3x faster per element than on arrays of 1e5 points).
 CHUNK = 8192
 #: Power steps with ``adj(A) adj(A)^T`` before Newton.
 POWER_STEPS = 2
@@ -156,9 +157,14 @@ def _start_vector(a: _Rows) -> list[Array]:
                 + cof[3][j] * cof[3][k]
             )
             G[k, j] = G[j, k]
-    # The column of G with the largest diagonal entry has |v4_j| >= 1/2.
-    best = np.argmax(np.stack([G[j, j] for j in range(4)]), axis=0)
-    x = [np.choose(best, [G[i, 0], G[i, 1], G[i, 2], G[i, 3]]) for i in range(4)]
+    # The column of G with the largest diagonal entry has |v4_j| >= 1/2. (Blending with 0/1
+    # masks is several times faster than argmax and fancy indexing over the points.)
+    x = [G[i, 0] for i in range(4)]
+    largest = G[0, 0]
+    for j in range(1, 4):
+        better = G[j, j] > largest
+        largest = np.maximum(largest, G[j, j])
+        x = [x[i] + better * (G[i, j] - x[i]) for i in range(4)]
     for _ in range(POWER_STEPS):
         x = _normalise(x)
         x = [G[i, 0] * x[0] + G[i, 1] * x[1] + G[i, 2] * x[2] + G[i, 3] * x[3] for i in range(4)]
@@ -183,7 +189,7 @@ def _gram(a: _Rows) -> dict[tuple[int, int], Array]:
 
 def _newton_step(
     a: _Rows, S: dict[tuple[int, int], Array], alpha: Array, x: list[Array]
-) -> tuple[list[Array], Array, BoolArray, Array]:
+) -> tuple[list[Array], Array, BoolArray, Array, Array]:
     """One Newton step for the Rayleigh quotient of ``S = A^T A`` at the unit vector ``x``.
 
     Solves ``M d = -(g - theta x)`` with ``g = A^T (A x)``, ``theta = |A x|^2`` and
@@ -202,15 +208,19 @@ def _newton_step(
     gap : ndarray
         ``1 / trace(M^-1)``, a lower bound of the smallest eigenvalue of ``M`` (about
         ``s3^2 - s4^2`` at the solution); 0 where ``M`` is not positive definite.
+    theta : ndarray
+        ``|A x|^2`` at the input ``x`` (about ``s4^2`` at the solution).
     """
     r = [a[k][0] * x[0] + a[k][1] * x[1] + a[k][2] * x[2] + a[k][3] * x[3] for k in range(4)]
     g = [a[0][j] * r[0] + a[1][j] * r[1] + a[2][j] * r[2] + a[3][j] * r[3] for j in range(4)]
     theta = r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3]
-    beta = 2.0 * theta + alpha
+    # -x g^T - g x^T + beta x x^T = x h^T + h x^T with h = (beta / 2) x - g.
+    half_beta = theta + 0.5 * alpha
+    h = [half_beta * x[i] - g[i] for i in range(4)]
     M = {}
     for i in range(4):
         for j in range(i, 4):
-            entry = S[i, j] - x[i] * g[j] - g[i] * x[j] + beta * x[i] * x[j]
+            entry = S[i, j] + x[i] * h[j] + h[i] * x[j]
             M[i, j] = entry - theta if i == j else entry
     # LDL^T, unrolled.
     L: dict[tuple[int, int], Array] = {}
@@ -243,7 +253,7 @@ def _newton_step(
         W: dict[tuple[int, int], Array] = {}
         trace = 1.0 / d[0]
         for i in range(1, 4):
-            row_sq = 1.0
+            row_sq: Array = np.ones_like(theta)
             for j in range(i):
                 w = -L[i, j]
                 for k in range(j + 1, i):
@@ -255,12 +265,10 @@ def _newton_step(
         gap = np.where(pd, 1.0 / trace, 0.0)
     step = np.sqrt(z[0] * z[0] + z[1] * z[1] + z[2] * z[2] + z[3] * z[3])
     x_new = _normalise([x[i] + z[i] for i in range(4)])
-    return x_new, step, pd, gap
+    return x_new, step, pd, gap, theta
 
 
-def _accept(
-    step: Array, pd: BoolArray, gap: Array, alpha: Array, theta: Array
-) -> BoolArray:
+def _accept(step: Array, pd: BoolArray, gap: Array, alpha: Array, theta: Array) -> BoolArray:
     """Certificate of a polished null vector (see the module docstring)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma_sum = np.sqrt(gap + theta) + np.sqrt(theta)
@@ -268,22 +276,16 @@ def _accept(
         return np.asarray(pd & (step <= NEWTON_STEP_TOL) & (bound <= CERTIFY_TOL), dtype=bool)
 
 
-def _rayleigh(a: _Rows, x: list[Array]) -> Array:
-    """``|A x|^2`` for unit ``x``."""
-    total = np.zeros_like(x[0])
-    for k in range(4):
-        r = a[k][0] * x[0] + a[k][1] * x[1] + a[k][2] * x[2] + a[k][3] * x[3]
-        total = total + r * r
-    return total
-
-
-def _fast_null_vectors(A: Array) -> tuple[Array, BoolArray]:
+def _fast_null_vectors(A: Array, start: Array | None = None) -> tuple[Array, BoolArray]:
     """Certified smallest right singular vectors of a batch of 4x4 matrices.
 
     Parameters
     ----------
     A : ndarray, shape (4, 4, n)
         ``A[:, :, k]`` is the k-th matrix.
+    start : ndarray, shape (4, n), optional
+        Starting vectors for Newton (e.g. the solution for nearby weights); by default the
+        adjugate start of :func:`_start_vector`. The certificate does not depend on the start.
 
     Returns
     -------
@@ -294,21 +296,24 @@ def _fast_null_vectors(A: Array) -> tuple[Array, BoolArray]:
     """
     a = _as_rows(A)
     with np.errstate(over="ignore", invalid="ignore", under="ignore"):
-        x = _start_vector(a)
+        x = _start_vector(a) if start is None else _normalise(list(start))
         S = _gram(a)
         alpha = S[0, 0] + S[1, 1] + S[2, 2] + S[3, 3]
         for _ in range(NEWTON_STEPS):
-            x, step, pd, gap = _newton_step(a, S, alpha, x)
-        certified = _accept(step, pd, gap, alpha, _rayleigh(a, x))
+            x, step, pd, gap, theta = _newton_step(a, S, alpha, x)
+        certified = _accept(step, pd, gap, alpha, theta)
         X = np.stack(x)
         todo = np.flatnonzero(~certified)
         for _ in range(EXTRA_NEWTON_STEPS):
             if todo.size == 0:
                 break
             sub = [[a[i][j][todo] for j in range(4)] for i in range(4)]
-            S_sub = {key: value[todo] for key, value in S.items()}
-            x_sub, step, pd, gap = _newton_step(sub, S_sub, alpha[todo], list(X[:, todo]))
-            ok = _accept(step, pd, gap, alpha[todo], _rayleigh(sub, x_sub))
+            S_sub = {}
+            for i in range(4):
+                for j in range(i, 4):
+                    S_sub[i, j] = S_sub[j, i] = S[i, j][todo]
+            x_sub, step, pd, gap, theta = _newton_step(sub, S_sub, alpha[todo], list(X[:, todo]))
+            ok = _accept(step, pd, gap, alpha[todo], theta)
             X[:, todo] = np.stack(x_sub)
             certified[todo[ok]] = True
             todo = todo[~ok]
@@ -316,23 +321,31 @@ def _fast_null_vectors(A: Array) -> tuple[Array, BoolArray]:
 
 
 def _null_vectors(
-    Ps: Array, xs: Array, weights: Array | None = None, observed: BoolArray | None = None
+    Ps: Array,
+    xs: Array,
+    weights: Array | None = None,
+    observed: BoolArray | None = None,
+    start: Array | None = None,
 ) -> Array:
-    """Linear-Eigen solutions ``(N, 4)`` of the (weighted) equations, sign fixed to ``w >= 0``."""
+    """Linear-Eigen solutions ``(N, 4)`` of the (weighted) equations, sign fixed to ``w >= 0``.
+
+    ``start`` (N, 4), optional, warm-starts the Newton polish (see :func:`_fast_null_vectors`).
+    """
     n = xs.shape[1]
     out = np.empty((n, 4))
     fallback = []
-    for start in range(0, n, CHUNK):
-        stop = min(start + CHUNK, n)
-        wts = None if weights is None else weights[:, start:stop]
-        obs = None if observed is None else observed[:, start:stop]
-        A = _equations(Ps, xs[:, start:stop], wts, obs)
+    for start_row in range(0, n, CHUNK):
+        stop = min(start_row + CHUNK, n)
+        wts = None if weights is None else weights[:, start_row:stop]
+        obs = None if observed is None else observed[:, start_row:stop]
+        A = _equations(Ps, xs[:, start_row:stop], wts, obs)
         if A.shape[0] != 4:
             # More than two views: a QR factorisation keeps the right singular vectors.
-            A = np.ascontiguousarray(np.linalg.qr(A.transpose(2, 0, 1), mode="r").transpose(1, 2, 0))
-        X, certified = _fast_null_vectors(A)
-        out[start:stop] = X.T
-        fallback.append(start + np.flatnonzero(~certified))
+            R: Array = np.linalg.qr(A.transpose(2, 0, 1), mode="r")  # type: ignore[assignment]
+            A = np.ascontiguousarray(R.transpose(1, 2, 0))
+        X, certified = _fast_null_vectors(A, None if start is None else start[start_row:stop].T)
+        out[start_row:stop] = X.T
+        fallback.append(start_row + np.flatnonzero(~certified))
     bad = np.concatenate(fallback) if fallback else np.zeros(0, dtype=np.intp)
     if bad.size:
         wts = None if weights is None else weights[:, bad]
@@ -391,8 +404,10 @@ def linear_eigen_views(Ps: Array, xs: Array, observed: BoolArray) -> Array:
         Unit homogeneous points, ``X[:, 3] >= 0``; NaN rows for points seen in fewer than two
         views.
     """
-    X = _null_vectors(Ps, xs, observed=observed)
-    X[observed.sum(axis=0) < 2] = np.nan
+    X = np.full((xs.shape[1], 4), np.nan)
+    rows = np.flatnonzero(observed.sum(axis=0) >= 2)
+    if rows.size:
+        X[rows] = _null_vectors(Ps, xs[:, rows], observed=observed[:, rows])
     return X
 
 
@@ -494,20 +509,12 @@ def _weight_ratio(Ps: Array, X: Array) -> Array:
     return np.where(np.isfinite(ratio) & (ratio > 0), ratio, np.nan)
 
 
-def _iterate(
-    Ps: Array, xs: Array, solve: str, max_iter: int
-) -> tuple[Array, BoolArray]:
-    n = xs.shape[1]
+def _iterate(Ps: Array, xs: Array, eigen: bool, max_iter: int) -> tuple[Array, BoolArray]:
+    """Section 5.2 reweighting around Linear-Eigen (``eigen``) or Linear-LS; (X, converged)."""
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
         raise ValueError(f"max_iter must be a non-negative integer, got {max_iter!r}")
-
-    def run(weights: Array | None, rows: NDArray[np.intp] | None) -> Array:
-        sub = xs if rows is None else xs[:, rows]
-        if solve == "eigen":
-            return _null_vectors(Ps, sub, weights)
-        return _ls_rows(Ps, sub, weights)
-
-    X = run(None, None)
+    n = xs.shape[1]
+    X = _null_vectors(Ps, xs) if eigen else _ls_rows(Ps, xs)
     used = np.ones(n)  # iteration 0 weighs both views by 1
     converged = np.zeros(n, dtype=bool)
     active = np.arange(n)
@@ -522,7 +529,11 @@ def _iterate(
             break
         # Weights 1/w0 and 1/w1, scaled so that the larger one is 1 (only the ratio matters).
         weights = np.stack((np.minimum(1.0, ratio), np.minimum(1.0, 1.0 / ratio)))
-        X[active] = run(weights, active)
+        sub = xs[:, active]
+        if eigen:
+            X[active] = _null_vectors(Ps, sub, weights, start=X[active])
+        else:
+            X[active] = _ls_rows(Ps, sub, weights)
         used[active] = ratio
     return X, converged
 
@@ -557,7 +568,7 @@ def iterative_eigen(
         False where the weights did not settle within ``max_iter`` iterations or a weight
         became zero or undefined (a point on a camera's principal plane or at infinity).
     """
-    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), "eigen", max_iter)
+    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), True, max_iter)
 
 
 def iterative_ls(
@@ -584,7 +595,7 @@ def iterative_ls(
     converged : ndarray of bool, shape (N,)
         As for :func:`iterative_eigen`.
     """
-    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), "ls", max_iter)
+    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), False, max_iter)
 
 
 # --------------------------------------------------------------------------------------------
@@ -601,8 +612,9 @@ def _finite_camera(P: Array, name: str) -> tuple[Array, Array]:
             f"midpoint needs cameras (M | -Mc) with M invertible; {name}[:, :3] has singular "
             f"values {np.array2string(singular, precision=3)}"
         )
-    M_inv = np.linalg.inv(M)
-    return M_inv, -M_inv @ P[:, 3]
+    M_inv = np.asarray(np.linalg.inv(M), dtype=np.float64)
+    centre: Array = -M_inv @ P[:, 3]
+    return M_inv, centre
 
 
 def midpoint(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
@@ -643,9 +655,7 @@ def midpoint(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
         # alpha  = ((b x d1) . (d0 x d1)) / |d0 x d1|^2, alpha' = ((b x d0) . (d0 x d1)) / ...
         alpha0 = np.einsum("ni,ni->n", np.cross(b, d1), cross) / cross_sq
         alpha1 = np.einsum("ni,ni->n", np.cross(b, d0), cross) / cross_sq
-        sin_sq = cross_sq / (
-            np.einsum("ni,ni->n", d0, d0) * np.einsum("ni,ni->n", d1, d1)
-        )
+        sin_sq = cross_sq / (np.einsum("ni,ni->n", d0, d0) * np.einsum("ni,ni->n", d1, d1))
     X = np.empty((n, 4))
     X[:, :3] = 0.5 * (c0 + alpha0[:, None] * d0 + c1 + alpha1[:, None] * d1)
     X[:, 3] = 1.0

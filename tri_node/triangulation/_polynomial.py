@@ -41,6 +41,10 @@ _EPS = np.finfo(np.float64).eps
 F_RANK_TOL = 1e-7
 #: Newton steps of the fast path.
 NEWTON_STEPS = 3
+#: |t| (pixels) beyond which a root stands for the asymptote t = inf in the full root set.
+FAR = 1e9
+#: A point within this many rounding units of its epipole counts as on it.
+_AT_EPIPOLE = 16 * _EPS
 
 
 @dataclass(frozen=True)
@@ -65,7 +69,11 @@ class Correction:
 
 
 def prepare_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Project ``F`` to the nearest rank-2 matrix and normalise its scale and sign.
+    """Normalise the scale and sign of ``F``, projecting it to rank 2 only where needed.
+
+    An F of rank 2 to rounding (smallest singular value at most ``1e-13`` of the largest) is
+    kept as it is, since rebuilding it from its SVD would perturb its small entries; one a
+    little further from rank 2 is replaced by the nearest rank-2 matrix.
 
     Raises
     ------
@@ -77,7 +85,9 @@ def prepare_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
         raise ValueError(
             f"F must have rank 2, got singular values {np.array2string(s, precision=3)}"
         )
-    return normalise_fundamental((U * np.array([s[0], s[1], 0.0])) @ Vt)
+    if s[2] > 1e-13 * s[0]:
+        F = (U * np.array([s[0], s[1], 0.0])) @ Vt
+    return normalise_fundamental(F)
 
 
 def correct_matches(
@@ -134,6 +144,45 @@ def correct(F: Array, x0: Array, x1: Array, *, cost: Cost = "l2") -> Correction:
     return Correction(np.stack((u0, v0), axis=1), np.stack((u1, v1), axis=1), ok, certified)
 
 
+def _normalising(u: Array, v: Array) -> NDArray[np.float64]:
+    """Similarity taking finite points to centroid 0 and mean distance 1 (Hartley), (3, 3)."""
+    finite = np.isfinite(u) & np.isfinite(v)
+    if not finite.any():
+        return np.eye(3)
+    if finite.all():
+        cu, cv = float(np.mean(u)), float(np.mean(v))
+        spread = float(np.mean(np.hypot(u - cu, v - cv)))
+    else:
+        cu, cv = float(np.mean(u[finite])), float(np.mean(v[finite]))
+        spread = float(np.mean(np.hypot(u[finite] - cu, v[finite] - cv)))
+    k = 1.0 / max(spread, 1.0)  # never magnify: clustered points keep pixel units
+    return np.array([[k, 0.0, -k * cu], [0.0, k, -k * cv], [0.0, 0.0, 1.0]])
+
+
+def conditioned_epipoles(
+    F: Array, u0: Array, v0: Array, u1: Array, v1: Array
+) -> tuple[Array, Array]:
+    """Epipoles of ``F`` computed in the data's normalised frames (Hartley normalisation).
+
+    In pixel coordinates F can be close to rank 1 (its second singular value tiny), and the null
+    vectors an SVD returns then carry an error of eps times the singular value ratio. Moving each
+    image so that its points have centroid 0 and unit mean distance balances F, and the epipoles
+    mapped back are accurate to rounding.
+
+    Returns
+    -------
+    e0, e1 : ndarray, shape (3,)
+        Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
+    """
+    T0 = _normalising(u0, v0)
+    T1 = _normalising(u1, v1)
+    Fn = np.linalg.inv(T1).T @ F @ np.linalg.inv(T0)
+    n0, n1 = epipoles(Fn / np.linalg.norm(Fn))
+    e0 = np.linalg.solve(T0, n0)
+    e1 = np.linalg.solve(T1, n1)
+    return e0 / np.linalg.norm(e0), e1 / np.linalg.norm(e1)
+
+
 def correct_columns(
     F: Array, u0: Array, v0: Array, u1: Array, v1: Array, *, cost: Cost = "l2"
 ) -> tuple[Array, Array, Array, Array, NDArray[np.bool_], NDArray[np.bool_]]:
@@ -148,20 +197,25 @@ def correct_columns(
     certified : ndarray of bool, shape (N,)
         Answer from the certified fast path (L2 only).
     """
-    e0, e1 = epipoles(F)
-    # Each epipole relative to its point: (ex, ey) = e_xy - e_z x. The image where the point is
-    # farther from its epipole (smaller |f| = |e_z| / rho) carries the pencil parameter t.
-    ex0 = e0[0] - e0[2] * u0
-    ey0 = e0[1] - e0[2] * v0
-    ex1 = e1[0] - e1[2] * u1
-    ey1 = e1[1] - e1[2] * v1
-    rho0 = np.hypot(ex0, ey0)
-    rho1 = np.hypot(ex1, ey1)
-    swap = abs(e0[2]) * rho1 > abs(e1[2]) * rho0
-    with np.errstate(invalid="ignore"):
-        usable = (rho0 > 0) | (rho1 > 0)  # False for NaN input and for both points on epipoles
-    if not swap.any() and usable.all():
-        out = _solve(F, e0, e1, u0, v0, u1, v1, ex0, ey0, rho0, ex1, ey1, rho1, cost)
+    e0, e1 = conditioned_epipoles(F, u0, v0, u1, v1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(u0) & np.isfinite(v0) & np.isfinite(u1) & np.isfinite(v1)
+        # Each epipole relative to its point: (ex, ey) = e_xy - e_z x. The image where the point
+        # is farther from its epipole (smaller |f| = |e_z| / rho) carries the pencil parameter.
+        ex0 = e0[0] - e0[2] * u0
+        ey0 = e0[1] - e0[2] * v0
+        ex1 = e1[0] - e1[2] * u1
+        ey1 = e1[1] - e1[2] * v1
+        rho0 = np.hypot(ex0, ey0)
+        rho1 = np.hypot(ex1, ey1)
+        # A point on its epipole to within the rounding of (ex, ey).
+        at0 = rho0 <= _AT_EPIPOLE * (abs(e0[0]) + abs(e0[1]) + abs(e0[2]) * (abs(u0) + abs(v0)))
+        at1 = rho1 <= _AT_EPIPOLE * (abs(e1[0]) + abs(e1[1]) + abs(e1[2]) * (abs(u1) + abs(v1)))
+        swap = abs(e0[2]) * rho1 > abs(e1[2]) * rho0
+    # Both points on their epipoles: the point is anywhere on the baseline, no optimum to take.
+    usable = finite & ~(at0 & at1)
+    if usable.all() and not swap.any():
+        out = _solve(F, e0, e1, u0, v0, u1, v1, ex0, ey0, rho0, cost)
         return out[0], out[1], out[2], out[3], usable, out[4]
     n = u0.shape[0]
     cols = [np.full(n, np.nan) for _ in range(4)]
@@ -172,16 +226,14 @@ def correct_columns(
         idx = np.flatnonzero(rows)
         if flip:
             ua, va, ub, vb, cert = _solve(
-                F.T, e1, e0, u1[idx], v1[idx], u0[idx], v0[idx], ex1[idx], ey1[idx], rho1[idx],
-                ex0[idx], ey0[idx], rho0[idx], cost,
+                F.T, e1, e0, u1[idx], v1[idx], u0[idx], v0[idx], ex1[idx], ey1[idx], rho1[idx], cost
             )
             parts = (ub, vb, ua, va)
         else:
-            *solved, cert = _solve(
-                F, e0, e1, u0[idx], v0[idx], u1[idx], v1[idx], ex0[idx], ey0[idx], rho0[idx],
-                ex1[idx], ey1[idx], rho1[idx], cost,
+            ua, va, ub, vb, cert = _solve(
+                F, e0, e1, u0[idx], v0[idx], u1[idx], v1[idx], ex0[idx], ey0[idx], rho0[idx], cost
             )
-            parts = tuple(solved)
+            parts = (ua, va, ub, vb)
         for col, part in zip(cols, parts, strict=True):
             col[idx] = part
         certified[idx] = cert
@@ -199,156 +251,195 @@ def _solve(
     exA: Array,
     eyA: Array,
     rhoA: Array,
-    exB: Array,
-    eyB: Array,
-    rhoB: Array,
     cost: Cost,
 ) -> tuple[Array, Array, Array, Array, NDArray[np.bool_]]:
     """Correct matches with image A carrying the pencil parameter; xA is off its epipole.
 
     Returns the corrected columns (uA, vA, uB, vB) and the certified flags.
+
+    Image A is moved as in section 4.3: its point to the origin and its epipole onto the x-axis
+    at (1, 0, f). The pencil line through (0, t, 1) is then the line through the original point
+    ``p(t) = xA + t (sA, cA)``, and its corresponding line in image B, ``F p(t)``, is taken in a
+    frame translated to xB but not rotated: ``lambda'(t) = alpha t + beta``. Its squared distance
+    to xB is ``k^2 / A`` with ``k = c t + d`` (the third components) and ``A`` the quadratic
+    ``|alpha_xy t + beta_xy|^2``. This is eq. 5 written without image B's rotation, which would be
+    ill-conditioned when xB is near its epipole; it needs neither a, b nor f'.
     """
-    # Section 4.3: translate each point to the origin, rotate its epipole onto the x-axis:
-    # R = [[c, -s], [s, c]] with s ex + c ey = 0, so R e = (rho, 0, e_z) ~ (1, 0, f).
     inv = 1.0 / rhoA
     cA = exA * inv
     sA = -eyA * inv
-    fA = eA[2] * inv
-    at_epipole = rhoB == 0
-    if at_epipole.any():
+    f = eA[2] * inv
+    # alpha = F (sA, cA, 0), beta = F (uA, vA, 1); third components moved to xB's frame.
+    al0 = F[0, 0] * sA + F[0, 1] * cA
+    al1 = F[1, 0] * sA + F[1, 1] * cA
+    # Near a finite epipole e (pixels), F x = F (x - e) loses nothing to cancellation, and
+    # x_B . F p = (x_B - e_B) . (F p)_xy since e_B^T F = 0: use the offsets there.
+    nearA = _near_epipole(eA, uA, vA)
+    if nearA.all():
+        dAx = -exA / eA[2]
+        dAy = -eyA / eA[2]
+        be0 = F[0, 0] * dAx + F[0, 1] * dAy
+        be1 = F[1, 0] * dAx + F[1, 1] * dAy
+        be2 = F[2, 0] * dAx + F[2, 1] * dAy
+    else:
+        be0 = F[0, 0] * uA + F[0, 1] * vA + F[0, 2]
+        be1 = F[1, 0] * uA + F[1, 1] * vA + F[1, 2]
+        be2 = F[2, 0] * uA + F[2, 1] * vA + F[2, 2]
+        if nearA.any():
+            with np.errstate(invalid="ignore", divide="ignore"):
+                dAx = -exA / eA[2]
+                dAy = -eyA / eA[2]
+            be0 = np.where(nearA, F[0, 0] * dAx + F[0, 1] * dAy, be0)
+            be1 = np.where(nearA, F[1, 0] * dAx + F[1, 1] * dAy, be1)
+            be2 = np.where(nearA, F[2, 0] * dAx + F[2, 1] * dAy, be2)
+    nearB = _near_epipole(eB, uB, vB)
+    if nearB.any():
         with np.errstate(invalid="ignore", divide="ignore"):
-            invB = np.where(at_epipole, 0.0, 1.0 / rhoB)
-        cB = np.where(at_epipole, 1.0, exB * invB)
+            dBx = uB - eB[0] / eB[2]
+            dBy = vB - eB[1] / eB[2]
+        c = al0 * dBx + al1 * dBy
+        d = be0 * dBx + be1 * dBy
+        if not nearB.all():
+            c = np.where(nearB, c, (F[2, 0] * sA + F[2, 1] * cA) + al0 * uB + al1 * vB)
+            d = np.where(nearB, d, be2 + be0 * uB + be1 * vB)
     else:
-        invB = 1.0 / rhoB
-        cB = exB * invB
-    sB = -eyB * invB
-    fB = eB[2] * invB
-    # F' = R_B L_B^{-T} F L_A^{-1} R_A^T; only its lower-right 2x2 block is needed (eq. 4).
-    g02 = F[0, 0] * uA + F[0, 1] * vA + F[0, 2]
-    g12 = F[1, 0] * uA + F[1, 1] * vA + F[1, 2]
-    g20 = F[0, 0] * uB + F[1, 0] * vB + F[2, 0]
-    g21 = F[0, 1] * uB + F[1, 1] * vB + F[2, 1]
-    d = uB * g02 + vB * g12 + (F[2, 0] * uA + F[2, 1] * vA + F[2, 2])
-    a = sB * (sA * F[0, 0] + cA * F[0, 1]) + cB * (sA * F[1, 0] + cA * F[1, 1])
-    b = sB * g02 + cB * g12
-    c = sA * g20 + cA * g21
+        c = (F[2, 0] * sA + F[2, 1] * cA) + al0 * uB + al1 * vB
+        d = be2 + be0 * uB + be1 * vB
+    quad = _Quadratic(al0 * al0 + al1 * al1, 2.0 * (al0 * be0 + al1 * be1), be0 * be0 + be1 * be1)
     if cost == "l2":
-        t, at_inf, certified = _minimise_l2(a, b, c, d, fA, fB)
+        t, at_inf, certified = _minimise_l2(quad, c, d, f)
     else:
-        t, at_inf = _minimise_l1(a, b, c, d, fA, fB)
+        t, at_inf = _minimise_l1(quad, c, d, f)
         certified = np.zeros(t.shape, dtype=bool)
-    pA, qA, pB, qB = _feet(t, at_inf, a, b, c, d, fA, fB)
-    if at_epipole.any():
-        # A point exactly on its epipole lies on every epipolar line: nothing moves (cost 0).
-        keep = ~at_epipole
-        pA, qA, pB, qB = pA * keep, qA * keep, pB * keep, qB * keep
-        certified = certified | at_epipole
+    pA, qA = _foot_a(t, at_inf, f)
+    # Foot of the perpendicular from xB to lambda'(t) = (l0, l1, k): -k (l0, l1) / A.
+    if at_inf.any():
+        ts = np.where(at_inf, 0.0, t)
+        l0 = np.where(at_inf, al0, al0 * ts + be0)
+        l1 = np.where(at_inf, al1, al1 * ts + be1)
+        k = np.where(at_inf, c, c * ts + d)
+    else:
+        l0 = al0 * t + be0
+        l1 = al1 * t + be1
+        k = c * t + d
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = -k / (l0 * l0 + l1 * l1)
+    w = np.where(np.isfinite(w), w, 0.0)  # xB on its epipole: it stays
     return (
         uA + cA * pA + sA * qA,
         vA - sA * pA + cA * qA,
-        uB + cB * pB + sB * qB,
-        vB - sB * pB + cB * qB,
+        uB + w * l0,
+        vB + w * l1,
         certified,
     )
 
 
-def _feet(
-    t: Array, at_inf: NDArray[np.bool_], a: Array, b: Array, c: Array, d: Array, f: Array,
-    fp: Array,
-) -> tuple[Array, Array, Array, Array]:
-    """Feet of the perpendiculars from the origin to lambda(t) and lambda'(t), canonical frame.
+@dataclass(frozen=True)
+class _Quadratic:
+    """Coefficients of ``A(t) = a2 t^2 + a1 t + a0``, each shape (N,)."""
 
-    lambda(t) = (t f, 1, -t) and lambda'(t) = (-f'(c t + d), a t + b, c t + d); at t = inf they
-    become (f, 0, -1) and (-f' c, a, c).
+    a2: Array
+    a1: Array
+    a0: Array
+
+    def rows(self, idx: NDArray[np.intp]) -> _Quadratic:
+        """Select rows."""
+        return _Quadratic(self.a2[idx], self.a1[idx], self.a0[idx])
+
+    def __call__(self, t: Array) -> Array:
+        """Evaluate at ``t`` (broadcasting rows against a trailing axis if ``t`` is 2-D)."""
+        if t.ndim == 2:
+            return (self.a2[:, None] * t + self.a1[:, None]) * t + self.a0[:, None]
+        return (self.a2 * t + self.a1) * t + self.a0
+
+
+def _near_epipole(e: Array, u: Array, v: Array) -> NDArray[np.bool_]:
+    """Rows whose point lies within a few times its own magnitude of a finite epipole ``e``."""
+    return np.asarray(
+        4.0 * abs(e[2]) * (np.abs(u) + np.abs(v) + 1.0) >= abs(e[0]) + abs(e[1]), dtype=bool
+    )
+
+
+def _foot_a(t: Array, at_inf: NDArray[np.bool_], f: Array) -> tuple[Array, Array]:
+    """Foot of the perpendicular from the origin to lambda(t) = (t f, 1, -t), rotated frame.
+
+    At t = inf the line is (f, 0, -1) with foot (1 / f, 0).
     """
-    if at_inf.any():
-        ts = np.where(at_inf, 0.0, t)
-    else:
-        ts = t
-    den0 = 1.0 / (1.0 + (f * ts) ** 2)
-    qA = ts * den0
+    ts = np.where(at_inf, 0.0, t) if at_inf.any() else t
+    den = 1.0 / (1.0 + (f * ts) ** 2)
+    qA = ts * den
     pA = f * ts * qA
-    k = c * ts + d
-    m = a * ts + b
-    with np.errstate(invalid="ignore", divide="ignore"):
-        den1 = k / (m * m + (fp * k) ** 2)
-        pB = fp * k * den1
-        qB = -m * den1
     if at_inf.any():
-        with np.errstate(invalid="ignore", divide="ignore"):
-            den_inf = c / (a * a + (fp * c) ** 2)
+        with np.errstate(divide="ignore"):
             pA = np.where(at_inf, 1.0 / f, pA)
-            qA = np.where(at_inf, 0.0, qA)
-            pB = np.where(at_inf, fp * c * den_inf, pB)
-            qB = np.where(at_inf, -a * den_inf, qB)
-    bad = ~np.isfinite(pB)
-    if bad.any():
-        # lambda'(t) undefined (the point maps to the epipole): the image-1 point stays.
-        pB = np.where(bad, 0.0, pB)
-        qB = np.where(bad, 0.0, qB)
-    return pA, qA, pB, qB
-
-
-def _horner(coeffs: list[Array], t: Array) -> Array:
-    """Evaluate a polynomial with coefficients in descending order (lists of arrays) at ``t``."""
-    acc = coeffs[0] * np.ones_like(t)
-    for coef in coeffs[1:]:
-        acc = acc * t + coef
-    return acc
+        qA = np.where(at_inf, 0.0, qA)
+    return pA, qA
 
 
 def _horner_with_derivative(coeffs: list[Array], t: Array) -> tuple[Array, Array]:
-    """Return ``(p(t), p'(t))`` for descending coefficients."""
-    p = coeffs[0] * np.ones_like(t)
-    dp = np.zeros_like(t)
-    for coef in coeffs[1:]:
+    """Return ``(p(t), p'(t))`` for descending coefficients (degree >= 1)."""
+    dp = coeffs[0] * np.ones_like(t)
+    p = coeffs[0] * t + coeffs[1]
+    for coef in coeffs[2:]:
         dp = dp * t + p
         p = p * t + coef
     return p, dp
 
 
-def _cost_l2(t: Array, a: Array, b: Array, c: Array, d: Array, f: Array, fp: Array) -> Array:
-    """s(t) of eq. 5; +inf where lambda'(t) is undefined."""
-    k = c * t + d
-    m = a * t + b
+def _bcast(arr: Array, t: Array) -> Array:
+    """Give a per-row array a trailing axis when ``t`` is (n, k)."""
+    return arr[:, None] if t.ndim == 2 else arr
+
+
+def _cost_l2(t: Array, quad: _Quadratic, c: Array, d: Array, f: Array) -> Array:
+    """s(t) of eq. 5, ``t^2 / (1 + f^2 t^2) + k^2 / A``; +inf where lambda'(t) is undefined."""
+    k = _bcast(c, t) * t + _bcast(d, t)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        s = t * t / (1.0 + (f * t) ** 2) + k * k / (m * m + (fp * k) ** 2)
+        s = t * t / (1.0 + (_bcast(f, t) * t) ** 2) + k * k / quad(t)
     return np.where(np.isnan(s), np.inf, s)
 
 
-def _cost_l2_inf(a: Array, b: Array, c: Array, d: Array, f: Array, fp: Array) -> Array:
-    """The limit of s(t) as t -> inf."""
+def _cost_l2_inf(quad: _Quadratic, c: Array, f: Array) -> Array:
+    """Return the limit of s(t) as t -> inf, ``1 / f^2 + c^2 / a2``."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = 1.0 / (f * f) + c * c / (a * a + (fp * c) ** 2)
+        s = 1.0 / (f * f) + c * c / quad.a2
     return np.where(np.isnan(s), np.inf, s)
 
 
-def _poly_r(a: Array, b: Array, c: Array, d: Array, f: Array, fp: Array) -> list[Array]:
-    """Coefficients (descending, degree 6) of r(t) of eq. 7."""
+def _half_q(quad: _Quadratic, c: Array, d: Array) -> tuple[Array, Array]:
+    """Coefficients of ``Q(t) / 2 = (c A - k A' / 2)``, linear in t: (slope, intercept).
+
+    Then ``d/dt (k^2 / A) = k Q / A^2``; in the paper's notation ``Q / 2 = -(ad - bc)(at + b)``.
+    """
+    return 0.5 * c * quad.a1 - d * quad.a2, c * quad.a0 - 0.5 * d * quad.a1
+
+
+def _poly_r(quad: _Quadratic, c: Array, d: Array, f: Array) -> list[Array]:
+    """Coefficients (descending, degree 6) of r(t) of eq. 7, ``t A^2 + h (1 + f^2 t^2)^2``.
+
+    ``h = k Q / 2 = h2 t^2 + h1 t + h0``; the paper's r is this r up to the factor relating
+    its form (4) of F to ours, so the roots are the same.
+    """
+    q1, q0 = _half_q(quad, c, d)
+    h2 = c * q1
+    h1 = c * q0 + d * q1
+    h0 = d * q0
     f2 = f * f
     f4 = f2 * f2
-    fp2 = fp * fp
-    A2 = a * a + fp2 * c * c
-    A1 = 2.0 * (a * b + fp2 * c * d)
-    A0 = b * b + fp2 * d * d
-    g = a * d - b * c
-    ac = a * c
-    adbc = a * d + b * c
-    bd = b * d
+    A2, A1, A0 = quad.a2, quad.a1, quad.a0
     return [
-        -g * f4 * ac,
-        A2 * A2 - g * f4 * adbc,
-        2.0 * A2 * A1 - g * (2.0 * f2 * ac + f4 * bd),
-        A1 * A1 + 2.0 * A2 * A0 - 2.0 * g * f2 * adbc,
-        2.0 * A1 * A0 - g * (ac + 2.0 * f2 * bd),
-        A0 * A0 - g * adbc,
-        -g * bd,
+        f4 * h2,
+        A2 * A2 + f4 * h1,
+        2.0 * A2 * A1 + f4 * h0 + 2.0 * f2 * h2,
+        A1 * A1 + 2.0 * A2 * A0 + 2.0 * f2 * h1,
+        2.0 * A1 * A0 + 2.0 * f2 * h0 + h2,
+        A0 * A0 + h1,
+        h0,
     ]
 
 
 def _minimise_l2(
-    a: Array, b: Array, c: Array, d: Array, f: Array, fp: Array
+    quad: _Quadratic, c: Array, d: Array, f: Array
 ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """Global minimiser of s(t): fast certified path, exact root set for the rest.
 
@@ -361,10 +452,9 @@ def _minimise_l2(
     certified : ndarray of bool, shape (N,)
         The fast path's answer was proved global.
     """
-    coeffs = _poly_r(a, b, c, d, f, fp)
-    A0 = b * b + (fp * d) ** 2
+    coeffs = _poly_r(quad, c, d, f)
     with np.errstate(invalid="ignore", divide="ignore"):
-        t = -c * d / (A0 + c * c)  # minimiser of the linearised cost
+        t = -c * d / (quad.a0 + c * c)  # minimiser of the linearised cost
     t = np.where(np.isfinite(t), t, 0.0)
     step = t
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -372,28 +462,24 @@ def _minimise_l2(
             r, dr = _horner_with_derivative(coeffs, t)
             step = r / dr
             t = t - step
-    s_star = _cost_l2(t, a, b, c, d, f, fp)
-    with np.errstate(invalid="ignore"):
         settled = np.abs(step) <= 1e-9 * (np.abs(t) + 1e-3)
+    s_star = _cost_l2(t, quad, c, d, f)
     certified = _certify(coeffs, s_star, f) & settled
     at_inf = np.zeros(t.shape, dtype=bool)
     todo = ~certified
     if np.any(todo):
         idx = np.flatnonzero(todo)
+        q, ci, di, fi = quad.rows(idx), c[idx], d[idx], f[idx]
+
+        def cost(tt: Array) -> Array:
+            return _cost_l2(tt, q, ci, di, fi)
+
         t_full, inf_full = _minimise_by_roots(
-            [k[idx] for k in coeffs],
-            lambda tt, i=idx: _cost_l2(tt, *_rows((a, b, c, d, f, fp), i, tt.ndim)),
-            _cost_l2_inf(a[idx], b[idx], c[idx], d[idx], f[idx], fp[idx]),
+            [k[idx] for k in coeffs], cost, _cost_l2_inf(q, ci, fi)
         )
         t[idx] = t_full
         at_inf[idx] = inf_full
     return t, at_inf, certified
-
-
-def _rows(arrays: tuple[Array, ...], idx: NDArray[np.intp], ndim: int) -> tuple[Array, ...]:
-    """Select rows and add trailing axes so they broadcast against a (n, k) candidate array."""
-    shape = (-1,) + (1,) * (ndim - 1)
-    return tuple(arr[idx].reshape(shape) for arr in arrays)
 
 
 def _certify(coeffs: list[Array], s_star: Array, f: Array) -> NDArray[np.bool_]:
@@ -446,12 +532,14 @@ def _minimise_by_roots(
     """
     C = np.stack(coeffs, axis=1)  # (n, deg+1), descending
     n, width = C.shape
-    scale = np.abs(C).max(axis=1, keepdims=True)
-    scale[scale == 0] = 1.0
-    C = C / scale
-    significant = np.abs(C) > 1e-13
-    # Index of the first significant coefficient: the effective degree is width - 1 - lead.
-    lead = np.where(significant.any(axis=1), significant.argmax(axis=1), width - 1)
+    powers = np.arange(width - 1, -1, -1)
+    # Size of each term at |t| = FAR: a leading term below rounding of the others there only
+    # moves roots beyond FAR, which the asymptote candidate stands for. Logs avoid overflow.
+    with np.errstate(divide="ignore"):
+        logc = np.log2(np.abs(C))
+    logterm = logc + powers * np.log2(FAR)
+    keep = logterm >= logterm.max(axis=1, keepdims=True) - 60.0
+    lead = np.where(keep.any(axis=1), keep.argmax(axis=1), width - 1)
     candidates = np.zeros((n, 2 * (width - 1)))
     filled = np.zeros((n, 2 * (width - 1)), dtype=bool)
     for start in np.unique(lead):
@@ -460,17 +548,27 @@ def _minimise_by_roots(
         if degree < 1:
             continue
         sub = C[rows, start:]
-        monic = sub[:, 1:] / sub[:, :1]
+        # Scale t by a power of two near the Fujiwara root bound, so the companion matrix is
+        # balanced whatever the units: t = sigma * tau.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratios = (logc[rows, start + 1 :] - logc[rows, start : start + 1]) / np.arange(
+                1, degree + 1
+            )
+        exponent = np.nanmax(np.where(np.isfinite(ratios), ratios, -np.inf), axis=1)
+        exponent = np.clip(np.round(np.where(np.isfinite(exponent), exponent, 0.0)), -60, 60)
+        sigma = np.exp2(exponent)[:, None]
+        scaled = sub * sigma ** np.arange(degree, -1, -1)
+        monic = scaled[:, 1:] / scaled[:, :1]
         companion = np.zeros((rows.size, degree, degree))
         companion[:, 0, :] = -monic
         if degree > 1:
             companion[:, np.arange(1, degree), np.arange(degree - 1)] = 1.0
-        roots = np.linalg.eigvals(companion).real
+        roots = np.linalg.eigvals(companion).real * sigma
         polished = roots.copy()
         poly = [sub[:, j : j + 1] for j in range(degree + 1)]
         for _ in range(3):
             p, dp = _horner_with_derivative(poly, polished)
-            with np.errstate(invalid="ignore", divide="ignore"):
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
                 step = p / dp
             polished = np.where(np.isfinite(step), polished - step, polished)
         candidates[rows, :degree] = roots
@@ -483,16 +581,26 @@ def _minimise_by_roots(
     values = cost(candidates)
     best = np.argmin(values, axis=1)
     t = candidates[np.arange(n), best]
-    at_inf = cost_inf < values[np.arange(n), best]
+    value = values[np.arange(n), best]
+    # Polish the winner on the full polynomial; keep each step only where it lowers the cost.
+    full = [C[:, j] for j in range(width)]
+    for _ in range(3):
+        p, dp = _horner_with_derivative(full, t)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            trial = t - p / dp
+        trial_value = cost(np.where(np.isfinite(trial), trial, t)[:, None])[:, 0]
+        better = trial_value < value
+        t = np.where(better, trial, t)
+        value = np.where(better, trial_value, value)
+    at_inf = cost_inf < value
     return np.where(at_inf, 0.0, t), at_inf
 
 
-def _cost_l1(t: Array, a: Array, b: Array, c: Array, d: Array, f: Array, fp: Array) -> Array:
+def _cost_l1(t: Array, quad: _Quadratic, c: Array, d: Array, f: Array) -> Array:
     """Sum of the two point-to-epipolar-line distances as a function of t (section 5.4)."""
-    k = c * t + d
-    m = a * t + b
+    k = _bcast(c, t) * t + _bcast(d, t)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        s = np.abs(t) / np.sqrt(1.0 + (f * t) ** 2) + np.abs(k) / np.sqrt(m * m + (fp * k) ** 2)
+        s = np.abs(t) / np.sqrt(1.0 + (_bcast(f, t) * t) ** 2) + np.abs(k) / np.sqrt(quad(t))
     return np.where(np.isnan(s), np.inf, s)
 
 
@@ -506,30 +614,28 @@ def _polymul(p: list[Array], q: list[Array]) -> list[Array]:
 
 
 def _minimise_l1(
-    a: Array, b: Array, c: Array, d: Array, f: Array, fp: Array
+    quad: _Quadratic, c: Array, d: Array, f: Array
 ) -> tuple[Array, NDArray[np.bool_]]:
-    """Global minimiser of the Poly-Abs cost: degree-8 roots, the kinks and the asymptote."""
+    """Global minimiser of the Poly-Abs cost: degree-8 roots, the kinks and the asymptote.
+
+    Stationary points satisfy ``A^3 = (Q/2)^2 (1 + f^2 t^2)^3`` (the paper's squared condition,
+    section 5.4); the kinks are ``t = 0`` and ``t = -d / c``.
+    """
     f2 = f * f
-    fp2 = fp * fp
-    zero = np.zeros_like(a)
-    A = [a * a + fp2 * c * c, 2.0 * (a * b + fp2 * c * d), b * b + fp2 * d * d]
-    g = a * d - b * c
-    m2 = [a * a, 2.0 * a * b, b * b]
-    w3 = [f2 * f2 * f2, zero, 3.0 * f2 * f2, zero, 3.0 * f2, zero, np.ones_like(a)]
+    zero = np.zeros_like(c)
+    A = [quad.a2, quad.a1, quad.a0]
+    q1, q0 = _half_q(quad, c, d)
+    w3 = [f2 * f2 * f2, zero, 3.0 * f2 * f2, zero, 3.0 * f2, zero, np.ones_like(c)]
     lhs = _polymul(_polymul(A, A), A)  # degree 6
-    rhs = _polymul(m2, w3)  # degree 8
-    rhs = [g * g * coef for coef in rhs]
+    rhs = _polymul(_polymul([q1, q0], [q1, q0]), w3)  # degree 8
     coeffs = [-rhs[0], -rhs[1]] + [lhs[i] - rhs[i + 2] for i in range(7)]
     with np.errstate(invalid="ignore", divide="ignore"):
         kink = np.where(c != 0, -d / c, np.nan)
-        cost_inf = 1.0 / np.abs(f) + np.abs(c) / np.sqrt(a * a + fp2 * c * c)
+        cost_inf = 1.0 / np.abs(f) + np.abs(c) / np.sqrt(quad.a2)
     cost_inf = np.where(np.isnan(cost_inf), np.inf, cost_inf)
     extra = np.stack((zero, kink), axis=1)
-    args = (a, b, c, d, f, fp)
-    every = np.arange(a.shape[0])
-    return _minimise_by_roots(
-        coeffs,
-        lambda tt: _cost_l1(tt, *_rows(args, every, tt.ndim)),
-        cost_inf,
-        extra,
-    )
+
+    def cost(tt: Array) -> Array:
+        return _cost_l1(tt, quad, c, d, f)
+
+    return _minimise_by_roots(coeffs, cost, cost_inf, extra)

@@ -60,7 +60,8 @@ class Triangulation:
     @cached_property
     def _projections(self) -> NDArray[np.float64]:
         """Homogeneous reprojections, shape (V, N, 3)."""
-        return np.einsum("vij,nj->vni", self.cameras, self.points_h)
+        proj: NDArray[np.float64] = np.einsum("vij,nj->vni", self.cameras, self.points_h)
+        return proj
 
     @cached_property
     def reprojection_error(self) -> NDArray[np.float64]:
@@ -82,7 +83,7 @@ class Triangulation:
 
     @cached_property
     def in_front(self) -> NDArray[np.bool_]:
-        """ndarray of bool, shape (N,): positive depth in every camera (cheirality).
+        """Ndarray of bool, shape (N,): positive depth in every camera (cheirality).
 
         Depth sign is ``sign(det M) * w * X4`` for ``P = (M | p4)`` and ``P X = w (u, v, 1)``
         (Hartley & Zisserman, section 6.2.3). It needs no decomposition of P, so it applies to
@@ -140,7 +141,7 @@ def _covariance(
     n = points.shape[0]
     xh = np.concatenate((points, np.ones((n, 1))), axis=1)
     proj = np.einsum("vij,nj->vni", cameras, xh)  # (V, N, 3)
-    seen = np.isfinite(observations).all(axis=2)
+    seen = np.asarray(np.isfinite(observations).all(axis=2), dtype=bool)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv_w = 1.0 / proj[..., 2]
         u = proj[..., 0] * inv_w
@@ -153,15 +154,11 @@ def _covariance(
     jv = np.where(seen[..., None], jv, 0.0)
     info = np.einsum("vni,vnj->nij", ju, ju) + np.einsum("vni,vnj->nij", jv, jv)
     out = np.full((n, 3, 3), np.nan)
-    finite = np.isfinite(info).all(axis=(1, 2))
-    if np.any(finite):
-        sub = info[finite]
-        scale = np.abs(sub).max(axis=(1, 2))
-        cond_ok = np.linalg.cond(sub) < 1e14
-        inv = np.full_like(sub, np.nan)
-        good = cond_ok & (scale > 0)
-        inv[good] = np.linalg.inv(sub[good])
-        out[finite] = sigma_px**2 * inv
+    # A point seen along a single direction (or with a degenerate Jacobian) has no finite
+    # covariance; keep NaN there rather than an inverse dominated by rounding.
+    good = np.asarray(np.isfinite(info).all(axis=(1, 2)), dtype=bool)
+    good[good] = np.linalg.cond(info[good]) < 1e14
+    out[good] = sigma_px**2 * np.linalg.inv(info[good])
     return out
 
 
@@ -198,16 +195,16 @@ def build_result(
         NaN.
     """
     n = points_h.shape[0]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        norm = np.linalg.norm(points_h, axis=1)
-        unit = points_h / norm[:, None]
-    finite = np.isfinite(unit).all(axis=1) & (norm > 0)
-    ok = np.asarray(ok, dtype=bool) & finite
-    # Deterministic sign: w >= 0 (finite points get w > 0).
-    flip = unit[:, 3] < 0
-    unit[flip] *= -1.0
-    unit[~ok] = np.nan
-    valid = ok & (np.abs(unit[:, 3]) > INFINITY_TOL)
+    x, y, z, w = points_h[:, 0], points_h[:, 1], points_h[:, 2], points_h[:, 3]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        norm = np.sqrt(x * x + y * y + z * z + w * w)
+        # Deterministic sign: w >= 0, so finite points get w > 0.
+        scale = np.copysign(1.0 / norm, w)
+        unit = points_h * scale[:, None]
+        ok = np.asarray(ok, dtype=bool) & np.isfinite(scale) & (norm > 0)
+        valid = ok & (np.abs(w) * (1.0 / INFINITY_TOL) > norm)
+    if not ok.all():
+        unit[~ok] = np.nan
     conv = np.ones(n, dtype=bool) if converged is None else np.asarray(converged, dtype=bool)
     covariance = None
     if sigma_px is not None:

@@ -1,0 +1,506 @@
+"""Tests of the bundled bags in bags/ and of the bag helpers (tri_node.bagio, simulate).
+
+Sections: the bags as files (size, metadata.yaml as Jazzy writes it, readable with rosbags and
+with mcap + mcap-ros2-support); their content (topics, ground truth aligned by id, noise
+recorded); reproducibility (tri_node simulate writes the same messages again); and, for every
+bundled bag, a launch-free DDS test that feeds every message in order to an in-process
+triangulation_node and checks its clouds against triangulate() and the ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from numpy.typing import NDArray
+from ruamel.yaml import YAML
+
+from msg_adapters import projection_from_camera_info, read_matches, read_points
+from tri_node import bagio, middlebury, simulate
+from tri_node.triangulation import triangulate
+
+ROOT = Path(__file__).resolve().parent.parent
+BAGS_DIR = ROOT / "bags"
+BUNDLED = sorted(p for p in BAGS_DIR.iterdir() if (p / "metadata.yaml").is_file())
+SIMULATED = sorted(simulate.BUNDLED)
+ALL_NAMES = [p.name for p in BUNDLED]
+REQUIRED_TOPICS = ("left/camera_info", "right/camera_info", "matches", "ground_truth/points")
+QOS_KEYS = {
+    "history",
+    "depth",
+    "reliability",
+    "durability",
+    "deadline",
+    "lifespan",
+    "liveliness",
+    "liveliness_lease_duration",
+    "avoid_ros_namespace_conventions",
+}
+MAX_BAG_BYTES = 2 * 1024 * 1024
+
+
+def check_jazzy_metadata(bag: Path) -> dict[str, Any]:
+    """Assert that metadata.yaml has every field Jazzy's `ros2 bag info` reads; return it."""
+    info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["version"] == 9
+    assert info["storage_identifier"] == "mcap"
+    assert info["compression_format"] in ("", "zstd")
+    assert info["compression_mode"] in ("", "file", "message")
+    assert isinstance(info["ros_distro"], str)
+    assert info["custom_data"] is None or isinstance(info["custom_data"], dict)
+    paths = info["relative_file_paths"]
+    assert paths and all((bag / p).is_file() for p in paths)
+    assert [f["path"] for f in info["files"]] == paths
+    assert sum(f["message_count"] for f in info["files"]) == info["message_count"]
+    assert isinstance(info["starting_time"]["nanoseconds_since_epoch"], int)
+    assert info["duration"]["nanoseconds"] >= 0
+    total = 0
+    for entry in info["topics_with_message_count"]:
+        topic = entry["topic_metadata"]
+        assert topic["serialization_format"] == "cdr"
+        assert re.fullmatch(r"[a-z_]+/msg/[A-Za-z0-9]+", topic["type"])
+        assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", topic["type_description_hash"])
+        assert topic["type_description_hash"] == bagio.typestore().hash_rihs01(topic["type"])
+        profiles = topic["offered_qos_profiles"]
+        assert isinstance(profiles, list) and profiles, "v9 records the QoS as a YAML list"
+        for profile in profiles:
+            assert set(profile) == QOS_KEYS
+            assert profile["reliability"] in ("reliable", "best_effort")
+            assert profile["durability"] in ("volatile", "transient_local")
+            assert profile["history"] in ("keep_last", "keep_all", "unknown")
+        total += entry["message_count"]
+    assert total == info["message_count"]
+    return dict(info)
+
+
+def read_with_mcap(bag: Path) -> list[tuple[str, str, int, Any]]:
+    """(topic, schema name, log time, decoded message) of every message, via mcap."""
+    out = []
+    (mcap_file,) = sorted(bag.glob("*.mcap"))
+    with mcap_file.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
+            assert schema is not None
+            out.append((channel.topic, schema.name, message.log_time, decoded))
+    return out
+
+
+def frames_of(bag: Path) -> Iterator[dict[str, Any]]:
+    """Group the decoded messages of a bag by stamp (topic without slash -> message)."""
+    groups: dict[int, dict[str, Any]] = {}
+    with bagio.BagReader(bag) as reader:
+        for message in reader.messages():
+            msg = message.decode()
+            groups.setdefault(bagio.stamp_ns(msg), {})[bagio.normalize_topic(message.topic)] = msg
+    for stamp in sorted(groups):
+        yield {"stamp": stamp, **groups[stamp]}
+
+
+def noise_of(bag: Path) -> list[float] | None:
+    with bagio.BagReader(bag) as reader:
+        text = reader.custom_data.get("tri_node.noise_px")
+    return None if text is None else [float(v) for v in json.loads(text)]
+
+
+# --------------------------------------------------------------------------------------------
+# The bags as files
+# --------------------------------------------------------------------------------------------
+
+
+def test_the_expected_bags_are_bundled() -> None:
+    assert set(ALL_NAMES) == {*SIMULATED, "middlebury_motorcycle"}
+
+
+@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+def test_bag_is_small_enough_to_commit(bag: Path) -> None:
+    size = sum(f.stat().st_size for f in bag.iterdir())
+    assert size < MAX_BAG_BYTES
+
+
+@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+def test_metadata_is_what_jazzy_writes(bag: Path) -> None:
+    info = check_jazzy_metadata(bag)
+    names = {e["topic_metadata"]["name"] for e in info["topics_with_message_count"]}
+    assert names == {"/" + t for t in REQUIRED_TOPICS}
+    types = {
+        e["topic_metadata"]["name"]: e["topic_metadata"]["type"]
+        for e in info["topics_with_message_count"]
+    }
+    assert types["/matches"] == "sensor_msgs/msg/PointCloud2"
+    assert types["/left/camera_info"] == "sensor_msgs/msg/CameraInfo"
+
+
+@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+def test_mcap_reader_decodes_the_same_messages_as_rosbags(bag: Path) -> None:
+    via_mcap = read_with_mcap(bag)
+    with bagio.BagReader(bag) as reader:
+        via_rosbags = [(m.topic, m.msgtype, m.log_time, m.decode()) for m in reader.messages()]
+        assert len(via_rosbags) == reader.message_count
+    assert [(t, s, lt) for t, s, lt, _ in via_mcap] == [(t, s, lt) for t, s, lt, _ in via_rosbags]
+    for (_, _, _, a), (_, _, _, b) in zip(via_mcap, via_rosbags, strict=True):
+        assert a.header.stamp.sec == b.header.stamp.sec
+        assert a.header.stamp.nanosec == b.header.stamp.nanosec
+        assert a.header.frame_id == b.header.frame_id
+        if hasattr(b, "data"):
+            assert bytes(a.data) == bytes(b.data)
+        if hasattr(b, "p"):
+            assert list(a.p) == list(b.p)
+
+
+# --------------------------------------------------------------------------------------------
+# Content
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+def test_every_frame_has_cameras_matches_and_aligned_ground_truth(bag: Path) -> None:
+    frames = list(frames_of(bag))
+    assert frames
+    all_ids: list[int] = []
+    for frame in frames:
+        assert set(REQUIRED_TOPICS) <= set(frame)
+        matches = read_matches(frame["matches"])
+        truth = read_points(frame["ground_truth/points"])
+        ids = matches.extra["id"]
+        assert len(set(ids.tolist())) == ids.size  # ids are unique within a frame
+        assert np.isin(truth["id"], ids).all()  # ground truth aligned with matches by id
+        assert truth.dtype["x"] == np.float64
+        assert frame["matches"].header.frame_id == frame["left/camera_info"].header.frame_id
+        assert frame["ground_truth/points"].header.frame_id == frame["matches"].header.frame_id
+        all_ids += ids.tolist()
+    assert len(set(all_ids)) == len(all_ids)  # and within the bag
+
+
+@pytest.mark.parametrize("name", SIMULATED)
+def test_simulated_bag_records_its_noise_and_how_to_remake_it(name: str) -> None:
+    sim = simulate.BUNDLED[name]
+    with bagio.BagReader(BAGS_DIR / name) as reader:
+        custom = reader.custom_data
+    assert json.loads(custom["tri_node.noise_px"]) == sim.frame_noise
+    assert custom["tri_node.scene"] == sim.scene
+    assert custom["tri_node.seed"] == str(sim.seed)
+    assert custom["tri_node.command"].startswith(f"tri_node simulate {name} --scene {sim.scene}")
+    assert len(sim.frame_noise) == len(list(frames_of(BAGS_DIR / name)))
+    assert len(set(sim.frame_noise)) >= 3  # several noise levels
+
+
+def test_simulated_ground_truth_reprojects_to_the_matches_within_the_noise() -> None:
+    for name in SIMULATED:
+        noise = noise_of(BAGS_DIR / name)
+        assert noise is not None
+        for frame, sigma in zip(frames_of(BAGS_DIR / name), noise, strict=True):
+            P0 = projection_from_camera_info(frame["left/camera_info"])
+            matches = read_matches(frame["matches"])
+            truth = read_points(frame["ground_truth/points"])
+            X = np.stack([truth[n] for n in ("x", "y", "z")], axis=1)
+            xh = np.hstack([X, np.ones((X.shape[0], 1))]) @ P0.T
+            residual = matches.x0 - xh[:, :2] / xh[:, 2:]
+            # The matches are the projections plus N(0, sigma^2) noise per axis.
+            assert 0.6 * sigma < residual.std() < 1.4 * sigma
+
+
+def test_projective_bag_cameras_are_not_euclidean() -> None:
+    frame = next(frames_of(BAGS_DIR / "sim_config1_near_projective"))
+    P0 = projection_from_camera_info(frame["left/camera_info"])
+    assert not np.allclose(P0[:, :3] / P0[2, 2], np.diag([700.0, 700.0, 1.0]) / 1.0)
+    assert frame["left/camera_info"].header.frame_id == "projective_world"
+    assert not np.any(frame["left/camera_info"].k)  # no calibration in a projective frame
+
+
+def test_middlebury_bag_matches_the_ground_truth_depth() -> None:
+    (frame,) = frames_of(BAGS_DIR / "middlebury_motorcycle")
+    assert frame["stamp"] == middlebury.STAMP_NS
+    P0 = projection_from_camera_info(frame["left/camera_info"])
+    P1 = projection_from_camera_info(frame["right/camera_info"])
+    expected0, expected1 = middlebury.projections()
+    np.testing.assert_allclose(P0, expected0)
+    np.testing.assert_allclose(P1, expected1)
+    matches = read_matches(frame["matches"])
+    truth = read_points(frame["ground_truth/points"])
+    assert 800 <= len(matches.x0) <= 1100
+    assert set(matches.extra.dtype.names or ()) == {"id", "score"}
+    assert len(truth) >= 0.85 * len(matches.x0)
+    res = triangulate(P0, P1, matches.x0, matches.x1)
+    row = {int(i): k for k, i in enumerate(matches.extra["id"])}
+    rows = np.array([row[int(i)] for i in truth["id"]])
+    depth_error = np.abs(res.points[rows, 2] - truth["z"])
+    # The issue: about 7 mm median depth error at about 2.6 m for the correct matches.
+    assert np.median(depth_error) < 0.012
+    assert 2.3 < np.median(truth["z"]) < 2.9
+
+
+# --------------------------------------------------------------------------------------------
+# Reproducibility
+# --------------------------------------------------------------------------------------------
+
+
+def messages(bag: Path) -> list[tuple[str, str, int, bytes]]:
+    with bagio.BagReader(bag) as reader:
+        return [(m.topic, m.msgtype, m.log_time, m.data) for m in reader.messages()]
+
+
+@pytest.mark.parametrize("name", SIMULATED)
+def test_regenerating_a_simulated_bag_gives_the_same_messages(name: str, tmp_path: Path) -> None:
+    out = tmp_path / name
+    assert simulate.main([str(out), *simulate.BUNDLED[name].command(name).split()[3:]]) == 0
+    assert messages(out) == messages(BAGS_DIR / name)
+    with bagio.BagReader(out) as a, bagio.BagReader(BAGS_DIR / name) as b:
+        assert a.custom_data == b.custom_data
+        assert {k: (v.msgtype, v.count, v.qos) for k, v in a.topics.items()} == {
+            k: (v.msgtype, v.count, v.qos) for k, v in b.topics.items()
+        }
+
+
+def test_simulate_bundled_writes_every_synthetic_bag(tmp_path: Path) -> None:
+    assert simulate.main(["--bundled", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == SIMULATED
+
+
+def test_simulate_seed_changes_the_noise_not_the_layout(tmp_path: Path) -> None:
+    a = simulate.simulate_frames(simulate.Simulation("config2", seed=10))
+    b = simulate.simulate_frames(simulate.Simulation("config2", seed=11))
+    assert [f.stamp for f in a] == [f.stamp for f in b]
+    assert not np.allclose(a[0].x0, b[0].x0)
+
+
+def test_regenerating_the_middlebury_bag_finds_the_same_matches(tmp_path: Path) -> None:
+    out = tmp_path / "motorcycle"
+    middlebury.write_matches_bag(out)
+    (ours,) = frames_of(out)
+    (theirs,) = frames_of(BAGS_DIR / "middlebury_motorcycle")
+    a, b = read_matches(ours["matches"]), read_matches(theirs["matches"])
+    assert a.x0.shape == b.x0.shape
+    np.testing.assert_allclose(a.x0, b.x0, atol=1e-3)
+    np.testing.assert_allclose(a.x1, b.x1, atol=1e-3)
+
+
+def test_simulate_refuses_to_overwrite_and_rejects_bad_options(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bag"
+    assert simulate.main([str(out), "--points", "5", "--noise", "1"]) == 0
+    assert simulate.main([str(out), "--points", "5"]) == 1
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert simulate.main([str(out), "--points", "5", "--force"]) == 0
+    assert simulate.main([str(tmp_path / "x"), "--points", "0"]) == 2
+    assert simulate.main([str(tmp_path / "x"), "--noise", "a,b"]) == 2
+    assert simulate.main([]) == 2
+    with pytest.raises(ValueError, match="scene must be one of"):
+        simulate.Simulation("config3", seed=0)
+
+
+# --------------------------------------------------------------------------------------------
+# bagio
+# --------------------------------------------------------------------------------------------
+
+
+def test_writer_is_atomic_and_leaves_nothing_on_error(tmp_path: Path) -> None:
+    out = tmp_path / "bag"
+    with pytest.raises(RuntimeError, match="boom"), bagio.BagWriter(out) as bag:
+        bag.add_topic("/x", bagio.POINT_CLOUD2)
+        raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_writer_force_replaces_only_when_complete(tmp_path: Path) -> None:
+    out = tmp_path / "bag"
+    with bagio.BagWriter(out) as bag:
+        bag.add_topic("/a", bagio.CAMERA_INFO)
+    with pytest.raises(bagio.BagError, match="refusing to overwrite"):
+        bagio.BagWriter(out).open()
+    with pytest.raises(RuntimeError), bagio.BagWriter(out, force=True) as bag:
+        bag.add_topic("/b", bagio.CAMERA_INFO)
+        raise RuntimeError
+    with bagio.BagReader(out) as reader:
+        assert list(reader.topics) == ["a"]  # the old bag survived the failed replacement
+    with bagio.BagWriter(out, force=True) as bag:
+        bag.add_topic("/b", bagio.CAMERA_INFO)
+    with bagio.BagReader(out) as reader:
+        assert list(reader.topics) == ["b"]
+    assert [p.name for p in tmp_path.iterdir()] == ["bag"]
+
+
+def test_writer_rejects_unknown_topics_and_types(tmp_path: Path) -> None:
+    with bagio.BagWriter(tmp_path / "bag") as bag:
+        with pytest.raises(bagio.BagError, match="unknown message type"):
+            bag.add_topic("/a", "nope_msgs/msg/Nothing")
+        bag.add_topic("/a", bagio.CAMERA_INFO)
+        with pytest.raises(bagio.BagError, match="twice"):
+            bag.add_topic("/a", bagio.CAMERA_INFO)
+        with pytest.raises(bagio.BagError, match="was not added"):
+            bag.write_raw("/b", 0, b"")
+
+
+@pytest.mark.parametrize(
+    ("encoding", "array"),
+    [
+        ("mono8", np.arange(12, dtype=np.uint8).reshape(3, 4)),
+        ("rgb8", np.arange(36, dtype=np.uint8).reshape(3, 4, 3)),
+        ("mono16", np.arange(12, dtype=np.uint16).reshape(3, 4) * 1000),
+        ("32FC1", np.array([[1.5, np.inf], [np.nan, -2.0]], dtype=np.float32)),
+    ],
+)
+def test_image_messages_round_trip(encoding: str, array: NDArray[Any], tmp_path: Path) -> None:
+    from tri_node.matcher import image_array
+
+    msg = bagio.image(array, stamp=5, frame_id="cam", encoding=encoding)
+    with bagio.BagWriter(tmp_path / "bag") as bag:
+        bag.add_topic("/img", bagio.IMAGE)
+        bag.write("/img", 1, msg)
+    with bagio.BagReader(tmp_path / "bag") as reader:
+        (message,) = reader.messages()
+    back = image_array(message.decode())
+    np.testing.assert_array_equal(back, array)
+    assert back.dtype == array.dtype
+
+
+def test_image_rejects_a_wrong_array() -> None:
+    with pytest.raises(ValueError, match="must have shape"):
+        bagio.image(np.zeros((2, 2), np.uint8), stamp=0, frame_id="", encoding="rgb8")
+    with pytest.raises(ValueError, match="must have dtype"):
+        bagio.image(np.zeros((2, 2), np.float64), stamp=0, frame_id="", encoding="mono8")
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        bagio.image(np.zeros((2, 2), np.uint8), stamp=0, frame_id="", encoding="yuv422")
+
+
+def test_reader_messages_filter_topics_and_empty_selection() -> None:
+    bag = BAGS_DIR / "sim_config2"
+    with bagio.BagReader(bag) as reader:
+        only = [m.topic for m in reader.messages(["/matches"])]
+        assert set(only) == {"/matches"}
+        assert len(only) == reader.topics["matches"].count
+        assert list(reader.messages(["no/such/topic"])) == []
+        log_times = [m.log_time for m in reader.messages()]
+        assert log_times == sorted(log_times)
+
+
+# --------------------------------------------------------------------------------------------
+# Every bundled bag, message by message, through DDS into the live node
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def live_node() -> Iterator[tuple[Any, Any, Any]]:
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from ros_helpers import RosSession
+
+    from tri_node.node import TriangulationNode, points_qos
+    from tri_node.play import message_class
+
+    session = RosSession()
+    try:
+        # Reliable subscriptions so that no message can be lost (the default is best effort).
+        reliable = [
+            Parameter(f"qos_overrides./{topic}.subscription.reliability", value="reliable")
+            for topic in ("matches", "left/camera_info", "right/camera_info")
+        ]
+        node = session.add(TriangulationNode(context=session.context, parameter_overrides=reliable))
+        feeder = session.add(Node("bag_feeder", context=session.context))
+        publishers = {
+            topic: feeder.create_publisher(
+                message_class(
+                    bagio.POINT_CLOUD2
+                    if topic in ("matches", "ground_truth/points")
+                    else bagio.CAMERA_INFO
+                ),
+                topic,
+                10,
+            )
+            for topic in REQUIRED_TOPICS
+        }
+        clouds: list[Any] = []
+        feeder.create_subscription(
+            message_class(bagio.POINT_CLOUD2), "points", clouds.append, points_qos(), raw=True
+        )
+        assert session.spin_until(
+            lambda: (
+                all(publishers[t].get_subscription_count() > 0 for t in REQUIRED_TOPICS[:3])
+                and node.count_subscribers("/points") > 0
+            )
+        )
+        yield session, publishers, clouds
+    finally:
+        session.close()
+
+
+def feed_bag(live: tuple[Any, Any, Any], bag: Path) -> list[bytes]:
+    """Publish every message of the bag in log-time order; return one raw cloud per frame."""
+    session, publishers, clouds = live
+    out: list[bytes] = []
+    with bagio.BagReader(bag) as reader:
+        for message in reader.messages():
+            topic = bagio.normalize_topic(message.topic)
+            before = len(clouds)
+            publishers[topic].publish(message.data)
+            if topic == "matches":
+                assert session.spin_until(lambda b=before: len(clouds) > b), f"no cloud for {bag}"
+                out.extend(clouds[before:])
+            else:
+                session.spin_for(0.002)
+    session.spin_for(0.05)
+    return out
+
+
+def decode_cloud(raw: bytes) -> Any:
+    return bagio.typestore().deserialize_cdr(raw, bagio.POINT_CLOUD2)
+
+
+@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+def test_bag_through_dds_into_the_node(bag: Path, live_node: tuple[Any, Any, Any]) -> None:
+    first = feed_bag(live_node, bag)
+    frames = list(frames_of(bag))
+    assert len(first) == len(frames)  # one cloud per matches frame
+    noise = noise_of(bag)
+    by_sigma: dict[float, list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = {}
+    depth_errors: list[NDArray[np.float64]] = []
+    for k, (raw, frame) in enumerate(zip(first, frames, strict=True)):
+        cloud = decode_cloud(raw)
+        assert bagio.stamp_ns(cloud) == frame["stamp"]
+        assert cloud.header.frame_id == frame["left/camera_info"].header.frame_id
+        P0 = projection_from_camera_info(frame["left/camera_info"])
+        P1 = projection_from_camera_info(frame["right/camera_info"])
+        matches = read_matches(frame["matches"])
+        points = read_points(cloud)
+        res = triangulate(P0, P1, matches.x0, matches.x1, method="polynomial")
+        good = res.valid & res.in_front
+        expected = np.where(good[:, None], res.points, np.nan).astype(np.float32)
+        got = np.stack([points[n] for n in ("x", "y", "z")], axis=1)
+        np.testing.assert_array_equal(got, expected)  # identical to triangulate()
+        np.testing.assert_array_equal(
+            points["reprojection_error"], res.reprojection_error.astype(np.float32)
+        )
+        np.testing.assert_array_equal(points["id"], matches.extra["id"])
+        truth = read_points(frame["ground_truth/points"])
+        rows = np.searchsorted(matches.extra["id"], truth["id"])
+        X_true = np.stack([truth[n] for n in ("x", "y", "z")], axis=1)
+        error = res.points[rows] - X_true
+        if noise is None:
+            depth_errors.append(np.abs(error[good[rows], 2]))
+            continue
+        sigma = noise[k]
+        cov = triangulate(P0, P1, matches.x0, matches.x1, sigma_px=sigma).covariance
+        assert cov is not None
+        ok = good[rows] & np.isfinite(cov[rows]).all(axis=(1, 2))
+        d2 = np.einsum("ni,nij,nj->n", error[ok], np.linalg.inv(cov[rows][ok]), error[ok])
+        by_sigma.setdefault(sigma, []).append((d2, res.reprojection_error[good] / sigma))
+    for sigma, parts in by_sigma.items():
+        d2 = np.concatenate([p[0] for p in parts])
+        reprojection = np.concatenate([p[1] for p in parts])
+        assert d2.size >= 0.85 * 50 * len(parts)
+        # First-order theory: d2 ~ chi2(3), median 2.37; the optimal residual is sigma times
+        # sqrt(chi2(1) / 2) per view, median 0.48 sigma.
+        assert 1.0 < np.median(d2) < 4.5, (sigma, np.median(d2))
+        assert 0.25 < np.median(reprojection) < 0.75, (sigma, np.median(reprojection))
+    if noise is None:
+        # Middlebury: about 7 mm median depth error (issue text); correct matches dominate.
+        assert np.median(np.concatenate(depth_errors)) < 0.012
+    second = feed_bag(live_node, bag)
+    assert second == first  # the same output on a second run, byte for byte

@@ -1,0 +1,431 @@
+"""Tests of triangulation from V >= 2 views with missing observations.
+
+Sections: smoke and shapes, exceptions, missing observations, the V = 2 special case, accuracy
+against an independent brute-force minimiser (Nelder-Mead written here), agreement between the
+methods, points far away and at infinity, and named regressions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from tri_node import scenes
+from tri_node.triangulation import _linear, _multiview, triangulate, triangulate_views
+
+Array = NDArray[np.float64]
+
+K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def look_at(centre: Array, target: Array, rng: np.random.Generator) -> Array:
+    """Camera ``K (R | -R c)`` at ``centre`` looking at ``target`` with a random roll."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    helper = np.eye(3)[int(np.argmin(np.abs(z)))]
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    R = np.vstack([x, np.cross(z, x), z])
+    roll = scenes.rotation_about_axis(np.array([0.0, 0.0, 1.0]), rng.uniform(-np.pi, np.pi))
+    return scenes.camera_matrix(K, roll @ R, centre)
+
+
+def multi_view_scene(
+    rng: np.random.Generator,
+    *,
+    views: int = 4,
+    n: int = 50,
+    sigma: float = 1.0,
+    missing: float = 0.0,
+    distance: tuple[float, float] = (4.0, 7.0),
+) -> tuple[Array, Array, Array]:
+    """V cameras around a unit ball of points; returns (Ps, xs, X) with NaN for missing."""
+    X = rng.uniform(-1.0, 1.0, (n, 3))
+    Ps = []
+    for _ in range(views):
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        Ps.append(look_at(d * rng.uniform(*distance), np.zeros(3), rng))
+    cameras = np.array(Ps)
+    xs = np.stack([scenes.project(P, X) for P in cameras])
+    xs = xs + sigma * rng.standard_normal(xs.shape)
+    xs[rng.random((views, n)) < missing] = np.nan
+    return cameras, xs, X
+
+
+def cost(Ps: Array, xs: Array, X: Array) -> Array:
+    """Sum of squared reprojection errors over observing views; X (N, 3) or (N, 4)."""
+    if X.shape[1] == 3:
+        X = np.hstack([X, np.ones((X.shape[0], 1))])
+    total = np.zeros(X.shape[0])
+    for P, x in zip(Ps, xs, strict=True):
+        y = X @ P.T
+        err = np.sum((y[:, :2] / y[:, 2:] - x) ** 2, axis=1)
+        total += np.where(np.isfinite(x).all(axis=1), err, 0.0)
+    return total
+
+
+def nelder_mead(
+    f: Callable[[Array], float], x0: Array, *, scale: float, iters: int = 3000
+) -> tuple[Array, float]:
+    """Plain Nelder-Mead (reflect 1, expand 2, contract 1/2, shrink 1/2) in R^3."""
+    simplex = np.vstack([x0, x0 + scale * np.eye(3)])
+    values = np.array([f(p) for p in simplex])
+    for _ in range(iters):
+        order = np.argsort(values)
+        simplex, values = simplex[order], values[order]
+        if np.max(np.abs(simplex[1:] - simplex[0])) < 1e-12 * (1 + np.abs(simplex[0]).max()):
+            break
+        centroid = simplex[:3].mean(axis=0)
+        reflected = centroid + (centroid - simplex[3])
+        fr = f(reflected)
+        if fr < values[0]:
+            expanded = centroid + 2.0 * (centroid - simplex[3])
+            fe = f(expanded)
+            simplex[3], values[3] = (expanded, fe) if fe < fr else (reflected, fr)
+        elif fr < values[2]:
+            simplex[3], values[3] = reflected, fr
+        else:
+            # Contract towards the better of the reflected and the worst point.
+            toward = reflected if fr < values[3] else simplex[3]
+            contracted = centroid + 0.5 * (toward - centroid)
+            fc = f(contracted)
+            if fc < min(fr, values[3]):
+                simplex[3], values[3] = contracted, fc
+            else:
+                simplex[1:] = simplex[0] + 0.5 * (simplex[1:] - simplex[0])
+                values[1:] = [f(p) for p in simplex[1:]]
+    best = int(np.argmin(values))
+    return simplex[best], float(values[best])
+
+
+@pytest.fixture
+def scene4() -> tuple[Array, Array, Array]:
+    return multi_view_scene(np.random.default_rng(7), views=4, n=60, sigma=1.0, missing=0.25)
+
+
+# --------------------------------------------------------------------------------------------
+# Smoke and shapes
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+@pytest.mark.parametrize("views", [3, 5])
+def test_smoke(method: str, views: int) -> None:
+    Ps, xs, X = multi_view_scene(np.random.default_rng(views), views=views, n=40, missing=0.2)
+    result = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+    assert len(result) == 40
+    assert result.points.shape == (40, 3)
+    assert result.points_h.shape == (40, 4)
+    assert result.reprojection_error.shape == (40,)
+    enough = np.isfinite(xs).all(axis=2).sum(axis=0) >= 2
+    np.testing.assert_array_equal(result.valid, enough)
+    assert np.median(np.linalg.norm(result.points[enough] - X[enough], axis=1)) < 0.05
+    assert result.converged.all()
+    assert result.covariance is None
+
+
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+@pytest.mark.parametrize("n", [0, 1])
+def test_tiny_batches(method: str, n: int) -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(1), views=3, n=max(n, 1))
+    result = triangulate_views(Ps, xs[:, :n], method=method)  # type: ignore[arg-type]
+    assert result.points.shape == (n, 3)
+    assert result.valid.shape == (n,)
+    if n:
+        assert result.valid.all()
+
+
+def test_accepts_any_real_dtype(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    rows = np.isfinite(xs).all(axis=(0, 2))
+    as_float = triangulate_views(Ps, np.round(xs[:, rows]))
+    as_int = triangulate_views(Ps.astype(np.float32), np.round(xs[:, rows]).astype(np.int32))
+    np.testing.assert_allclose(as_int.points, as_float.points, rtol=1e-5)
+
+
+def test_covariance_when_sigma_is_given(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    result = triangulate_views(Ps, xs, sigma_px=1.0)
+    assert result.covariance is not None
+    assert result.covariance.shape == (xs.shape[1], 3, 3)
+    assert np.isfinite(result.covariance[result.valid]).all()
+    assert np.isnan(result.covariance[~result.valid]).all()
+
+
+# --------------------------------------------------------------------------------------------
+# Exceptions
+# --------------------------------------------------------------------------------------------
+
+
+def test_rejects_wrong_camera_shapes(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    with pytest.raises(ValueError, match=r"Ps must have shape \(V, 3, 4\), got \(3, 4\)"):
+        triangulate_views(Ps[0], xs)
+    with pytest.raises(ValueError, match=r"at least 2 cameras.*got \(1, 3, 4\)"):
+        triangulate_views(Ps[:1], xs[:1])
+    with pytest.raises(ValueError, match=r"Ps must have shape \(V, 3, 4\), got \(4, 4, 4\)"):
+        triangulate_views(np.zeros((4, 4, 4)), xs)
+
+
+def test_rejects_wrong_observation_shapes(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    n = xs.shape[1]
+    with pytest.raises(
+        ValueError, match=rf"xs must have shape \(V, N, 2\) with V = 4.*\(3, {n}, 2\)"
+    ):
+        triangulate_views(Ps, xs[:3])
+    with pytest.raises(ValueError, match=rf"got \(4, {n}, 3\)"):
+        triangulate_views(Ps, np.concatenate([xs, xs[..., :1]], axis=2))
+    with pytest.raises(ValueError, match=r"got \(4, 2\)"):
+        triangulate_views(Ps, xs[:, 0])
+    with pytest.raises(ValueError, match="real numeric"):
+        triangulate_views(Ps, xs.astype(complex))
+
+
+def test_rejects_rank_deficient_and_non_finite_cameras(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    bad = Ps.copy()
+    bad[2, 2] = bad[2, 0] + bad[2, 1]
+    with pytest.raises(ValueError, match=r"Ps\[2\] must have rank 3"):
+        triangulate_views(bad, xs)
+    bad = Ps.copy()
+    bad[1, 0, 0] = np.nan
+    with pytest.raises(ValueError, match=r"Ps\[1\] has non-finite entries"):
+        triangulate_views(bad, xs)
+
+
+def test_rejects_unknown_method(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    with pytest.raises(ValueError, match="method must be one of"):
+        triangulate_views(Ps, xs, method="polynomial")  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------
+# Missing observations
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+def test_points_seen_once_or_never_are_invalid(method: str) -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(3), views=4, n=6, sigma=0.5)
+    xs[:, 0] = np.nan  # never seen
+    xs[1:, 1] = np.nan  # seen once
+    xs[0, 2, 1] = np.nan  # half a pixel missing: that view counts as missing
+    xs[1, 3, 0] = np.inf  # so does an infinite coordinate
+    result = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(result.valid, [False, False, True, True, True, True])
+    assert np.isnan(result.points[:2]).all()
+
+
+def test_a_point_seen_in_two_of_four_views_is_the_two_view_optimum() -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(5), views=4, n=30, sigma=1.5)
+    xs[[0, 2]] = np.nan  # only views 1 and 3 remain
+    result = triangulate_views(Ps, xs)
+    pair = triangulate(Ps[1], Ps[3], xs[1], xs[3], method="polynomial")
+    np.testing.assert_allclose(result.points, pair.points, rtol=1e-9)
+
+
+def test_points_are_solved_independently_of_the_batch(scene4: tuple[Array, Array, Array]) -> None:
+    Ps, xs, _ = scene4
+    full = triangulate_views(Ps, xs)
+    sub = triangulate_views(Ps, xs[:, :10])
+    np.testing.assert_allclose(sub.points, full.points[:10], rtol=1e-12, equal_nan=True)
+
+
+# --------------------------------------------------------------------------------------------
+# V = 2
+# --------------------------------------------------------------------------------------------
+
+
+def test_two_views_optimal_is_the_polynomial_method() -> None:
+    scene = scenes.random_pose(np.random.default_rng(2), n=100, sigma=2.0)
+    xs = np.stack((scene.x0, scene.x1))
+    xs[0, 5] = np.nan
+    result = triangulate_views(np.stack((scene.P0, scene.P1)), xs, sigma_px=1.0)
+    reference = triangulate(scene.P0, scene.P1, xs[0], xs[1], method="polynomial", sigma_px=1.0)
+    np.testing.assert_array_equal(result.points_h, reference.points_h)
+    np.testing.assert_array_equal(result.valid, reference.valid)
+    np.testing.assert_array_equal(result.covariance, reference.covariance)
+    assert not result.valid[5]
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda rng: scenes.random_pose(rng, n=300, sigma=1.0),
+        lambda rng: scenes.configuration_2(rng, n=300, sigma=3.0),
+        lambda rng: scenes.rectified(rng, n=300, sigma=0.5),
+    ],
+    ids=["random_pose", "configuration_2", "rectified"],
+)
+def test_two_view_lm_from_dlt_reaches_the_polynomial_point(
+    make: Callable[[np.random.Generator], scenes.Scene],
+) -> None:
+    scene = make(np.random.default_rng(8))
+    Ps, xs = np.stack((scene.P0, scene.P1)), np.stack((scene.x0, scene.x1))
+    seen = np.ones((2, scene.n), dtype=bool)
+    X, converged = _multiview.refine(Ps, xs, seen, _linear.linear_eigen_views(Ps, xs, seen))
+    assert converged.all()
+    poly = triangulate(scene.P0, scene.P1, scene.x0, scene.x1, method="polynomial")
+    np.testing.assert_allclose(X[:, :3] / X[:, 3:], poly.points, rtol=1e-9)
+
+
+def test_two_views_linear_eigen_is_the_two_view_method() -> None:
+    scene = scenes.configuration_2(np.random.default_rng(4), n=100, sigma=2.0)
+    Ps, xs = np.stack((scene.P0, scene.P1)), np.stack((scene.x0, scene.x1))
+    views = triangulate_views(Ps, xs, method="linear_eigen")
+    two = triangulate(scene.P0, scene.P1, scene.x0, scene.x1, method="linear_eigen")
+    np.testing.assert_allclose(views.points_h, two.points_h, rtol=0, atol=1e-14)
+
+
+# --------------------------------------------------------------------------------------------
+# Accuracy
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+def test_exact_data_gives_the_true_points(method: str) -> None:
+    Ps, xs, X = multi_view_scene(np.random.default_rng(6), views=5, n=80, sigma=0.0, missing=0.3)
+    result = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+    v = result.valid
+    np.testing.assert_allclose(result.points[v], X[v], rtol=0, atol=1e-9)
+    assert result.reprojection_error[v].max() < 1e-8
+
+
+@pytest.mark.parametrize("views", [3, 4, 5])
+def test_optimal_matches_brute_force_minimiser(views: int) -> None:
+    rng = np.random.default_rng(100 + views)
+    Ps, xs, X = multi_view_scene(rng, views=views, n=8, sigma=3.0, missing=0.2)
+    result = triangulate_views(Ps, xs)
+    ours = cost(Ps, xs, result.points)
+    for k in np.flatnonzero(result.valid):
+        Pk, xk = Ps, xs[:, k : k + 1]
+
+        def f(p: Array, Pk: Array = Pk, xk: Array = xk) -> float:
+            return float(cost(Pk, xk, p[None, :])[0])
+
+        starts = [X[k], X[k] + rng.uniform(-0.3, 0.3, 3), X[k] + rng.uniform(-0.3, 0.3, 3)]
+        found = [nelder_mead(f, s, scale=0.05) for s in starts]
+        best_point, best_cost = min(found, key=lambda item: item[1])
+        assert ours[k] <= best_cost * (1 + 1e-9) + 1e-12
+        np.testing.assert_allclose(result.points[k], best_point, rtol=0, atol=1e-6)
+
+
+def test_optimal_beats_its_starts_on_noisy_data() -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(9), views=5, n=300, sigma=4.0, missing=0.3)
+    optimal = triangulate_views(Ps, xs)
+    dlt = triangulate_views(Ps, xs, method="linear_eigen")
+    c_opt, c_dlt = cost(Ps, xs, optimal.points_h), cost(Ps, xs, dlt.points_h)
+    v = optimal.valid
+    assert np.all(c_opt[v] <= c_dlt[v] * (1 + 1e-12) + 1e-12)
+    assert np.median(c_dlt[v] - c_opt[v]) > 0
+
+
+def test_linear_eigen_views_is_the_svd_of_the_stacked_equations(
+    scene4: tuple[Array, Array, Array],
+) -> None:
+    Ps, xs, _ = scene4
+    seen = np.asarray(np.isfinite(xs).all(axis=2), dtype=bool)
+    rows = np.flatnonzero(seen.sum(axis=0) >= 2)
+    X = _linear.linear_eigen_views(Ps, xs[:, rows], seen[:, rows])
+    for i, k in enumerate(rows):
+        A = np.vstack(
+            [
+                np.vstack([xs[v, k, 0] * Ps[v, 2] - Ps[v, 0], xs[v, k, 1] * Ps[v, 2] - Ps[v, 1]])
+                for v in np.flatnonzero(seen[:, k])
+            ]
+        )
+        null = np.linalg.svd(A)[2][3]
+        assert min(np.linalg.norm(X[i] - null), np.linalg.norm(X[i] + null)) < 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# Far points and points at infinity
+# --------------------------------------------------------------------------------------------
+
+
+def test_far_points_converge_in_the_homogeneous_parametrisation() -> None:
+    rng = np.random.default_rng(12)
+    Ps, _, _ = multi_view_scene(rng, views=4, n=1)
+    directions = rng.standard_normal((40, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    # Keep points in front of camera 0; put them between 1e3 and 1e6 units away.
+    axis = Ps[0, 2, :3] / np.linalg.norm(Ps[0, 2, :3])
+    directions = 0.3 * directions + axis
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    X = directions * 10.0 ** rng.uniform(3, 6, (40, 1))
+    xs = np.stack([scenes.project(P, X) for P in Ps]) + 0.3 * rng.standard_normal((4, 40, 2))
+    result = triangulate_views(Ps, xs)
+    assert result.converged.all()
+    dlt = triangulate_views(Ps, xs, method="linear_eigen")
+    assert np.all(cost(Ps, xs, result.points_h) <= cost(Ps, xs, dlt.points_h) + 1e-12)
+
+
+def test_points_at_infinity_are_found_and_flagged() -> None:
+    Ps, _, _ = multi_view_scene(np.random.default_rng(13), views=3, n=1)
+    axis = Ps[0, 2, :3] / np.linalg.norm(Ps[0, 2, :3])
+    D = np.array([axis, axis + np.array([0.1, 0.0, 0.0]), axis + np.array([0.0, -0.1, 0.05])])
+    X = np.hstack([D, np.zeros((3, 1))])  # X4 = 0
+    xs = np.stack([scenes.project(P, X) for P in Ps])
+    result = triangulate_views(Ps, xs)
+    assert not result.valid.any()  # at infinity: no Euclidean point
+    start = X + np.array([0.01, 0.0, 0.0, 1e-3])
+    found = _multiview.refine(Ps, xs, np.ones((3, 3), dtype=bool), start)[0]
+    unit = X / np.linalg.norm(X, axis=1, keepdims=True)
+    dist = np.minimum(np.linalg.norm(found - unit, axis=1), np.linalg.norm(found + unit, axis=1))
+    assert dist.max() < 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# Convergence reporting and named regressions
+# --------------------------------------------------------------------------------------------
+
+
+def test_refine_reports_nonconvergence_when_out_of_iterations() -> None:
+    Ps, xs, X = multi_view_scene(np.random.default_rng(14), views=4, n=50, sigma=1.0)
+    seen = np.ones((4, 50), dtype=bool)
+    far_start = np.hstack([X + 0.5, np.ones((50, 1))])
+    _, short = _multiview.refine(Ps, xs, seen, far_start, max_iter=2)
+    X_long, long_run = _multiview.refine(Ps, xs, seen, far_start)
+    assert not short.all()
+    assert long_run.all()
+    reference = triangulate_views(Ps, xs).points_h
+    dist = np.minimum(
+        np.linalg.norm(X_long - reference, axis=1), np.linalg.norm(X_long + reference, axis=1)
+    )
+    assert dist.max() < 1e-9
+
+
+def test_refine_never_increases_the_cost() -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(15), views=3, n=200, sigma=5.0)
+    seen = np.ones((3, 200), dtype=bool)
+    start = _linear.linear_eigen_views(Ps, xs, seen)
+    X, _ = _multiview.refine(Ps, xs, seen, start, max_iter=3)
+    assert np.all(cost(Ps, xs, X) <= cost(Ps, xs, start) * (1 + 1e-12))
+
+
+def test_regression_lm_stops_at_the_cost_rounding_not_before() -> None:
+    # An early version stopped when the cost could no longer confirm a decrease and left the
+    # point ~1e-8 (relative) off the minimum; the Gauss-Newton polish reaches it to rounding.
+    scene = scenes.random_pose(np.random.default_rng(0), n=500, sigma=1.0)
+    Ps, xs = np.stack((scene.P0, scene.P1)), np.stack((scene.x0, scene.x1))
+    seen = np.ones((2, scene.n), dtype=bool)
+    X, _ = _multiview.refine(Ps, xs, seen, _linear.linear_eigen_views(Ps, xs, seen))
+    poly = triangulate(scene.P0, scene.P1, scene.x0, scene.x1).points
+    err = np.linalg.norm(X[:, :3] / X[:, 3:] - poly, axis=1) / np.linalg.norm(poly, axis=1)
+    assert err.max() < 1e-10
+
+
+def test_regression_unobserved_rows_may_hold_garbage() -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(16), views=3, n=20, sigma=1.0)
+    xs_missing = xs.copy()
+    xs_missing[2, :10] = np.nan
+    xs_garbage = xs_missing.copy()
+    xs_garbage[2, :10, 0] = 1e300  # v stays NaN: still missing, u must not leak in
+    a = triangulate_views(Ps, xs_missing)
+    b = triangulate_views(Ps, xs_garbage)
+    np.testing.assert_array_equal(a.points, b.points)

@@ -1,0 +1,606 @@
+"""Tests of tri_node.pipeline: configuration, frame assembly and per-frame processing (no DDS).
+
+Camera infos are small stand-in dataclasses (the pipeline duck-types them, as it does rosbags
+messages), plus one real ``sensor_msgs.msg.CameraInfo``; matches are ``msg_adapters.Matches``.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from msg_adapters import Matches
+from tri_node.demo import DEMO_K, camera_info_message, demo_scene
+from tri_node.pipeline import (
+    COVARIANCE_FIELDS,
+    LEFT,
+    OUTPUT_FIELDS,
+    RIGHT,
+    Frame,
+    FrameAssembler,
+    FrameError,
+    PipelineConfig,
+    Problem,
+    ns_to_stamp,
+    output_dtype,
+    process_frame,
+    projection_from_values,
+    read_frame_matches,
+    stamp_to_ns,
+    undistort_pixels,
+)
+from tri_node.triangulation import Method, triangulate
+
+SCENE = demo_scene(np.random.default_rng(3), n=40, sigma=0.5)
+MS = 1_000_000  # one millisecond in nanoseconds
+S0 = 1_000_000_000_000
+
+
+@dataclass
+class FakeHeader:
+    frame_id: str = ""
+
+
+@dataclass
+class FakeInfo:
+    """Quacks like sensor_msgs/CameraInfo for the fields the pipeline reads."""
+
+    p: list[float]
+    k: list[float] = field(default_factory=lambda: DEMO_K.ravel().tolist())
+    d: list[float] = field(default_factory=list)
+    r: list[float] = field(default_factory=lambda: np.eye(3).ravel().tolist())
+    distortion_model: str = "plumb_bob"
+    header: FakeHeader = field(default_factory=FakeHeader)
+
+
+def info(P: NDArray[np.float64], frame_id: str = "cam", **kwargs: Any) -> FakeInfo:
+    return FakeInfo(p=np.asarray(P).ravel().tolist(), header=FakeHeader(frame_id), **kwargs)
+
+
+def matches(
+    x0: NDArray[np.floating] = SCENE.x0,
+    x1: NDArray[np.floating] = SCENE.x1,
+    extra: NDArray[np.void] | None = None,
+) -> Matches:
+    n = np.asarray(x0).shape[0]
+    empty = np.zeros(n, dtype=np.dtype({"names": [], "formats": [], "itemsize": 0}))
+    return Matches(
+        x0=np.asarray(x0, dtype=np.float64),
+        x1=np.asarray(x1, dtype=np.float64),
+        extra=empty if extra is None else extra,
+    )
+
+
+def frame(
+    m: Matches | None = None, *, P0: Any = SCENE.P0, P1: Any = SCENE.P1, infos: Any = None
+) -> Frame[Matches]:
+    return Frame(
+        stamp_ns=S0,
+        P0=np.asarray(P0, dtype=np.float64),
+        P1=np.asarray(P1, dtype=np.float64),
+        frame_id="cam",
+        matches=matches() if m is None else m,
+        camera_infos=(info(P0), info(P1)) if infos is None else infos,
+    )
+
+
+def f32(a: NDArray[np.floating]) -> NDArray[np.float32]:
+    return np.asarray(a, dtype=np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+def test_default_config_is_valid_and_documented_defaults() -> None:
+    config = PipelineConfig()
+    assert config.method == "polynomial"
+    assert config.camera_sync == "exact"
+    assert config.fixed_projections == (None, None)
+    assert config.slop_ns == round(config.sync_slop * 1e9)
+
+
+def test_from_mapping_accepts_parameter_style_values() -> None:
+    P = SCENE.P0.ravel().tolist()
+    config = PipelineConfig.from_mapping(
+        {"sync_slop": 1, "left_p": [int(v) if v.is_integer() else v for v in P], "right_p": None}
+    )
+    assert config.sync_slop == 1.0 and isinstance(config.sync_slop, float)
+    assert config.left_p == tuple(P)
+    assert config.right_p == ()
+    left, right = config.fixed_projections
+    assert right is None
+    assert left is not None
+    np.testing.assert_array_equal(left, SCENE.P0)
+    assert not left.flags.writeable
+
+
+@pytest.mark.parametrize(
+    ("values", "needles"),
+    [
+        ({"method": "bogus"}, ["method", "polynomial", "'bogus'"]),
+        ({"camera_sync": "sometimes"}, ["camera_sync", "exact", "'sometimes'"]),
+        ({"sync_slop": -0.1}, ["sync_slop", ">= 0", "-0.1"]),
+        ({"sync_slop": math.nan}, ["sync_slop", "nan"]),
+        ({"queue_size": 0}, ["queue_size", ">= 1", "0"]),
+        ({"queue_size": True}, ["queue_size", "True"]),
+        ({"max_points": -1}, ["max_points", ">= 0"]),
+        ({"min_parallax_deg": 181.0}, ["min_parallax_deg", "<= 180"]),
+        ({"pixel_sigma": 0.0}, ["pixel_sigma", "> 0"]),
+        ({"keep_invalid": 1}, ["keep_invalid", "true or false"]),
+        ({"frame_id": 3}, ["frame_id", "string"]),
+        ({"left_p": [1.0] * 5}, ["left_p", "12 numbers", "5"]),
+        ({"right_p": "P"}, ["right_p", "12 numbers", "'P'"]),
+        ({"right_p": [True] * 12}, ["right_p", "numbers only"]),
+        ({"left_p": [math.inf] + [1.0] * 11}, ["left_p", "finite"]),
+        ({"left_p": [1.0] * 12}, ["left_p", "rank-3"]),
+        (
+            {"undistort": True, "right_p": SCENE.P1.ravel().tolist()},
+            ["undistort", "left_p and right_p", "undistort:=false"],
+        ),
+        ({"colour": "red"}, ["unknown", "colour"]),
+    ],
+)
+def test_invalid_options_name_the_expected_and_actual_value(
+    values: dict[str, Any], needles: list[str]
+) -> None:
+    with pytest.raises(ValueError) as excinfo:
+        PipelineConfig.from_mapping(values)
+    for needle in needles:
+        assert needle in str(excinfo.value)
+
+
+def test_projection_from_values() -> None:
+    assert projection_from_values([]) is None
+    P = projection_from_values(SCENE.P1.ravel().tolist())
+    assert P is not None
+    np.testing.assert_array_equal(P, SCENE.P1)
+
+
+def test_stamps_round_trip_through_sec_nanosec() -> None:
+    @dataclass
+    class Time:
+        sec: int
+        nanosec: int
+
+    for ns in (0, 1, 999_999_999, 1_000_000_000, 1_700_000_000_123_456_789, -1, -1_500_000_000):
+        sec, nanosec = ns_to_stamp(ns)
+        assert 0 <= nanosec < 1_000_000_000
+        assert stamp_to_ns(Time(sec, nanosec)) == ns
+
+
+# --------------------------------------------------------------------------------------------
+# Frame assembly
+# --------------------------------------------------------------------------------------------
+
+
+def assembler(**options: Any) -> FrameAssembler[str]:
+    return FrameAssembler(PipelineConfig(**options))
+
+
+def test_exact_sync_pairs_by_stamp_whatever_the_arrival_order() -> None:
+    asm = assembler()
+    left, right = info(SCENE.P0, "left"), info(SCENE.P1, "right")
+    assert asm.add_camera_info(LEFT, S0, left).frames == ()
+    assert asm.add_camera_info(RIGHT, S0, right).frames == ()
+    done = asm.add_matches(S0, "m0")
+    assert len(done.frames) == 1 and done.waiting == 0
+    out = done.frames[0]
+    assert (out.stamp_ns, out.matches, out.frame_id) == (S0, "m0", "left")
+    assert out.camera_infos == (left, right)
+    np.testing.assert_array_equal(out.P0, SCENE.P0)
+    np.testing.assert_array_equal(out.P1, SCENE.P1)
+
+    # Matches first: the frame completes with the second camera_info.
+    later = S0 + 100 * MS
+    assert asm.add_matches(later, "m1").waiting == 1
+    assert asm.add_camera_info(RIGHT, later, right).frames == ()
+    done = asm.add_camera_info(LEFT, later, left)
+    assert [f.matches for f in done.frames] == ["m1"]
+    assert done.reports == () and asm.waiting == 0
+
+
+def test_exact_sync_does_not_pair_different_stamps() -> None:
+    asm = assembler()
+    asm.add_camera_info(LEFT, S0 + 1, info(SCENE.P0))
+    asm.add_camera_info(RIGHT, S0 + 1, info(SCENE.P1))
+    done = asm.add_matches(S0, "m")
+    assert done.frames == () and done.reports == () and done.waiting == 1
+
+
+def test_approximate_sync_takes_the_nearest_stamp_within_the_slop() -> None:
+    asm = assembler(camera_sync="approximate", sync_slop=0.005)
+    # The same camera at different scales, so the chosen message can be told apart.
+    for offset in (-4 * MS, 1 * MS, 3 * MS):
+        asm.add_camera_info(LEFT, S0 + offset, info(SCENE.P0 * (1 + offset / MS)))
+    asm.add_camera_info(RIGHT, S0 - 2 * MS, info(SCENE.P1))
+    done = asm.add_matches(S0, "m")
+    assert len(done.frames) == 1
+    np.testing.assert_allclose(done.frames[0].P0, SCENE.P0 * 2.0)
+
+    # 6 ms away is outside a 5 ms slop: the matches wait.
+    asm.add_camera_info(LEFT, S0 + 100 * MS, info(SCENE.P0))
+    asm.add_camera_info(RIGHT, S0 + 106 * MS, info(SCENE.P1))
+    assert asm.add_matches(S0 + 100 * MS, "far").waiting == 1
+
+
+def test_latest_sync_uses_the_most_recent_camera_whatever_its_stamp() -> None:
+    asm = assembler(camera_sync="latest")
+    assert asm.add_matches(S0, "early").waiting == 1  # waits for the first camera_infos
+    asm.add_camera_info(LEFT, S0 - 10_000 * MS, info(SCENE.P0))
+    done = asm.add_camera_info(RIGHT, S0 + 10_000 * MS, info(SCENE.P1))
+    assert [f.matches for f in done.frames] == ["early"]
+    asm.add_camera_info(LEFT, S0 + 5 * MS, info(SCENE.P0 * 3.0))
+    done = asm.add_matches(S0 + 50_000 * MS, "late")
+    np.testing.assert_allclose(done.frames[0].P0, SCENE.P0 * 3.0)
+
+    # A rejected camera_info does not replace the last good one on a static rig.
+    bad = asm.add_camera_info(LEFT, S0 + 6 * MS, info(np.zeros((3, 4))))
+    assert [r.problem for r in bad.reports] == [Problem.INVALID_CAMERA_INFO]
+    assert "last good one stays in use" in bad.reports[0].message
+    done = asm.add_matches(S0 + 7 * MS, "after bad")
+    np.testing.assert_allclose(done.frames[0].P0, SCENE.P0 * 3.0)
+
+
+def test_camera_queues_are_bounded_and_a_passed_stamp_is_dropped_with_the_fix() -> None:
+    asm = assembler(queue_size=3)
+    for k in range(5):
+        asm.add_camera_info(LEFT, S0 + k * MS, info(SCENE.P0))
+        asm.add_camera_info(RIGHT, S0 + k * MS, info(SCENE.P1))
+    done = asm.add_matches(S0, "too old")  # its camera_infos were evicted
+    assert done.frames == () and done.waiting == 0
+    (report,) = done.reports
+    assert report.problem is Problem.NO_MATCHING_STAMP
+    assert report.stamp_ns == S0
+    message = report.message
+    assert f"{S0 + 2 * MS}..{S0 + 4 * MS}" in message  # the stamps the queue holds
+    assert "queue_size" in message and "camera_sync:=latest" in message
+    assert len(asm.add_matches(S0 + 2 * MS, "kept").frames) == 1
+
+
+def test_pending_matches_are_bounded_and_overflow_is_reported() -> None:
+    asm = assembler(queue_size=2)
+    assert asm.add_matches(S0, "a").reports == ()
+    assert asm.add_matches(S0 + MS, "b").reports == ()
+    done = asm.add_matches(S0 + 2 * MS, "c")
+    (report,) = done.reports
+    assert (report.problem, report.stamp_ns) == (Problem.NO_MATCHING_STAMP, S0)
+    assert "queue full" in report.message
+    assert "nothing received on left/camera_info" in report.message
+    assert done.waiting == 2
+
+
+def test_latest_sync_reports_missing_camera_info_topics() -> None:
+    asm = assembler(camera_sync="latest", queue_size=1)
+    asm.add_camera_info(RIGHT, S0, info(SCENE.P1))
+    asm.add_matches(S0, "a")
+    (report,) = asm.add_matches(S0 + MS, "b").reports
+    assert report.problem is Problem.NO_CAMERA_INFO
+    assert "left/camera_info" in report.message and "right/camera_info" not in report.message
+    assert "left_p" in report.message
+
+
+def test_matches_paired_with_a_rejected_camera_info_are_dropped_at_once() -> None:
+    asm = assembler()
+    rank2 = SCENE.P0.copy()
+    rank2[2] = rank2[0] + rank2[1]
+    arrival = asm.add_camera_info(LEFT, S0, info(rank2))
+    (report,) = arrival.reports
+    assert report.problem is Problem.INVALID_CAMERA_INFO and "rank" in report.message
+    asm.add_camera_info(RIGHT, S0, info(SCENE.P1))
+    done = asm.add_matches(S0, "m")
+    assert done.frames == () and done.waiting == 0
+    assert [r.problem for r in done.reports] == [Problem.INVALID_CAMERA_INFO]
+    assert "left/camera_info" in done.reports[0].message
+
+
+def test_cameras_given_as_parameters_need_no_camera_info() -> None:
+    asm = assembler(left_p=tuple(SCENE.P0.ravel()), right_p=tuple(SCENE.P1.ravel()), frame_id="")
+    assert asm.add_camera_info(LEFT, S0, info(np.zeros((3, 4)))).reports == ()  # ignored
+    done = asm.add_matches(S0, "m", frame_id="from_matches")
+    (out,) = done.frames
+    assert out.camera_infos == (None, None)
+    assert out.frame_id == "from_matches"
+    np.testing.assert_array_equal(out.P1, SCENE.P1)
+
+
+def test_frame_id_option_overrides_the_camera_frame() -> None:
+    asm = assembler(frame_id="map", camera_sync="latest")
+    asm.add_camera_info(LEFT, S0, info(SCENE.P0, "left"))
+    asm.add_camera_info(RIGHT, S0, info(SCENE.P1, "right"))
+    assert asm.add_matches(S0, "m", frame_id="x").frames[0].frame_id == "map"
+
+
+def test_reconfigure_keeps_queued_messages_and_trims_the_queues() -> None:
+    asm = assembler(queue_size=4)
+    asm.add_camera_info(LEFT, S0, info(SCENE.P0))
+    asm.add_camera_info(RIGHT, S0, info(SCENE.P1))
+    for k in range(1, 4):
+        asm.add_matches(S0 + k * MS, f"m{k}")  # no camera_info with these stamps
+    shrunk = asm.reconfigure(PipelineConfig(queue_size=2))
+    assert [r.stamp_ns for r in shrunk.reports] == [S0 + MS]
+    released = asm.reconfigure(PipelineConfig(camera_sync="latest"))
+    assert [f.matches for f in released.frames] == ["m2", "m3"]
+    assert asm.waiting == 0
+
+
+def test_add_camera_info_rejects_an_unknown_camera() -> None:
+    with pytest.raises(ValueError, match="LEFT"):
+        assembler().add_camera_info(2, S0, info(SCENE.P0))  # type: ignore[arg-type]
+
+
+def test_real_camera_info_messages_are_accepted() -> None:
+    asm = assembler()
+    asm.add_camera_info(LEFT, S0, camera_info_message(SCENE.P0, stamp_ns=S0, frame_id="l"))
+    asm.add_camera_info(RIGHT, S0, camera_info_message(SCENE.P1, stamp_ns=S0, frame_id="r"))
+    (out,) = asm.add_matches(S0, "m").frames
+    assert out.frame_id == "l"
+    np.testing.assert_array_equal(out.P0, SCENE.P0)
+
+
+# --------------------------------------------------------------------------------------------
+# Per-frame processing
+# --------------------------------------------------------------------------------------------
+
+
+def test_output_equals_the_core_on_the_same_inputs() -> None:
+    out = process_frame(frame(), PipelineConfig())
+    expected = triangulate(SCENE.P0, SCENE.P1, SCENE.x0, SCENE.x1)
+    assert out.points.shape == (SCENE.x0.shape[0],)
+    for k, name in enumerate("xyz"):
+        np.testing.assert_array_equal(out.points[name], f32(expected.points[:, k]))
+    np.testing.assert_array_equal(
+        out.points["reprojection_error"], f32(expected.reprojection_error)
+    )
+    assert out.valid.all() and out.is_dense
+    assert out.stats.n_valid == out.stats.n_published == SCENE.x0.shape[0]
+    assert out.stats.median_reprojection_error == pytest.approx(
+        float(np.median(expected.reprojection_error))
+    )
+    assert out.reports == ()
+    # Sanity: the points are where the scene put them.
+    xyz = np.stack([out.points[n] for n in "xyz"], axis=1)
+    assert np.median(np.linalg.norm(xyz - SCENE.X, axis=1)) < 0.2
+
+
+@pytest.mark.parametrize("method", ["midpoint", "linear_eigen", "lindstrom"])
+def test_method_option_reaches_the_core(method: Method) -> None:
+    out = process_frame(frame(), PipelineConfig(method=method))
+    expected = triangulate(SCENE.P0, SCENE.P1, SCENE.x0, SCENE.x1, method=method)
+    np.testing.assert_array_equal(out.points["z"], f32(expected.points[:, 2]))
+
+
+def test_output_layout_starts_with_xyz_and_error_then_covariance_then_carried_fields() -> None:
+    extra_dtype = np.dtype([("id", "<u4"), ("score", ">f8"), ("desc", "u1", (4,))])
+    dtype, dropped = output_dtype(extra_dtype, covariance=True)
+    assert dtype.fields is not None
+    assert dtype.names == (*OUTPUT_FIELDS, *COVARIANCE_FIELDS, "id", "score", "desc")
+    assert [dtype.fields[n][1] for n in ("x", "y", "z", "reprojection_error")] == [0, 4, 8, 12]
+    assert all(dtype.fields[n][0] == np.float32 for n in OUTPUT_FIELDS + COVARIANCE_FIELDS)
+    assert dtype.fields["score"][0] == np.dtype("=f8")  # native byte order
+    assert dtype.itemsize == 4 * 10 + 4 + 8 + 4  # packed
+    assert dropped == ()
+
+
+def test_carried_fields_follow_their_points_and_collisions_are_reported() -> None:
+    n = SCENE.x0.shape[0]
+    x0 = SCENE.x0.copy()
+    x0[[2, 5]] = np.nan
+    extra = np.zeros(n, dtype=[("id", "<u4"), ("x", "<f4"), ("desc", "u1", (3,))])
+    extra["id"] = np.arange(n) + 100
+    extra["desc"] = (np.arange(3 * n) % 251).reshape(n, 3)
+    for keep in (True, False):
+        out = process_frame(frame(matches(x0, SCENE.x1, extra)), PipelineConfig(keep_invalid=keep))
+        kept = np.arange(n) if keep else np.setdiff1d(np.arange(n), [2, 5])
+        np.testing.assert_array_equal(out.points["id"], extra["id"][kept])
+        np.testing.assert_array_equal(out.points["desc"], extra["desc"][kept])
+        problems = {r.problem for r in out.reports}
+        assert Problem.FIELD_COLLISION in problems
+        collision = next(r for r in out.reports if r.problem is Problem.FIELD_COLLISION)
+        assert "['x']" in collision.message
+        # The triangulated x wins over the carried one.
+        expected = triangulate(SCENE.P0, SCENE.P1, x0, SCENE.x1)
+        np.testing.assert_array_equal(out.points["x"], f32(expected.points[kept, 0]))
+
+
+def test_nonfinite_matches_are_flagged_or_dropped() -> None:
+    x1 = SCENE.x1.copy()
+    x1[0, 0] = np.inf
+    x1[3, 1] = np.nan
+    kept = process_frame(frame(matches(SCENE.x0, x1)), PipelineConfig(keep_invalid=True))
+    assert kept.points.shape == (SCENE.x0.shape[0],)
+    assert np.isnan(kept.points["x"][[0, 3]]).all()
+    assert not kept.valid[[0, 3]].any() and kept.valid.sum() == SCENE.x0.shape[0] - 2
+    assert not kept.is_dense
+    (report,) = kept.reports
+    assert report.problem is Problem.NONFINITE_MATCHES
+    assert "2 of 40" in report.message and "published as NaN" in report.message
+    dropped = process_frame(frame(matches(SCENE.x0, x1)), PipelineConfig(keep_invalid=False))
+    assert dropped.points.shape == (SCENE.x0.shape[0] - 2,)
+    assert dropped.is_dense and dropped.valid.all()
+    assert dropped.stats.n_nonfinite == 2
+    assert "dropped" in dropped.reports[0].message
+
+
+def test_empty_frame() -> None:
+    out = process_frame(frame(matches(np.zeros((0, 2)), np.zeros((0, 2)))), PipelineConfig())
+    assert out.points.shape == (0,) and out.is_dense and out.reports == ()
+    assert out.stats.n_matches == 0 and math.isnan(out.stats.median_reprojection_error)
+
+
+def test_max_reprojection_error_invalidates_points_and_keeps_their_error() -> None:
+    expected = triangulate(SCENE.P0, SCENE.P1, SCENE.x0, SCENE.x1)
+    limit = float(np.median(expected.reprojection_error))
+    out = process_frame(frame(), PipelineConfig(max_reprojection_error=limit))
+    above = expected.reprojection_error > limit
+    assert above.any() and not above.all()
+    np.testing.assert_array_equal(out.valid, ~above)
+    assert np.isnan(out.points["z"][above]).all() and np.isfinite(out.points["z"][~above]).all()
+    np.testing.assert_array_equal(
+        out.points["reprojection_error"], f32(expected.reprojection_error)
+    )
+    assert out.stats.n_high_error == int(above.sum())
+
+
+def test_min_parallax_invalidates_narrow_rays() -> None:
+    expected = triangulate(SCENE.P0, SCENE.P1, SCENE.x0, SCENE.x1)
+    limit = float(np.median(expected.parallax_deg))
+    out = process_frame(frame(), PipelineConfig(min_parallax_deg=limit, keep_invalid=False))
+    wide = expected.parallax_deg >= limit
+    assert out.points.shape == (int(wide.sum()),)
+    np.testing.assert_array_equal(out.points["z"], f32(expected.points[wide, 2]))
+    assert out.stats.n_low_parallax == int((~wide).sum())
+
+
+def test_points_behind_a_camera_are_invalid() -> None:
+    # Swapping the cameras puts every point behind them: the classic wiring mistake.
+    out = process_frame(frame(P0=SCENE.P1, P1=SCENE.P0), PipelineConfig())
+    assert not out.valid.any() and out.stats.n_behind == SCENE.x0.shape[0]
+    assert [r.problem for r in out.reports] == [Problem.NO_VALID_POINTS]
+    assert "swapped" in out.reports[0].message
+
+
+def test_max_points_drops_big_frames() -> None:
+    n = SCENE.x0.shape[0]
+    with pytest.raises(FrameError) as excinfo:
+        process_frame(frame(), PipelineConfig(max_points=n - 1))
+    assert excinfo.value.problem is Problem.TOO_MANY_POINTS
+    assert f"{n} matches > max_points={n - 1}" in str(excinfo.value)
+    assert process_frame(frame(), PipelineConfig(max_points=n)).stats.n_published == n
+    assert process_frame(frame(), PipelineConfig(max_points=0)).stats.n_published == n
+
+
+def test_covariance_fields_are_the_core_covariance() -> None:
+    out = process_frame(frame(), PipelineConfig(publish_covariance=True, pixel_sigma=0.7))
+    expected = triangulate(SCENE.P0, SCENE.P1, SCENE.x0, SCENE.x1, sigma_px=0.7)
+    assert expected.covariance is not None
+    index = {"xx": (0, 0), "xy": (0, 1), "xz": (0, 2), "yy": (1, 1), "yz": (1, 2), "zz": (2, 2)}
+    for suffix, (i, j) in index.items():
+        np.testing.assert_array_equal(
+            out.points[f"cov_{suffix}"], f32(expected.covariance[:, i, j])
+        )
+    assert (out.points["cov_zz"] > 0).all()
+    assert "cov_xx" not in (process_frame(frame(), PipelineConfig()).points.dtype.names or ())
+
+
+def test_degenerate_cameras_are_a_frame_error() -> None:
+    with pytest.raises(FrameError) as excinfo:
+        process_frame(frame(P0=np.zeros((3, 4))), PipelineConfig())
+    assert excinfo.value.problem is Problem.TRIANGULATION_FAILED
+    assert excinfo.value.report.stamp_ns == S0
+
+
+def distorted_scene() -> tuple[Any, Any, NDArray[np.float64], NDArray[np.float64]]:
+    """Camera infos with plumb_bob distortion and the raw pixels of SCENE's points."""
+    D = np.array([-0.28, 0.09, 0.001, -0.0015, -0.01])
+    raw = []
+    for P in (SCENE.P0, SCENE.P1):
+        # World-to-camera for a rectified pair with identity R: X_cam = X - centre.
+        centre = -np.linalg.solve(P[:, :3], P[:, 3])
+        pixels, _ = cv2.projectPoints(SCENE.X - centre, np.zeros(3), np.zeros(3), DEMO_K, D)
+        raw.append(np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
+    infos = tuple(info(P, d=D.tolist()) for P in (SCENE.P0, SCENE.P1))
+    return infos[0], infos[1], raw[0], raw[1]
+
+
+def test_undistort_matches_cv2_and_recovers_the_scene() -> None:
+    left, right, raw0, raw1 = distorted_scene()
+    out = process_frame(
+        frame(matches(raw0, raw1), infos=(left, right)), PipelineConfig(undistort=True)
+    )
+    K, D = DEMO_K, np.asarray(left.d)
+    x0 = cv2.undistortPoints(raw0.reshape(-1, 1, 2), K, D, R=np.eye(3), P=SCENE.P0).reshape(-1, 2)
+    x1 = cv2.undistortPoints(raw1.reshape(-1, 1, 2), K, D, R=np.eye(3), P=SCENE.P1).reshape(-1, 2)
+    expected = triangulate(SCENE.P0, SCENE.P1, x0, x1)
+    for k, name in enumerate("xyz"):
+        np.testing.assert_array_equal(out.points[name], f32(expected.points[:, k]))
+    xyz = np.stack([out.points[n] for n in "xyz"], axis=1)
+    assert np.max(np.linalg.norm(xyz - SCENE.X, axis=1)) < 0.05  # noise-free raw pixels
+    raw_result = process_frame(frame(matches(raw0, raw1), infos=(left, right)), PipelineConfig())
+    raw_xyz = np.stack([raw_result.points[n] for n in "xyz"], axis=1)
+    assert np.nanmedian(np.linalg.norm(raw_xyz - SCENE.X, axis=1)) > 0.05  # it mattered
+
+
+def test_undistort_equidistant_uses_the_fisheye_model() -> None:
+    D = np.array([0.05, -0.01, 0.002, 0.0])
+    left = info(SCENE.P0, d=D.tolist(), distortion_model="equidistant")
+    x = SCENE.x0[:5]
+    expected = cv2.fisheye.undistortPoints(x.reshape(-1, 1, 2), DEMO_K, D, R=np.eye(3), P=SCENE.P0)
+    np.testing.assert_array_equal(undistort_pixels(x, left), expected.reshape(-1, 2))
+
+
+def test_undistort_treats_an_unset_rotation_as_identity() -> None:
+    D = [0.1, 0.0, 0.0, 0.0, 0.0]
+    unset = info(SCENE.P0, d=D, r=[0.0] * 9)
+    identity = info(SCENE.P0, d=D)
+    np.testing.assert_array_equal(
+        undistort_pixels(SCENE.x0, unset), undistort_pixels(SCENE.x0, identity)
+    )
+
+
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        (
+            {"distortion_model": "mystery", "d": [0.1] * 5},
+            "unsupported distortion_model 'mystery'",
+        ),
+        ({"d": [0.1, 0.2, 0.3]}, "got 3"),
+        ({"distortion_model": "equidistant", "d": [0.1] * 5}, "4 coefficients"),
+        ({"k": [0.0] * 9}, "not a calibration matrix"),
+        ({"k": [math.nan] * 9}, "non-finite"),
+        ({"k": [1.0] * 4}, "malformed"),
+    ],
+)
+def test_undistort_failures_name_the_problem(overrides: dict[str, Any], needle: str) -> None:
+    bad = info(SCENE.P0, **overrides)
+    with pytest.raises(FrameError) as excinfo:
+        process_frame(frame(infos=(bad, info(SCENE.P1))), PipelineConfig(undistort=True))
+    assert excinfo.value.problem is Problem.UNDISTORT_FAILED
+    assert needle in str(excinfo.value) and "undistort:=false" in str(excinfo.value)
+
+
+def test_undistort_without_camera_info_is_a_frame_error() -> None:
+    with pytest.raises(FrameError, match="no camera_info"):
+        process_frame(frame(infos=(None, None)), PipelineConfig(undistort=True))
+
+
+def test_read_frame_matches_wraps_adapter_errors() -> None:
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    good = PointCloud2()
+    good.height, good.width = 1, 0
+    good.fields = [
+        PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+        for i, n in enumerate(("u0", "v0", "u1", "v1"))
+    ]
+    good.point_step, good.row_step = 16, 0
+    assert read_frame_matches(S0, good).x0.shape == (0, 2)
+    bad = PointCloud2()
+    bad.height, bad.width = 1, 0
+    bad.fields = good.fields[:3]
+    bad.point_step = 12
+    with pytest.raises(FrameError) as excinfo:
+        read_frame_matches(S0, bad)
+    assert excinfo.value.problem is Problem.MALFORMED_MATCHES
+    assert "v1" in str(excinfo.value) and str(S0) in str(excinfo.value)
+
+
+def test_pipeline_imports_without_rclpy() -> None:
+    code = (
+        "import sys\n"
+        "sys.modules['rclpy'] = None  # any import of rclpy now fails\n"
+        "import tri_node.pipeline\n"
+        "assert not any(name.startswith('rclpy') for name in sys.modules if sys.modules[name])\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr

@@ -1,0 +1,353 @@
+"""Stereo feature matching with OpenCV, free of ROS: two images in, pixel correspondences out.
+
+:func:`match_stereo` detects keypoints in both images (SIFT by default, ORB as an option),
+matches their descriptors with a brute-force two-nearest-neighbour search, keeps the matches
+that pass Lowe's ratio test and, when a fundamental matrix is given, those whose pixels lie
+within ``epipolar_threshold`` pixels of each other's epipolar line. The result is what the
+matches schema carries: ``x0``, ``x1`` (pixels in the left and right image), an ``id`` per match
+and a ``score`` in [0, 1] (``1 - d1 / d2`` of the ratio test: higher is more distinctive).
+
+The ``feature_matcher_node`` (:mod:`tri_node.matcher_node`) and the Middlebury bag maker
+(:mod:`tri_node.middlebury`) call this module; neither repeats any of it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Literal, get_args
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "DETECTORS",
+    "ENCODINGS",
+    "Detector",
+    "MatchResult",
+    "MatcherConfig",
+    "epipolar_distance",
+    "image_array",
+    "match_extra",
+    "match_stereo",
+    "to_gray",
+]
+
+Detector = Literal["sift", "orb"]
+#: Detectors :class:`MatcherConfig` accepts.
+DETECTORS: tuple[str, ...] = get_args(Detector)
+
+#: Keypoints ORB keeps when ``max_features`` is 0 (OpenCV's own default, 500, is too few).
+ORB_DEFAULT_FEATURES = 5000
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatcherConfig:
+    """Options of :func:`match_stereo`; the matcher node's parameters map onto these fields.
+
+    Attributes
+    ----------
+    detector : {"sift", "orb"}
+        Keypoint detector and descriptor. SIFT descriptors are compared with the L2 norm, ORB's
+        with the Hamming distance.
+    ratio : float
+        Lowe's ratio test: a match is kept if its descriptor distance is below ``ratio`` times
+        that of the second-best candidate; in (0, 1].
+    max_features : int
+        Keypoints kept per image, strongest first; 0 keeps all (SIFT) or 5000 (ORB).
+    epipolar_threshold : float
+        With a fundamental matrix: largest distance (pixels) of either pixel from the epipolar
+        line of the other; 0 disables the gate.
+    """
+
+    detector: str = "sift"
+    ratio: float = 0.75
+    max_features: int = 0
+    epipolar_threshold: float = 2.0
+
+    def __post_init__(self) -> None:
+        """Check every option; raise ValueError naming the expected and the actual value."""
+        if self.detector not in DETECTORS:
+            raise ValueError(
+                f"detector must be one of {', '.join(DETECTORS)}, got {self.detector!r}"
+            )
+        if not _is_real(self.ratio) or not 0.0 < float(self.ratio) <= 1.0:
+            raise ValueError(f"ratio must be a number in (0, 1], got {self.ratio!r}")
+        if (
+            isinstance(self.max_features, bool)
+            or not isinstance(self.max_features, (int, np.integer))
+            or self.max_features < 0
+        ):
+            raise ValueError(f"max_features must be an integer >= 0, got {self.max_features!r}")
+        if not _is_real(self.epipolar_threshold) or not (
+            np.isfinite(self.epipolar_threshold) and self.epipolar_threshold >= 0
+        ):
+            raise ValueError(
+                f"epipolar_threshold must be a finite number >= 0 (pixels), got "
+                f"{self.epipolar_threshold!r}"
+            )
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class MatchResult:
+    """Correspondences found by :func:`match_stereo`.
+
+    Attributes
+    ----------
+    x0 : ndarray, shape (N, 2)
+        Keypoint positions in the left image (pixels, OpenCV convention: the centre of the
+        top-left pixel is (0, 0)).
+    x1 : ndarray, shape (N, 2)
+        Matching keypoint positions in the right image (pixels).
+    score : ndarray of float32, shape (N,)
+        ``1 - d1 / d2`` of the ratio test, in [0, 1]; higher is more distinctive.
+    distance : ndarray of float32, shape (N,)
+        Descriptor distance of the match (L2 for SIFT, Hamming for ORB).
+    keypoints : tuple of int
+        Keypoints detected in the left and the right image.
+    n_ratio : int
+        Matches that passed the ratio test (before the epipolar gate).
+    """
+
+    x0: NDArray[np.float64]
+    x1: NDArray[np.float64]
+    score: NDArray[np.float32]
+    distance: NDArray[np.float32]
+    keypoints: tuple[int, int]
+    n_ratio: int
+
+    def __len__(self) -> int:
+        """Return the number of matches N."""
+        return int(self.x0.shape[0])
+
+
+#: Image encodings :func:`image_array` reads: ROS name -> (dtype, channels).
+ENCODINGS: Mapping[str, tuple[np.dtype[Any], int]] = MappingProxyType(
+    {
+        "mono8": (np.dtype(np.uint8), 1),
+        "rgb8": (np.dtype(np.uint8), 3),
+        "bgr8": (np.dtype(np.uint8), 3),
+        "mono16": (np.dtype(np.uint16), 1),
+        "32FC1": (np.dtype(np.float32), 1),
+    }
+)
+
+
+def image_array(msg: Any) -> NDArray[Any]:
+    """View a ``sensor_msgs/Image`` (rosbags or rclpy) as a numpy array.
+
+    Parameters
+    ----------
+    msg : sensor_msgs/Image
+        An image in one of :data:`ENCODINGS`; rows may be padded (``step``).
+
+    Returns
+    -------
+    ndarray, shape (H, W) or (H, W, 3)
+        A fresh array in native byte order (the message is not modified).
+
+    Raises
+    ------
+    ValueError
+        For an unknown encoding or a ``data`` size that does not match ``step * height``.
+    """
+    encoding = str(msg.encoding)
+    if encoding not in ENCODINGS:
+        raise ValueError(f"image encoding must be one of {sorted(ENCODINGS)}, got {encoding!r}")
+    dtype, channels = ENCODINGS[encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    raw = np.frombuffer(memoryview(msg.data).cast("B"), dtype=np.uint8)
+    row_bytes = width * channels * dtype.itemsize
+    if step < row_bytes or raw.size != step * height:
+        raise ValueError(
+            f"image data holds {raw.size} bytes; expected step * height = {step} * {height} "
+            f"with step >= {row_bytes} for a {width}-pixel-wide {encoding} image"
+        )
+    rows = raw.reshape(height, step)[:, :row_bytes]
+    pixels = np.ascontiguousarray(rows).view(dtype.newbyteorder(">" if msg.is_bigendian else "<"))
+    shape = (height, width) if channels == 1 else (height, width, channels)
+    return np.asarray(pixels.reshape(shape), dtype=dtype).copy()
+
+
+def to_gray(image: NDArray[Any], *, bgr: bool = False) -> NDArray[np.uint8]:
+    """Convert an image to 8-bit grayscale for the detectors.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W) or (H, W, 3)
+        uint8 (or uint16, scaled by 1/257) pixels; three channels are RGB unless ``bgr``.
+    bgr : bool, optional
+        The channels are in BGR order.
+
+    Returns
+    -------
+    ndarray of uint8, shape (H, W)
+        Luma (ITU-R BT.601 weights, as ``cv2.cvtColor``).
+
+    Raises
+    ------
+    ValueError
+        For any other shape or dtype.
+    """
+    a = np.asarray(image)
+    if a.dtype == np.uint16:
+        a = (a // 257).astype(np.uint8)
+    if a.dtype != np.uint8:
+        raise ValueError(f"image must have dtype uint8 or uint16, got {a.dtype}")
+    if a.ndim == 2:
+        return np.ascontiguousarray(a)
+    if a.ndim == 3 and a.shape[2] == 3:
+        code = cv2.COLOR_BGR2GRAY if bgr else cv2.COLOR_RGB2GRAY
+        return np.asarray(cv2.cvtColor(np.ascontiguousarray(a), code), dtype=np.uint8)
+    raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {a.shape}")
+
+
+def epipolar_distance(
+    F: NDArray[np.floating], x0: NDArray[np.floating], x1: NDArray[np.floating]
+) -> NDArray[np.float64]:
+    """Largest distance of a pixel from the epipolar line of its partner.
+
+    For ``x1^T F x0 = 0`` the line of ``x0`` in image 1 is ``F x0`` and that of ``x1`` in
+    image 0 is ``F^T x1``; the result is the larger of the two point-line distances.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3)
+        Fundamental matrix with ``x1^T F x0 = 0``.
+    x0, x1 : ndarray, shape (N, 2)
+        Pixels in image 0 and image 1.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        Distance in pixels (``inf`` where a line is undefined).
+    """
+    Fm = np.asarray(F, dtype=np.float64)
+    if Fm.shape != (3, 3):
+        raise ValueError(f"F must have shape (3, 3), got {Fm.shape}")
+    a0 = np.asarray(x0, dtype=np.float64)
+    a1 = np.asarray(x1, dtype=np.float64)
+    if a0.ndim != 2 or a0.shape[1] != 2 or a0.shape != a1.shape:
+        raise ValueError(f"x0 and x1 must both have shape (N, 2), got {a0.shape} and {a1.shape}")
+    h0 = np.hstack([a0, np.ones((a0.shape[0], 1))])
+    h1 = np.hstack([a1, np.ones((a1.shape[0], 1))])
+    line1 = h0 @ Fm.T  # F x0, lines in image 1
+    line0 = h1 @ Fm  # F^T x1, lines in image 0
+    residual = np.abs(np.einsum("ni,ni->n", h1, line1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = residual / np.hypot(line1[:, 0], line1[:, 1])
+        d0 = residual / np.hypot(line0[:, 0], line0[:, 1])
+    out = np.fmax(d0, d1)
+    return np.where(np.isnan(out), np.inf, out)
+
+
+def _detector(config: MatcherConfig) -> tuple[Any, int]:
+    if config.detector == "sift":
+        # OpenCV's bundled stubs do not declare the feature factories.
+        sift = cv2.SIFT_create(nfeatures=int(config.max_features))  # type: ignore[attr-defined]
+        return sift, cv2.NORM_L2
+    n = int(config.max_features) or ORB_DEFAULT_FEATURES
+    return cv2.ORB_create(nfeatures=n), cv2.NORM_HAMMING  # type: ignore[attr-defined]
+
+
+def match_stereo(
+    image0: NDArray[Any],
+    image1: NDArray[Any],
+    *,
+    config: MatcherConfig | None = None,
+    F: NDArray[np.floating] | None = None,
+) -> MatchResult:
+    """Match features between a left and a right image.
+
+    Parameters
+    ----------
+    image0, image1 : ndarray, shape (H, W) or (H, W, 3)
+        Left and right image (uint8 or uint16; RGB when three channels). Their sizes may
+        differ.
+    config : MatcherConfig, optional
+        Detector, ratio and epipolar threshold; default ``MatcherConfig()`` (SIFT, 0.75).
+    F : ndarray, shape (3, 3), optional
+        Fundamental matrix (``x1^T F x0 = 0``, pixels) for the epipolar gate; without it no
+        gating is done.
+
+    Returns
+    -------
+    MatchResult
+        Matches in the order of the left keypoints (deterministic for given images).
+    """
+    cfg = MatcherConfig() if config is None else config
+    gray0, gray1 = to_gray(image0), to_gray(image1)
+    detector, norm = _detector(cfg)
+    kp0, desc0 = detector.detectAndCompute(gray0, None)
+    kp1, desc1 = detector.detectAndCompute(gray1, None)
+    keypoints = (len(kp0), len(kp1))
+    empty = MatchResult(
+        x0=np.zeros((0, 2)),
+        x1=np.zeros((0, 2)),
+        score=np.zeros(0, dtype=np.float32),
+        distance=np.zeros(0, dtype=np.float32),
+        keypoints=keypoints,
+        n_ratio=0,
+    )
+    if desc0 is None or desc1 is None or len(kp0) == 0 or len(kp1) < 2:
+        return empty
+    pairs = cv2.BFMatcher(norm).knnMatch(desc0, desc1, k=2)
+    query, train, best, second = [], [], [], []
+    for pair in pairs:
+        if len(pair) < 2:
+            continue
+        m, n = pair
+        if m.distance < cfg.ratio * n.distance:
+            query.append(m.queryIdx)
+            train.append(m.trainIdx)
+            best.append(m.distance)
+            second.append(n.distance)
+    if not query:
+        return empty
+    pts0 = np.array([kp.pt for kp in kp0], dtype=np.float64)
+    pts1 = np.array([kp.pt for kp in kp1], dtype=np.float64)
+    x0, x1 = pts0[query], pts1[train]
+    d1 = np.asarray(best, dtype=np.float64)
+    d2 = np.asarray(second, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        score = np.where(d2 > 0, 1.0 - d1 / d2, 0.0)
+    keep = np.ones(len(query), dtype=bool)
+    if F is not None and cfg.epipolar_threshold > 0:
+        keep = epipolar_distance(F, x0, x1) <= cfg.epipolar_threshold
+    return MatchResult(
+        x0=x0[keep],
+        x1=x1[keep],
+        score=np.clip(score[keep], 0.0, 1.0).astype(np.float32),
+        distance=d1[keep].astype(np.float32),
+        keypoints=keypoints,
+        n_ratio=len(query),
+    )
+
+
+def match_extra(result: MatchResult, *, first_id: int = 0) -> NDArray[np.void]:
+    """Build the per-match fields the matches cloud carries besides the pixels.
+
+    Parameters
+    ----------
+    result : MatchResult
+        Matches of one image pair.
+    first_id : int, optional
+        Id of the first match; the others follow in order.
+
+    Returns
+    -------
+    structured ndarray, shape (N,)
+        Fields ``id`` (uint32) and ``score`` (float32).
+    """
+    extra = np.zeros(len(result), dtype=[("id", np.uint32), ("score", np.float32)])
+    extra["id"] = np.arange(first_id, first_id + len(result), dtype=np.uint32)
+    extra["score"] = result.score
+    return extra

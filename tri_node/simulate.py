@@ -1,0 +1,510 @@
+"""``tri_node simulate``: write a synthetic stereo bag with known ground truth.
+
+The scenes are those of Hartley & Sturm's section 6 (:mod:`tri_node.scenes`): configuration 1
+(forward motion, points around the baseline) with near (0.15) or far (0.55) points,
+configuration 2 (nearly parallel aerial cameras), and configuration 1 with both cameras moved
+into a random projective frame. Each bag holds, per frame, ``/left/camera_info`` and
+``/right/camera_info`` (the camera matrices in ``p``), ``/matches`` (fields ``u0, v0, u1, v1``
+and ``id``) and ``/ground_truth/points`` (the true points, fields ``x, y, z`` FLOAT64 and the
+same ``id``, in the frame the node's output is in). Frames cycle through several noise levels;
+the level of each frame and everything needed to regenerate the bag are recorded in the
+``custom_data`` of ``metadata.yaml``:
+
+* ``tri_node.scene``, ``tri_node.seed``, ``tri_node.points``, ``tri_node.frames_per_level``;
+* ``tri_node.noise_px``: JSON list of the pixel noise (standard deviation per axis) of every
+  frame, in stamp order;
+* ``tri_node.command``: the command line that writes the same bag again.
+
+Everything follows from the seed: stamps start at a fixed epoch and advance by 100 ms, so two
+runs write the same messages (the bags in ``bags/`` are checked against a fresh run by the
+tests). ``tri_node simulate --bundled bags/`` rewrites all the bundled synthetic bags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, get_args
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tri_node import bagio, scenes
+
+__all__ = [
+    "BUNDLED",
+    "FRAME_PERIOD_NS",
+    "NOISE_LEVELS",
+    "SCENES",
+    "START_NS",
+    "SceneName",
+    "SimulatedFrame",
+    "Simulation",
+    "TexturedPair",
+    "main",
+    "simulate_frames",
+    "textured_stereo_pair",
+    "write_bag",
+]
+
+SceneName = Literal["config1_near", "config1_far", "config2", "config1_near_projective"]
+#: The scenes ``--scene`` accepts.
+SCENES: tuple[str, ...] = get_args(SceneName)
+
+#: Noise levels of the bundled bags: pixel standard deviation per axis.
+NOISE_LEVELS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
+#: Stamp of the first frame: 2024-01-01T00:00:00Z in nanoseconds (fixed, for reproducibility).
+START_NS = 1_704_067_200 * 1_000_000_000
+#: Time between frames (nanoseconds): 10 Hz.
+FRAME_PERIOD_NS = 100_000_000
+#: Delay from a frame's stamp to its log time, per topic (nanoseconds), as a recorder sees it.
+LOG_DELAY_NS = {
+    "/left/camera_info": 1_000_000,
+    "/right/camera_info": 2_000_000,
+    "/matches": 20_000_000,
+    "/ground_truth/points": 21_000_000,
+}
+#: Nominal image size of the paper's cameras (principal point at the image centre, (0, 0)).
+PAPER_IMAGE_SIZE = (700, 700)
+
+_GT_DTYPE = np.dtype([("x", np.float64), ("y", np.float64), ("z", np.float64), ("id", np.uint32)])
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """Everything that determines a simulated bag.
+
+    Attributes
+    ----------
+    scene : str
+        One of :data:`SCENES`.
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+    points : int
+        Matches per frame (the paper uses 50).
+    noise_levels : tuple of float
+        Pixel noise levels (standard deviation per axis, pixels), cycled through in order.
+    frames_per_level : int
+        Frames drawn at each level.
+    """
+
+    scene: str
+    seed: int
+    points: int = 50
+    noise_levels: tuple[float, ...] = NOISE_LEVELS
+    frames_per_level: int = 2
+
+    def __post_init__(self) -> None:
+        """Check the options; raise ValueError naming the expected and the actual value."""
+        if self.scene not in SCENES:
+            raise ValueError(f"scene must be one of {', '.join(SCENES)}, got {self.scene!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 1:
+            raise ValueError(f"points must be a positive integer, got {self.points!r}")
+        if not self.noise_levels or not all(np.isfinite(s) and s >= 0 for s in self.noise_levels):
+            raise ValueError(
+                f"noise_levels must be a non-empty list of finite values >= 0 px, got "
+                f"{list(self.noise_levels)}"
+            )
+        if self.frames_per_level < 1:
+            raise ValueError(f"frames_per_level must be >= 1, got {self.frames_per_level!r}")
+
+    @property
+    def frame_noise(self) -> list[float]:
+        """Pixel noise of every frame, in stamp order."""
+        return [float(s) for s in self.noise_levels for _ in range(self.frames_per_level)]
+
+    def command(self, out: str) -> str:
+        """Return the ``tri_node simulate`` command line that writes this bag to ``out``."""
+        noise = ",".join(f"{s:g}" for s in self.noise_levels)
+        return (
+            f"tri_node simulate {out} --scene {self.scene} --seed {self.seed} "
+            f"--points {self.points} --noise {noise} --frames-per-level {self.frames_per_level}"
+        )
+
+
+#: The synthetic bags in ``bags/``: directory name -> parameters.
+BUNDLED: dict[str, Simulation] = {
+    "sim_config1_near": Simulation("config1_near", seed=1),
+    "sim_config1_far": Simulation("config1_far", seed=2),
+    "sim_config2": Simulation("config2", seed=3),
+    "sim_config1_near_projective": Simulation("config1_near_projective", seed=4),
+}
+
+
+@dataclass(frozen=True)
+class SimulatedFrame:
+    """One frame of a simulation.
+
+    Attributes
+    ----------
+    stamp : int
+        Stamp of every message of the frame (nanoseconds).
+    P0, P1 : ndarray, shape (3, 4)
+        Left and right camera matrices (world units to pixels).
+    X : ndarray, shape (N, 3)
+        True points in the world frame of ``P0`` and ``P1`` (world units).
+    x0, x1 : ndarray, shape (N, 2)
+        Noisy pixels in the left and right image.
+    ids : ndarray of uint32, shape (N,)
+        Match ids, unique within the bag; ``/matches`` and ``/ground_truth/points`` share them.
+    sigma : float
+        Pixel noise standard deviation per axis (pixels).
+    left_frame, right_frame : str
+        ``frame_id`` of the left and right camera_info.
+    """
+
+    stamp: int
+    P0: NDArray[np.float64]
+    P1: NDArray[np.float64]
+    X: NDArray[np.float64]
+    x0: NDArray[np.float64]
+    x1: NDArray[np.float64]
+    ids: NDArray[np.uint32]
+    sigma: float
+    left_frame: str
+    right_frame: str
+
+
+def _draw(rng: np.random.Generator, scene: str, n: int, sigma: float) -> scenes.Scene:
+    if scene == "config1_far":
+        return scenes.configuration_1(rng, n=n, distance=0.55, sigma=sigma)
+    if scene == "config2":
+        return scenes.configuration_2(rng, n=n, sigma=sigma)
+    return scenes.configuration_1(rng, n=n, distance=0.15, sigma=sigma)
+
+
+def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
+    """Draw every frame of a simulation (deterministic in ``sim``).
+
+    For the projective scene one transformation ``H`` (:func:`scenes.random_projective_frame`)
+    is drawn first and applied to every frame: cameras ``P H^-1``, points ``H X``.
+
+    Parameters
+    ----------
+    sim : Simulation
+        Scene, seed, points and noise levels.
+
+    Returns
+    -------
+    list of SimulatedFrame
+        ``len(sim.frame_noise)`` frames, stamps ``START_NS + k * FRAME_PERIOD_NS``.
+    """
+    rng = np.random.default_rng(sim.seed)
+    projective = sim.scene.endswith("_projective")
+    H = scenes.random_projective_frame(rng) if projective else None
+    left_frame = "projective_world" if projective else "left_camera"
+    frames = []
+    for k, sigma in enumerate(sim.frame_noise):
+        scene = _draw(rng, sim.scene, sim.points, sigma)
+        P0, P1, X = np.array(scene.P0), np.array(scene.P1), np.array(scene.X)
+        if H is not None:
+            P0, P1 = scenes.transform_cameras(P0, P1, H)
+            Xh = np.hstack([X, np.ones((X.shape[0], 1))]) @ H.T
+            X = Xh[:, :3] / Xh[:, 3:]
+        frames.append(
+            SimulatedFrame(
+                stamp=START_NS + k * FRAME_PERIOD_NS,
+                P0=P0,
+                P1=P1,
+                X=X,
+                x0=np.array(scene.x0),
+                x1=np.array(scene.x1),
+                ids=(np.arange(sim.points) + k * sim.points).astype(np.uint32),
+                sigma=float(sigma),
+                left_frame=left_frame,
+                right_frame="right_camera",
+            )
+        )
+    return frames
+
+
+def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
+    """Write the bag of a simulation.
+
+    Parameters
+    ----------
+    sim : Simulation
+        What to simulate.
+    out : str or Path
+        Bag directory to create.
+    force : bool, optional
+        Replace an existing bag.
+
+    Returns
+    -------
+    int
+        Number of frames written.
+
+    Raises
+    ------
+    tri_node.bagio.BagError
+        If ``out`` exists (and not ``force``) or cannot be written.
+    """
+    out = Path(out)
+    frames = simulate_frames(sim)
+    custom = {
+        "tri_node.scene": sim.scene,
+        "tri_node.seed": str(sim.seed),
+        "tri_node.points": str(sim.points),
+        "tri_node.frames_per_level": str(sim.frames_per_level),
+        "tri_node.noise_px": json.dumps(sim.frame_noise),
+        "tri_node.command": sim.command(out.name),
+    }
+    width, height = PAPER_IMAGE_SIZE
+    projective = sim.scene.endswith("_projective")
+    with bagio.BagWriter(out, force=force, custom_data=custom) as bag:
+        bag.add_topic("/left/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
+        bag.add_topic("/right/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
+        bag.add_topic("/matches", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+        bag.add_topic("/ground_truth/points", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+        for frame in frames:
+            t = frame.stamp
+            # In a projective frame the cameras have no meaningful K: leave it zero.
+            zero = np.zeros((3, 3)) if projective else None
+            for topic, P, frame_id in (
+                ("/left/camera_info", frame.P0, frame.left_frame),
+                ("/right/camera_info", frame.P1, frame.right_frame),
+            ):
+                info = bagio.camera_info(
+                    P, stamp=t, frame_id=frame_id, width=width, height=height, K=zero
+                )
+                bag.write(topic, t + LOG_DELAY_NS[topic], info)
+            extra = np.zeros(frame.ids.shape[0], dtype=[("id", np.uint32)])
+            extra["id"] = frame.ids
+            bag.write(
+                "/matches",
+                t + LOG_DELAY_NS["/matches"],
+                bagio.matches(t, frame.left_frame, frame.x0, frame.x1, extra),
+            )
+            truth = np.zeros(frame.ids.shape[0], dtype=_GT_DTYPE)
+            truth["x"], truth["y"], truth["z"] = frame.X.T
+            truth["id"] = frame.ids
+            bag.write(
+                "/ground_truth/points",
+                t + LOG_DELAY_NS["/ground_truth/points"],
+                bagio.cloud(t, frame.left_frame, truth),
+            )
+    return len(frames)
+
+
+@dataclass(frozen=True, eq=False)
+class TexturedPair:
+    """A rendered rectified stereo pair of a textured synthetic scene.
+
+    Attributes
+    ----------
+    left, right : ndarray of uint8, shape (H, W)
+        Grayscale images.
+    disparity : ndarray, shape (H, W)
+        True disparity ``u_left - u_right`` of every left pixel (pixels).
+    P0, P1 : ndarray, shape (3, 4)
+        Left and right camera matrices (metres to pixels); ``P1[0, 3] = -f * baseline``.
+    """
+
+    left: NDArray[np.uint8]
+    right: NDArray[np.uint8]
+    disparity: NDArray[np.float64]
+    P0: NDArray[np.float64]
+    P1: NDArray[np.float64]
+
+
+def _texture(rng: np.random.Generator, shape: tuple[int, int]) -> NDArray[np.float32]:
+    """Smooth random texture in [0, 1]: octaves of upsampled noise (blobs at many scales)."""
+    import cv2
+
+    height, width = shape
+    out = np.zeros(shape, dtype=np.float32)
+    for octave, weight in ((8, 1.0), (24, 0.6), (72, 0.35), (216, 0.2)):
+        coarse = rng.random((max(octave * height // width, 2), octave)).astype(np.float32)
+        out += weight * cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+    out -= out.min()
+    return out / max(float(out.max()), 1e-6)
+
+
+def textured_stereo_pair(
+    rng: np.random.Generator,
+    *,
+    size: tuple[int, int] = (640, 480),
+    focal_px: float = 500.0,
+    baseline: float = 0.12,
+    background_depth: float = 4.0,
+    foreground_depth: float = 2.0,
+) -> TexturedPair:
+    """Render a rectified pair of a textured wall with a textured board in front of it.
+
+    The wall is the plane ``Z = background_depth``; the board is a rectangle at
+    ``Z = foreground_depth`` covering the middle third of the left image. Both carry their own
+    random texture, fixed to the surface, so the two views show the same surface points (no
+    lighting effects, exact occlusion). Cameras: ``P0 = K (I | 0)``, ``P1 = K (I | (-B, 0, 0))``
+    with the principal point at the image centre.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Source of the textures.
+    size : tuple of int, optional
+        Image (width, height) in pixels.
+    focal_px : float, optional
+        Focal length (pixels).
+    baseline : float, optional
+        Distance between the camera centres along +X (metres).
+    background_depth, foreground_depth : float, optional
+        Depth of the wall and of the board (metres), ``0 < foreground < background``.
+
+    Returns
+    -------
+    TexturedPair
+        Images, true left disparity and cameras.
+    """
+    import cv2
+
+    width, height = size
+    if not 0 < foreground_depth < background_depth:
+        raise ValueError(
+            "need 0 < foreground_depth < background_depth, got "
+            f"{foreground_depth!r} and {background_depth!r}"
+        )
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    K = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+    P0 = scenes.camera_matrix(K, np.eye(3), np.zeros(3))
+    P1 = scenes.camera_matrix(K, np.eye(3), np.array([baseline, 0.0, 0.0]))
+    # The board: the world rectangle seen in the middle third of the left image.
+    half_w = (width / 6.0) * foreground_depth / focal_px
+    half_h = (height / 6.0) * foreground_depth / focal_px
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    textures = []
+    for depth in (background_depth, foreground_depth):
+        # Texture grid: finer than a pixel at this depth, covering both views with margin.
+        step = depth / focal_px / 1.5
+        x_lo = -cx * depth / focal_px - 0.1
+        x_hi = (width - cx) * depth / focal_px + baseline + 0.1
+        y_lo = -cy * depth / focal_px - 0.1
+        y_hi = (height - cy) * depth / focal_px + 0.1
+        shape = (int((y_hi - y_lo) / step) + 2, int((x_hi - x_lo) / step) + 2)
+        textures.append((depth, step, x_lo, y_lo, _texture(rng, shape)))
+
+    def render(centre_x: float) -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
+        image = np.zeros((height, width), dtype=np.float32)
+        depth_map = np.zeros((height, width))
+        for index, (depth, step, x_lo, y_lo, tex) in enumerate(textures):
+            X = centre_x + (u - cx) * depth / focal_px
+            Y = (v - cy) * depth / focal_px
+            sample = cv2.remap(
+                tex,
+                ((X - x_lo) / step).astype(np.float32),
+                ((Y - y_lo) / step).astype(np.float32),
+                interpolation=cv2.INTER_LINEAR,
+            )
+            mask = np.ones((height, width), dtype=bool)
+            if index == 1:
+                mask = (np.abs(X) <= half_w) & (np.abs(Y) <= half_h)
+            image[mask] = sample[mask]
+            depth_map[mask] = depth
+        return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8), depth_map
+
+    left, depth_left = render(0.0)
+    right, _ = render(baseline)
+    return TexturedPair(
+        left=left,
+        right=right,
+        disparity=focal_px * baseline / depth_left,
+        P0=P0,
+        P1=P1,
+    )
+
+
+def _noise_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated pixel noise levels like 0.5,1,2, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one noise level")
+    return values
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tri_node simulate",
+        description=(
+            "Write a synthetic stereo bag (rosbag2, MCAP) from one of Hartley & Sturm's "
+            "section 6 configurations, with ground truth. Deterministic in --seed."
+        ),
+    )
+    parser.add_argument("out", nargs="?", help="bag directory to create")
+    parser.add_argument("--scene", choices=SCENES, default="config1_near", help="the scene")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    parser.add_argument("--points", type=int, default=50, help="matches per frame (50)")
+    parser.add_argument(
+        "--noise",
+        type=_noise_list,
+        default=NOISE_LEVELS,
+        help="comma-separated pixel noise levels, sigma per axis (0.5,1,2,5)",
+    )
+    parser.add_argument(
+        "--frames-per-level", type=int, default=2, help="frames at each noise level (2)"
+    )
+    parser.add_argument(
+        "--bundled",
+        metavar="DIR",
+        help="write every bundled synthetic bag (as in bags/) into DIR instead",
+    )
+    parser.add_argument("--force", action="store_true", help="replace existing bags")
+    return parser
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run ``tri_node simulate``.
+
+    Parameters
+    ----------
+    argv : sequence of str
+        Arguments after ``simulate`` (see ``tri_node simulate --help``).
+
+    Returns
+    -------
+    int
+        0 on success, 1 if a bag cannot be written, 2 for bad arguments.
+    """
+    parser = _parser()
+    try:
+        args = parser.parse_args(list(argv))
+        if (args.out is None) == (args.bundled is None):
+            parser.error("give either OUT or --bundled DIR")
+        jobs: list[tuple[Simulation, Path]]
+        if args.bundled is not None:
+            jobs = [(sim, Path(args.bundled) / name) for name, sim in BUNDLED.items()]
+        else:
+            try:
+                sim = Simulation(
+                    args.scene,
+                    seed=args.seed,
+                    points=args.points,
+                    noise_levels=args.noise,
+                    frames_per_level=args.frames_per_level,
+                )
+            except ValueError as err:
+                parser.error(str(err))
+            jobs = [(sim, Path(args.out))]
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+    for sim, out in jobs:
+        try:
+            frames = write_bag(sim, out, force=args.force)
+        except bagio.BagError as err:
+            print(f"tri_node simulate: {err}", file=sys.stderr)
+            return 1
+        print(f"wrote {out}: {sim.scene}, {frames} frames x {sim.points} points")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

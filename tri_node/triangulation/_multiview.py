@@ -1,0 +1,362 @@
+"""Triangulation from V >= 2 views with missing observations.
+
+Two methods:
+
+``"linear_eigen"``
+    The DLT of section 5.1 over the views that saw each point: the unit ``X`` minimising
+    ``|A X|`` with two rows of eq. 8 per observing view.
+``"optimal"``
+    The minimum of the sum of squared reprojection errors over the observing views (the cost of
+    eq. 2 extended to V views), found by Levenberg-Marquardt. For V = 2 this is exactly the
+    Polynomial method, which is used directly. For V > 2 the iteration starts from the better
+    (lower cost) of the DLT point and the Polynomial solution of the pair of observing views
+    whose rays meet at the widest angle. Points are unit homogeneous 4-vectors and every step
+    moves in the 3-D tangent space of the unit sphere, so points at or near infinity are handled
+    like any other. For V > 2 the answer is the minimum reached from that start (a local
+    minimum in principle; in the tests it matches an independent multi-start search).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._core import triangulate
+from ._linear import linear_eigen_views
+from ._result import Triangulation, build_result
+from ._validate import as_cameras
+
+Array = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+ViewMethod = Literal["optimal", "linear_eigen"]
+#: The methods of :func:`triangulate_views`.
+VIEW_METHODS: tuple[str, ...] = get_args(ViewMethod)
+
+#: Levenberg-Marquardt iterations before a point is reported as not converged.
+MAX_ITER = 100
+#: Converged when the undamped Gauss-Newton step would move the unit point by at most this (a
+#: relative change of the point).
+STEP_TOL = 1e-10
+#: Near the minimum the cost can no longer confirm a step: its rounding error, estimated as
+#: ``ROUNDING * eps * sum |r| (|x| + 1)`` over the residuals r and pixels x, exceeds the decrease
+#: the Gauss-Newton model promises. Once the promised decrease is below that estimate plus
+#: POLISH_FTOL times the cost, undamped Gauss-Newton steps are taken as long as the cost does not
+#: rise by more than the estimate; the gradient, accurate to rounding, then drives the step below
+#: STEP_TOL. A point still there after MAX_POLISH such steps is converged to the precision its
+#: conditioning allows.
+ROUNDING = 64.0
+POLISH_FTOL = 1e-11
+MAX_POLISH = 5
+
+_EPS = float(np.finfo(np.float64).eps)
+#: Initial damping (relative to the diagonal of the Gauss-Newton matrix) and its limit.
+MU_START = 1e-3
+MU_MAX = 1e12
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------------------------
+
+
+def triangulate_views(
+    Ps: ArrayLike,
+    xs: ArrayLike,
+    *,
+    method: ViewMethod = "optimal",
+    sigma_px: float | None = None,
+) -> Triangulation:
+    """Triangulate points seen by two or more cameras, some of which may have missed them.
+
+    Parameters
+    ----------
+    Ps : array_like, shape (V, 3, 4)
+        Camera matrices (V >= 2) in any common frame, each of rank 3.
+    xs : array_like, shape (V, N, 2)
+        Pixels ``(u, v)`` of each point in each image, any real dtype (computed in float64);
+        NaN (or any non-finite value) marks a view that did not observe the point.
+    method : {"optimal", "linear_eigen"}
+        ``"optimal"`` (default) minimises the sum of squared reprojection errors over the
+        observing views (for V = 2 it is the Polynomial method of
+        :func:`~tri_node.triangulation.triangulate`); ``"linear_eigen"`` is the DLT of section
+        5.1 over the observing views.
+    sigma_px : float, optional
+        Isotropic image noise (pixels per axis); when given, the result carries the first-order
+        covariance of each point.
+
+    Returns
+    -------
+    Triangulation
+        Points and quality measures. Points observed in fewer than two views are invalid.
+        ``converged`` is False where Levenberg-Marquardt stopped before converging.
+
+    Raises
+    ------
+    ValueError
+        If ``Ps`` is not (V, 3, 4) with V >= 2, a camera is not finite or has rank < 3, ``xs``
+        is not (V, N, 2) for the same V, or ``method`` is unknown.
+    """
+    if method not in VIEW_METHODS:
+        raise ValueError(f"method must be one of {VIEW_METHODS}, got {method!r}")
+    cameras = as_cameras(Ps, "Ps")
+    V = cameras.shape[0]
+    if V < 2:
+        raise ValueError(
+            f"Ps must hold at least 2 cameras, shape (V >= 2, 3, 4), got {cameras.shape}"
+        )
+    points = _as_observations(xs, V)
+    if method == "optimal" and V == 2:
+        return triangulate(
+            cameras[0], cameras[1], points[0], points[1], method="polynomial", sigma_px=sigma_px
+        )
+    n = points.shape[1]
+    observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
+    enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
+    X = np.full((n, 4), np.nan)
+    converged = np.ones(n, dtype=bool)
+    rows = np.flatnonzero(enough)
+    if rows.size:
+        sub_x, sub_seen = points[:, rows], observed[:, rows]
+        if method == "linear_eigen":
+            X[rows] = linear_eigen_views(cameras, sub_x, sub_seen)
+        else:
+            X[rows], converged[rows] = _optimal(cameras, sub_x, sub_seen)
+    ok = enough & np.isfinite(X).all(axis=1)
+    return build_result(cameras, points, X, ok=ok, converged=converged, sigma_px=sigma_px)
+
+
+def _as_observations(xs: ArrayLike, V: int) -> Array:
+    """Return ``xs`` as float64 (V, N, 2), with messages naming the expected shape."""
+    array = np.asarray(xs)
+    if array.dtype == np.bool_ or not (
+        np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)
+    ):
+        raise ValueError(f"xs must be a real numeric array, got dtype {array.dtype}")
+    if array.ndim != 3 or array.shape[0] != V or array.shape[2] != 2:
+        raise ValueError(
+            f"xs must have shape (V, N, 2) with V = {V} (one image per camera), got {array.shape}"
+        )
+    return np.asarray(array, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# The optimal method for V > 2
+# --------------------------------------------------------------------------------------------
+
+
+def reprojection_cost(Ps: Array, xs: Array, observed: BoolArray, X: Array) -> Array:
+    """Sum over the observing views of the squared pixel distances, shape (N,).
+
+    Parameters
+    ----------
+    Ps : ndarray, shape (V, 3, 4)
+        Camera matrices.
+    xs : ndarray, shape (V, N, 2)
+        Pixels (ignored where not ``observed``).
+    observed : ndarray of bool, shape (V, N)
+        Which views saw each point.
+    X : ndarray, shape (N, 4)
+        Homogeneous points.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        Cost in pixels squared; ``inf`` where X is not finite or projects to infinity in an
+        observing view.
+    """
+    r = _residuals(Ps, xs, observed, X)
+    cost = np.einsum("vni,vni->n", r, r)
+    return np.where(np.isfinite(cost), cost, np.inf)
+
+
+def _project(Ps: Array, xs: Array, observed: BoolArray, X: Array) -> tuple[Array, Array, Array]:
+    """Residuals ``pi(P X) - x`` (V, N, 2), zero where not observed, projections and ``1 / w``."""
+    y = X @ Ps.transpose(0, 2, 1)  # (V, N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_w = 1.0 / y[..., 2]
+        proj = y[..., :2] * inv_w[..., None]
+        r = np.where(observed[..., None], proj - np.where(observed[..., None], xs, 0.0), 0.0)
+    return r, proj, inv_w
+
+
+def _residuals(Ps: Array, xs: Array, observed: BoolArray, X: Array) -> Array:
+    """Residuals ``pi(P X) - x``, shape (V, N, 2), zero where not observed."""
+    return _project(Ps, xs, observed, X)[0]
+
+
+def _residuals_jacobian(Ps: Array, xs: Array, observed: BoolArray, X: Array) -> tuple[Array, Array]:
+    """Residuals (V, N, 2) and their Jacobians in homogeneous X, (V, N, 2, 4)."""
+    r, proj, inv_w = _project(Ps, xs, observed, X)
+    # d(u)/dX = (p1 - u p3) / w, d(v)/dX = (p2 - v p3) / w.
+    with np.errstate(invalid="ignore"):
+        J = (Ps[:, None, :2, :] - proj[..., None] * Ps[:, None, 2:3, :]) * inv_w[..., None, None]
+    return r, np.where(observed[..., None, None], J, 0.0)
+
+
+def _tangent_basis(X: Array) -> Array:
+    """Orthonormal bases (N, 4, 3) of the complements of the unit rows of X (Householder)."""
+    n = X.shape[0]
+    k = np.argmax(np.abs(X), axis=1)
+    rows = np.arange(n)
+    v = X.copy()
+    v[rows, k] += np.where(X[rows, k] >= 0, 1.0, -1.0)
+    H = (
+        np.eye(4)[None]
+        - 2.0 * v[:, :, None] * v[:, None, :] / np.einsum("ni,ni->n", v, v)[:, None, None]
+    )
+    # Column k of H is -+X itself; the other three span its complement.
+    others = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])[k]
+    return np.take_along_axis(H, others[:, None, :], axis=2)
+
+
+def _solve_spd3(M: Array, b: Array) -> tuple[Array, BoolArray]:
+    """Solve symmetric positive definite 3x3 systems by Cholesky; (x (N, 3), ok (N,))."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l00 = np.sqrt(M[:, 0, 0])
+        l10 = M[:, 1, 0] / l00
+        l20 = M[:, 2, 0] / l00
+        d1 = M[:, 1, 1] - l10 * l10
+        l11 = np.sqrt(d1)
+        l21 = (M[:, 2, 1] - l20 * l10) / l11
+        d2 = M[:, 2, 2] - l20 * l20 - l21 * l21
+        l22 = np.sqrt(d2)
+        y0 = b[:, 0] / l00
+        y1 = (b[:, 1] - l10 * y0) / l11
+        y2 = (b[:, 2] - l20 * y0 - l21 * y1) / l22
+        z2 = y2 / l22
+        z1 = (y1 - l21 * z2) / l11
+        z0 = (y0 - l10 * z1 - l20 * z2) / l00
+        x = np.stack((z0, z1, z2), axis=1)
+        ok = (M[:, 0, 0] > 0) & (d1 > 0) & (d2 > 0) & np.isfinite(x).all(axis=1)
+    return x, ok
+
+
+def refine(
+    Ps: Array, xs: Array, observed: BoolArray, X0: Array, *, max_iter: int = MAX_ITER
+) -> tuple[Array, BoolArray]:
+    """Minimise the reprojection cost from starting points by Levenberg-Marquardt.
+
+    Each step moves the unit point ``X`` in an orthonormal basis ``Q`` of its tangent space
+    (``X <- (X + Q d) / |X + Q d|``), so points at infinity need no special case.
+
+    Parameters
+    ----------
+    Ps : ndarray, shape (V, 3, 4)
+        Camera matrices.
+    xs : ndarray, shape (V, N, 2)
+        Pixels (ignored where not ``observed``).
+    observed : ndarray of bool, shape (V, N)
+        Which views saw each point (at least two per point for a defined minimum).
+    X0 : ndarray, shape (N, 4)
+        Starting homogeneous points (any scale).
+    max_iter : int, optional
+        Iterations before giving up on a point.
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Unit homogeneous points, of lower cost than ``X0`` (up to the cost's rounding error).
+    converged : ndarray of bool, shape (N,)
+        The undamped Gauss-Newton step fell below :data:`STEP_TOL`, or the point sat at the
+        precision limit for :data:`MAX_POLISH` steps (see :data:`POLISH_FTOL`). False where the
+        start has infinite cost or the iteration ran out of steps or of damping.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = X0 / np.linalg.norm(X0, axis=1, keepdims=True)
+    n = X.shape[0]
+    cost = reprojection_cost(Ps, xs, observed, X)
+    converged = np.zeros(n, dtype=bool)
+    mu = np.full(n, MU_START)
+    polished = np.zeros(n, dtype=np.intp)
+    active = np.flatnonzero(np.isfinite(cost))
+    eye = np.eye(3)[None]
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        Xa, seen, xa, ca = X[active], observed[:, active], xs[:, active], cost[active]
+        r, J = _residuals_jacobian(Ps, xa, seen, Xa)
+        xa_seen = np.where(seen[..., None], xa, 0.0)
+        Q = _tangent_basis(Xa)
+        # Stack the 2 V residuals of each point: JQ (m, 2 V, 3), res (m, 2 V, 1).
+        JQ = (J @ Q[None]).transpose(1, 0, 2, 3).reshape(Xa.shape[0], -1, 3)
+        res = r.transpose(1, 0, 2).reshape(Xa.shape[0], -1, 1)
+        JQt = JQ.transpose(0, 2, 1)
+        H = JQt @ JQ
+        g = (JQt @ res)[..., 0]
+        newton, spd = _solve_spd3(H, -g)
+        promise = np.where(spd, -0.5 * np.einsum("mk,mk->m", g, newton), np.inf)
+        small = spd & (np.linalg.norm(newton, axis=1) <= STEP_TOL)
+        noise = ROUNDING * _EPS * np.einsum("vmi,vmi->m", np.abs(r), np.abs(xa_seen) + 1.0)
+        polish = spd & (promise <= POLISH_FTOL * ca + noise)
+        diag = np.einsum("mkk->mk", H) + 1e-12 * np.einsum("mkk->m", H)[:, None] / 3.0
+        damped, solved = _solve_spd3(H + mu[active, None, None] * diag[:, :, None] * eye, -g)
+        step = np.where(polish[:, None], newton, damped)
+        solved = polish | solved
+        with np.errstate(invalid="ignore"):
+            trial = Xa + (Q @ np.where(solved[:, None], step, 0.0)[..., None])[..., 0]
+            trial /= np.linalg.norm(trial, axis=1, keepdims=True)
+        trial_cost = reprojection_cost(Ps, xa, seen, trial)
+        limit = np.where(polish, ca + noise, ca)
+        accept = solved & np.where(polish, trial_cost <= limit, trial_cost < limit)
+        X[active[accept]] = trial[accept]
+        cost[active[accept]] = trial_cost[accept]
+        mu[active] = np.where(accept, np.maximum(mu[active] * 0.3, 1e-12), mu[active] * 10.0)
+        polished[active] += polish
+        done = (small & (accept | polish)) | (polished[active] >= MAX_POLISH)
+        converged[active[done]] = True
+        active = active[~done & (mu[active] <= MU_MAX)]
+    return X, converged
+
+
+def _widest_pairs(Ps: Array, observed: BoolArray, X: Array) -> NDArray[np.intp]:
+    """For each point, the pair of observing views whose rays to X meet at the widest angle.
+
+    The direction of the line from centre ``C`` to ``X`` (homogeneous) is
+    ``C4 X[:3] - X4 C[:3]``, which also holds for centres or points at infinity. Returns (N, 2)
+    view indices; rows with non-finite X get their first two observing views.
+    """
+    V, n = observed.shape
+    centres = np.empty((V, 4))
+    for v in range(V):
+        centres[v] = np.linalg.svd(Ps[v])[2][3]
+    dirs = centres[:, None, 3:4] * X[None, :, :3] - X[None, :, 3:4] * centres[:, None, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    order = np.argsort(~observed, axis=0, kind="stable")  # observing views first
+    best = np.stack((order[0], order[1]), axis=1)
+    best_cos = np.full(n, np.inf)
+    for i in range(V):
+        for j in range(i + 1, V):
+            cos = np.abs(np.einsum("nk,nk->n", dirs[i], dirs[j]))
+            cos = np.where(observed[i] & observed[j] & np.isfinite(cos), cos, np.inf)
+            wider = cos < best_cos
+            best[wider] = (i, j)
+            best_cos = np.minimum(best_cos, cos)
+    return best
+
+
+def _pairwise_polynomial(Ps: Array, xs: Array, pairs: NDArray[np.intp]) -> Array:
+    """Solve each point by the two-view Polynomial method on its pair of views; (N, 4)."""
+    n = xs.shape[1]
+    X = np.full((n, 4), np.nan)
+    for i, j in {(int(a), int(b)) for a, b in pairs}:
+        rows = np.flatnonzero((pairs[:, 0] == i) & (pairs[:, 1] == j))
+        result = triangulate(Ps[i], Ps[j], xs[i, rows], xs[j, rows], method="polynomial")
+        X[rows] = result.points_h
+    return X
+
+
+def _optimal(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArray]:
+    """Minimum-reprojection-error points for V > 2; every point has >= 2 observations."""
+    dlt = linear_eigen_views(Ps, xs, observed)
+    pairs = _widest_pairs(Ps, observed, dlt)
+    poly = _pairwise_polynomial(Ps, xs, pairs)
+    cost_dlt = reprojection_cost(Ps, xs, observed, dlt)
+    cost_poly = reprojection_cost(Ps, xs, observed, poly)
+    start = np.where((cost_poly < cost_dlt)[:, None], poly, dlt)
+    X, converged = refine(Ps, xs, observed, start)
+    X[~np.isfinite(reprojection_cost(Ps, xs, observed, X))] = np.nan
+    return X, converged
