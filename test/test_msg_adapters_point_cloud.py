@@ -839,11 +839,12 @@ def test_create_matches_rejects_bad_input(
 
 
 def test_matches_schema_example_runs() -> None:
-    text = (REPO / "docs" / "matches_schema.md").read_text(encoding="utf-8")
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    section = readme.split("## Message schema", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.DOTALL)
     assert len(blocks) == 1
     namespace: dict[str, Any] = {}
-    exec(compile(blocks[0], "matches_schema.md", "exec"), namespace)
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
     matches = namespace["matches"]
     np.testing.assert_allclose(matches.x0, namespace["x0"], rtol=1e-6)
     np.testing.assert_allclose(matches.x1, namespace["x1"], rtol=1e-6)

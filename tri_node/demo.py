@@ -700,9 +700,9 @@ def main(argv: Sequence[str]) -> int:
     for line in summary.lines(unit="mm", scale=1000.0):
         print(line)
     print(f"  median depth                 {result.median_depth:.2f} m")
-    print(f"  bag                        {result.bag}")
+    print(f"  bag                          {result.bag}")
     if result.picture is not None:
-        print(f"  picture                    {result.picture}")
+        print(f"  picture                      {result.picture}")
     return 0
 
 

@@ -253,6 +253,7 @@ def write_image_bag(out: str | Path, *, force: bool = False) -> Path:
     custom = {
         "tri_node.source": "skimage.data.stereo_motorcycle(): Middlebury 2014 Motorcycle, 1/4",
         "tri_node.command": f"python -m tri_node.middlebury --images {out.name}",
+        "tri_node.world_units": "m",
         **_versions(),
     }
     with bagio.BagWriter(out, force=force, custom_data=custom) as bag:
@@ -342,6 +343,7 @@ def write_matches_bag(
             f"max_features {cfg.max_features}"
         ),
         "tri_node.command": f"python -m tri_node.middlebury --matches {out.name}",
+        "tri_node.world_units": "m",
         **_versions(),
     }
     with bagio.BagWriter(out, force=force, custom_data=custom) as bag:

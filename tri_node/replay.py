@@ -376,11 +376,15 @@ class ReplayResult:
         Input messages read.
     reports : tuple of tri_node.pipeline.Report
         Every problem, in order (the node would have logged each as a warning).
+    world_units : str
+        Unit of the world frame from the bag's ``custom_data`` (``tri_node.world_units``, e.g.
+        ``m``); empty when the bag does not say.
     """
 
     summary: Summary
     messages: int
     reports: tuple[Report, ...]
+    world_units: str = ""
 
 
 class _Progress:
@@ -461,6 +465,7 @@ def replay(
     read = 0
     with bagio.BagReader(in_path, require=required) as bag:
         topics = bag.topics
+        world_units = bag.custom_data.get("tri_node.world_units", "")
         needed = {MATCHES_TOPIC, GROUND_TRUTH_TOPIC, *CAMERA_TOPICS}
         wanted = list(topics) if copy_inputs else [t for t in topics if t in needed]
         total = sum(topics[t].count for t in wanted)
@@ -513,7 +518,12 @@ def replay(
                 reports,
                 evaluation,
             )
-    return ReplayResult(summary=evaluation.summary(), messages=read, reports=tuple(reports))
+    return ReplayResult(
+        summary=evaluation.summary(),
+        messages=read,
+        reports=tuple(reports),
+        world_units=world_units,
+    )
 
 
 def _feed(
@@ -630,7 +640,11 @@ def main(argv: Sequence[str]) -> int:
         f"tri_node replay: {args.in_bag} -> {args.output} (method={config.method}, "
         f"{result.messages} messages)"
     )
-    for line in result.summary.lines():
+    if result.world_units == "m":
+        lines = result.summary.lines(unit="mm", scale=1000.0)
+    else:
+        lines = result.summary.lines(unit=result.world_units or "world units")
+    for line in lines:
         print(line)
     if result.summary.frames == 0:
         print("tri_node replay: warning: no frame was triangulated", file=sys.stderr)

@@ -9,6 +9,7 @@ rosbag2_bagfile_information:
     tri_node.scikit_image: 0.26.0
     tri_node.source: 'skimage.data.stereo_motorcycle(): Middlebury 2014 Motorcycle,
       1/4'
+    tri_node.world_units: m
   duration:
     nanoseconds: 300000000
   files:

@@ -7,9 +7,10 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _linear
 from ._fundamental import BASELINE_TOL, _fundamental_raw
 from ._lindstrom import lindstrom_columns
-from ._polynomial import Cost, correct_columns, prepare_fundamental
+from ._polynomial import Cost, conditioned_epipoles, correct_columns, prepare_fundamental
 from ._result import Triangulation, build_result
 from ._validate import as_camera, as_point_pair
 
@@ -121,6 +122,8 @@ def _optimal(
     ok = np.empty(n, dtype=bool)
     converged = np.ones(n, dtype=bool)
     cost: Cost = "l1" if method == "poly_abs" else "l2"
+    # One conditioning frame for the whole call, so the result does not depend on BLOCK.
+    epi = conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
     for lo in range(0, n, BLOCK):
         hi = min(n, lo + BLOCK)
         u0 = np.ascontiguousarray(x0[lo:hi, 0])
@@ -132,10 +135,14 @@ def _optimal(
             converged[lo:hi] = good
             if not good.all():
                 bad = np.flatnonzero(~good)
-                fix = correct_columns(F, u0[bad], v0[bad], u1[bad], v1[bad], cost="l2")
+                fix = correct_columns(
+                    F, u0[bad], v0[bad], u1[bad], v1[bad], cost="l2", epipoles=epi
+                )
                 c0[bad], d0[bad], c1[bad], d1[bad], good[bad] = fix[:5]
         else:
-            c0, d0, c1, d1, good, _ = correct_columns(F, u0, v0, u1, v1, cost=cost)
+            c0, d0, c1, d1, good, _ = correct_columns(
+                F, u0, v0, u1, v1, cost=cost, epipoles=epi
+            )
         X[lo:hi] = triangulate_corrected(P0, P1, F, c0, d0, c1, d1)
         ok[lo:hi] = good
     return X, ok, converged
@@ -147,8 +154,6 @@ def _solve(
     """Dispatch one method on finite rows; returns (X (N, 4), ok (N,), converged (N,))."""
     if method in ("polynomial", "poly_abs", "lindstrom"):
         return _optimal(P0, P1, F, x0, x1, method)
-    from . import _linear
-
     n = x0.shape[0]
     converged = np.ones(n, dtype=bool)
     if method == "linear_eigen":
@@ -226,20 +231,22 @@ def triangulate(
     n = p0.shape[0]
     cameras = np.stack((A, B))
     observations = np.stack((p0, p1))
-    X = np.full((n, 4), np.nan)
-    ok = np.zeros(n, dtype=bool)
-    converged = np.ones(n, dtype=bool)
     F_raw = _fundamental_raw(A, B)
     if np.linalg.norm(F_raw) > BASELINE_TOL and n:
         F = prepare_fundamental(F_raw)
-        finite = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
-        if finite.all():
+        if np.isfinite(observations).all():
             X, ok, converged = _solve(A, B, F, p0, p1, method)
-        elif finite.any():
-            rows = np.flatnonzero(finite)
-            X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method)
-    elif method == "midpoint":
-        from . import _linear
-
-        _linear.midpoint(A, B, p0[:0], p1[:0])  # raises for cameras of the wrong form
+        else:
+            X = np.full((n, 4), np.nan)
+            ok = np.zeros(n, dtype=bool)
+            converged = np.ones(n, dtype=bool)
+            rows = np.flatnonzero(np.isfinite(observations).all(axis=(0, 2)))
+            if rows.size:
+                X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method)
+    else:
+        if method == "midpoint":
+            _linear.midpoint(A, B, p0[:0], p1[:0])  # raises for cameras of the wrong form
+        X = np.full((n, 4), np.nan)
+        ok = np.zeros(n, dtype=bool)
+        converged = np.ones(n, dtype=bool)
     return build_result(cameras, observations, X, ok=ok, converged=converged, sigma_px=sigma_px)

@@ -144,8 +144,19 @@ def correct(F: Array, x0: Array, x1: Array, *, cost: Cost = "l2") -> Correction:
     return Correction(np.stack((u0, v0), axis=1), np.stack((u1, v1), axis=1), ok, certified)
 
 
+#: Points sampled (evenly, by index) to choose the conditioning frame of the epipoles.
+SAMPLE = 1024
+
+
 def _normalising(u: Array, v: Array) -> NDArray[np.float64]:
-    """Similarity taking finite points to centroid 0 and mean distance 1 (Hartley), (3, 3)."""
+    """Similarity taking the points to centroid 0 and mean distance 1 (Hartley), (3, 3).
+
+    Only the frame's conditioning depends on it, so an even sample of at most ``SAMPLE``
+    points stands in for all of them.
+    """
+    if u.shape[0] > SAMPLE:
+        step = u.shape[0] // SAMPLE
+        u, v = u[::step], v[::step]
     finite = np.isfinite(u) & np.isfinite(v)
     if not finite.any():
         return np.eye(3)
@@ -184,7 +195,14 @@ def conditioned_epipoles(
 
 
 def correct_columns(
-    F: Array, u0: Array, v0: Array, u1: Array, v1: Array, *, cost: Cost = "l2"
+    F: Array,
+    u0: Array,
+    v0: Array,
+    u1: Array,
+    v1: Array,
+    *,
+    cost: Cost = "l2",
+    epipoles: tuple[Array, Array] | None = None,
 ) -> tuple[Array, Array, Array, Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """Optimal correction on coordinate columns, each shape (N,); the core of :func:`correct`.
 
@@ -197,7 +215,7 @@ def correct_columns(
     certified : ndarray of bool, shape (N,)
         Answer from the certified fast path (L2 only).
     """
-    e0, e1 = conditioned_epipoles(F, u0, v0, u1, v1)
+    e0, e1 = conditioned_epipoles(F, u0, v0, u1, v1) if epipoles is None else epipoles
     with np.errstate(invalid="ignore", over="ignore"):
         finite = np.isfinite(u0) & np.isfinite(v0) & np.isfinite(u1) & np.isfinite(v1)
         # Each epipole relative to its point: (ex, ey) = e_xy - e_z x. The image where the point
