@@ -35,7 +35,7 @@ from brute_force import (
 )
 from numpy.typing import NDArray
 
-from tri_node.triangulation import correct_matches, triangulate
+from tri_node.triangulation import _lindstrom, correct_matches, triangulate
 
 FloatArray = NDArray[np.float64]
 REL = 1e-9
@@ -233,14 +233,10 @@ def test_paper_perfect_match_with_a_second_local_minimum_stays_put() -> None:
 # Lindstrom against Polynomial
 # --------------------------------------------------------------------------------------------
 
-#: Families where Lindstrom's two iterations must reach the Polynomial optimum (no outliers).
-LINDSTROM_EXACT = ("c1_near", "c1_far", "c2", "rectified", "c1_near_projective", "c2_projective")
-#: Upper bounds on the rate of disagreements (relative cost above Polynomial's by more than
-#: 1e-9) on the remaining families; see :func:`_lindstrom_summary` and the report.
-LINDSTROM_RATE_BOUND = {"random_pose": 0.10, "random_pose_projective": 0.10, "outliers": 1.0}
-#: On outliers Lindstrom may stop far from the optimum; its cost must still be finite and
-#: within this factor of the minimum.
-LINDSTROM_OUTLIER_FACTOR = 2.0
+#: Families where two bare iterations of Lindstrom's method (without the stationarity check
+#: and fallback of ``_lindstrom.py``) measurably miss the optimum: high noise on generic poses
+#: leaves a small excess, and gross outliers end in another basin of the cost.
+LINDSTROM_BARE_MISSES = ("random_pose", "random_pose_projective", "outliers")
 
 
 @cache
@@ -286,17 +282,26 @@ def test_lindstrom_disagreement_summary_is_written(capsys: pytest.CaptureFixture
     assert set(summary) == set(FAMILIES)
 
 
-@pytest.mark.parametrize("family", LINDSTROM_EXACT)
-def test_lindstrom_agrees_with_polynomial_on_well_conditioned_sets(family: str) -> None:
+@pytest.mark.parametrize("family", FAMILIES)
+def test_lindstrom_agrees_with_polynomial(family: str) -> None:
+    """With its stationarity check and fallback, ``lindstrom`` reaches the same minimum."""
     row = _lindstrom_summary()[family]
     assert row["above_1e-9"] == 0, row
 
 
-@pytest.mark.parametrize("family", sorted(LINDSTROM_RATE_BOUND))
-def test_lindstrom_disagreement_rate_is_bounded_on_hard_sets(family: str) -> None:
-    row = _lindstrom_summary()[family]
-    assert row["rate_above_1e-9"] <= LINDSTROM_RATE_BOUND[family], row
-    if family != "outliers":
-        assert row["above_1e-6"] <= 0.01 * row["cases"], row
-    else:
-        assert row["max_rel_excess"] <= LINDSTROM_OUTLIER_FACTOR - 1.0, row
+def test_bare_lindstrom_iterations_miss_where_the_check_catches_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Without the check, two iterations disagree on the hard families: the check is needed."""
+    monkeypatch.setattr(_lindstrom, "STATIONARY_TOL", np.inf)
+    bare = dict.fromkeys(FAMILIES, 0)
+    for b in case_blocks():
+        poly = triangulate(b.P0, b.P1, b.x0, b.x1, method="polynomial")
+        lind = triangulate(b.P0, b.P1, b.x0, b.x1, method="lindstrom")
+        costs = []
+        for res in (poly, lind):
+            q0, q1 = _reprojections(res.points_h, b.P0[None], b.P1[None])
+            costs.append(cost_of(b.F, b.x0, b.x1, q0, q1))
+        bare[b.family] += int(np.sum(costs[1] > costs[0] * (1 + REL) + ABS))
+    with_misses = {f for f, hits in bare.items() if hits > 0}
+    assert set(LINDSTROM_BARE_MISSES) <= with_misses, bare

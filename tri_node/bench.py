@@ -574,6 +574,14 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     core.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
     core.add_argument("--json", type=Path, metavar="PATH", help="also write the results here")
+    fallback = sub.add_parser(
+        "fallback",
+        help="how often the Polynomial fast path falls back to the full root set",
+        description="Share of matches whose fast stationary point is not certified (solved "
+        "from all roots instead) and of Lindstrom rows without a real step, per scene and noise.",
+    )
+    fallback.add_argument("--points", type=int, default=20_000, help="matches per case")
+    fallback.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")
     return parser
 
 
@@ -604,6 +612,11 @@ def main(argv: Sequence[str]) -> int:
         args = parser.parse_args(list(argv))
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
+    if args.suite == "fallback":
+        from tri_node.bench_fallback import fallback_table
+
+        print(fallback_table(n=args.points, seed=args.seed))
+        return 0
     if args.repeats < 1:
         print(f"tri_node bench: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
         return 2

@@ -6,9 +6,10 @@ see :mod:`tri_node.middlebury`); the ``feature_matcher_node`` matches the images
 test, epipolar gate); the ``triangulation_node`` triangulates the matches; a recorder writes
 ``/matches`` and ``/points`` to ``out/demo/clouds/`` (rosbag2, MCAP). All of them run in this
 process, each as its own node, and talk through real DDS (rclpy has no intra-process shortcut).
-Where ``ros2 bag`` is not installed, which is the case in the project's environment, the player
-and recorder are tri_node's own (:mod:`tri_node.play`, :mod:`tri_node.record`), publishing with
-the QoS recorded in the bag.
+The player and the recorder are tri_node's stand-ins for ``ros2 bag``, which the project's
+Python-only environment does not have (:class:`tri_node.play.BagPlayer`,
+:class:`tri_node.record.BagRecorder`, the code behind ``tri_node play`` and ``tri_node
+record``); the player publishes every topic with the QoS recorded in the bag.
 
 It then prints a summary (frames, points, valid fraction, median reprojection error, median 3D
 and depth error against Middlebury's ground-truth disparity) and draws ``out/demo/cloud.png``:
@@ -51,9 +52,9 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-_ROOT = Path(__file__).resolve().parent.parent
-#: Where the demo writes its bag and picture.
-DEFAULT_OUT = _ROOT / "out" / "demo"
+#: Where the demo writes its bag and picture, relative to the working directory (the
+#: repository root under ``bash .ci/bootstrap demo``).
+DEFAULT_OUT = Path("out") / "demo"
 
 # --------------------------------------------------------------------------------------------
 # The synthetic scene (kept for ``--synthetic`` and for the pipeline tests)

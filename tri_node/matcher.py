@@ -7,8 +7,9 @@ within ``epipolar_threshold`` pixels of each other's epipolar line. The result i
 matches schema carries: ``x0``, ``x1`` (pixels in the left and right image), an ``id`` per match
 and a ``score`` in [0, 1] (``1 - d1 / d2`` of the ratio test: higher is more distinctive).
 
-The ``feature_matcher_node`` (:mod:`tri_node.matcher_node`) and the Middlebury bag maker
-(:mod:`tri_node.middlebury`) call this module; neither repeats any of it.
+:func:`image_array` reads a ``sensor_msgs/Image`` (rclpy or rosbags, duck-typed; no cv_bridge)
+into a numpy array. The ``feature_matcher_node`` (:mod:`tri_node.matcher_node`) and the
+Middlebury bag maker (:mod:`tri_node.middlebury`) call this module; neither repeats any of it.
 """
 
 from __future__ import annotations

@@ -81,11 +81,10 @@ RIGHT_FRAME = "motorcycle_right"
 #: Stamp of the single frame (2024-01-01T00:00:00Z, nanoseconds), fixed for reproducibility.
 STAMP_NS = 1_704_067_200 * 1_000_000_000
 
-_ROOT = Path(__file__).resolve().parent.parent
-#: The committed matches bag.
-MATCHES_BAG = _ROOT / "bags" / "middlebury_motorcycle"
-#: Where the generated image bag is cached (not committed).
-IMAGE_BAG_DEFAULT = _ROOT / "out" / "bags" / "middlebury_motorcycle_images"
+#: The committed matches bag, in a source checkout.
+MATCHES_BAG = Path(__file__).resolve().parent.parent / "bags" / "middlebury_motorcycle"
+#: Where the generated image bag is cached (not committed), relative to the working directory.
+IMAGE_BAG_DEFAULT = Path("out") / "bags" / "middlebury_motorcycle_images"
 
 _GT_DTYPE = np.dtype([("x", np.float64), ("y", np.float64), ("z", np.float64), ("id", np.uint32)])
 

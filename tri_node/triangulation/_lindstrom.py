@@ -16,6 +16,10 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+#: Largest sin^2 of the angle between the corrections and the gradient accepted as converged;
+#: the cost's relative excess is of the order of this number.
+STATIONARY_TOL = 1e-10
+
 
 def _step(c: Array, quad: Array, half_lin: Array) -> Array:
     """Smallest root mu of ``c - 2 half_lin mu + quad mu^2 = 0``; NaN if there is none."""
@@ -56,8 +60,10 @@ def lindstrom_columns(
     u0, v0, u1, v1 : ndarray, shape (N,)
         Corrected pixel coordinates on corresponding epipolar lines.
     ok : ndarray of bool, shape (N,)
+        True where the result is a stationary point of the cost (to ``STATIONARY_TOL``);
         False where a step has no real solution (a gross outlier: the discriminant of the
-        quadratic is negative) or the result is not finite; callers fall back there.
+        quadratic is negative), the result is not finite, or two iterations did not reach a
+        stationary point. Callers fall back there.
     """
     f00, f01, f10, f11 = F[0, 0], F[0, 1], F[1, 0], F[1, 1]
     # Gradients of c = x1^T F x0 with respect to the pixel coordinates of x0 and of x1.
@@ -78,5 +84,16 @@ def lindstrom_columns(
     # Iteration 2: D = mu * m, solved exactly again.
     quad = m1x * (f00 * m0x + f01 * m0y) + m1y * (f10 * m0x + f11 * m0y)
     mu = _step(c, quad, 0.5 * (n0x * m0x + n0y * m0y + n1x * m1x + n1y * m1y))
-    ok = np.isfinite(mu)
+    # Stationarity at the result: the corrections mu * m must be parallel to the constraint's
+    # gradient g there (one Lagrange multiplier for both images). Two iterations leave an angle
+    # where the cost is strongly curved along the pencil; flag those rows.
+    g0x = n0x - mu * (f00 * m1x + f10 * m1y)
+    g0y = n0y - mu * (f01 * m1x + f11 * m1y)
+    g1x = n1x - mu * (f00 * m0x + f01 * m0y)
+    g1y = n1y - mu * (f10 * m0x + f11 * m0y)
+    dot = m0x * g0x + m0y * g0y + m1x * g1x + m1y * g1y
+    mm = m0x * m0x + m0y * m0y + m1x * m1x + m1y * m1y
+    gg = g0x * g0x + g0y * g0y + g1x * g1x + g1y * g1y
+    with np.errstate(invalid="ignore"):
+        ok = mm * gg - dot * dot <= STATIONARY_TOL * (mm * gg)
     return u0 - mu * m0x, v0 - mu * m0y, u1 - mu * m1x, v1 - mu * m1y, ok
