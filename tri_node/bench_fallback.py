@@ -3,7 +3,8 @@
 ``tri_node bench fallback`` prints, for the paper's configurations and ordinary stereo, the share
 of matches whose fast stationary point could not be proved globally optimal (they are solved
 from all six roots instead, exactly as well, but more slowly), and the share of matches where
-Lindstrom's two iterations had no real step and fell back to the Polynomial method. These are
+Lindstrom's two iterations did not reach a stationary point (or had no real step) and were
+handed to the Polynomial method. These are
 counts, not timings: they do not depend on the machine.
 """
 
@@ -63,6 +64,6 @@ def fallback_table(*, n: int = 20_000, seed: int = 0) -> str:
             lind.append(100.0 * float(np.mean(~res.converged)))
         lines.append(f"| {name} | polynomial: full root set | " + " | ".join(
             f"{v:.2f} %" for v in roots) + " |")
-        lines.append(f"| {name} | lindstrom: no real step | " + " | ".join(
+        lines.append(f"| {name} | lindstrom: handed to polynomial | " + " | ".join(
             f"{v:.2f} %" for v in lind) + " |")
     return "\n".join(lines)
