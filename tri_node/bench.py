@@ -27,6 +27,7 @@ THREADS_LIMITED = all(os.environ.get(var) == "1" for var in _THREAD_VARS)
 import argparse  # noqa: E402  (imports follow the thread limits on purpose)
 import contextlib  # noqa: E402
 import gc  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
@@ -527,6 +528,19 @@ def _sizes_text(sizes: Sequence[int]) -> str:
     return " ".join(texts)
 
 
+#: Suites implemented (and parsed) in their own modules: name -> (module, summary).
+EXTERNAL_SUITES: dict[str, tuple[str, str]] = {
+    "node": (
+        "tri_node.bench_node",
+        "triangulation_node vs a relay over the same DDS transport (see --help)",
+    ),
+    "replay": (
+        "tri_node.bench_replay",
+        "offline replay vs a pure read-and-write of the same bag (see --help)",
+    ),
+}
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tri_node bench", description="Benchmarks of tri_node (see `tri_node bench core`)."
@@ -582,6 +596,9 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     fallback.add_argument("--points", type=int, default=20_000, help="matches per case")
     fallback.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")
+    # Suites with their own parser (see EXTERNAL_SUITES): listed here for `--help` only.
+    for name, (_, summary) in EXTERNAL_SUITES.items():
+        sub.add_parser(name, help=summary, add_help=False)
     return parser
 
 
@@ -596,6 +613,9 @@ def _rerun_with_thread_limits(argv: Sequence[str]) -> int:
 def main(argv: Sequence[str]) -> int:
     """Run ``tri_node bench``; see ``tri_node bench core --help``.
 
+    ``tri_node bench node`` and ``tri_node bench replay`` are handed, with the arguments after
+    their name, to the ``main`` of the module named in :data:`EXTERNAL_SUITES`.
+
     Parameters
     ----------
     argv : sequence of str
@@ -607,9 +627,13 @@ def main(argv: Sequence[str]) -> int:
         0 on success; 1 if a case failed or OpenCV's F convention check did not pass;
         2 for a usage error.
     """
+    argv = list(argv)
+    if argv and argv[0] in EXTERNAL_SUITES:
+        module = importlib.import_module(EXTERNAL_SUITES[argv[0]][0])
+        return int(module.main(argv[1:]))
     parser = _build_parser()
     try:
-        args = parser.parse_args(list(argv))
+        args = parser.parse_args(argv)
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
     if args.suite == "fallback":

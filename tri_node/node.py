@@ -2,20 +2,25 @@
 
 Subscriptions (sensor-data QoS): ``left/camera_info`` and ``right/camera_info``
 (sensor_msgs/CameraInfo), ``matches`` (sensor_msgs/PointCloud2 with fields u0, v0, u1, v1).
-Publication (reliable, depth 10): ``points`` (sensor_msgs/PointCloud2 with x, y, z,
-reprojection_error, optional covariance, then the matches' other fields). All names are
-relative and remappable; QoS can be overridden with the ``qos_overrides.*`` parameters.
+Publications (reliable, depth 10): ``points`` (sensor_msgs/PointCloud2 with x, y, z,
+reprojection_error, optional covariance, then the matches' other fields) and, once a period,
+``/diagnostics`` (diagnostic_msgs/DiagnosticArray: frames in and out, drops by reason, sync waits,
+reprojection error, processing time, and an OK/WARN/ERROR level; see :mod:`tri_node.diagnostics`).
+All names but ``/diagnostics`` (absolute by ROS convention) are relative and remappable; QoS can be
+overridden with the ``qos_overrides.*`` parameters.
 
 The node is glue: each callback unpacks the message, hands it to the shared pipeline
 (:mod:`tri_node.pipeline`, the same code the offline replay runs), packs the result and
 publishes it. Bad input never stops it: every problem is logged as a throttled warning that says
-what to fix, and the next valid frame is processed.
+what to fix, counted in the diagnostics, and the next valid frame is processed. A matches message
+claiming more than ``max_points`` points is dropped before any of it is read.
 """
 
 from __future__ import annotations
 
 import copy
 import sys
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -24,13 +29,14 @@ from typing import Any
 
 import rclpy
 import rclpy.logging
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -46,6 +52,13 @@ from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from msg_adapters import AdapterError, create_cloud
+from tri_node.diagnostics import (
+    DIAGNOSTICS_PARAMETERS,
+    FLAG_PROBLEMS,
+    DiagnosticsConfig,
+    DiagnosticsSnapshot,
+    DiagnosticsTracker,
+)
 from tri_node.pipeline import (
     LEFT,
     RIGHT,
@@ -67,11 +80,14 @@ from tri_node.pipeline import (
 from tri_node.triangulation import METHODS
 
 __all__ = [
+    "DIAGNOSTICS_QOS",
+    "DIAGNOSTICS_TOPIC",
     "NODE_NAME",
     "PARAMETER_NAMES",
     "POINTS_QOS",
     "WARN_THROTTLE_SEC",
     "TriangulationNode",
+    "diagnostics_qos",
     "main",
     "points_qos",
     "sensor_qos",
@@ -91,6 +107,17 @@ POINTS_QOS = QoSProfile(
 )
 
 
+#: Topic of the diagnostics, absolute by ROS convention (diagnostic_aggregator listens there).
+DIAGNOSTICS_TOPIC = "/diagnostics"
+#: QoS of the ``/diagnostics`` publisher: reliable, keep last 10, volatile.
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+
 def points_qos() -> QoSProfile:
     """Return a fresh copy of :data:`POINTS_QOS` (rclpy applies QoS overrides in place)."""
     return copy.copy(POINTS_QOS)
@@ -99,6 +126,11 @@ def points_qos() -> QoSProfile:
 def sensor_qos() -> QoSProfile:
     """Return a fresh copy of rclpy's sensor-data profile (best effort, keep last 5)."""
     return copy.copy(qos_profile_sensor_data)
+
+
+def diagnostics_qos() -> QoSProfile:
+    """Return a fresh copy of :data:`DIAGNOSTICS_QOS`."""
+    return copy.copy(DIAGNOSTICS_QOS)
 
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -189,6 +221,28 @@ def _descriptors() -> dict[str, ParameterDescriptor]:
 PARAMETER_NAMES: tuple[str, ...] = tuple(f.name for f in fields(PipelineConfig) if f.init)
 
 
+def _diagnostics_descriptors() -> dict[str, ParameterDescriptor]:
+    """Read-only descriptors of the ``diagnostics.*`` parameters (DiagnosticsConfig fields)."""
+    text = {
+        "period_sec": "Seconds between two /diagnostics messages",
+        "window_sec": "Rates, drop fraction, medians and maxima cover this many last seconds",
+        "drop_warn_fraction": "Status WARN from this fraction of dropped matches in the window",
+        "drop_error_fraction": "Status ERROR from this fraction of dropped matches in the window",
+        "no_input_warn_sec": "Status WARN when no matches arrived for this many seconds",
+        "no_input_error_sec": "Status ERROR when no matches arrived for this many seconds",
+    }
+    limits = {"period_sec": 3600.0, "drop_warn_fraction": 1.0, "drop_error_fraction": 1.0}
+    return {
+        name: ParameterDescriptor(
+            description=text[field],
+            read_only=True,
+            floating_point_range=_float_range(0.0, limits.get(field, 86_400.0)),
+            additional_constraints="> 0",
+        )
+        for name, field in DIAGNOSTICS_PARAMETERS.items()
+    }
+
+
 def _parameter_default(name: str) -> Any:
     value = getattr(PipelineConfig(), name)
     return list(value) if isinstance(value, tuple) else value
@@ -222,6 +276,7 @@ class TriangulationNode(Node):
             self.declare_parameter(name, _parameter_default(name), descriptors[name])
         self._config = PipelineConfig.from_mapping(self._parameter_values())
         self._assembler: FrameAssembler[MatchesLike] = FrameAssembler(self._config)
+        self._diagnostics = DiagnosticsTracker(self._declare_diagnostics_parameters())
         self.add_post_set_parameters_callback(self._apply_parameters)
 
         overrides = QoSOverridingOptions.with_default_policies()
@@ -242,6 +297,12 @@ class TriangulationNode(Node):
             self._on_matches,
             sensor_qos(),
             qos_overriding_options=overrides,
+        )
+        self._diagnostics_pub = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos()
+        )
+        self._diagnostics_timer = self.create_timer(
+            self._diagnostics.config.period_sec, self._publish_diagnostics
         )
         self.get_logger().info(
             f"triangulating {self.resolve_topic_name('matches')} into "
@@ -266,42 +327,109 @@ class TriangulationNode(Node):
         """Number of clouds published."""
         return self._frames_published
 
+    @property
+    def diagnostics_config(self) -> DiagnosticsConfig:
+        """Period and thresholds of the diagnostics (the ``diagnostics.*`` parameters)."""
+        return self._diagnostics.config
+
+    def diagnostics(self) -> DiagnosticsSnapshot:
+        """Return what a ``/diagnostics`` message published now would say."""
+        return self._diagnostics.snapshot()
+
+    def _declare_diagnostics_parameters(self) -> DiagnosticsConfig:
+        """Declare the read-only ``diagnostics.*`` parameters and check them together."""
+        values: dict[str, Any] = {}
+        defaults = DiagnosticsConfig()
+        for name, descriptor in _diagnostics_descriptors().items():
+            field = DIAGNOSTICS_PARAMETERS[name]
+            default = getattr(defaults, field)
+            values[field] = self.declare_parameter(name, default, descriptor).value
+        try:
+            return DiagnosticsConfig(**values)
+        except ValueError as err:  # a cross-check: messages start with the field's name
+            field = str(err).split()[0]
+            name = f"diagnostics.{field}"
+            raise InvalidParameterValueException(name, values.get(field), str(err)) from err
+
     # -- subscriptions -------------------------------------------------------------------------
 
     def _camera_info_callback(self, camera: Camera) -> Callable[[CameraInfo], None]:
         def callback(msg: CameraInfo) -> None:
             with self._surviving("camera_info"):
+                self._diagnostics.camera_info_received(camera)
                 stamp = stamp_to_ns(msg.header.stamp)
-                self._handle(self._assembler.add_camera_info(camera, stamp, msg))
+                before = self._assembler.waiting
+                self._handle(self._assembler.add_camera_info(camera, stamp, msg), before)
 
         return callback
 
     def _on_matches(self, msg: PointCloud2) -> None:
         with self._surviving("matches"):
+            self._diagnostics.matches_received()
             stamp = stamp_to_ns(msg.header.stamp)
+            claimed = int(msg.width) * int(msg.height)
+            limit = self._config.max_points
+            if limit and claimed > limit:  # before reading anything: bounds the work
+                self._drop(
+                    Report(
+                        Problem.TOO_MANY_POINTS,
+                        stamp,
+                        f"dropped frame with stamp {stamp} ns: {claimed} matches > "
+                        f"max_points={limit}; raise max_points (0 = unlimited) or send fewer "
+                        f"matches",
+                    )
+                )
+                return
             try:
                 matches = read_frame_matches(stamp, msg)
             except FrameError as err:
-                self._warn(err.report)
+                self._drop(err.report)
                 return
+            before = self._assembler.waiting + 1
             assembly = self._assembler.add_matches(
                 stamp, matches, frame_id=str(msg.header.frame_id)
             )
-            self._handle(assembly)
+            if assembly.waiting and all(f.stamp_ns != stamp for f in assembly.frames):
+                if all(r.stamp_ns != stamp for r in assembly.reports):
+                    self._diagnostics.sync_wait_started(stamp)
+            self._handle(assembly, before)
 
-    def _handle(self, assembly: Assembly[MatchesLike]) -> None:
-        for report in assembly.reports:
-            self._warn(report)
+    def _handle(self, assembly: Assembly[MatchesLike], before: int) -> None:
+        """Log and count the reports of an assembly, then publish its frames.
+
+        ``before`` is the number of matches the assembler held before the call (the new one
+        included). Each matches that left the queue became a frame or has exactly one report,
+        after the report about the message itself (a rejected camera_info), so the last
+        ``before - waiting - frames`` reports are drops.
+        """
+        left = before - assembly.waiting - len(assembly.frames)
+        n_dropped = min(max(left, 0), len(assembly.reports))
+        n_notes = len(assembly.reports) - n_dropped
+        for index, report in enumerate(assembly.reports):
+            if index >= n_notes:
+                self._drop(report)
+            else:
+                self._diagnostics.camera_info_rejected()
+                self._warn(report)
+        self._diagnostics.set_waiting(assembly.waiting)
         for frame in assembly.frames:
             self._publish(frame)
 
+    def _drop(self, report: Report) -> None:
+        """Count a dropped matches message and log why."""
+        self._diagnostics.dropped(report.problem, report.stamp_ns)
+        self._warn(report)
+
     def _publish(self, frame: Frame[MatchesLike]) -> None:
+        started = time.perf_counter()
         try:
             output = process_frame(frame, self._config)
         except FrameError as err:
-            self._warn(err.report)
+            self._drop(err.report)
             return
         for report in output.reports:
+            if report.problem in FLAG_PROBLEMS:
+                self._diagnostics.flagged(report.problem)
             self._warn(report)
         sec, nanosec = ns_to_stamp(output.stamp_ns)
         header = Header(frame_id=output.frame_id)
@@ -315,7 +443,7 @@ class TriangulationNode(Node):
                 is_dense=output.is_dense,
             )
         except AdapterError as err:
-            self._warn(
+            self._drop(
                 Report(
                     Problem.FIELD_COLLISION,
                     output.stamp_ns,
@@ -327,10 +455,30 @@ class TriangulationNode(Node):
         self._points_pub.publish(cloud)
         self._frames_published += 1
         stats = output.stats
+        self._diagnostics.frame_published(
+            output.stamp_ns,
+            seconds=time.perf_counter() - started,
+            median_reprojection_error=stats.median_reprojection_error,
+        )
         self.get_logger().debug(
             f"frame {output.stamp_ns} ns: {stats.n_valid}/{stats.n_matches} valid, "
             f"median reprojection error {stats.median_reprojection_error:.3g} px"
         )
+
+    def _publish_diagnostics(self) -> None:
+        """Timer callback: publish the diagnostics snapshot on ``/diagnostics``."""
+        with self._surviving("diagnostics"):
+            snapshot = self._diagnostics.snapshot()
+            status = DiagnosticStatus(
+                level=bytes([int(snapshot.level)]),
+                name=f"{self.get_name()}: triangulation",
+                message=snapshot.message,
+                hardware_id=self.get_fully_qualified_name(),
+                values=[KeyValue(key=k, value=v) for k, v in snapshot.key_values()],
+            )
+            array = DiagnosticArray(status=[status])
+            array.header.stamp = self.get_clock().now().to_msg()
+            self._diagnostics_pub.publish(array)
 
     @contextmanager
     def _surviving(self, what: str) -> Iterator[None]:
@@ -391,7 +539,8 @@ class TriangulationNode(Node):
         self._config = PipelineConfig.from_mapping(self._parameter_values())
         changed = ", ".join(f"{p.name}={p.value!r}" for p in parameters)
         self.get_logger().info(f"parameters changed: {changed}")
-        self._handle(self._assembler.reconfigure(self._config))
+        before = self._assembler.waiting
+        self._handle(self._assembler.reconfigure(self._config), before)
 
 
 def main(args: list[str] | None = None) -> int:
