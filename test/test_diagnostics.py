@@ -395,9 +395,16 @@ def values(status: DiagnosticStatus) -> dict[str, str]:
 
 
 def send_good(feeder: Feeder, stamp: int) -> None:
+    """Publish one frame, then spin a little: the node's sensor-data QoS keeps only 5."""
     for publisher, P in ((feeder.left, SCENE.P0), (feeder.right, SCENE.P1)):
         publisher.publish(camera_info_message(P, stamp_ns=stamp, frame_id="cam"))
     feeder.matches.publish(matches_message(stamp, SCENE.x0, SCENE.x1))
+    feeder.session.spin_for(0.02)
+
+
+def send_bad(feeder: Feeder, msg: Any) -> None:
+    feeder.matches.publish(msg)
+    feeder.session.spin_for(0.02)
 
 
 def test_node_publishes_counts_on_absolute_diagnostics(
@@ -413,7 +420,7 @@ def test_node_publishes_counts_on_absolute_diagnostics(
     assert all(feeder.cloud_for(s) is not None for s in stamps)
     bad = matches_message(next_stamp(), SCENE.x0, SCENE.x1)
     bad.fields = bad.fields[:3]
-    feeder.matches.publish(bad)
+    send_bad(feeder, bad)
     status = wait_status(
         session, diagnostics, node, lambda s: values(s)["matches received"] == "6"
     )
@@ -440,10 +447,12 @@ def test_node_status_turns_error_for_sustained_drops(
     for _ in range(10):
         bad = matches_message(next_stamp(), SCENE.x0, SCENE.x1)
         bad.data = bad.data[:-4]
-        feeder.matches.publish(bad)
-    status = wait_status(session, diagnostics, node, lambda s: s.level == DiagnosticStatus.ERROR)
-    assert "malformed_matches" in status.message
-    assert values(status)["dropped: malformed_matches"] == "10"
+        send_bad(feeder, bad)
+    status = wait_status(
+        session, diagnostics, node, lambda s: values(s)["dropped: malformed_matches"] == "10"
+    )
+    assert status.level == DiagnosticStatus.ERROR
+    assert "dropped 10 of 10 matches" in status.message and "malformed_matches" in status.message
     assert float(values(status)["drop fraction"]) == 1.0
 
 
@@ -457,7 +466,7 @@ def test_node_status_warns_for_some_drops_then_recovers(
         if k % 4 == 0:  # 2 of 8 dropped: 25 %, between the WARN (10 %) and ERROR (50 %) lines
             bad = matches_message(stamp, SCENE.x0, SCENE.x1)
             bad.height = 2
-            feeder.matches.publish(bad)
+            send_bad(feeder, bad)
         else:
             send_good(feeder, stamp)
             stamps.append(stamp)
@@ -468,7 +477,7 @@ def test_node_status_warns_for_some_drops_then_recovers(
     # The drops leave the 1.5 s window while good frames keep coming.
     for _ in range(30):
         send_good(feeder, next_stamp())
-        session.spin_for(0.05)
+        session.spin_for(0.03)
     wait_status(
         session,
         diagnostics,

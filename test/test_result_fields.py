@@ -96,3 +96,18 @@ def test_result_is_frozen_and_sized() -> None:
         res.valid = np.zeros(2, dtype=bool)  # type: ignore[misc]
     np.testing.assert_allclose(np.linalg.norm(res.points_h, axis=1), 1.0)
     assert (res.points_h[:, 3] > 0).all()
+
+
+def test_a_point_on_one_epipole_triangulates_to_the_other_camera_centre() -> None:
+    """Section 4.2: if only one image point is an epipole, the point is the other centre."""
+    rng = np.random.default_rng(8)
+    sc = scenes.random_pose(rng, n=3, sigma=0.0)
+    C1 = scenes.camera_centre(sc.P1)
+    e0 = scenes.project(sc.P0, C1[None, :])
+    x0 = sc.x0.copy()
+    x0[1] = e0[0]
+    res = triangulate(sc.P0, sc.P1, x0, sc.x1)
+    assert res.valid.all()
+    np.testing.assert_allclose(res.points[1], C1, atol=1e-6 * np.linalg.norm(C1))
+    assert not res.in_front[1]
+    np.testing.assert_allclose(res.points[[0, 2]], sc.X[[0, 2]], rtol=1e-6)

@@ -83,16 +83,6 @@ def intersect_corrected(
     return X, degenerate
 
 
-def _dlt(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
-    """Linear-Eigen by SVD, for the few rows the fast paths cannot take; shape (N, 4)."""
-    A = np.empty((x0.shape[0], 4, 4))
-    A[:, 0] = x0[:, :1] * P0[2] - P0[0]
-    A[:, 1] = x0[:, 1:] * P0[2] - P0[1]
-    A[:, 2] = x1[:, :1] * P1[2] - P1[0]
-    A[:, 3] = x1[:, 1:] * P1[2] - P1[1]
-    return np.linalg.svd(A)[2][:, 3, :]
-
-
 def triangulate_corrected(
     P0: Array, P1: Array, F: Array, u0: Array, v0: Array, u1: Array, v1: Array
 ) -> Array:
@@ -105,7 +95,7 @@ def triangulate_corrected(
         if rows.size:
             x0 = np.stack((u0[rows], v0[rows]), axis=1)
             x1 = np.stack((u1[rows], v1[rows]), axis=1)
-            X[rows] = _dlt(P0, P1, x0, x1)
+            X[rows] = _linear.linear_eigen(P0, P1, x0, x1)
     return X
 
 

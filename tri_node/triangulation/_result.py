@@ -92,8 +92,11 @@ class Triangulation:
         """
         det_sign = np.sign(np.linalg.det(self.cameras[:, :, :3]))
         depth = det_sign[:, None] * self._projections[..., 2] * self.points_h[:, 3][None, :]
+        # A point on a camera's principal plane (its centre included) has depth 0 up to
+        # rounding: it is not in front. points_h has unit norm, so the scale is |P row 3|.
+        floor = 1e-12 * np.linalg.norm(self.cameras[:, 2, :], axis=1)[:, None]
         seen = np.isfinite(self.observations).all(axis=2)
-        ok = np.where(seen, depth > 0, True).all(axis=0)
+        ok = np.where(seen, depth > floor, True).all(axis=0)
         return ok & self.valid
 
     @cached_property
