@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import functools
 import math
 import operator
 import sys
@@ -106,7 +107,50 @@ def _attr(obj: object, name: str, owner: str) -> Any:
         raise PointCloudError(f"{owner} ({type(obj).__name__}) has no attribute {name!r}") from err
 
 
+#: Point layouts already built, by :func:`_layout_key`; a stream repeats one layout.
+_DTYPE_CACHE: dict[tuple[Any, ...], np.dtype[np.void]] = {}
+_DTYPE_CACHE_SIZE: Final = 64
+
+
+def _layout_key(fields: list[Any], is_bigendian: bool, point_step: int) -> tuple[Any, ...] | None:
+    """Return a hashable key naming every field attribute with its type, or None.
+
+    Types are part of the key so that a value that compares equal but would fail validation
+    (``1.0`` for an offset, ``True`` for a count) never hits an entry built from a valid one.
+    None (no caching) when a field lacks an attribute or holds an unhashable value.
+    """
+    try:
+        key = tuple(
+            (type(v), v)
+            for field in fields
+            for v in (field.name, field.offset, field.datatype, field.count)
+        )
+        hash(key)
+    except (AttributeError, TypeError):
+        return None
+    return (is_bigendian, point_step, key)
+
+
 def _point_dtype(fields: object, *, is_bigendian: bool, point_step: int) -> np.dtype[np.void]:
+    """Return the structured dtype of one point of the message, cached per layout."""
+    try:
+        fields = list(fields)  # type: ignore[call-overload]  # once: it may be an iterator
+    except TypeError:
+        pass  # not a sequence: the builder raises the error that says so
+    key = _layout_key(fields, is_bigendian, point_step) if isinstance(fields, list) else None
+    if key is not None:
+        cached = _DTYPE_CACHE.get(key)
+        if cached is not None:
+            return cached
+    dtype = _build_point_dtype(fields, is_bigendian=is_bigendian, point_step=point_step)
+    if key is not None:
+        if len(_DTYPE_CACHE) >= _DTYPE_CACHE_SIZE:
+            _DTYPE_CACHE.clear()
+        _DTYPE_CACHE[key] = dtype
+    return dtype
+
+
+def _build_point_dtype(fields: object, *, is_bigendian: bool, point_step: int) -> np.dtype[np.void]:
     """Build the structured dtype of one point from the message's PointFields."""
     try:
         field_list = list(fields)  # type: ignore[call-overload]
@@ -268,10 +312,14 @@ def _is_rosbags_class(cls: object) -> bool:
     return dataclasses.is_dataclass(cls) and isinstance(getattr(cls, "__msgtype__", None), str)
 
 
+@functools.lru_cache(maxsize=64)
 def _native_layout(
     dtype: np.dtype[np.void],
-) -> tuple[np.dtype[np.void], list[tuple[str, int, int, int]]]:
-    """Return the native-order twin of ``dtype`` and its (name, offset, code, count) fields."""
+) -> tuple[np.dtype[np.void], tuple[tuple[str, int, int, int], ...]]:
+    """Return the native-order twin of ``dtype`` and its (name, offset, code, count) fields.
+
+    Cached per dtype (a stream packs one layout over and over); the result is immutable.
+    """
     names: tuple[str, ...] = dtype.names or ()
     fields: list[tuple[str, int, int, int]] = []
     formats: list[np.dtype[Any]] = []
@@ -296,7 +344,7 @@ def _native_layout(
     native_dtype: np.dtype[np.void] = np.dtype(
         {"names": list(names), "formats": formats, "offsets": offsets, "itemsize": dtype.itemsize}
     )
-    return native_dtype, fields
+    return native_dtype, tuple(fields)
 
 
 def pack_cloud(

@@ -148,7 +148,14 @@ def test_a_single_drop_in_a_steady_stream_stays_ok() -> None:
 
 @pytest.mark.parametrize(
     ("drop_every", "level"),
-    [(0, Level.OK), (20, Level.OK), (5, Level.WARN), (3, Level.WARN), (2, Level.ERROR), (1, Level.ERROR)],
+    [
+        (0, Level.OK),
+        (20, Level.OK),
+        (5, Level.WARN),
+        (3, Level.WARN),
+        (2, Level.ERROR),
+        (1, Level.ERROR),
+    ],
 )
 def test_sustained_drops_turn_warn_then_error(drop_every: int, level: Level) -> None:
     """Defaults: WARN from 10 % dropped over the window, ERROR from 50 % (inclusive)."""
@@ -289,29 +296,30 @@ def test_key_values_are_stable_and_list_every_reason() -> None:
 
 
 def test_memory_stays_bounded_under_a_flood() -> None:
-    """200,000 events cost no more memory than 20,000: buckets and samples are bounded."""
+    """70,000 more events cost no more memory than 10,000: buckets and samples are bounded."""
     diag, clock = tracker()
 
     def flood(n: int) -> None:
         for k in range(n):
-            clock.advance(1e-4)
+            clock.advance(1e-3)
             diag.matches_received()
             diag.sync_wait_started(k)
-            diag.dropped(Problem.MALFORMED_MATCHES, k) if k % 2 else diag.frame_published(
-                k, seconds=1e-3, median_reprojection_error=0.1
-            )
+            if k % 2:
+                diag.dropped(Problem.MALFORMED_MATCHES, k)
+            else:
+                diag.frame_published(k, seconds=1e-3, median_reprojection_error=0.1)
 
-    flood(20_000)
+    flood(12_000)  # past the 4096 samples and the 10 s window: steady state
     tracemalloc.start()
     try:
-        flood(20_000)
+        flood(10_000)
         first = tracemalloc.get_traced_memory()[0]
-        flood(180_000)
+        flood(60_000)
         second = tracemalloc.get_traced_memory()[0]
     finally:
         tracemalloc.stop()
     assert second - first < 256 * 1024
-    assert diag.snapshot().matches_received == 220_000
+    assert diag.snapshot().matches_received == 82_000
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,9 +429,7 @@ def test_node_publishes_counts_on_absolute_diagnostics(
     bad = matches_message(next_stamp(), SCENE.x0, SCENE.x1)
     bad.fields = bad.fields[:3]
     send_bad(feeder, bad)
-    status = wait_status(
-        session, diagnostics, node, lambda s: values(s)["matches received"] == "6"
-    )
+    status = wait_status(session, diagnostics, node, lambda s: values(s)["matches received"] == "6")
     got = values(status)
     assert status.hardware_id == node.get_fully_qualified_name()
     assert got["frames published"] == "5"

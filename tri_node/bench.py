@@ -592,7 +592,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "fallback",
         help="how often the Polynomial fast path falls back to the full root set",
         description="Share of matches whose fast stationary point is not certified (solved "
-        "from all roots instead) and of Lindstrom rows handed to the Polynomial method, per scene and noise.",
+        "from all roots instead) and of Lindstrom rows handed to the Polynomial method, per "
+        "scene and noise.",
     )
     fallback.add_argument("--points", type=int, default=20_000, help="matches per case")
     fallback.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")

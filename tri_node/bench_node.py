@@ -88,6 +88,7 @@ __all__ = [
     "format_loss",
     "format_results",
     "main",
+    "namespace",
     "relay_main",
     "run_benchmark",
     "run_loss_test",
@@ -99,7 +100,7 @@ TARGETS: tuple[Target, ...] = ("relay", "node")
 
 DEFAULT_SIZES = (100, 1_000, 2_000, 10_000, 100_000)
 QUICK_SIZES = (100, 1_000)
-DEFAULT_WINDOW = 4
+DEFAULT_WINDOW = 16
 DEFAULT_DURATION = 2.0
 DEFAULT_ROUNDS = 3
 #: Frames per loop at least, even when ``--duration`` has passed.
@@ -107,8 +108,7 @@ MIN_FRAMES = 10
 #: Throughput targets of issue 6: node fps / relay fps at these sizes.
 RATIO_TARGETS = {2_000: 0.8, 100_000: 0.5}
 
-#: Namespace of each process under test (topics ``<ns>/matches`` and ``<ns>/points``).
-NAMESPACES: dict[Target, str] = {"relay": "/tri_bench/relay", "node": "/tri_bench/node"}
+
 RELAY_NODE_NAME = "bench_relay"
 _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 #: How long the children may take to start and connect (seconds).
@@ -124,6 +124,15 @@ _STAMP = struct.Struct("<iI")
 _STAMP_OFFSET = 4
 
 FloatArray = NDArray[np.float64]
+
+
+def namespace(target: Target) -> str:
+    """Return the namespace of a process under test (topics ``<ns>/matches``, ``<ns>/points``).
+
+    It carries the driver's process id, so two benchmarks that happen to share a DDS domain
+    never exchange frames.
+    """
+    return f"/tri_bench_{os.getpid()}/{target}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,6 +281,7 @@ def params_file(
     depth: int,
     cameras: tuple[FloatArray, FloatArray],
     method: str,
+    points_depth: int | None = None,
 ) -> Path:
     """Write the ROS params file of one process under test.
 
@@ -284,18 +294,20 @@ def params_file(
     reliable : bool
         Reliability of ``matches`` (subscription) and ``points`` (publisher).
     depth : int
-        Keep-last depth of both.
+        Keep-last depth of both (of ``matches`` only when ``points_depth`` is given).
     cameras : tuple of ndarray, shape (3, 4) each
         ``left_p`` and ``right_p`` of the node (pixels per world unit).
     method : str
         Triangulation method of the node.
+    points_depth : int, optional
+        Keep-last depth of ``points``; default ``depth``.
 
     Returns
     -------
     Path
         ``path``.
     """
-    ns = NAMESPACES[target]
+    ns = namespace(target)
     reliability = "reliable" if reliable else "best_effort"
     lines = ["/**:", "  ros__parameters:"]
     if target == "node":
@@ -305,12 +317,13 @@ def params_file(
             f"    right_p: {_yaml_value([float(v) for v in cameras[1].ravel()])}",
         ]
     lines += ["    qos_overrides:"]
+    depths = {"matches": depth, "points": depth if points_depth is None else points_depth}
     for topic, kind in (("matches", "subscription"), ("points", "publisher")):
         lines += [
             f"      {ns}/{topic}:",
             f"        {kind}:",
             "          history: keep_last",
-            f"          depth: {depth}",
+            f"          depth: {depths[topic]}",
             f"          reliability: {reliability}",
         ]
     path.write_text("\n".join(lines) + "\n")
@@ -338,7 +351,7 @@ def child_command(target: Target, params: Path, *, profile: Path | None = None) 
     prefix = [sys.executable]
     if profile is not None:
         prefix += ["-m", "pyinstrument", "-r", "text", "--no-color", "-o", str(profile)]
-    ros = ["--ros-args", "-r", f"__ns:={NAMESPACES[target]}", "--params-file", str(params)]
+    ros = ["--ros-args", "-r", f"__ns:={namespace(target)}", "--params-file", str(params)]
     return [*prefix, "-m", module, *ros]
 
 
@@ -570,7 +583,7 @@ class Driver:
     Parameters
     ----------
     targets : sequence of {"relay", "node"}
-        Processes under test (in the namespaces of :data:`NAMESPACES`).
+        Processes under test (in the namespaces of :func:`namespace`).
     reliable : bool
         QoS reliability of both topics.
     depth : int
@@ -585,12 +598,14 @@ class Driver:
         self.node = Node("bench_driver", context=self.context)
         self.executor.add_node(self.node)
         qos = bench_qos(reliable=reliable, depth=depth)
+        #: Reliability policy name of both topics, as endpoint info reports it.
+        self.reliability = qos.reliability.name
         self._pubs: dict[Target, Any] = {}
         self._subs: dict[Target, Any] = {}
         self._loop: _Loop | None = None
         self._seq = 0
         for target in targets:
-            ns = NAMESPACES[target]
+            ns = namespace(target)
             self._pubs[target] = self.node.create_publisher(PointCloud2, f"{ns}/matches", qos)
             self._subs[target] = self.node.create_subscription(
                 PointCloud2, f"{ns}/points", self._on_points, qos, raw=True
@@ -607,12 +622,14 @@ class Driver:
             self._loop.receive(data)
 
     def wait_connected(self, children: dict[Target, _Child], timeout: float) -> None:
-        """Wait until every process under test is matched both ways.
+        """Wait until every process under test is matched both ways, with the right QoS.
 
         Raises
         ------
         RuntimeError
-            If a child exits or ``timeout`` seconds pass first.
+            If a child exits or ``timeout`` seconds pass first, or if a child's ``matches``
+            subscription or ``points`` publisher does not have the benchmark's reliability
+            (a QoS override that did not apply).
         """
         deadline = time.monotonic() + timeout
         while True:
@@ -623,10 +640,45 @@ class Driver:
                 and self._subs[t].get_publisher_count() > 0
                 for t in children
             ):
-                return
+                break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the processes under test did not connect in {timeout:g} s")
             self.executor.spin_once(timeout_sec=0.05)
+        for target in children:
+            self.check_remote_qos(target)
+
+    def remote_reliability(self, target: Target) -> tuple[set[str], set[str]]:
+        """Reliability of ``target``'s ``matches`` subscriptions and ``points`` publishers.
+
+        Returns
+        -------
+        tuple of set of str
+            Policy names (e.g. ``{"RELIABLE"}``) seen on the remote endpoints, for
+            ``matches`` subscriptions and ``points`` publishers other than the driver's own.
+        """
+        ns = namespace(target)
+        me = self.node.get_name()
+        subs = {
+            info.qos_profile.reliability.name
+            for info in self.node.get_subscriptions_info_by_topic(f"{ns}/matches")
+            if info.node_name != me
+        }
+        pubs = {
+            info.qos_profile.reliability.name
+            for info in self.node.get_publishers_info_by_topic(f"{ns}/points")
+            if info.node_name != me
+        }
+        return subs, pubs
+
+    def check_remote_qos(self, target: Target) -> None:
+        """Raise RuntimeError if ``target`` does not use the benchmark's reliability."""
+        subs, pubs = self.remote_reliability(target)
+        if subs != {self.reliability} or pubs != {self.reliability}:
+            raise RuntimeError(
+                f"the {target} process does not use the benchmark's QoS: matches subscription "
+                f"{sorted(subs)}, points publisher {sorted(pubs)}, expected {self.reliability} "
+                "(were the qos_overrides parameters applied?)"
+            )
 
     def run(
         self,
@@ -973,15 +1025,14 @@ def run_loss_test(
     with tempfile.TemporaryDirectory(prefix="tri_bench_loss_") as tmp:
         workdir = Path(tmp)
         params = params_file(
-            workdir / "node.yaml", "node", reliable=True, depth=5, cameras=(P0, P1), method=method
+            workdir / "node.yaml",
+            "node",
+            reliable=True,
+            depth=sensor_qos().depth,
+            points_depth=points_qos().depth,
+            cameras=(P0, P1),
+            method=method,
         )
-        text = params.read_text().replace(
-            f"{NAMESPACES['node']}/points:\n        publisher:\n          history: keep_last\n"
-            "          depth: 5",
-            f"{NAMESPACES['node']}/points:\n        publisher:\n          history: keep_last\n"
-            "          depth: 10",
-        )
-        params.write_text(text)
         log = workdir / "node.log"
         with log.open("wb") as handle:
             process = subprocess.Popen(

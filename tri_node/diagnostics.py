@@ -294,6 +294,12 @@ class DiagnosticsTracker:
         """Window and thresholds in use."""
         return self._config
 
+    @property
+    def received(self) -> tuple[int, int, int]:
+        """Messages received so far: matches, left camera_info, right camera_info (cheap)."""
+        totals = self._totals
+        return totals["matches"], totals["camera_info0"], totals["camera_info1"]
+
     # -- events --------------------------------------------------------------------------------
 
     def _bucket(self, now: float) -> _Bucket:

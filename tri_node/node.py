@@ -332,6 +332,11 @@ class TriangulationNode(Node):
         """Period and thresholds of the diagnostics (the ``diagnostics.*`` parameters)."""
         return self._diagnostics.config
 
+    @property
+    def messages_received(self) -> tuple[int, int, int]:
+        """Messages received: matches, left camera_info, right camera_info (all, good or bad)."""
+        return self._diagnostics.received
+
     def diagnostics(self) -> DiagnosticsSnapshot:
         """Return what a ``/diagnostics`` message published now would say."""
         return self._diagnostics.snapshot()

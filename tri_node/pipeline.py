@@ -1037,7 +1037,8 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
             f"camera matrices (two distinct centres, rank 3) and the matches' shape",
         ) from err
 
-    finite_input = np.isfinite(x0).all(axis=1) & np.isfinite(x1).all(axis=1)
+    # Column by column: numpy's all(axis=1) over two columns is ten times slower.
+    finite_input = _finite_rows(x0) & _finite_rows(x1)
     points = result.points
     error = result.reprojection_error
     valid = result.in_front & result.valid & finite_input
@@ -1054,16 +1055,29 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped = output_dtype(extra_dtype, covariance=config.publish_covariance)
-    rows = slice(None) if config.keep_invalid else valid
-    out = np.zeros(int(np.count_nonzero(valid)) if not config.keep_invalid else n, dtype=dtype)
-    xyz = np.where(valid[:, None], points, np.nan)
+    all_valid = bool(valid.all())
+    # Rows of the core's arrays that are published: all of them, or only the valid ones.
+    rows: slice | NDArray[np.bool_] = slice(None) if config.keep_invalid or all_valid else valid
+    m = n if isinstance(rows, slice) else int(np.count_nonzero(valid))
+    # Every byte of ``out`` is written below (the layout is packed), so no zero-fill.
+    out = np.empty(m, dtype=dtype)
+    invalid_out = None if all_valid or not config.keep_invalid else ~valid
     for k, name in enumerate(("x", "y", "z")):
-        out[name] = xyz[rows, k]
+        column = out[name]
+        column[...] = points[rows, k]
+        if invalid_out is not None:
+            column[invalid_out] = np.nan
     out["reprojection_error"] = error[rows]
-    if config.publish_covariance and result.covariance is not None:
-        cov = np.where(valid[:, None, None], result.covariance, np.nan)
+    if config.publish_covariance:
+        cov = result.covariance
         for name, (i, j) in zip(COVARIANCE_FIELDS, _COVARIANCE_INDEX, strict=True):
-            out[name] = cov[rows, i, j]
+            column = out[name]
+            if cov is None:  # not expected: the core returns it when sigma_px is given
+                column[...] = np.nan
+                continue
+            column[...] = cov[rows, i, j]
+            if invalid_out is not None:
+                column[invalid_out] = np.nan
     if extra is not None and extra_dtype is not None:
         for name in extra_dtype.names or ():
             if name not in dropped:
@@ -1122,10 +1136,19 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         frame_id=frame.frame_id,
         points=out,
         valid=valid[rows].copy(),
-        is_dense=_is_dense(out),
+        # Invalid points published as NaN make the cloud non-dense without looking further.
+        is_dense=invalid_out is None and _is_dense(out),
         stats=stats,
         reports=tuple(reports),
     )
+
+
+def _finite_rows(x: NDArray[np.floating]) -> NDArray[np.bool_]:
+    """Rows of an (N, 2) array whose two entries are finite, shape (N,)."""
+    if x.ndim != 2 or x.shape[1] != 2:
+        return np.asarray(np.isfinite(x).all(axis=-1), dtype=bool).reshape(-1)
+    finite: NDArray[np.bool_] = np.isfinite(x[:, 0]) & np.isfinite(x[:, 1])
+    return finite
 
 
 def _is_dense(points: NDArray[np.void]) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal, get_args
 
 import numpy as np
@@ -165,6 +166,20 @@ def _solve(
     return X, ok, converged
 
 
+@lru_cache(maxsize=64)
+def _pair_fundamental(P0: bytes, P1: bytes) -> Array | None:
+    """Return the prepared F of two (3, 4) float64 cameras as bytes; None for a shared centre.
+
+    Cached, so that a node triangulating frame after frame of a fixed rig does this once.
+    """
+    F_raw = _fundamental_raw(np.frombuffer(P0).reshape(3, 4), np.frombuffer(P1).reshape(3, 4))
+    if not np.linalg.norm(F_raw) > BASELINE_TOL:
+        return None
+    F = prepare_fundamental(F_raw)
+    F.flags.writeable = False
+    return F
+
+
 def triangulate(
     P0: ArrayLike,
     P1: ArrayLike,
@@ -221,9 +236,8 @@ def triangulate(
     n = p0.shape[0]
     cameras = np.stack((A, B))
     observations = np.stack((p0, p1))
-    F_raw = _fundamental_raw(A, B)
-    if np.linalg.norm(F_raw) > BASELINE_TOL and n:
-        F = prepare_fundamental(F_raw)
+    F = _pair_fundamental(A.tobytes(), B.tobytes())
+    if F is not None and n:
         if np.isfinite(observations).all():
             X, ok, converged = _solve(A, B, F, p0, p1, method)
         else:

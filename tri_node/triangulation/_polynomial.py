@@ -148,26 +148,24 @@ def correct(F: Array, x0: Array, x1: Array, *, cost: Cost = "l2") -> Correction:
 SAMPLE = 1024
 
 
-def _normalising(u: Array, v: Array) -> NDArray[np.float64]:
-    """Similarity taking the points to centroid 0 and mean distance 1 (Hartley), (3, 3).
+def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
+    """Hartley similarity of the points as ``(k, cu, cv)``: ``x' = k (x - c)``.
 
-    Only the frame's conditioning depends on it, so an even sample of at most ``SAMPLE``
-    points stands in for all of them.
+    Centroid 0 and mean distance 1, but never magnifying (``k <= 1``: clustered points keep
+    pixel units). Only the frame's conditioning depends on it, so an even sample of at most
+    ``SAMPLE`` points stands in for all of them.
     """
     if u.shape[0] > SAMPLE:
         step = u.shape[0] // SAMPLE
         u, v = u[::step], v[::step]
     finite = np.isfinite(u) & np.isfinite(v)
-    if not finite.any():
-        return np.eye(3)
-    if finite.all():
-        cu, cv = float(np.mean(u)), float(np.mean(v))
-        spread = float(np.mean(np.hypot(u - cu, v - cv)))
-    else:
-        cu, cv = float(np.mean(u[finite])), float(np.mean(v[finite]))
-        spread = float(np.mean(np.hypot(u[finite] - cu, v[finite] - cv)))
-    k = 1.0 / max(spread, 1.0)  # never magnify: clustered points keep pixel units
-    return np.array([[k, 0.0, -k * cu], [0.0, k, -k * cv], [0.0, 0.0, 1.0]])
+    if not finite.all():
+        u, v = u[finite], v[finite]
+    if u.shape[0] == 0:
+        return 1.0, 0.0, 0.0
+    cu, cv = float(u.mean()), float(v.mean())
+    spread = float(np.hypot(u - cu, v - cv).mean())
+    return 1.0 / max(spread, 1.0), cu, cv
 
 
 def conditioned_epipoles(
@@ -185,12 +183,15 @@ def conditioned_epipoles(
     e0, e1 : ndarray, shape (3,)
         Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
     """
-    T0 = _normalising(u0, v0)
-    T1 = _normalising(u1, v1)
-    Fn = np.linalg.inv(T1).T @ F @ np.linalg.inv(T0)
-    n0, n1 = epipoles(Fn / np.linalg.norm(Fn))
-    e0 = np.linalg.solve(T0, n0)
-    e1 = np.linalg.solve(T1, n1)
+    k0, cu0, cv0 = _normalising(u0, v0)
+    k1, cu1, cv1 = _normalising(u1, v1)
+    # With T = [[k, 0, -k cu], [0, k, -k cv], [0, 0, 1]]: Fn = T1^-T F T0^-1.
+    inv0 = np.array([[1.0 / k0, 0.0, cu0], [0.0, 1.0 / k0, cv0], [0.0, 0.0, 1.0]])
+    inv1 = np.array([[1.0 / k1, 0.0, cu1], [0.0, 1.0 / k1, cv1], [0.0, 0.0, 1.0]])
+    Fn = inv1.T @ F @ inv0
+    n0, n1 = epipoles(Fn)
+    e0 = inv0 @ n0
+    e1 = inv1 @ n1
     return e0 / np.linalg.norm(e0), e1 / np.linalg.norm(e1)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,8 +60,14 @@ class Triangulation:
     @cached_property
     def _projections(self) -> NDArray[np.float64]:
         """Homogeneous reprojections, shape (V, N, 3)."""
-        proj: NDArray[np.float64] = np.einsum("vij,nj->vni", self.cameras, self.points_h)
+        proj: NDArray[np.float64] = self.points_h @ self.cameras.transpose(0, 2, 1)
         return proj
+
+    @cached_property
+    def _seen(self) -> NDArray[np.bool_]:
+        """Which view observed which point, shape (V, N)."""
+        obs = self.observations
+        return np.isfinite(obs[..., 0]) & np.isfinite(obs[..., 1])
 
     @cached_property
     def reprojection_error(self) -> NDArray[np.float64]:
@@ -75,7 +81,7 @@ class Triangulation:
             du = proj[..., 0] / proj[..., 2] - self.observations[..., 0]
             dv = proj[..., 1] / proj[..., 2] - self.observations[..., 1]
         sq = du * du + dv * dv
-        seen = np.isfinite(self.observations).all(axis=2)
+        seen = self._seen
         count = seen.sum(axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
             rms = np.sqrt(np.where(seen, sq, 0.0).sum(axis=0) / count)
@@ -90,12 +96,12 @@ class Triangulation:
         cameras in any frame; there it tells on which side of each camera's principal plane the
         point lies relative to the frame's plane at infinity.
         """
-        det_sign = np.sign(np.linalg.det(self.cameras[:, :, :3]))
-        depth = det_sign[:, None] * self._projections[..., 2] * self.points_h[:, 3][None, :]
+        facts = _camera_facts(self.cameras.tobytes(), self.cameras.shape[0])
+        depth = facts.det_sign[:, None] * self._projections[..., 2] * self.points_h[:, 3][None, :]
         # A point on a camera's principal plane (its centre included) has depth 0 up to
         # rounding: it is not in front. points_h has unit norm, so the scale is |P row 3|.
-        floor = 1e-12 * np.linalg.norm(self.cameras[:, 2, :], axis=1)[:, None]
-        seen = np.isfinite(self.observations).all(axis=2)
+        floor = 1e-12 * facts.row3_norm[:, None]
+        seen = self._seen
         ok = np.where(seen, depth > floor, True).all(axis=0)
         return ok & self.valid
 
@@ -106,14 +112,14 @@ class Triangulation:
         Rays run from each finite camera centre that observed the point to the point; NaN where
         a camera centre is at infinity, the point is invalid, or fewer than two views saw it.
         """
-        centres = np.array([_null_vector(P) for P in self.cameras])
+        centres = _camera_facts(self.cameras.tobytes(), self.cameras.shape[0]).centres
         if np.any(np.abs(centres[:, 3]) <= INFINITY_TOL):
             return np.full(len(self), np.nan)
         c = centres[:, :3] / centres[:, 3:]
         rays = self.points[None, :, :] - c[:, None, :]
         with np.errstate(invalid="ignore", divide="ignore"):
             rays /= np.linalg.norm(rays, axis=2, keepdims=True)
-        seen = np.isfinite(self.observations).all(axis=2)
+        seen = self._seen
         rays[~seen] = np.nan
         best = np.full(len(self), np.nan)
         views = len(self.cameras)
@@ -123,6 +129,29 @@ class Triangulation:
                 angle = np.degrees(np.arccos(cosang))
                 best = np.fmax(best, angle)
         return best
+
+
+@dataclass(frozen=True)
+class _CameraFacts:
+    """What the derived fields need from the cameras alone, each of length V."""
+
+    det_sign: NDArray[np.float64]
+    row3_norm: NDArray[np.float64]
+    centres: NDArray[np.float64]
+
+
+@lru_cache(maxsize=64)
+def _camera_facts(cameras: bytes, views: int) -> _CameraFacts:
+    """Sign of det M, |P row 3| and the homogeneous centre of each camera (cached per rig)."""
+    Ps = np.frombuffer(cameras).reshape(views, 3, 4)
+    facts = _CameraFacts(
+        det_sign=np.sign(np.linalg.det(Ps[:, :, :3])),
+        row3_norm=np.linalg.norm(Ps[:, 2, :], axis=1),
+        centres=np.array([_null_vector(P) / np.linalg.norm(_null_vector(P)) for P in Ps]),
+    )
+    for array in (facts.det_sign, facts.row3_norm, facts.centres):
+        array.flags.writeable = False
+    return facts
 
 
 def _null_vector(P: NDArray[np.float64]) -> NDArray[np.float64]:

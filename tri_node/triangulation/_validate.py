@@ -6,6 +6,8 @@ that the numerical code behind them can assume float64 arrays of the right shape
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -47,12 +49,22 @@ def as_camera(P: ArrayLike, name: str = "P") -> NDArray[np.float64]:
         raise ValueError(f"{name} must have shape (3, 4), got {camera.shape}")
     if not np.all(np.isfinite(camera)):
         raise ValueError(f"{name} has non-finite entries")
-    singular = np.linalg.svd(camera, compute_uv=False)
+    singular = _singular_values(camera.tobytes())
     if not singular[0] > 0 or singular[2] <= RANK_TOL * singular[0]:
         raise ValueError(
             f"{name} must have rank 3, got singular values {np.array2string(singular, precision=3)}"
         )
     return camera
+
+
+@lru_cache(maxsize=128)
+def _singular_values(camera: bytes) -> NDArray[np.float64]:
+    """Singular values of a (3, 4) float64 camera given as bytes (cached: rigs rarely change)."""
+    values = np.asarray(
+        np.linalg.svd(np.frombuffer(camera).reshape(3, 4), compute_uv=False), dtype=np.float64
+    )
+    values.flags.writeable = False
+    return values
 
 
 def as_cameras(Ps: ArrayLike, name: str = "Ps") -> NDArray[np.float64]:

@@ -1,0 +1,292 @@
+"""Smoke tests of ``tri_node bench node`` and ``tri_node bench replay`` (no timing asserted).
+
+The node benchmark runs for real (``--quick``: two tiny sizes, one short round) with its own
+child processes over DDS; the tests check that every row is there with positive numbers, that
+no frame was lost with reliable QoS, and the helpers the numbers rest on (stamps in the
+serialised messages, the QoS override parameters, the replay's baseline). The last section pins
+the behaviour of the per-frame path that the speed work of issue 6 rewrote (NaN placement,
+``is_dense``, the point-layout cache of ``read_points``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+from numpy.typing import NDArray
+
+from msg_adapters import Matches, PointCloudError, read_points
+from tri_node import bagio, bench_node, bench_replay
+from tri_node.pipeline import Frame, PipelineConfig, process_frame
+from tri_node.triangulation import triangulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str], tmp_path: Path) -> tuple[str, dict[str, object]]:
+    out = tmp_path / "result.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "tri_node", "bench", *args, "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+        cwd=ROOT,
+        env=dict(os.environ),
+    )
+    assert done.returncode == 0, f"bench failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
+    return done.stdout, json.loads(out.read_text())
+
+
+def _rows(stdout: str, columns: int) -> list[list[str]]:
+    rows = []
+    for line in stdout.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) == columns and re.fullmatch(r"[\d,]+", cells[0]):
+            rows.append(cells)
+    return rows
+
+
+def _number(cell: str) -> float:
+    return float(cell.replace(",", ""))
+
+
+# -- tri_node bench node --quick --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def node_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, object]]:
+    return _run(["node", "--quick"], tmp_path_factory.mktemp("bench_node"))
+
+
+def test_quick_run_has_a_row_per_size_and_process_with_positive_numbers(
+    node_run: tuple[str, dict[str, object]],
+) -> None:
+    stdout, _ = node_run
+    rows = _rows(stdout, 9)
+    seen = {(int(_number(r[0])), r[1]) for r in rows}
+    assert seen == {(n, t) for n in bench_node.QUICK_SIZES for t in bench_node.TARGETS}, stdout
+    for row in rows:
+        fps, p50, p99, cpu, driver_cpu, frames, lost = map(_number, row[2:])
+        assert fps > 0 and p50 > 0 and p99 >= p50 and cpu > 0 and driver_cpu > 0
+        assert frames >= 2 * bench_node.MIN_FRAMES  # a throughput and a latency loop
+        assert lost == 0, f"reliable QoS lost frames:\n{stdout}"
+
+
+def test_quick_run_reports_the_ratio_of_node_to_relay(
+    node_run: tuple[str, dict[str, object]],
+) -> None:
+    stdout, report = node_run
+    ratios = {int(_number(r[0])): r for r in _rows(stdout, 6)}
+    assert set(ratios) == set(bench_node.QUICK_SIZES)
+    results = report["results"]
+    assert isinstance(results, list)
+    fps = {(r["target"], r["n"]): r["fps"] for r in results}
+    for n, row in ratios.items():
+        assert _number(row[3]) == pytest.approx(fps[("node", n)] / fps[("relay", n)], abs=0.006)
+
+
+def test_quick_run_json_holds_every_latency_and_the_settings(
+    node_run: tuple[str, dict[str, object]],
+) -> None:
+    _, report = node_run
+    settings = report["settings"]
+    assert isinstance(settings, dict)
+    assert settings["reliable"] is True and settings["rounds"] == 1
+    for r in report["results"]:  # type: ignore[attr-defined]
+        (thr,) = r["throughput"]
+        (lat,) = r["latency"]
+        assert thr["window"] == bench_node.DEFAULT_WINDOW and lat["window"] == 1
+        assert len(lat["latencies_s"]) == lat["received"] >= bench_node.MIN_FRAMES
+        assert thr["sent"] == thr["received"] + thr["lost"]
+        assert r["latency_p50_ms"] == pytest.approx(1e3 * np.median(lat["latencies_s"]))
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+
+def test_stamp_patch_round_trips_through_the_serialised_message() -> None:
+    x = np.array([[1.0, 2.0], [3.0, 4.0]])
+    template = bench_node.matches_template(x, x + 1)
+    for seq in (0, 1, 999, 123_456):
+        assert bench_node.frame_of(bench_node.stamp_message(template, seq)) == seq
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    msg = deserialize_message(bench_node.stamp_message(template, 7), PointCloud2)
+    stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    assert stamp == bench_node.START_NS + 7 * 1_000_000
+    assert msg.width == 2 and [f.name for f in msg.fields] == ["u0", "v0", "u1", "v1", "id"]
+
+
+def test_params_file_overrides_the_qos_of_both_topics_of_the_node(tmp_path: Path) -> None:
+    P = np.hstack((np.eye(3), np.zeros((3, 1))))
+    path = bench_node.params_file(
+        tmp_path / "node.yaml", "node", reliable=True, depth=7, cameras=(P, P), method="midpoint"
+    )
+    params = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
+    assert params["method"] == "midpoint"
+    assert params["left_p"] == P.ravel().tolist()
+    ns = bench_node.namespace("node")
+    overrides = params["qos_overrides"]
+    assert overrides[f"{ns}/matches"]["subscription"] == {
+        "history": "keep_last",
+        "depth": 7,
+        "reliability": "reliable",
+    }
+    assert overrides[f"{ns}/points"]["publisher"]["reliability"] == "reliable"
+    relay = yaml.safe_load(
+        bench_node.params_file(
+            tmp_path / "relay.yaml", "relay", reliable=False, depth=3, cameras=(P, P), method="x"
+        ).read_text()
+    )["/**"]["ros__parameters"]
+    assert "left_p" not in relay
+    assert (
+        relay["qos_overrides"][f"{bench_node.namespace('relay')}/matches"]["subscription"][
+            "reliability"
+        ]
+        == "best_effort"
+    )
+
+
+def test_bad_options_are_usage_errors() -> None:
+    assert bench_node.main(["--window", "0"]) == 2
+    assert bench_node.main(["--duration", "-1"]) == 2
+    assert bench_replay.main(["--frames", "1.5"]) == 2
+
+
+# -- tri_node bench replay --quick ------------------------------------------------------------
+
+
+def test_replay_quick_run_reports_every_job_and_the_ratio(tmp_path: Path) -> None:
+    stdout, report = _run(["replay", "--quick"], tmp_path)
+    jobs = {r["job"]: r for r in report["results"]}  # type: ignore[attr-defined]
+    assert list(jobs) == list(bench_replay.JOBS)
+    for job in bench_replay.JOBS:
+        assert jobs[job]["wall_median_s"] > 0
+        assert f"| {job} |" in stdout
+    ratio = (
+        jobs[bench_replay.REPLAY]["wall_median_s"] / jobs[bench_replay.READ_WRITE]["wall_median_s"]
+    )
+    assert f"replay / read + write = {ratio:.2f}" in stdout
+
+
+def test_read_write_baseline_writes_every_matches_message_unchanged(tmp_path: Path) -> None:
+    bag = tmp_path / "in"
+    bench_replay.generate_bag(bag, frames=4, matches=50, seed=1)
+    for decode in (False, True):
+        out = tmp_path / f"out_{decode}"
+        assert bench_replay.read_write(bag, out, decode=decode) == 4 * 3
+        with bagio.BagReader(bag) as src, bagio.BagReader(out) as dst:
+            originals = [m.data for m in src.messages(["matches"])]
+            copies = [m.data for m in dst.messages(["points"])]
+        assert copies == originals
+
+
+# -- the per-frame path after the speed work: same output as before ---------------------------
+
+
+def _mixed_frame(n: int = 60) -> tuple[Frame[Matches], NDArray[np.bool_]]:
+    """Build a frame where some matches are non-finite and some points lie behind a camera."""
+    from tri_node.bench import make_scene
+
+    scene = make_scene(n, rng=np.random.default_rng(5))
+    x0, x1 = scene.x0.copy(), scene.x1.copy()
+    x0[3, 1] = np.nan
+    x1[10, 0] = np.inf
+    x0[20:25], x1[20:25] = x1[20:25].copy(), x0[20:25].copy()  # swapped: behind or off
+    extra = np.zeros(n, dtype=[("id", np.uint32), ("score", np.float32)])
+    extra["id"] = np.arange(n)
+    extra["score"] = np.linspace(0.0, 1.0, n)
+    matches = Matches(x0=x0, x1=x1, extra=extra)
+    result = triangulate(scene.P0, scene.P1, x0, x1, sigma_px=0.5)
+    finite = np.isfinite(x0).all(axis=1) & np.isfinite(x1).all(axis=1)
+    valid = result.valid & result.in_front & finite
+    return Frame(7, scene.P0, scene.P1, "cam", matches, (None, None)), valid
+
+
+@pytest.mark.parametrize("covariance", [False, True])
+def test_invalid_points_are_nan_in_every_computed_field_when_kept(covariance: bool) -> None:
+    frame, valid = _mixed_frame()
+    assert 0 < valid.sum() < valid.size
+    config = PipelineConfig(keep_invalid=True, publish_covariance=covariance, pixel_sigma=0.5)
+    out = process_frame(frame, config)
+    result = triangulate(frame.P0, frame.P1, frame.matches.x0, frame.matches.x1, sigma_px=0.5)
+    np.testing.assert_array_equal(out.valid, valid)
+    names = ["x", "y", "z"] + (["cov_xx", "cov_yz", "cov_zz"] if covariance else [])
+    for name in names:
+        assert np.isnan(out.points[name][~valid]).all(), name
+        assert np.isfinite(out.points[name][valid]).all(), name
+    np.testing.assert_array_equal(
+        out.points["x"][valid], result.points[valid, 0].astype(np.float32)
+    )
+    if covariance:
+        assert result.covariance is not None
+        np.testing.assert_array_equal(
+            out.points["cov_yz"][valid], result.covariance[valid, 1, 2].astype(np.float32)
+        )
+    np.testing.assert_array_equal(out.points["id"], np.arange(valid.size))
+    assert not out.is_dense
+
+
+def test_dropping_invalid_points_keeps_the_valid_rows_in_order_and_dense() -> None:
+    frame, valid = _mixed_frame()
+    out = process_frame(frame, PipelineConfig(keep_invalid=False, publish_covariance=True))
+    assert out.points.shape == (int(valid.sum()),)
+    np.testing.assert_array_equal(out.points["id"], np.flatnonzero(valid))
+    assert out.valid.all() and out.is_dense
+    assert out.stats.n_nonfinite == 2 and out.stats.n_valid == int(valid.sum())
+
+
+def test_a_nan_in_a_carried_field_makes_an_all_valid_cloud_not_dense() -> None:
+    frame, _ = _mixed_frame()
+    x0, x1 = frame.matches.x0[:3], frame.matches.x1[:3]  # all three rows are valid
+    extra = frame.matches.extra[:3].copy()
+    clean = Frame(1, frame.P0, frame.P1, "cam", Matches(x0, x1, extra), (None, None))
+    assert process_frame(clean, PipelineConfig()).is_dense
+    extra["score"][1] = np.nan
+    dirty = Frame(1, frame.P0, frame.P1, "cam", Matches(x0, x1, extra), (None, None))
+    out = process_frame(dirty, PipelineConfig())
+    assert out.valid.all() and not out.is_dense
+
+
+def _fake_cloud(fields: Any, data: bytes = b"\0" * 8) -> SimpleNamespace:
+    return SimpleNamespace(
+        header=None,
+        height=1,
+        width=2,
+        fields=fields,
+        is_bigendian=False,
+        point_step=4,
+        row_step=8,
+        data=data,
+        is_dense=True,
+    )
+
+
+def test_layout_cache_never_lets_an_invalid_field_through() -> None:
+    good = [SimpleNamespace(name="x", offset=0, datatype=7, count=1)]
+    assert read_points(_fake_cloud(good)).dtype.names == ("x",)
+    for offset, count in ((0.0, 1), (0, True), (False, 1)):  # equal to the cached values
+        bad = [SimpleNamespace(name="x", offset=offset, datatype=7, count=count)]
+        with pytest.raises(PointCloudError, match="must be an integer"):
+            read_points(_fake_cloud(bad))
+
+
+def test_fields_given_as_an_iterator_are_read_once_and_fully() -> None:
+    fields = [
+        SimpleNamespace(name="a", offset=0, datatype=4, count=1),
+        SimpleNamespace(name="b", offset=2, datatype=2, count=2),
+    ]
+    from_list = read_points(_fake_cloud(fields))
+    from_iter = read_points(_fake_cloud(iter(fields)))
+    assert from_iter.dtype == from_list.dtype and from_iter.dtype.names == ("a", "b")
