@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import numpy.typing as npt
 
@@ -60,7 +62,7 @@ def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
             "camera_info.p is all zeros: the camera is uncalibrated; calibrate it or set the "
             "left_p/right_p parameters"
         )
-    singular_values = np.linalg.svd(P, compute_uv=False)
+    singular_values = _singular_values(P.tobytes())
     tolerance = singular_values[0] * max(P.shape) * np.finfo(np.float64).eps
     rank = int(np.count_nonzero(singular_values > tolerance))
     if rank < 3:
@@ -69,3 +71,13 @@ def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
             f"(singular values {singular_values.tolist()}): {P.ravel().tolist()}"
         )
     return P
+
+
+@lru_cache(maxsize=64)
+def _singular_values(matrix: bytes) -> npt.NDArray[np.float64]:
+    """Singular values of a 3x4 float64 matrix given as bytes (a rig's cameras rarely change)."""
+    values = np.asarray(
+        np.linalg.svd(np.frombuffer(matrix).reshape(3, 4), compute_uv=False), dtype=np.float64
+    )
+    values.flags.writeable = False
+    return values
