@@ -288,6 +288,9 @@ def test_key_values_are_stable_and_list_every_reason() -> None:
             assert f"dropped: {problem.value}" in values
     for problem in FLAG_PROBLEMS:
         assert f"flagged: {problem.value}" in values
+    assert values["dropped: internal_error"] == "0"
+    with pytest.raises(ValueError, match="reason must be one of"):
+        diag.dropped(Problem.NONFINITE_MATCHES, 0)  # a flag, never a drop
     assert values["matches received"] == "30"
     assert values["dropped: malformed_matches"] == "10"
     assert values["frames published"] == "20"
@@ -525,3 +528,40 @@ def test_diagnostics_parameters_are_read_only_and_checked(
                 parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()],
             )
         assert next(iter(bad)) in str(info.value) or "drop_error_fraction" in str(info.value)
+
+
+def test_an_unexpected_error_is_counted_and_spares_the_other_frames(
+    session: RosSession,
+    feeder: Feeder,
+    start_node: StartNode,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A bug in one frame costs that frame only, counted as ``internal_error``.
+
+    The error is injected here (the core had a real one, pinned in test_fuzz_core.py). The other
+    frame completed by the same camera_info is published, and the loss is logged as an error.
+    """
+    import tri_node.node as node_module
+
+    first, second = next_stamp(), next_stamp()
+    real = node_module.process_frame
+
+    def flaky(frame: Any, config: Any) -> Any:
+        if frame.stamp_ns == first:
+            raise ZeroDivisionError("float division by zero")
+        return real(frame, config)
+
+    monkeypatch.setattr(node_module, "process_frame", flaky)
+    node = start_node(camera_sync="latest")
+    for stamp in (first, second):  # both wait: no camera_info yet
+        send_bad(feeder, matches_message(stamp, SCENE.x0, SCENE.x1))
+    assert node.diagnostics().waiting == 2
+    feeder.left.publish(camera_info_message(SCENE.P0, stamp_ns=1, frame_id="cam"))
+    feeder.right.publish(camera_info_message(SCENE.P1, stamp_ns=1, frame_id="cam"))
+    assert feeder.cloud_for(second) is not None
+    assert feeder.clouds_for(first) == []
+    snap = node.diagnostics()
+    assert snap.dropped["internal_error"] == 1 and snap.frames_published == 1
+    assert snap.matches_received == snap.frames_published + snap.frames_dropped + snap.waiting
+    log = feeder.log_with("unexpected ZeroDivisionError", str(first))
+    assert log is not None and log.level == 40 and "please report" in log.msg

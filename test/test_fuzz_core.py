@@ -10,9 +10,10 @@ Invariants, for arbitrary arguments of arbitrary shape, dtype and value:
   front of the cameras a finite reprojection error;
 * N = 0 works everywhere.
 
-Finite values are drawn up to ``LARGE`` (1e150) in magnitude: beyond that the core has known
-bugs, pinned at the end as strict xfails (each names the input, the expected and the actual
-behaviour) for the owner of ``tri_node/triangulation`` to fix; raise ``LARGE`` when they are.
+Finite values are drawn up to ``LARGE`` = 3.4e38 in magnitude, the largest FLOAT32 (what a
+FLOAT32 matches cloud can carry): from about 1e70 on the core has known bugs, pinned at the end
+as strict xfails (each names the input, the expected and the actual behaviour) for the owner of
+``tri_node/triangulation`` to fix; raise ``LARGE`` when they are.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ odd_dtypes = st.sampled_from(
     [np.bool_, np.complex128, np.object_, np.str_, np.bytes_, "datetime64[s]", "timedelta64[s]"]
 )
 #: Largest finite magnitude drawn (see the module docstring).
-LARGE = 1e150
+LARGE = 3.4e38
 wild_floats = st.one_of(
     st.floats(min_value=-LARGE, max_value=LARGE),
     st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e-320, LARGE, -LARGE, 1e-154]),
@@ -290,8 +291,10 @@ def test_empty_input_works_for_every_method(method: Method) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Found by the fuzzing: inputs the core does not yet reject with a ValueError (issue 7)
+# Found by the fuzzing: inputs the core does not handle yet (behaviour as of commit 7ea9ae6)
 # --------------------------------------------------------------------------------------------
+# Without ``raises=``: each stays an expected failure whatever form the bug takes, and turns into
+# a failure (XPASS, strict) once fixed, so that its marker is removed.
 
 X = np.array([[0.1, 0.2]])
 X1 = np.array([[0.2, 0.2]])
@@ -312,9 +315,9 @@ def raises_value_error(call: Callable[[], object]) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    raises=TypeError,
-    reason="triangulate(..., sigma_px='1') raises numpy's TypeError from np.isfinite instead of "
-    "ValueError('sigma_px must be a positive finite number of pixels')",
+    reason="triangulate(P0, P1, x0, x1, sigma_px='1') raises numpy's TypeError ('ufunc isfinite "
+    "not supported') from _result.py instead of ValueError('sigma_px must be a positive finite "
+    "number of pixels')",
 )
 def test_regression_string_sigma_is_a_value_error() -> None:
     raises_value_error(lambda: triangulate(P0, P1, X, X1, sigma_px="1"))  # type: ignore[arg-type]
@@ -322,9 +325,9 @@ def test_regression_string_sigma_is_a_value_error() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    raises=OverflowError,
-    reason="triangulate(..., sigma_px=1e300) passes validation, then sigma_px**2 raises "
-    "OverflowError (34, 'Numerical result out of range') in _result._covariance",
+    reason="triangulate(P0, P1, x0, x1, sigma_px=1e300) passes validation, then sigma_px**2 "
+    "raises OverflowError (34, 'Numerical result out of range') in _result.py; expected "
+    "ValueError or an inf covariance",
 )
 def test_regression_huge_sigma_is_a_value_error_or_works() -> None:
     with warnings.catch_warnings():
@@ -338,20 +341,27 @@ def test_regression_huge_sigma_is_a_value_error_or_works() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    raises=np.linalg.LinAlgError,
-    reason="correct_matches(F, x0, x1) with a finite F of huge entries (np.full((3, 3), 1e308)) "
-    "raises LinAlgError('SVD did not converge'): the scaling in _polynomial overflows; expected "
-    "ValueError (or a scale-invariant result)",
+    reason="correct_matches(np.full((3, 3), 1e308), x0, x1) (a finite F, rank 1) returns NaN "
+    "corrected points instead of ValueError('F must have rank 2') (earlier it raised "
+    "LinAlgError('SVD did not converge')): the scaling overflows before the rank check",
 )
-def test_regression_huge_f_is_a_value_error() -> None:
-    raises_value_error(lambda: correct_matches(np.full((3, 3), 1e308), X, X1))
+def test_regression_huge_f_is_rejected_or_gives_finite_points() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            y0, y1 = correct_matches(np.full((3, 3), 1e308), X, X1)
+        except np.linalg.LinAlgError:
+            raise
+        except ValueError:
+            return
+    assert np.isfinite(y0).all() and np.isfinite(y1).all()
 
 
 @pytest.mark.xfail(
     strict=True,
-    raises=np.linalg.LinAlgError,
-    reason="correct_matches(F, x0, x1) with F = diag(0, 0, 1e-300) (finite, not zero, rank 1) "
-    "raises LinAlgError('SVD did not converge') instead of ValueError('F must have rank 2')",
+    reason="correct_matches(np.diag([0, 0, 1e-300]), x0, x1) (finite, not zero, rank 1) raises "
+    "LinAlgError('SVD did not converge') from _fundamental.py instead of ValueError('F must "
+    "have rank 2')",
 )
 def test_regression_tiny_rank_one_f_is_a_value_error() -> None:
     raises_value_error(lambda: correct_matches(np.diag([0.0, 0.0, 1e-300]), X, X1))
@@ -359,9 +369,9 @@ def test_regression_tiny_rank_one_f_is_a_value_error() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="fundamental_from_projections(1e-320 * eye(3, 4), P1) passes the rank check (all "
-    "singular values 1e-320, relative test) and returns an all-NaN F; expected ValueError "
-    "(subnormal camera) or a finite unit-norm F",
+    reason="fundamental_from_projections(1e-320 * np.eye(3, 4), P1) passes the rank check (all "
+    "singular values 1e-320, a relative test) and returns an all-NaN F; expected ValueError "
+    "(a subnormal camera) or a finite unit-norm F",
 )
 def test_regression_subnormal_camera_gives_no_nan_fundamental() -> None:
     with warnings.catch_warnings():
@@ -382,11 +392,11 @@ def demo_rows() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="one finite but absurd match (x0[7] = (1e160, 1e160), the other 49 from "
+    reason="one finite but absurd match (x0[7] = (1e160, 1e160); the other 49 rows from "
     "demo_scene(default_rng(0), n=50)) makes triangulate(method='polynomial') return "
-    "valid=False for all 50 rows (49 expected valid): the shared conditioning frame of the call "
-    "is poisoned by the outlier (from about 1e156 px; poly_abs too). A FLOAT64 matches cloud "
-    "with one corrupt value loses the whole frame",
+    "valid=False for all 50 rows (49 expected valid): the call's shared conditioning frame is "
+    "poisoned by the outlier (from about 1e156 px; poly_abs too). A FLOAT64 matches cloud with "
+    "one corrupt value loses the whole frame",
 )
 def test_regression_one_huge_match_does_not_invalidate_the_others() -> None:
     A, B, x0, x1 = demo_rows()
@@ -399,12 +409,12 @@ def test_regression_one_huge_match_does_not_invalidate_the_others() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    raises=np.linalg.LinAlgError,
-    reason="one match at x0[7] = (1.7e308, 1.7e308) (finite) among 49 good ones makes "
-    "triangulate(method='polynomial' | 'poly_abs' | 'lindstrom') raise LinAlgError('Singular "
-    "matrix') from _polynomial.conditioned_epipoles (np.linalg.inv of the normalising "
-    "transform); expected that row invalid. The node then drops the frame as "
-    "triangulation_failed (LinAlgError is a ValueError)",
+    reason="one match x0[7] = (1.7e308, 1.7e308) (finite) among the 49 good rows of "
+    "demo_scene(default_rng(0), n=50) makes triangulate(method='polynomial') raise "
+    "ZeroDivisionError('float division by zero') at _polynomial.py:189 (before 7ea9ae6: "
+    "LinAlgError('Singular matrix') in conditioned_epipoles). ZeroDivisionError is not a "
+    "ValueError: the node's process_frame does not catch it, its last-resort handler logs it as "
+    "a bug and the frame is lost. Expected: that row invalid, the others valid",
 )
 def test_regression_one_max_float_match_does_not_raise() -> None:
     A, B, x0, x1 = demo_rows()
@@ -413,3 +423,18 @@ def test_regression_one_max_float_match_does_not_raise() -> None:
         warnings.simplefilter("ignore", RuntimeWarning)
         res = triangulate(A, B, x0, x1)
     assert not res.valid[7] and np.count_nonzero(res.valid) == 49
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="a single match x0 = (1e70, 0), x1 = (1, 1) with P0 = [I | (0, 0, 0.25)], "
+    "P1 = [I | (-1, 0, 0)] makes triangulate(method='poly_abs') raise LinAlgError ('Array must "
+    "not contain infs or NaNs', _polynomial.py:585; at 1e110 polynomial, iterative_* and "
+    "lindstrom too); expected: that row invalid, no exception",
+)
+def test_regression_a_1e70_pixel_does_not_raise() -> None:
+    A = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.25]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = triangulate(A, P1, [[1e70, 0.0]], [[1.0, 1.0]], method="poly_abs")
+    assert res.valid.shape == (1,)

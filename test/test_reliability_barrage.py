@@ -36,7 +36,7 @@ from ros_helpers import RosSession, cloud_array, matches_message, next_stamp, ns
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from tri_node.demo import camera_info_message, demo_scene
-from tri_node.node import NODE_NAME, WARN_THROTTLE_SEC, TriangulationNode
+from tri_node.node import WARN_THROTTLE_SEC, TriangulationNode
 from tri_node.pipeline import Problem
 from tri_node.triangulation import triangulate
 
@@ -46,6 +46,8 @@ DEPTH = 500
 RELIABLE = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 #: Malformed messages the barrage must send at least (the issue's figure).
 AT_LEAST = 10_000
+#: Name of the node under test.
+TARGET = "barraged_node"
 
 Maker = Callable[[int], PointCloud2]
 
@@ -305,7 +307,10 @@ def outcome(session: RosSession) -> Outcome:
         for policy, value in (("reliability", "reliable"), ("depth", DEPTH))
     ]
     overrides.append(Parameter("qos_overrides./points.publisher.depth", value=DEPTH))
-    node = session.add(TriangulationNode(context=session.context, parameter_overrides=overrides))
+    # Its own name: /rosout routes logs by logger name, shared with other modules' nodes.
+    node = session.add(
+        TriangulationNode(TARGET, context=session.context, parameter_overrides=overrides)
+    )
     barrage = Barrage(session, node)
     barrage.wait_connected()
     started = time.monotonic()
@@ -394,7 +399,7 @@ def test_the_node_never_hit_an_unexpected_error_and_still_works(
     outcome: Outcome, session: RosSession
 ) -> None:
     barrage = outcome.barrage
-    mine = [log for log in barrage.logs if log.name == NODE_NAME]
+    mine = [log for log in barrage.logs if log.name == TARGET]
     assert [log.msg for log in mine if log.level >= 40] == []  # no error, no fatal
     stamp = next_stamp()
     before = len(barrage.clouds)
@@ -409,7 +414,7 @@ def test_warnings_are_throttled(outcome: Outcome) -> None:
     logged = Counter(
         log.msg.split("]", 1)[0] + "]"
         for log in outcome.barrage.logs
-        if log.name == NODE_NAME and log.level == 30
+        if log.name == TARGET and log.level == 30
     )
     periods = outcome.seconds / WARN_THROTTLE_SEC
     assert logged, "no warning at all"

@@ -61,9 +61,9 @@ def leftovers(directory: Path, *keep: str) -> list[str]:
 
 
 def assert_readable(bag: Path) -> int:
-    """Open a bag and read every message of it; return the number of clouds."""
+    """Open a bag and decode every cloud in it (BagError if it is corrupt); count them."""
     with bagio.BagReader(bag, require=["points"]) as reader:
-        return sum(1 for m in reader.messages(["points"]) if m.decode().width >= 0)
+        return sum(1 for m in reader.messages(["points"]) if m.decode() is not None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -177,8 +177,8 @@ def test_sigint_during_a_replay_leaves_a_valid_bag_or_nothing(
     assert status != 0
     left = leftovers(tmp_path)
     assert left in ([], ["out"]), left
-    if left:
-        assert assert_readable(out) >= 0
+    if left:  # then complete: the bag is renamed into place only once it is finished
+        assert assert_readable(out) == 300
 
 
 @pytest.mark.xfail(
@@ -224,6 +224,12 @@ def session() -> Iterator[RosSession]:
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_the_node_exits_cleanly_on_signals_under_load(session: RosSession, signum: int) -> None:
+    """Regression: SIGINT while rclpy converted an incoming message gave a RuntimeError.
+
+    rclpy's KeyboardInterrupt, raised inside ``take_message``, surfaced as ``RuntimeError:
+    Unable to convert call argument '0' to Python object`` and a traceback with status 1 (seen
+    in about one run in ten with both cores busy). ``main`` now handles the signals itself.
+    """
     namespace = f"busy_{os.getpid()}_{int(signum)}"
     process = subprocess.Popen(
         [sys.executable, "-m", "tri_node.node", "--ros-args", "-r", f"__ns:=/{namespace}"],

@@ -35,7 +35,9 @@ from tri_node.pipeline import Problem
 
 __all__ = [
     "DIAGNOSTICS_PARAMETERS",
+    "DROP_REASONS",
     "FLAG_PROBLEMS",
+    "INTERNAL_ERROR",
     "DiagnosticsConfig",
     "DiagnosticsSnapshot",
     "DiagnosticsTracker",
@@ -47,6 +49,13 @@ FLAG_PROBLEMS: tuple[Problem, ...] = (
     Problem.NONFINITE_MATCHES,
     Problem.NO_VALID_POINTS,
     Problem.FIELD_COLLISION,
+)
+#: Drop reason of a message lost to an unexpected exception (a bug, logged as an error).
+INTERNAL_ERROR = "internal_error"
+#: Every reason a matches message can be dropped for, in the order they are listed.
+DROP_REASONS: tuple[str, ...] = (
+    *(p.value for p in Problem if p not in FLAG_PROBLEMS[:2]),
+    INTERNAL_ERROR,
 )
 #: Number of buckets the window is split into (the resolution of the windowed counts).
 _BUCKETS = 20
@@ -158,8 +167,9 @@ class DiagnosticsSnapshot:
         Camera_info messages ignored for an unusable ``P`` (total).
     frames_published : int
         Clouds published (total).
-    dropped : dict of Problem to int
-        Matches messages dropped, by reason (total; every reason present, zeros included).
+    dropped : dict of str to int
+        Matches messages dropped, by reason (total; every one of :data:`DROP_REASONS`,
+        zeros included; a :class:`~tri_node.pipeline.Problem` works as a key).
     flagged : dict of Problem to int
         Published clouds with flagged points, by reason (total).
     waiting : int
@@ -194,7 +204,7 @@ class DiagnosticsSnapshot:
     camera_info_received: tuple[int, int]
     camera_info_rejected: int
     frames_published: int
-    dropped: dict[Problem, int]
+    dropped: dict[str, int]
     flagged: dict[Problem, int]
     waiting: int
     waiting_max: int
@@ -230,7 +240,7 @@ class DiagnosticsSnapshot:
             ("frames published", self.frames_published),
             ("frames dropped", self.frames_dropped),
         ]
-        items += [(f"dropped: {p.value}", n) for p, n in self.dropped.items()]
+        items += [(f"dropped: {reason}", n) for reason, n in self.dropped.items()]
         items += [(f"flagged: {p.value}", n) for p, n in self.flagged.items()]
         items += [
             ("matches waiting for camera_info", self.waiting),
@@ -281,7 +291,7 @@ class DiagnosticsTracker:
         self._resolution = config.window_sec / _BUCKETS
         self._buckets: deque[_Bucket] = deque(maxlen=_BUCKETS + 1)
         self._totals: Counter[str] = Counter()
-        self._dropped: Counter[Problem] = Counter()
+        self._dropped: Counter[str] = Counter()
         self._flagged: Counter[Problem] = Counter()
         self._frames: deque[tuple[float, float, float]] = deque(maxlen=_MAX_SAMPLES)
         self._waits: deque[tuple[float, float]] = deque(maxlen=_MAX_SAMPLES)
@@ -361,12 +371,18 @@ class DiagnosticsTracker:
         self._end_wait(stamp_ns, now, completed=True)
         self._frames.append((now, float(seconds), float(median_reprojection_error)))
 
-    def dropped(self, problem: Problem, stamp_ns: int) -> None:
-        """Count the matches message stamped ``stamp_ns`` as dropped for ``problem``."""
+    def dropped(self, reason: Problem | str, stamp_ns: int) -> None:
+        """Count the matches message stamped ``stamp_ns`` as dropped for ``reason``.
+
+        ``reason`` is a :class:`~tri_node.pipeline.Problem` or :data:`INTERNAL_ERROR`.
+        """
+        if reason not in DROP_REASONS:
+            raise ValueError(f"reason must be one of {', '.join(DROP_REASONS)}, got {reason!r}")
         now = self._clock()
-        self._dropped[problem] += 1
+        key = str(reason)
+        self._dropped[key] += 1
         self._count("dropped", now)
-        self._bucket(now).counts[f"dropped:{problem.value}"] += 1
+        self._bucket(now).counts[f"dropped:{key}"] += 1
         self._end_wait(stamp_ns, now, completed=False)
 
     def flagged(self, problem: Problem) -> None:
@@ -433,7 +449,7 @@ class DiagnosticsTracker:
             camera_info_received=(self._totals["camera_info0"], self._totals["camera_info1"]),
             camera_info_rejected=self._totals["camera_info_rejected"],
             frames_published=self._totals["published"],
-            dropped={p: self._dropped[p] for p in Problem if p not in FLAG_PROBLEMS[:2]},
+            dropped={reason: self._dropped[reason] for reason in DROP_REASONS},
             flagged={p: self._flagged[p] for p in FLAG_PROBLEMS},
             waiting=self._waiting,
             waiting_max=waiting_max,

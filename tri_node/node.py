@@ -19,12 +19,15 @@ claiming more than ``max_points`` points is dropped before any of it is read.
 from __future__ import annotations
 
 import copy
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import fields
+from types import FrameType
 from typing import Any
 
 import rclpy
@@ -38,6 +41,7 @@ from rcl_interfaces.msg import (
 )
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.guard_condition import GuardCondition
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -48,6 +52,7 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -55,6 +60,7 @@ from msg_adapters import AdapterError, create_cloud
 from tri_node.diagnostics import (
     DIAGNOSTICS_PARAMETERS,
     FLAG_PROBLEMS,
+    INTERNAL_ERROR,
     DiagnosticsConfig,
     DiagnosticsSnapshot,
     DiagnosticsTracker,
@@ -97,6 +103,8 @@ __all__ = [
 NODE_NAME = "triangulation_node"
 #: Each kind of problem is logged at most once per this many seconds.
 WARN_THROTTLE_SEC = 5.0
+#: Longest the executor waits before ``main`` looks at the stop flag again (seconds).
+_SPIN_SLICE_SEC = 0.1
 #: QoS of the ``points`` publisher: reliable, keep last 10, volatile. Never hand this object to
 #: rclpy with QoS overrides enabled (they are written into the profile): use :func:`points_qos`.
 POINTS_QOS = QoSProfile(
@@ -267,6 +275,16 @@ class TriangulationNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        try:
+            self._set_up()
+        except BaseException:
+            # A half-built node would stay registered in its context (its /rosout logger name
+            # among others) until garbage collection: destroy it before re-raising.
+            self.destroy_node()
+            raise
+
+    def _set_up(self) -> None:
+        """Declare the parameters, create the publishers, subscriptions and timer."""
         self._warners: dict[Problem, Any] = {}
         self._problem_counts: Counter[Problem] = Counter()
         self._frames_published = 0
@@ -372,23 +390,8 @@ class TriangulationNode(Node):
         with self._surviving("matches"):
             self._diagnostics.matches_received()
             stamp = stamp_to_ns(msg.header.stamp)
-            claimed = int(msg.width) * int(msg.height)
-            limit = self._config.max_points
-            if limit and claimed > limit:  # before reading anything: bounds the work
-                self._drop(
-                    Report(
-                        Problem.TOO_MANY_POINTS,
-                        stamp,
-                        f"dropped frame with stamp {stamp} ns: {claimed} matches > "
-                        f"max_points={limit}; raise max_points (0 = unlimited) or send fewer "
-                        f"matches",
-                    )
-                )
-                return
-            try:
-                matches = read_frame_matches(stamp, msg)
-            except FrameError as err:
-                self._drop(err.report)
+            matches = self._read_matches(stamp, msg)
+            if matches is None:
                 return
             before = self._assembler.waiting + 1
             assembly = self._assembler.add_matches(
@@ -398,6 +401,28 @@ class TriangulationNode(Node):
                 if all(r.stamp_ns != stamp for r in assembly.reports):
                     self._diagnostics.sync_wait_started(stamp)
             self._handle(assembly, before)
+
+    def _read_matches(self, stamp: int, msg: PointCloud2) -> MatchesLike | None:
+        """Check the size claim, then read the cloud; None (counted, logged) if dropped."""
+        claimed = int(msg.width) * int(msg.height)
+        limit = self._config.max_points
+        if limit and claimed > limit:  # before reading anything: bounds the work
+            self._drop(
+                Report(
+                    Problem.TOO_MANY_POINTS,
+                    stamp,
+                    f"dropped frame with stamp {stamp} ns: {claimed} matches > "
+                    f"max_points={limit}; raise max_points (0 = unlimited) or send fewer matches",
+                )
+            )
+            return None
+        try:
+            return read_frame_matches(stamp, msg)
+        except FrameError as err:
+            self._drop(err.report)
+        except Exception as err:  # an adapter bug: count the loss, keep running
+            self._internal_error("matches", err, stamp)
+        return None
 
     def _handle(self, assembly: Assembly[MatchesLike], before: int) -> None:
         """Log and count the reports of an assembly, then publish its frames.
@@ -417,13 +442,25 @@ class TriangulationNode(Node):
                 self._diagnostics.camera_info_rejected()
                 self._warn(report)
         self._diagnostics.set_waiting(assembly.waiting)
-        for frame in assembly.frames:
-            self._publish(frame)
+        for frame in assembly.frames:  # one failing frame must not take the others with it
+            try:
+                self._publish(frame)
+            except Exception as err:
+                self._internal_error("a frame", err, frame.stamp_ns)
 
     def _drop(self, report: Report) -> None:
         """Count a dropped matches message and log why."""
         self._diagnostics.dropped(report.problem, report.stamp_ns)
         self._warn(report)
+
+    def _internal_error(self, what: str, err: Exception, stamp_ns: int) -> None:
+        """Count a message lost to an unexpected exception and log it as a bug."""
+        self._diagnostics.dropped(INTERNAL_ERROR, stamp_ns)
+        self.get_logger().error(
+            f"unexpected {type(err).__name__} while handling {what} with stamp {stamp_ns} ns: "
+            f"{err}; it was dropped (please report this as a bug)",
+            throttle_duration_sec=WARN_THROTTLE_SEC,
+        )
 
     def _publish(self, frame: Frame[MatchesLike]) -> None:
         started = time.perf_counter()
@@ -551,6 +588,12 @@ class TriangulationNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT or SIGTERM.
 
+    The two signals only set a flag (and wake the executor): rclpy's own handlers are not
+    installed, because a KeyboardInterrupt raised while rclpy converts an incoming message
+    surfaces as a RuntimeError from inside the executor (seen under load). The executor spins
+    in slices of at most ``_SPIN_SLICE_SEC`` so that the flag is seen promptly; the callback in
+    progress completes, then the node is destroyed and the process exits with status 0.
+
     Parameters
     ----------
     args : list of str, optional
@@ -562,30 +605,39 @@ def main(args: list[str] | None = None) -> int:
     int
         Exit status: 0 after a clean shutdown, 2 if a start-up parameter is invalid.
     """
-    rclpy.init(args=args)
+    stop = threading.Event()
+    wake: list[GuardCondition] = []
+
+    def request_stop(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+        for guard in wake:
+            guard.trigger()
+
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     node: TriangulationNode | None = None
     executor: SingleThreadedExecutor | None = None
     status = 0
     try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         executor = SingleThreadedExecutor()
         node = TriangulationNode()
+        wake.append(node.create_guard_condition(lambda: None))
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=_SPIN_SLICE_SEC)
+    except ExternalShutdownException:
         pass
     except ParameterException as err:
         rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid parameter: {err}")
         status = 2
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM shut ROS down while the node was starting: a normal exit.
     finally:
         if executor is not None:
             executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return status
 
 

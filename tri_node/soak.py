@@ -296,12 +296,12 @@ class SoakResult:
         ]
         if self.rss:
             out.append(
-                f"  node RSS                     {self.rss_at_warmup * mb:.1f} MB after the "
-                f"{o.warmup:g} s warm-up; peak after it +{self.rss_growth_peak_pct:.2f} %, "
+                f"  node RSS                     {self.rss_at_warmup * mb:.1f} MiB after the "
+                f"{o.warmup:g} s warm-up; peak after it {self.rss_growth_peak_pct:+.2f} %, "
                 f"final {self.rss_growth_final_pct:+.2f} %"
             )
             out.append(
-                "  node RSS over time (s: MB)   "
+                "  node RSS over time (s: MiB)  "
                 + ", ".join(
                     f"{s.t_sec:.0f}: {s.rss_bytes * mb:.1f}"
                     for s in _thin(self.rss, o.report_every)
@@ -617,7 +617,7 @@ def _run(
             rss = samples[-1].rss_bytes / 2**20 if samples else math.nan
             log(
                 f"  t={now - t0:6.0f} s  sent {sent}  received {len(driver.received)}  "
-                f"waiting max {driver.waiting_max}  rss {rss:.1f} MB  "
+                f"waiting max {driver.waiting_max}  rss {rss:.1f} MiB  "
                 f"levels {dict(driver.levels)}"
             )
         wake = min(t0 + sent / options.rate_hz, next_sample)
