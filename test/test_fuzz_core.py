@@ -313,22 +313,10 @@ def raises_value_error(call: Callable[[], object]) -> None:
     pytest.fail("no ValueError raised")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="triangulate(P0, P1, x0, x1, sigma_px='1') raises numpy's TypeError ('ufunc isfinite "
-    "not supported') from _result.py instead of ValueError('sigma_px must be a positive finite "
-    "number of pixels')",
-)
 def test_regression_string_sigma_is_a_value_error() -> None:
     raises_value_error(lambda: triangulate(P0, P1, X, X1, sigma_px="1"))  # type: ignore[arg-type]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="triangulate(P0, P1, x0, x1, sigma_px=1e300) passes validation, then sigma_px**2 "
-    "raises OverflowError (34, 'Numerical result out of range') in _result.py; expected "
-    "ValueError or an inf covariance",
-)
 def test_regression_huge_sigma_is_a_value_error_or_works() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -339,12 +327,6 @@ def test_regression_huge_sigma_is_a_value_error_or_works() -> None:
     assert res.covariance is not None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="correct_matches(np.full((3, 3), 1e308), x0, x1) (a finite F, rank 1) returns NaN "
-    "corrected points instead of ValueError('F must have rank 2') (earlier it raised "
-    "LinAlgError('SVD did not converge')): the scaling overflows before the rank check",
-)
 def test_regression_huge_f_is_rejected_or_gives_finite_points() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -357,22 +339,10 @@ def test_regression_huge_f_is_rejected_or_gives_finite_points() -> None:
     assert np.isfinite(y0).all() and np.isfinite(y1).all()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="correct_matches(np.diag([0, 0, 1e-300]), x0, x1) (finite, not zero, rank 1) raises "
-    "LinAlgError('SVD did not converge') from _fundamental.py instead of ValueError('F must "
-    "have rank 2')",
-)
 def test_regression_tiny_rank_one_f_is_a_value_error() -> None:
     raises_value_error(lambda: correct_matches(np.diag([0.0, 0.0, 1e-300]), X, X1))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="fundamental_from_projections(1e-320 * np.eye(3, 4), P1) passes the rank check (all "
-    "singular values 1e-320, a relative test) and returns an all-NaN F; expected ValueError "
-    "(a subnormal camera) or a finite unit-norm F",
-)
 def test_regression_subnormal_camera_gives_no_nan_fundamental() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -390,14 +360,6 @@ def demo_rows() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return scene.P0, scene.P1, scene.x0.copy(), scene.x1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="one finite but absurd match (x0[7] = (1e160, 1e160); the other 49 rows from "
-    "demo_scene(default_rng(0), n=50)) makes triangulate(method='polynomial') return "
-    "valid=False for all 50 rows (49 expected valid): the call's shared conditioning frame is "
-    "poisoned by the outlier (from about 1e156 px; poly_abs too). A FLOAT64 matches cloud with "
-    "one corrupt value loses the whole frame",
-)
 def test_regression_one_huge_match_does_not_invalidate_the_others() -> None:
     A, B, x0, x1 = demo_rows()
     x0[7] = 1e160
@@ -407,15 +369,6 @@ def test_regression_one_huge_match_does_not_invalidate_the_others() -> None:
     assert np.count_nonzero(res.valid) == 49
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="one match x0[7] = (1.7e308, 1.7e308) (finite) among the 49 good rows of "
-    "demo_scene(default_rng(0), n=50) makes triangulate(method='polynomial') raise "
-    "ZeroDivisionError('float division by zero') at _polynomial.py:189 (before 7ea9ae6: "
-    "LinAlgError('Singular matrix') in conditioned_epipoles). ZeroDivisionError is not a "
-    "ValueError: the node's process_frame does not catch it, its last-resort handler logs it as "
-    "a bug and the frame is lost. Expected: that row invalid, the others valid",
-)
 def test_regression_one_max_float_match_does_not_raise() -> None:
     A, B, x0, x1 = demo_rows()
     x0[7] = 1.7e308
@@ -425,13 +378,6 @@ def test_regression_one_max_float_match_does_not_raise() -> None:
     assert not res.valid[7] and np.count_nonzero(res.valid) == 49
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a single match x0 = (1e70, 0), x1 = (1, 1) with P0 = [I | (0, 0, 0.25)], "
-    "P1 = [I | (-1, 0, 0)] makes triangulate(method='poly_abs') raise LinAlgError ('Array must "
-    "not contain infs or NaNs', _polynomial.py:585; at 1e110 polynomial, iterative_* and "
-    "lindstrom too); expected: that row invalid, no exception",
-)
 def test_regression_a_1e70_pixel_does_not_raise() -> None:
     A = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.25]])
     with warnings.catch_warnings():

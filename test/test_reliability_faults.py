@@ -10,8 +10,8 @@
 * The node exits with status 0 and no traceback on SIGINT and on SIGTERM while it is busy with
   a stream of valid and malformed frames.
 
-Known gaps are pinned as strict xfails: the replay prints a KeyboardInterrupt traceback on
-SIGINT, and SIGTERM leaves its temporary directory behind.
+Regressions: SIGINT used to print a KeyboardInterrupt traceback and SIGTERM used to leave the
+replay's temporary directory behind; both now end with a one-line message and nothing written.
 """
 
 from __future__ import annotations
@@ -181,12 +181,6 @@ def test_sigint_during_a_replay_leaves_a_valid_bag_or_nothing(
         assert assert_readable(out) == 300
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="tri_node replay does not catch KeyboardInterrupt: SIGINT half-way through prints a "
-    "Python traceback (and exits by the signal, status -2) instead of a one-line 'interrupted' "
-    "message; the output is correctly discarded",
-)
 def test_regression_sigint_during_a_replay_prints_no_traceback(
     big_bag: Path, tmp_path: Path
 ) -> None:
@@ -194,12 +188,6 @@ def test_regression_sigint_during_a_replay_prints_no_traceback(
     assert "Traceback" not in stderr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="SIGTERM during tri_node replay kills it with Python's default handler: the output "
-    "path is not created (good), but the hidden temporary bag '.out.XXXXXXXX/' with a partial "
-    "MCAP stays next to it; expected: SIGTERM handled like SIGINT (temporary bag removed)",
-)
 def test_regression_sigterm_during_a_replay_leaves_nothing(big_bag: Path, tmp_path: Path) -> None:
     interrupted_replay(big_bag, tmp_path / "out", signal.SIGTERM, 30.0)
     assert leftovers(tmp_path) == []

@@ -217,14 +217,6 @@ def test_a_field_named_like_code_goes_through_the_pipeline_as_a_name(tmp_path: P
     assert not marker.exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="tri_node.play.message_class(msgtype) imports the package named by a bag's message "
-    "type (importlib.import_module(f'{package}.msg')), which first imports the top-level "
-    "package: a bag whose type is 'somepkg/msg/X' runs somepkg/__init__.py (here it touches a "
-    "marker file). Expected: only packages known to carry ROS interfaces (ament index / a "
-    "rosidl marker) are imported, anything else is a ValueError before any import",
-)
 def test_regression_a_bag_type_name_does_not_import_arbitrary_packages(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

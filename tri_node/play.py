@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 import threading
 import time
@@ -52,10 +53,36 @@ def message_class(msgtype: str) -> Any:
     if len(parts) != 3 or parts[1] != "msg":
         raise ValueError(f"message type must look like pkg/msg/Name, got {msgtype!r}")
     package, _, name = parts
+    if not _is_interface_package(package):
+        raise ValueError(f"message type {msgtype} is not available in this ROS install")
     try:
         return getattr(importlib.import_module(f"{package}.msg"), name)
     except (ImportError, AttributeError) as err:
         raise ValueError(f"message type {msgtype} is not available in this ROS install") from err
+
+
+def _is_interface_package(package: str) -> bool:
+    """Whether ``package`` is an installed ROS interface package, found without importing it.
+
+    A bag names its message types; importing whatever package a name says would run that
+    package's code. Only packages that carry rosidl's C type support next to a ``msg``
+    subpackage (what every generated ROS 2 interface package installs) are imported.
+    """
+    if not package.isidentifier():
+        return False
+    try:
+        spec = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        return False
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    for location in spec.submodule_search_locations:
+        root = Path(location)
+        if (root / "msg" / "__init__.py").is_file() and any(
+            root.glob(f"{package}_s__rosidl_typesupport_c*")
+        ):
+            return True
+    return False
 
 
 def qos_profile(profiles: Sequence[Qos]) -> Any:

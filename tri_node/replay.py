@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -601,6 +603,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Exit status after SIGINT or SIGTERM (the shell's 128 + SIGINT).
+EXIT_INTERRUPTED = 130
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """Turn SIGTERM into KeyboardInterrupt, so clean-up code runs."""
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str]) -> int:
     """Run ``tri_node replay``.
 
@@ -612,7 +623,8 @@ def main(argv: Sequence[str]) -> int:
     Returns
     -------
     int
-        0 on success, 1 for a bag that cannot be read or written, 2 for bad arguments.
+        0 on success, 1 for a bag that cannot be read or written, 2 for bad arguments, 130
+        after SIGINT or SIGTERM (nothing is written then).
     """
     parser = _parser()
     try:
@@ -624,6 +636,10 @@ def main(argv: Sequence[str]) -> int:
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     show = sys.stderr.isatty() if args.progress is None else args.progress
+    # SIGTERM takes the same way out as SIGINT, so the temporary bag is removed either way.
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         result = replay(
             args.in_bag,
@@ -636,6 +652,12 @@ def main(argv: Sequence[str]) -> int:
     except bagio.BagError as err:
         print(f"tri_node replay: error: {err}", file=sys.stderr)
         return EXIT_BAG
+    except KeyboardInterrupt:
+        print("tri_node replay: interrupted; no output was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     print(
         f"tri_node replay: {args.in_bag} -> {args.output} (method={config.method}, "
         f"{result.messages} messages)"

@@ -27,6 +27,9 @@ Method = Literal[
     "midpoint",
     "lindstrom",
 ]
+#: Largest pixel coordinate magnitude taken as a measurement; rows beyond it are invalid.
+MAX_PIXEL = 1e12
+
 #: The two-view methods, by name: the paper's seven (section 5) and Lindstrom's.
 METHODS: tuple[str, ...] = get_args(Method)
 
@@ -166,6 +169,28 @@ def _solve(
     return X, ok, converged
 
 
+def _solve_finite(
+    A: Array, B: Array, F: Array, p0: Array, p1: Array, observations: Array, method: str
+) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Run :func:`_solve` on the rows whose coordinates are plausible pixels; NaN for the rest.
+
+    A coordinate is plausible when it is finite and at most ``MAX_PIXEL`` in magnitude: a
+    value like 1e300 px is a corrupt measurement, not a far-off image point.
+    """
+    if np.abs(observations).max(initial=0.0) <= MAX_PIXEL:  # False for any NaN
+        return _solve(A, B, F, p0, p1, method)
+    n = p0.shape[0]
+    X = np.full((n, 4), np.nan)
+    ok = np.zeros(n, dtype=bool)
+    converged = np.ones(n, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        plausible = (np.abs(observations) <= MAX_PIXEL).all(axis=(0, 2))
+    rows = np.flatnonzero(plausible)
+    if rows.size:
+        X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method)
+    return X, ok, converged
+
+
 @lru_cache(maxsize=64)
 def _pair_fundamental(P0: bytes, P1: bytes) -> Array | None:
     """Return the prepared F of two (3, 4) float64 cameras as bytes; None for a shared centre.
@@ -238,15 +263,10 @@ def triangulate(
     observations = np.stack((p0, p1))
     F = _pair_fundamental(A.tobytes(), B.tobytes())
     if F is not None and n:
-        if np.isfinite(observations).all():
-            X, ok, converged = _solve(A, B, F, p0, p1, method)
-        else:
-            X = np.full((n, 4), np.nan)
-            ok = np.zeros(n, dtype=bool)
-            converged = np.ones(n, dtype=bool)
-            rows = np.flatnonzero(np.isfinite(observations).all(axis=(0, 2)))
-            if rows.size:
-                X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method)
+        # Absurd but finite pixels (1e160) overflow in their own rows only; those rows come
+        # out non-finite and so invalid, without warnings for the rest of the batch.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            X, ok, converged = _solve_finite(A, B, F, p0, p1, observations, method)
     else:
         if method == "midpoint":
             _linear.midpoint(A, B, p0[:0], p1[:0])  # raises for cameras of the wrong form

@@ -35,8 +35,10 @@ def camera_centre(P: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray[np.float64]:
     """F with ``x1^T F x0 = 0`` from 4x4 determinants of the unit-norm cameras; not normalised."""
-    A = P0 / np.linalg.norm(P0)
-    B = P1 / np.linalg.norm(P1)
+    A = P0 / np.abs(P0).max()  # max-abs first: norms of tiny or huge entries under/overflow
+    B = P1 / np.abs(P1).max()
+    A = A / np.linalg.norm(A)
+    B = B / np.linalg.norm(B)
     F = np.empty((3, 3))
     for j in range(3):
         b_rows = np.delete(B, j, axis=0)

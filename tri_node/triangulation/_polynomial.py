@@ -80,8 +80,9 @@ def prepare_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
     ValueError
         If ``F`` is far from rank 2 (smallest / largest singular value above ``F_RANK_TOL``).
     """
+    F = F / np.abs(F).max()  # exact-enough rescaling before any squares can overflow
     U, s, Vt = np.linalg.svd(F)
-    if s[2] > F_RANK_TOL * s[0]:
+    if s[2] > F_RANK_TOL * s[0] or not s[1] > F_RANK_TOL * s[0]:
         raise ValueError(
             f"F must have rank 2, got singular values {np.array2string(s, precision=3)}"
         )
@@ -151,7 +152,7 @@ SAMPLE = 1024
 def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
     """Hartley similarity of the points as ``(k, cu, cv)``: ``x' = k (x - c)``.
 
-    Centroid 0 and mean distance 1, but never magnifying (``k <= 1``: clustered points keep
+    Median centre 0 and median distance 1, but never magnifying (``k <= 1``: clustered points keep
     pixel units). Only the frame's conditioning depends on it, so an even sample of at most
     ``SAMPLE`` points stands in for all of them.
     """
@@ -163,8 +164,12 @@ def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
         u, v = u[finite], v[finite]
     if u.shape[0] == 0:
         return 1.0, 0.0, 0.0
-    cu, cv = float(u.mean()), float(v.mean())
-    spread = float(np.hypot(u - cu, v - cv).mean())
+    # Medians: one absurd match (a corrupt value in a FLOAT64 cloud) must not move the frame.
+    cu, cv = float(np.median(u)), float(np.median(v))
+    with np.errstate(over="ignore", invalid="ignore"):
+        spread = float(np.median(np.hypot(u - cu, v - cv)))
+    if not (np.isfinite(cu) and np.isfinite(cv) and np.isfinite(spread)):
+        return 1.0, 0.0, 0.0
     return 1.0 / max(spread, 1.0), cu, cv
 
 
@@ -551,6 +556,9 @@ def _minimise_by_roots(
     """
     C = np.stack(coeffs, axis=1)  # (n, deg+1), descending
     n, width = C.shape
+    broken = np.asarray(~np.isfinite(C).all(axis=1), dtype=bool)  # overflowed: no answer
+    if broken.any():
+        C = np.where(broken[:, None], 0.0, C)
     powers = np.arange(width - 1, -1, -1)
     # Size of each term at |t| = FAR: a leading term below rounding of the others there only
     # moves roots beyond FAR, which the asymptote candidate stands for. Logs avoid overflow.
@@ -578,6 +586,10 @@ def _minimise_by_roots(
         sigma = np.exp2(exponent)[:, None]
         scaled = sub * sigma ** np.arange(degree, -1, -1)
         monic = scaled[:, 1:] / scaled[:, :1]
+        bad = ~np.isfinite(monic).all(axis=1)
+        if bad.any():  # overflowed in the scaling: no roots for those rows
+            broken[rows[bad]] = True
+            monic[bad] = 0.0
         companion = np.zeros((rows.size, degree, degree))
         companion[:, 0, :] = -monic
         if degree > 1:
@@ -611,8 +623,9 @@ def _minimise_by_roots(
         better = trial_value < value
         t = np.where(better, trial, t)
         value = np.where(better, trial_value, value)
-    at_inf = cost_inf < value
-    return np.where(at_inf, 0.0, t), at_inf
+    at_inf = (cost_inf < value) & ~broken
+    t = np.where(at_inf, 0.0, t)
+    return np.where(broken, np.nan, t), at_inf
 
 
 def _cost_l1(t: Array, quad: _Quadratic, c: Array, d: Array, f: Array) -> Array:

@@ -194,6 +194,20 @@ def _covariance(
     return out
 
 
+def _check_sigma(sigma_px: object) -> None:
+    """Raise ValueError unless ``sigma_px`` is a real number with 0 < sigma^2 < inf."""
+    ok = isinstance(sigma_px, int | float | np.integer | np.floating) and not isinstance(
+        sigma_px, bool | np.bool_
+    )
+    if ok:
+        value = float(sigma_px)  # type: ignore[arg-type]
+        ok = value > 0 and np.isfinite(value * value)
+    if not ok:
+        raise ValueError(
+            f"sigma_px must be a positive finite number of pixels, got {sigma_px!r}"
+        )
+
+
 def build_result(
     cameras: NDArray[np.float64],
     observations: NDArray[np.float64],
@@ -240,8 +254,7 @@ def build_result(
     conv = np.ones(n, dtype=bool) if converged is None else np.asarray(converged, dtype=bool)
     covariance = None
     if sigma_px is not None:
-        if not (np.isfinite(sigma_px) and sigma_px > 0):
-            raise ValueError(f"sigma_px must be a positive finite number of pixels, got {sigma_px}")
+        _check_sigma(sigma_px)
         covariance = np.full((n, 3, 3), np.nan)
         if np.any(valid):
             eucl = unit[valid, :3] / unit[valid, 3:]

@@ -49,6 +49,8 @@ def as_camera(P: ArrayLike, name: str = "P") -> NDArray[np.float64]:
         raise ValueError(f"{name} must have shape (3, 4), got {camera.shape}")
     if not np.all(np.isfinite(camera)):
         raise ValueError(f"{name} has non-finite entries")
+    if not camera.any():
+        raise ValueError(f"{name} is all zeros")
     singular = _singular_values(camera.tobytes())
     if not singular[0] > 0 or singular[2] <= RANK_TOL * singular[0]:
         raise ValueError(
@@ -59,10 +61,9 @@ def as_camera(P: ArrayLike, name: str = "P") -> NDArray[np.float64]:
 
 @lru_cache(maxsize=128)
 def _singular_values(camera: bytes) -> NDArray[np.float64]:
-    """Singular values of a (3, 4) float64 camera given as bytes (cached: rigs rarely change)."""
-    values = np.asarray(
-        np.linalg.svd(np.frombuffer(camera).reshape(3, 4), compute_uv=False), dtype=np.float64
-    )
+    """Singular values of a (3, 4) camera (bytes) scaled to max |entry| 1; cached per rig."""
+    P = np.frombuffer(camera).reshape(3, 4)
+    values = np.asarray(np.linalg.svd(P / np.abs(P).max(), compute_uv=False), dtype=np.float64)
     values.flags.writeable = False
     return values
 
