@@ -33,3 +33,13 @@ triangulation_node:
     pixel_sigma: 1.0
     # Frames with more matches are dropped with a warning; 0 = unlimited.
     max_points: 0
+    # /diagnostics (diagnostic_msgs/DiagnosticArray), read-only at run time: publishing period
+    # and the window over which drops are counted (seconds); WARN / ERROR levels from the share
+    # of matches dropped in the window and from the time without input (seconds).
+    diagnostics:
+      period_sec: 1.0
+      window_sec: 10.0
+      drop_warn_fraction: 0.1
+      drop_error_fraction: 0.5
+      no_input_warn_sec: 5.0
+      no_input_error_sec: 30.0

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 
 from tri_node.demo import DEMO_K, camera_info_message, demo_scene
 from tri_node.demo import main as demo_main
+from tri_node.diagnostics import DiagnosticsConfig
 from tri_node.node import NODE_NAME, PARAMETER_NAMES, TriangulationNode
 from tri_node.pipeline import PipelineConfig, Problem
 from tri_node.triangulation import triangulate
@@ -540,6 +542,8 @@ def test_parameters_are_declared_with_descriptors(start_node: StartNode) -> None
 def test_params_file_matches_the_code_defaults() -> None:
     with PARAMS_FILE.open() as stream:
         values = yaml.safe_load(stream)["triangulation_node"]["ros__parameters"]
+    diagnostics = values.pop("diagnostics")
+    assert diagnostics == asdict(DiagnosticsConfig())
     assert set(values) == set(PARAMETER_NAMES)
     defaults = PipelineConfig()
     for name, value in values.items():
