@@ -68,16 +68,18 @@ def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
     if rank < 3:
         raise CameraInfoError(
             f"camera_info.p has rank {rank} but a projection matrix needs rank 3 "
-            f"(singular values {singular_values.tolist()}): {P.ravel().tolist()}"
+            f"(singular values, relative to its largest entry, {singular_values.tolist()}): "
+            f"{P.ravel().tolist()}"
         )
     return P
 
 
 @lru_cache(maxsize=64)
 def _singular_values(matrix: bytes) -> npt.NDArray[np.float64]:
-    """Singular values of a 3x4 float64 matrix given as bytes (a rig's cameras rarely change)."""
-    values = np.asarray(
-        np.linalg.svd(np.frombuffer(matrix).reshape(3, 4), compute_uv=False), dtype=np.float64
-    )
+    """Singular values of a 3x4 matrix (bytes) scaled to max |entry| 1; cached per rig."""
+    P = np.frombuffer(matrix).reshape(3, 4)
+    # Scaled to a largest entry of 1 first (the rank test is relative), so that no square of
+    # an extreme entry overflows; P is finite and not all zeros here.
+    values = np.asarray(np.linalg.svd(P / np.abs(P).max(), compute_uv=False), dtype=np.float64)
     values.flags.writeable = False
     return values

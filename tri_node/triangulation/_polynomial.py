@@ -82,7 +82,7 @@ def prepare_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
     """
     F = F / np.abs(F).max()  # exact-enough rescaling before any squares can overflow
     U, s, Vt = np.linalg.svd(F)
-    if s[2] > F_RANK_TOL * s[0] or not s[1] > F_RANK_TOL * s[0]:
+    if s[2] > F_RANK_TOL * s[0] or not s[1] > 64 * _EPS * s[0]:
         raise ValueError(
             f"F must have rank 2, got singular values {np.array2string(s, precision=3)}"
         )
