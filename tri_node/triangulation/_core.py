@@ -223,7 +223,8 @@ def triangulate(
         rank 3.
     x0, x1 : array_like, shape (N, 2)
         Matched pixels (u, v) in images 0 and 1, any real dtype (computed in float64). Rows with
-        NaN or inf come back invalid.
+        NaN, inf or a coordinate beyond ``MAX_PIXEL`` (1e12 px, a corrupt value) come back
+        invalid; the other rows are unaffected.
     method : str
         One of :data:`METHODS`. ``"polynomial"`` (default) is the optimal method of section 4:
         the global minimum of the squared reprojection error, eq. 2, projective invariant.
