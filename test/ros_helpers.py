@@ -127,6 +127,14 @@ class RosSession:
         while time.monotonic() < deadline:
             self.executor.spin_once(timeout_sec=0.01)
 
+    def __enter__(self) -> RosSession:
+        """Return the session; :meth:`close` runs on leaving the ``with`` block."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Close the session, whatever happened inside the block."""
+        self.close()
+
     def close(self) -> None:
         """Shut down the executor, destroy every node and shut the context down."""
         self.executor.shutdown()

@@ -335,11 +335,8 @@ StartNode = Callable[..., TriangulationNode]
 
 @pytest.fixture(scope="module")
 def session() -> Iterator[RosSession]:
-    ros = RosSession()
-    try:
+    with RosSession() as ros:
         yield ros
-    finally:
-        ros.close()
 
 
 @pytest.fixture(scope="module")

@@ -286,11 +286,8 @@ class Barrage:
 
 @pytest.fixture(scope="module")
 def session() -> Iterator[RosSession]:
-    ros = RosSession()
-    try:
+    with RosSession() as ros:
         yield ros
-    finally:
-        ros.close()
 
 
 @dataclass(frozen=True)

@@ -203,11 +203,8 @@ RELIABLE = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 
 @pytest.fixture(scope="module")
 def session() -> Iterator[RosSession]:
-    ros = RosSession()
-    try:
+    with RosSession() as ros:
         yield ros
-    finally:
-        ros.close()
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

@@ -38,11 +38,8 @@ LIMIT = 12
 
 @pytest.fixture(scope="module")
 def session() -> Iterator[RosSession]:
-    ros = RosSession()
-    try:
+    with RosSession() as ros:
         yield ros
-    finally:
-        ros.close()
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,8 @@ from functools import cached_property, lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from ._fundamental import camera_centre
+
 #: |w| / ||X|| below which a homogeneous point counts as lying at infinity.
 INFINITY_TOL = 1e-12
 
@@ -147,16 +149,11 @@ def _camera_facts(cameras: bytes, views: int) -> _CameraFacts:
     facts = _CameraFacts(
         det_sign=np.sign(np.linalg.det(Ps[:, :, :3])),
         row3_norm=np.linalg.norm(Ps[:, 2, :], axis=1),
-        centres=np.array([_null_vector(P) / np.linalg.norm(_null_vector(P)) for P in Ps]),
+        centres=np.array([camera_centre(P) for P in Ps]),
     )
     for array in (facts.det_sign, facts.row3_norm, facts.centres):
         array.flags.writeable = False
     return facts
-
-
-def _null_vector(P: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Right null vector of a (3, 4) matrix from its 3x3 minors (not normalised)."""
-    return np.array([(-1.0) ** i * np.linalg.det(np.delete(P, i, axis=1)) for i in range(4)])
 
 
 def _covariance(
