@@ -10,6 +10,11 @@
   <maintainer email="tri-node-maintainers@example.com">tri_node maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- The optional compiled kernel of the core (setup.py ext_modules): a C compiler and
+       Python's headers. Without them the package still builds and runs its numpy code. -->
+  <buildtool_depend>python3-setuptools</buildtool_depend>
+  <build_depend>python3-dev</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>

@@ -8,7 +8,7 @@ import xml.etree.ElementTree as ET
 from glob import glob
 from pathlib import Path
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 HERE = Path(__file__).resolve().parent
 MANIFEST = ET.parse(HERE / "package.xml").getroot()
@@ -30,15 +30,36 @@ setup(
     license=_text("license"),
     python_requires=">=3.11",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={"": ["py.typed"]},
+    package_data={"": ["py.typed", "*.pyi"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py", root_dir=HERE))),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml", root_dir=HERE))),
     ],
+    # The compiled kernels of the core (tri_node/triangulation/_kernel.c). optional=True: without
+    # a C compiler the package still installs and the core runs its numpy code, which the kernel
+    # reproduces bit for bit. -ffp-contract=off keeps the compiler from fusing a * b + c, which
+    # numpy never does; -fno-math-errno / -fno-trapping-math only let sqrt inline and selects
+    # vectorise: nothing here changes an IEEE result (no -ffast-math).
+    ext_modules=[
+        Extension(
+            "tri_node.triangulation._kernel",
+            ["tri_node/triangulation/_kernel.c"],
+            extra_compile_args=[
+                "-O3",
+                "-std=c99",
+                "-ffp-contract=off",
+                "-fno-math-errno",
+                "-fno-trapping-math",
+                "-pthread",
+            ],
+            extra_link_args=["-pthread"],
+            optional=True,
+        )
+    ],
     install_requires=["setuptools"],
-    zip_safe=True,
+    zip_safe=False,
     entry_points={
         "console_scripts": [
             "triangulation_node = tri_node.node:main",

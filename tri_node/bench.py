@@ -17,7 +17,9 @@ from __future__ import annotations
 import os
 import sys
 
-_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# TRI_NODE_THREADS: the core's compiled kernels, which split calls of 32,768 rows or more
+# over threads by default, stay on one core too.
+_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "TRI_NODE_THREADS")
 if "numpy" not in sys.modules:
     for _var in _THREAD_VARS:
         os.environ[_var] = "1"

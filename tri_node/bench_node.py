@@ -74,6 +74,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from msg_adapters import AdapterError, create_cloud, create_matches, read_matches
+from tri_node.allocator import keep_freed_memory
 from tri_node.node import points_qos, sensor_qos
 from tri_node.pipeline import output_dtype
 from tri_node.triangulation import METHODS
@@ -226,6 +227,7 @@ def relay_main(args: list[str] | None = None) -> int:
     int
         0 after a clean shutdown.
     """
+    keep_freed_memory()  # as triangulation_node does, so the two differ only in their work
     rclpy.init(args=args)
     node: RelayNode | None = None
     executor = SingleThreadedExecutor()

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from tri_node import bagio
+from tri_node.allocator import keep_freed_memory
 from tri_node.pipeline import PipelineConfig
 from tri_node.replay import CAMERA_TOPICS, MATCHES_TOPIC, POINTS_TOPIC, replay
 from tri_node.triangulation import METHODS
@@ -401,6 +402,7 @@ def main(argv: Sequence[str]) -> int:
     matches = args.matches or (500 if args.quick else DEFAULT_MATCHES)
     repeats = args.repeats or (1 if args.quick else DEFAULT_REPEATS)
     config = PipelineConfig(method=args.method)
+    keep_freed_memory()  # as `tri_node replay` does; the jobs share this process
 
     def progress(line: str) -> None:
         print(f"[bench replay] {line}", file=sys.stderr, flush=True)

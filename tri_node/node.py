@@ -57,6 +57,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from msg_adapters import AdapterError, create_cloud
+from tri_node.allocator import keep_freed_memory
 from tri_node.diagnostics import (
     DIAGNOSTICS_PARAMETERS,
     FLAG_PROBLEMS,
@@ -605,6 +606,7 @@ def main(args: list[str] | None = None) -> int:
     int
         Exit status: 0 after a clean shutdown, 2 if a start-up parameter is invalid.
     """
+    keep_freed_memory()  # frames reuse the heap instead of page-faulting fresh mmaps
     stop = threading.Event()
     wake: list[GuardCondition] = []
 

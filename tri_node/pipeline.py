@@ -81,6 +81,9 @@ _P_PARAMS = ("left_p", "right_p")
 
 #: Fields every output cloud starts with, FLOAT32 at offsets 0, 4, 8, 12.
 OUTPUT_FIELDS: tuple[str, ...] = ("x", "y", "z", "reprojection_error")
+#: Frames with more valid points take ``median_reprojection_error`` over an even sample of
+#: at most this many of them.
+MEDIAN_SAMPLE = 1024
 #: Covariance fields appended when ``publish_covariance`` is set (world units squared).
 COVARIANCE_FIELDS: tuple[str, ...] = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _COVARIANCE_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -900,7 +903,8 @@ class FrameStats:
     n_low_parallax : int
         Points rejected by ``min_parallax_deg``.
     median_reprojection_error : float
-        Median RMS reprojection error of the valid points (pixels); NaN if there are none.
+        Median RMS reprojection error of the valid points (pixels), over an even sample of
+        ``MEDIAN_SAMPLE`` (1,024) of them in larger frames; NaN if there are none.
     """
 
     n_matches: int
@@ -1037,12 +1041,22 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
             f"camera matrices (two distinct centres, rank 3) and the matches' shape",
         ) from err
 
-    # Column by column: numpy's all(axis=1) over two columns is ten times slower.
-    finite_input = _finite_rows(x0) & _finite_rows(x1)
     points = result.points
     error = result.reprojection_error
-    valid = result.in_front & result.valid & finite_input
-    n_behind = int(np.count_nonzero(finite_input & ~valid))
+    # in_front implies valid, and valid implies finite input.
+    valid = result.in_front
+    all_valid = bool(valid.all())
+    if all_valid:  # the usual case: nothing to count
+        n_finite, n_behind = n, 0
+    elif _all_finite(x0) and _all_finite(x1):
+        n_finite = n
+        n_behind = n - int(np.count_nonzero(valid))
+    else:
+        # Column by column: numpy's all(axis=1) over two columns is ten times slower.
+        finite_input = _finite_rows(x0) & _finite_rows(x1)
+        valid = valid & finite_input
+        n_finite = int(np.count_nonzero(finite_input))
+        n_behind = int(np.count_nonzero(finite_input & ~valid))
     high_error = np.zeros(n, dtype=bool)
     if config.max_reprojection_error > 0:
         high_error = valid & ~(error <= config.max_reprojection_error)
@@ -1055,7 +1069,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped = output_dtype(extra_dtype, covariance=config.publish_covariance)
-    all_valid = bool(valid.all())
+    all_valid = bool(valid.all())  # the filters above may have cleared some
     # Rows of the core's arrays that are published: all of them, or only the valid ones.
     rows: slice | NDArray[np.bool_] = slice(None) if config.keep_invalid or all_valid else valid
     m = n if isinstance(rows, slice) else int(np.count_nonzero(valid))
@@ -1084,7 +1098,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
                 out[name] = extra[name][rows]
 
     reports: list[Report] = []
-    n_nonfinite = int(n - np.count_nonzero(finite_input))
+    n_nonfinite = n - n_finite
     if n_nonfinite:
         fate = "published as NaN" if config.keep_invalid else "dropped"
         reports.append(
@@ -1118,7 +1132,9 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
                 f"thresholds",
             )
         )
-    published_error = error[valid]
+    published_error = error[valid] if n_valid < n else error
+    if published_error.size > MEDIAN_SAMPLE:  # an even sample: the statistic, not the cost
+        published_error = published_error[:: -(-published_error.size // MEDIAN_SAMPLE)]
     stats = FrameStats(
         n_matches=n,
         n_valid=n_valid,
@@ -1128,7 +1144,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         n_high_error=int(np.count_nonzero(high_error)),
         n_low_parallax=int(np.count_nonzero(low_parallax)),
         median_reprojection_error=(
-            float(np.median(published_error)) if published_error.size else math.nan
+            _median(published_error) if published_error.size else math.nan
         ),
     )
     return FrameOutput(
@@ -1136,8 +1152,9 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         frame_id=frame.frame_id,
         points=out,
         valid=valid[rows].copy(),
-        # Invalid points published as NaN make the cloud non-dense without looking further.
-        is_dense=invalid_out is None and _is_dense(out),
+        # Invalid points published as NaN make the cloud non-dense without looking further;
+        # the coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid).
+        is_dense=invalid_out is None and _is_dense(out, skip=("x", "y", "z")),
         stats=stats,
         reports=tuple(reports),
     )
@@ -1151,9 +1168,34 @@ def _finite_rows(x: NDArray[np.floating]) -> NDArray[np.bool_]:
     return finite
 
 
-def _is_dense(points: NDArray[np.void]) -> bool:
-    """Tell whether no floating-point field holds a NaN (loops over fields, not points)."""
+def _median(values: NDArray[np.floating]) -> float:
+    """``np.median`` of a non-empty 1-D array without NaN, for a fraction of its overhead."""
+    m = values.shape[0]
+    half = m // 2
+    if m % 2:
+        return float(np.partition(values, half)[half])
+    part = np.partition(values, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2.0)
+
+
+def _all_finite(x: NDArray[np.floating]) -> bool:
+    """Tell whether every entry is finite (one pass, no temporary mask for float arrays)."""
+    if x.size == 0:
+        return True
+    # max - min is NaN for any NaN or infinity (inf - inf, inf - x, NaN), finite otherwise...
+    # except for huge finite values whose difference overflows: then test exactly.
+    spread = float(x.max()) - float(x.min())
+    return bool(np.isfinite(spread)) or bool(np.isfinite(x).all())
+
+
+def _is_dense(points: NDArray[np.void], *, skip: tuple[str, ...] = ()) -> bool:
+    """Tell whether no floating-point field holds a NaN (loops over fields, not points).
+
+    Fields named in ``skip`` are known to be finite and are not scanned.
+    """
     for name in points.dtype.names or ():
+        if name in skip:
+            continue
         column = points[name]
         if np.issubdtype(column.dtype, np.floating) and np.isnan(column).any():
             return False

@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, read_points
 from tri_node import bagio
+from tri_node.allocator import keep_freed_memory
 from tri_node.pipeline import (
     LEFT,
     RIGHT,
@@ -636,6 +637,7 @@ def main(argv: Sequence[str]) -> int:
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     show = sys.stderr.isatty() if args.progress is None else args.progress
+    keep_freed_memory()
     # SIGTERM takes the same way out as SIGINT, so the temporary bag is removed either way.
     previous = None
     if threading.current_thread() is threading.main_thread():

@@ -8,11 +8,11 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import _linear
+from . import _accel, _linear
 from ._fundamental import BASELINE_TOL, _fundamental_raw
 from ._lindstrom import lindstrom_columns
 from ._polynomial import Cost, conditioned_epipoles, correct_columns, prepare_fundamental
-from ._result import Triangulation, build_result
+from ._result import Triangulation, build_result, build_two_view
 from ._validate import as_camera, as_point_pair
 
 Array = NDArray[np.float64]
@@ -111,13 +111,35 @@ def _optimal(
     P0: Array, P1: Array, F: Array, x0: Array, x1: Array, method: str
 ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """Corrected-then-intersected methods; returns (X, ok, converged)."""
+    # One conditioning frame for the whole call, so the result does not depend on BLOCK.
+    epi = conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
+    if method != "polynomial" or not _accel.enabled():
+        return _optimal_numpy(P0, P1, F, x0, x1, method, epi)
+    # The compiled fast path gives numpy's rows bit for bit; numpy solves the rows it flags.
+    X, status = _accel.polynomial(F, epi[0], epi[1], P0, P1, x0, x1)
+    ok = np.asarray(status != _accel.UNUSABLE, dtype=bool)
+    converged = np.ones(x0.shape[0], dtype=bool)
+    rows = np.flatnonzero(status == _accel.FALLBACK)
+    if rows.size:
+        X[rows], ok[rows], _ = _optimal_numpy(P0, P1, F, x0[rows], x1[rows], method, epi)
+    return X, ok, converged
+
+
+def _optimal_numpy(
+    P0: Array,
+    P1: Array,
+    F: Array,
+    x0: Array,
+    x1: Array,
+    method: str,
+    epi: tuple[Array, Array],
+) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Run the numpy code of :func:`_optimal`, in blocks of ``BLOCK`` rows."""
     n = x0.shape[0]
     X = np.empty((n, 4))
     ok = np.empty(n, dtype=bool)
     converged = np.ones(n, dtype=bool)
     cost: Cost = "l1" if method == "poly_abs" else "l2"
-    # One conditioning frame for the whole call, so the result does not depend on BLOCK.
-    epi = conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
     for lo in range(0, n, BLOCK):
         hi = min(n, lo + BLOCK)
         u0 = np.ascontiguousarray(x0[lo:hi, 0])
@@ -177,7 +199,8 @@ def _solve_finite(
     A coordinate is plausible when it is finite and at most ``MAX_PIXEL`` in magnitude: a
     value like 1e300 px is a corrupt measurement, not a far-off image point.
     """
-    if np.abs(observations).max(initial=0.0) <= MAX_PIXEL:  # False for any NaN
+    # Two reductions without a temporary; False for any NaN.
+    if observations.max(initial=0.0) <= MAX_PIXEL and observations.min(initial=0.0) >= -MAX_PIXEL:
         return _solve(A, B, F, p0, p1, method)
     n = p0.shape[0]
     X = np.full((n, 4), np.nan)
@@ -268,6 +291,10 @@ def triangulate(
         # out non-finite and so invalid, without warnings for the rest of the batch.
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             X, ok, converged = _solve_finite(A, B, F, p0, p1, observations, method)
+        # Rows with ok set have finite observations, which is what build_two_view needs.
+        return build_two_view(
+            cameras, observations, X, ok=ok, converged=converged, sigma_px=sigma_px
+        )
     else:
         if method == "midpoint":
             _linear.midpoint(A, B, p0[:0], p1[:0])  # raises for cameras of the wrong form

@@ -23,13 +23,16 @@ its degree-8 polynomial; they are always evaluated, as is ``t = inf``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _accel
 from ._fundamental import epipoles, normalise_fundamental
 from ._validate import as_fundamental, as_point_pair
 
@@ -145,8 +148,9 @@ def correct(F: Array, x0: Array, x1: Array, *, cost: Cost = "l2") -> Correction:
     return Correction(np.stack((u0, v0), axis=1), np.stack((u1, v1), axis=1), ok, certified)
 
 
-#: Points sampled (evenly, by index) to choose the conditioning frame of the epipoles.
-SAMPLE = 1024
+#: At most this many points, evenly spaced by index, choose the conditioning frame of the
+#: epipoles (a median of 256 is as good a centre and scale for conditioning as one of all).
+SAMPLE = 256
 
 
 def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
@@ -154,10 +158,12 @@ def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
 
     Median centre 0 and median distance 1, but never magnifying (``k <= 1``: clustered points keep
     pixel units). Only the frame's conditioning depends on it, so an even sample of at most
-    ``SAMPLE`` points stands in for all of them.
+    ``SAMPLE`` points stands in for all of them. (The compiled kernel computes the same numbers.)
     """
+    if _accel.enabled():
+        return _accel.normalising(u, v, SAMPLE)
     if u.shape[0] > SAMPLE:
-        step = u.shape[0] // SAMPLE
+        step = -(-u.shape[0] // SAMPLE)  # ceil: at most SAMPLE points
         u, v = u[::step], v[::step]
     finite = np.isfinite(u) & np.isfinite(v)
     if not finite.all():
@@ -167,7 +173,8 @@ def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
     # Medians: one absurd match (a corrupt value in a FLOAT64 cloud) must not move the frame.
     cu, cv = float(np.median(u)), float(np.median(v))
     with np.errstate(over="ignore", invalid="ignore"):
-        spread = float(np.median(np.hypot(u - cu, v - cv)))
+        du, dv = u - cu, v - cv
+        spread = float(np.median(np.sqrt(du * du + dv * dv)))
     if not (np.isfinite(cu) and np.isfinite(cv) and np.isfinite(spread)):
         return 1.0, 0.0, 0.0
     return 1.0 / max(spread, 1.0), cu, cv
@@ -181,23 +188,55 @@ def conditioned_epipoles(
     In pixel coordinates F can be close to rank 1 (its second singular value tiny), and the null
     vectors an SVD returns then carry an error of eps times the singular value ratio. Moving each
     image so that its points have centroid 0 and unit mean distance balances F, and the epipoles
-    mapped back are accurate to rounding.
+    mapped back are accurate to rounding. The frame is snapped to a coarse grid
+    (:func:`_quantised`) and the epipoles are cached per F and frame.
 
     Returns
     -------
     e0, e1 : ndarray, shape (3,)
         Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
     """
-    k0, cu0, cv0 = _normalising(u0, v0)
-    k1, cu1, cv1 = _normalising(u1, v1)
+    frame0 = _quantised(*_normalising(u0, v0))
+    frame1 = _quantised(*_normalising(u1, v1))
+    return _epipoles_in_frame(F.tobytes(), frame0, frame1)
+
+
+def _quantised(k: float, cu: float, cv: float) -> tuple[float, float, float]:
+    """Snap a normalising similarity ``(k, cu, cv)`` to a coarse grid.
+
+    ``k`` goes to the power of two at or below it, the centre to a multiple of an eighth of the
+    spread (a power of two in pixels).
+    Conditioning needs the frame only roughly; on the grid, batches of similar points share one
+    frame, so a node with a fixed rig computes its epipoles once (:func:`_epipoles_in_frame` is
+    cached) and the result of a row depends on the rest of its batch more rarely.
+    """
+    _, exponent = math.frexp(k)  # k = mantissa * 2**exponent, 0.5 <= mantissa < 1
+    kq = math.ldexp(1.0, exponent - 1)
+    grid = 0.125 / kq
+    if not math.isfinite(grid):  # k subnormal: points spread over ~1e308 px; keep the frame
+        return k, cu, cv
+    return kq, round(cu / grid) * grid, round(cv / grid) * grid
+
+
+@lru_cache(maxsize=256)
+def _epipoles_in_frame(
+    F: bytes, frame0: tuple[float, float, float], frame1: tuple[float, float, float]
+) -> tuple[Array, Array]:
+    """Find the unit epipoles of ``F`` (bytes of a (3, 3) float64) in the frames ``(k, cu, cv)``."""
+    Fm = np.frombuffer(F).reshape(3, 3)
+    (k0, cu0, cv0), (k1, cu1, cv1) = frame0, frame1
     # With T = [[k, 0, -k cu], [0, k, -k cv], [0, 0, 1]]: Fn = T1^-T F T0^-1.
     inv0 = np.array([[1.0 / k0, 0.0, cu0], [0.0, 1.0 / k0, cv0], [0.0, 0.0, 1.0]])
     inv1 = np.array([[1.0 / k1, 0.0, cu1], [0.0, 1.0 / k1, cv1], [0.0, 0.0, 1.0]])
-    Fn = inv1.T @ F @ inv0
+    Fn = inv1.T @ Fm @ inv0
     n0, n1 = epipoles(Fn)
     e0 = inv0 @ n0
     e1 = inv1 @ n1
-    return e0 / np.linalg.norm(e0), e1 / np.linalg.norm(e1)
+    e0 /= np.linalg.norm(e0)
+    e1 /= np.linalg.norm(e1)
+    e0.flags.writeable = False
+    e1.flags.writeable = False
+    return e0, e1
 
 
 def correct_columns(
@@ -230,8 +269,10 @@ def correct_columns(
         ey0 = e0[1] - e0[2] * v0
         ex1 = e1[0] - e1[2] * u1
         ey1 = e1[1] - e1[2] * v1
-        rho0 = np.hypot(ex0, ey0)
-        rho1 = np.hypot(ex1, ey1)
+        # Not np.hypot: |ex|, |ey| <= ~1e12 here (MAX_PIXEL), so the squares cannot overflow,
+        # and this is the expression the compiled kernel reproduces bit for bit.
+        rho0 = np.sqrt(ex0 * ex0 + ey0 * ey0)
+        rho1 = np.sqrt(ex1 * ex1 + ey1 * ey1)
         # A point on its epipole to within the rounding of (ex, ey).
         at0 = rho0 <= _AT_EPIPOLE * (abs(e0[0]) + abs(e0[1]) + abs(e0[2]) * (abs(u0) + abs(v0)))
         at1 = rho1 <= _AT_EPIPOLE * (abs(e1[0]) + abs(e1[1]) + abs(e1[2]) * (abs(u1) + abs(v1)))

@@ -8,6 +8,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _accel
 from ._fundamental import camera_centre
 
 #: |w| / ||X|| below which a homogeneous point counts as lying at infinity.
@@ -264,3 +265,52 @@ def build_result(
         cameras=cameras,
         observations=observations,
     )
+
+
+def build_two_view(
+    cameras: NDArray[np.float64],
+    observations: NDArray[np.float64],
+    points_h: NDArray[np.float64],
+    *,
+    ok: NDArray[np.bool_],
+    converged: NDArray[np.bool_],
+    sigma_px: float | None = None,
+) -> Triangulation:
+    """:func:`build_result` for two views; rows with ``ok`` set must have finite observations.
+
+    With the compiled kernels, ``points``, ``reprojection_error`` and ``in_front`` are computed
+    in the same pass as the normalisation and stored in the result's cache (the values
+    :class:`Triangulation` would compute lazily, to rounding: the reprojections are summed in a
+    fixed order rather than by BLAS). Without them this is :func:`build_result`.
+    """
+    if not _accel.enabled() or cameras.shape[0] != 2:
+        return build_result(
+            cameras, observations, points_h, ok=ok, converged=converged, sigma_px=sigma_px
+        )
+    facts = _camera_facts(cameras.tobytes(), 2)
+    packed = np.concatenate((facts.det_sign, facts.row3_norm))
+    unit, valid, points, error, in_front = _accel.finish(
+        cameras[0], cameras[1], packed, observations[0], observations[1], points_h, ok
+    )
+    covariance = None
+    if sigma_px is not None:
+        _check_sigma(sigma_px)
+        covariance = np.full((points_h.shape[0], 3, 3), np.nan)
+        if np.any(valid):
+            covariance[valid] = _covariance(
+                cameras, observations[:, valid], points[valid], sigma_px
+            )
+    result = Triangulation(
+        points_h=unit,
+        valid=valid,
+        converged=converged,
+        covariance=covariance,
+        cameras=cameras,
+        observations=observations,
+    )
+    # Fill the cached properties (functools.cached_property reads the instance __dict__).
+    cache = result.__dict__
+    cache["points"] = points
+    cache["reprojection_error"] = error
+    cache["in_front"] = in_front
+    return result

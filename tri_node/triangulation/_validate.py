@@ -44,6 +44,13 @@ def as_camera(P: ArrayLike, name: str = "P") -> NDArray[np.float64]:
     ValueError
         If the shape is not (3, 4), an entry is not finite, or the rank is below 3.
     """
+    if (
+        type(P) is np.ndarray
+        and P.dtype == np.float64
+        and P.shape == (3, 4)
+        and P.tobytes() in _VALID_CAMERAS
+    ):
+        return P  # checked before (a node sees the same two matrices frame after frame)
     camera = _as_real_float64(P, name)
     if camera.shape != (3, 4):
         raise ValueError(f"{name} must have shape (3, 4), got {camera.shape}")
@@ -56,7 +63,14 @@ def as_camera(P: ArrayLike, name: str = "P") -> NDArray[np.float64]:
         raise ValueError(
             f"{name} must have rank 3, got singular values {np.array2string(singular, precision=3)}"
         )
+    if len(_VALID_CAMERAS) >= 128:
+        _VALID_CAMERAS.clear()
+    _VALID_CAMERAS.add(camera.tobytes())
     return camera
+
+
+#: Bytes of float64 (3, 4) cameras that passed :func:`as_camera` (bounded; cleared when full).
+_VALID_CAMERAS: set[bytes] = set()
 
 
 @lru_cache(maxsize=128)

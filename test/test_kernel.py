@@ -1,0 +1,256 @@
+"""The compiled kernels (``tri_node/triangulation/_kernel.c``) against the numpy code they replace.
+
+The kernel claims more than closeness: on every row it finishes it performs numpy's IEEE
+operations in numpy's order, so ``points_h``, ``points``, ``valid``, ``in_front`` and the
+covariance must be *equal* with and without it (``reprojection_error`` to rounding: numpy sums
+the reprojections with BLAS). Rows it cannot certify go to numpy, so those are compared too, and
+the split over threads must not change a bit. The optimality of both paths against the brute
+force is in test_optimality.py: ``correct_matches`` runs the numpy code, ``triangulate`` the
+kernel.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from brute_force import FAMILIES, case_blocks
+from numpy.typing import NDArray
+
+from tri_node.allocator import keep_freed_memory
+from tri_node.triangulation import _accel, _polynomial, triangulate
+from tri_node.triangulation._core import _pair_fundamental
+
+FloatArray = NDArray[np.float64]
+
+pytestmark = pytest.mark.skipif(
+    not _accel.built() and os.environ.get("TRI_NODE_ALLOW_NO_KERNEL") == "1",
+    reason="built without a C compiler (TRI_NODE_ALLOW_NO_KERNEL=1)",
+)
+
+
+def test_the_kernel_is_built_and_enabled() -> None:
+    # The install (.ci/bootstrap, colcon) builds it; without it the targets of issue 6 are out
+    # of reach, so its absence must not pass silently.
+    assert _accel.built(), "tri_node.triangulation._kernel was not built (no C compiler?)"
+    assert _accel.enabled()
+
+
+def _both(
+    P0: FloatArray, P1: FloatArray, x0: FloatArray, x1: FloatArray, **kwargs: object
+) -> Iterator[dict[str, FloatArray | None]]:
+    for flag in (False, True):
+        with _accel.use_kernel(flag):
+            r = triangulate(P0, P1, x0, x1, **kwargs)  # type: ignore[arg-type]
+            yield {
+                "points_h": r.points_h,
+                "valid": r.valid,
+                "converged": r.converged,
+                "points": r.points,
+                "in_front": r.in_front,
+                "error": r.reprojection_error,
+                "covariance": r.covariance,
+            }
+
+
+def _assert_same(
+    P0: FloatArray, P1: FloatArray, x0: FloatArray, x1: FloatArray, **kwargs: object
+) -> None:
+    ref, got = _both(P0, P1, x0, x1, **kwargs)
+    for key in ("points_h", "valid", "converged", "points", "in_front", "covariance"):
+        if ref[key] is None:
+            assert got[key] is None
+            continue
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)  # bit for bit
+    # numpy reprojects with a BLAS matmul (its own summation order): equal to rounding where
+    # the error is defined by the point; behind a camera or at its centre (x0 on its epipole
+    # puts the point at camera 1's centre, projecting to 0/0) it is rounding noise in both.
+    # Likewise near a camera centre (|w| of the projection small against |P3| |X|), where the
+    # pixel's rounding grows as 1 / |w|.
+    Xh = ref["points_h"]
+    front = ref["in_front"]
+    assert Xh is not None and front is not None
+    assert got["error"] is not None and ref["error"] is not None
+    with np.errstate(invalid="ignore"):
+        for P in (P0, P1):
+            w = np.abs(Xh @ P[2]) / np.linalg.norm(P[2])
+            front = front & (w > 1e-6)
+    np.testing.assert_allclose(got["error"][front], ref["error"][front], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(np.isnan(got["error"]), np.isnan(ref["error"]))
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bit_identical_to_numpy_on_every_family(family: str) -> None:
+    blocks = [b for b in case_blocks() if b.family == family]
+    for block in blocks:
+        _assert_same(block.P0, block.P1, block.x0, block.x1)
+
+
+def test_bit_identical_with_covariance_and_in_one_large_batch() -> None:
+    blocks = [b for b in case_blocks() if b.family == "c1_near"][:5]
+    b = blocks[0]
+    x0 = np.concatenate([blk.x0 for blk in blocks])
+    x1 = np.concatenate([blk.x1 for blk in blocks])
+    _assert_same(b.P0, b.P1, x0, x1, sigma_px=1.5)
+
+
+def _rig() -> tuple[FloatArray, FloatArray]:
+    K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
+    angle = np.deg2rad(3.0)
+    R = np.array(
+        [[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]]
+    )
+    P0 = K @ np.hstack((np.eye(3), np.zeros((3, 1))))
+    P1 = K @ R @ np.hstack((np.eye(3), -np.array([[0.3], [0.05], [0.02]])))
+    return P0, P1
+
+
+def _epipoles_px(P0: FloatArray, P1: FloatArray) -> tuple[FloatArray, FloatArray]:
+    F = _pair_fundamental(P0.tobytes(), P1.tobytes())
+    assert F is not None
+    U, _, Vt = np.linalg.svd(F)
+    e0, e1 = Vt[2], U[:, 2]
+    return e0[:2] / e0[2], e1[:2] / e1[2]
+
+
+def test_bit_identical_on_the_hard_rows() -> None:
+    """Compare on the rows where the fast path is most likely to be wrong.
+
+    Epipole neighbourhoods (both orientations), points exactly on the epipoles, outliers, t at
+    infinity, NaN, implausible pixels and sizes that are not multiples of the kernel's chunk.
+    """
+    P0, P1 = _rig()
+    e0, e1 = _epipoles_px(P0, P1)
+    rng = np.random.default_rng(7)
+    n = 1000
+    x0 = rng.uniform(0, 640, (n, 2))
+    x1 = x0 + rng.normal(0, 5, (n, 2)) + [-40.0, 0.0]
+    x0[:100] = e0 + rng.normal(0, 1e-3, (100, 2)) * rng.choice([1e-6, 1e-2, 1, 1e2], (100, 1))
+    x1[100:200] = e1 + rng.normal(0, 1e-3, (100, 2)) * rng.choice([1e-6, 1e-2, 1, 1e2], (100, 1))
+    x0[200:210], x1[200:210] = e0, e1  # on both epipoles: no optimum (invalid)
+    x0[210:220] = e0  # exactly on one epipole
+    x1[220:300] = rng.uniform(-5000, 5000, (80, 2))  # gross outliers
+    x0[300, 0] = np.nan
+    x1[301, 1] = np.inf
+    x0[302] = 1e13  # beyond MAX_PIXEL
+    x1[303] = -1e200
+    for size in (n, 1, 2, 127, 128, 129, 257, 999):
+        _assert_same(P0, P1, x0[:size], x1[:size])
+    _assert_same(P0, P1, x0[:0], x1[:0])
+
+
+def test_the_three_row_outcomes_happen_and_fallback_rows_match_numpy() -> None:
+    # Configuration 1 far at the highest noise: the family with most uncertified rows.
+    blocks = [
+        b
+        for b in case_blocks()
+        if b.family == "c1_far" and b.sigma == max(blk.sigma for blk in case_blocks())
+    ]
+    P0, P1 = blocks[0].P0, blocks[0].P1
+    x0 = np.concatenate([b.x0 for b in blocks if np.array_equal(b.P0, P0)])
+    x1 = np.concatenate([b.x1 for b in blocks if np.array_equal(b.P0, P0)])
+    F = _pair_fundamental(P0.tobytes(), P1.tobytes())
+    assert F is not None
+    epi = _polynomial.conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
+    # Both points on the kernel's own epipoles (to rounding): no optimum.
+    x0[:3] = epi[0][:2] / epi[0][2]
+    x1[:3] = epi[1][:2] / epi[1][2]
+    assert _polynomial.conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1]) == epi
+    X, status = _accel.polynomial(F, epi[0], epi[1], P0, P1, x0, x1)
+    assert set(np.unique(status)) == {_accel.DONE, _accel.UNUSABLE, _accel.FALLBACK}
+    assert (status[:3] == _accel.UNUSABLE).all() and np.isnan(X[:3]).all()
+    _assert_same(P0, P1, x0, x1)
+
+
+@pytest.mark.parametrize("threads", [2, 3, 5])
+def test_threads_do_not_change_a_bit(threads: int) -> None:
+    P0, P1 = _rig()
+    rng = np.random.default_rng(11)
+    n = _accel.PARALLEL_MIN_ROWS + 1001
+    x0 = rng.uniform(0, 640, (n, 2))
+    x1 = x0 + rng.normal(0, 3, (n, 2)) + [-40.0, 0.0]
+    x1[::97] = rng.uniform(-3000, 3000, (x1[::97].shape[0], 2))  # some fallback rows
+    out = {}
+    for count in (1, threads):
+        with _accel.use_threads(count):
+            assert _accel.threads_for(n) == count
+            r = triangulate(P0, P1, x0, x1)
+            out[count] = (r.points_h, r.points, r.reprojection_error, r.in_front, r.valid)
+    for a, b in zip(out[1], out[threads], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_small_calls_stay_on_one_thread() -> None:
+    with _accel.use_threads(4):
+        assert _accel.threads_for(_accel.PARALLEL_MIN_ROWS - 1) == 1
+        assert _accel.threads_for(_accel.PARALLEL_MIN_ROWS) == 4
+
+
+def _normalising_cases() -> Iterator[tuple[FloatArray, FloatArray]]:
+    rng = np.random.default_rng(5)
+    for trial in range(600):
+        n = int(rng.integers(0, 3000))
+        x = rng.normal(size=(n, 2)) * rng.choice([1e-3, 1.0, 300.0, 1e6]) + rng.normal() * 100
+        if trial % 3 == 0 and n:
+            bad = rng.random(n) < 0.2
+            x[bad, int(rng.integers(0, 2))] = rng.choice([np.nan, np.inf, -np.inf, 1e300])
+        if trial % 5 == 0:
+            x = np.round(x)  # ties
+        if trial % 13 == 0:
+            x[:] = np.nan
+        yield x[:, 0], x[:, 1]  # strided views, as the core passes them
+
+
+def test_normalising_matches_numpy_exactly() -> None:
+    for u, v in _normalising_cases():
+        with _accel.use_kernel(False):
+            ref = _polynomial._normalising(u, v)
+        with _accel.use_kernel(True):
+            got = _polynomial._normalising(u, v)
+        assert got == ref, (u.shape, ref, got)
+
+
+def test_quantised_frame_is_coarse_and_shared_by_similar_batches() -> None:
+    for k, cu, cv in [(1.0, 0.3, -7.9), (1 / 300.0, 320.4, 241.0), (1 / 3e6, 1e5, -2e5)]:
+        kq, cuq, cvq = _polynomial._quantised(k, cu, cv)
+        assert kq <= k < 2 * kq and np.log2(kq) == round(np.log2(kq))
+        grid = 0.125 / kq
+        assert abs(cuq - cu) <= grid / 2 and abs(cvq - cv) <= grid / 2
+    P0, P1 = _rig()
+    F = _pair_fundamental(P0.tobytes(), P1.tobytes())
+    assert F is not None
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 640, (2000, 2))
+    y = x + rng.normal(0, 0.5, x.shape)  # the next frame: same scene, new noise
+    a = _polynomial.conditioned_epipoles(F, x[:, 0], x[:, 1], x[:, 0], x[:, 1])
+    b = _polynomial.conditioned_epipoles(F, y[:, 0], y[:, 1], y[:, 0], y[:, 1])
+    assert a[0] is b[0] and a[1] is b[1]  # one cached frame
+    assert np.linalg.norm(F @ a[0]) < 1e-15 and np.linalg.norm(a[1] @ F) < 1e-15
+
+
+def test_kernel_rejects_buffers_of_the_wrong_size() -> None:
+    from tri_node.triangulation import _kernel  # type: ignore[attr-defined]
+
+    P0, P1 = _rig()
+    F = np.eye(3)
+    e = np.ones(3)
+    x = np.zeros((4, 2))
+    X = np.empty((3, 4))  # one row short
+    with pytest.raises(ValueError, match="X: expected"):
+        _kernel.polynomial(F, e, e, P0, P1, x, x, X, np.empty(4, dtype=np.uint8))
+    with pytest.raises(ValueError, match="P0: expected"):
+        _kernel.polynomial(F, e, e, P0[:2], P1, x, x, np.empty((4, 4)), np.empty(4, np.uint8))
+    with pytest.raises(ValueError, match="two float64 vectors"):
+        _kernel.normalising(np.zeros(3), np.zeros(4), 256)
+    with pytest.raises(TypeError):
+        _kernel.polynomial(F, e, e, P0, P1, x, x, X)  # missing status
+
+
+def test_keep_freed_memory_applies_on_linux() -> None:
+    import sys
+
+    applied = keep_freed_memory()
+    assert applied is sys.platform.startswith("linux")  # glibc here
+    assert keep_freed_memory() is applied  # idempotent

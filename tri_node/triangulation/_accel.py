@@ -1,0 +1,180 @@
+"""The compiled kernels of the two-view core, when they were built, and the switch for them.
+
+``_kernel.c`` runs, row by row, the same IEEE operations in the same order as the numpy code of
+the Polynomial method's certified fast path, the ray intersection and the derived fields of a
+two-view result, so the rows it finishes are bit-identical to numpy's (the tests compare both
+paths). Rows it cannot finish (no certificate, a degenerate intersection) are flagged and solved
+by numpy. Without a C compiler at install time the module is absent and numpy does everything.
+
+``TRI_NODE_KERNEL=0`` in the environment, or :func:`use_kernel` (False), turns it off. Calls
+over many rows split them over threads (the GIL is released); ``TRI_NODE_THREADS=1`` keeps
+them on one core.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import ModuleType
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+_module: ModuleType | None
+try:
+    from . import _kernel as _module
+except ImportError:  # built without a C compiler
+    _module = None
+
+#: Row status returned by :func:`polynomial`.
+DONE, UNUSABLE, FALLBACK = 0, 1, 2
+
+_enabled = _module is not None and os.environ.get("TRI_NODE_KERNEL", "1") != "0"
+
+#: Calls with at least this many rows split them over threads (below it, starting threads
+#: costs more than it saves).
+PARALLEL_MIN_ROWS = 32768
+
+
+def _thread_limit() -> int:
+    """Threads the kernels may use: ``TRI_NODE_THREADS`` if set, else the usable cores (<= 4)."""
+    text = os.environ.get("TRI_NODE_THREADS", "").strip()
+    if text:
+        try:
+            return max(1, int(text))
+        except ValueError:
+            pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 4))
+
+
+_threads = _thread_limit()
+
+
+def threads_for(n: int) -> int:
+    """Threads a kernel call over ``n`` rows uses (1 below ``PARALLEL_MIN_ROWS``).
+
+    Rows are independent and each is computed the same way whatever the split, so the result
+    never depends on the number of threads.
+    """
+    return _threads if n >= PARALLEL_MIN_ROWS else 1
+
+
+@contextmanager
+def use_threads(count: int) -> Iterator[None]:
+    """Within the block, let the kernels use up to ``count`` threads (tests, benchmarks)."""
+    global _threads
+    before = _threads
+    _threads = max(1, int(count))
+    try:
+        yield
+    finally:
+        _threads = before
+
+
+def built() -> bool:
+    """Tell whether the compiled module was built and imported."""
+    return _module is not None
+
+
+def enabled() -> bool:
+    """Tell whether the core uses the compiled kernels now."""
+    return _enabled
+
+
+@contextmanager
+def use_kernel(flag: bool) -> Iterator[None]:
+    """Within the block, use the compiled kernels (True, if built) or numpy only (False)."""
+    global _enabled
+    before = _enabled
+    _enabled = bool(flag) and _module is not None
+    try:
+        yield
+    finally:
+        _enabled = before
+
+
+def polynomial(
+    F: Array, e0: Array, e1: Array, P0: Array, P1: Array, x0: Array, x1: Array
+) -> tuple[Array, NDArray[np.uint8]]:
+    """Certified Polynomial fast path and ray intersection for every row.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3)
+        Prepared fundamental matrix (``x1^T F x0 = 0``, unit norm).
+    e0, e1 : ndarray, shape (3,)
+        Its conditioned unit epipoles.
+    P0, P1 : ndarray, shape (3, 4)
+        Cameras.
+    x0, x1 : ndarray, shape (N, 2)
+        Finite pixels.
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Homogeneous points (not normalised) where status is ``DONE``, NaN where ``UNUSABLE``
+        (both points on their epipoles), unspecified where ``FALLBACK``.
+    status : ndarray of uint8, shape (N,)
+    """
+    assert _module is not None
+    n = x0.shape[0]
+    X = np.empty((n, 4))
+    status = np.empty(n, dtype=np.uint8)
+    _module.polynomial(
+        _c(F), _c(e0), _c(e1), _c(P0), _c(P1), _c(x0), _c(x1), X, status, threads_for(n)
+    )
+    return X, status
+
+
+def finish(
+    P0: Array, P1: Array, facts: Array, x0: Array, x1: Array, X: Array, ok: NDArray[np.bool_]
+) -> tuple[Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:
+    """Compute the derived fields of a two-view result (see ``_result.build_two_view``).
+
+    Returns ``(points_h, valid, points, reprojection_error, in_front)`` with the shapes of the
+    :class:`~tri_node.triangulation.Triangulation` fields of the same names.
+    """
+    assert _module is not None
+    n = X.shape[0]
+    unit = np.empty((n, 4))
+    valid = np.empty(n, dtype=np.bool_)
+    points = np.empty((n, 3))
+    error = np.empty(n)
+    in_front = np.empty(n, dtype=np.bool_)
+    _module.finish(
+        _c(P0),
+        _c(P1),
+        _c(facts),
+        _c(x0),
+        _c(x1),
+        _c(X),
+        np.ascontiguousarray(ok, dtype=np.bool_).view(np.uint8),
+        unit,
+        valid.view(np.uint8),
+        points,
+        error,
+        in_front.view(np.uint8),
+        threads_for(n),
+    )
+    return unit, valid, points, error, in_front
+
+
+def normalising(u: Array, v: Array, sample: int) -> tuple[float, float, float]:
+    """``_polynomial._normalising`` of two float64 vectors of one length (any stride)."""
+    assert _module is not None
+    k, cu, cv = _module.normalising(
+        np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64), int(sample)
+    )
+    return float(k), float(cu), float(cv)
+
+
+def _c(a: Array) -> Array:
+    """C-contiguous float64 view or copy."""
+    return np.ascontiguousarray(a, dtype=np.float64)

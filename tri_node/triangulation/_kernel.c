@@ -1,0 +1,656 @@
+/*
+ * Compiled per-row kernels of the two-view core (module tri_node.triangulation._kernel).
+ *
+ * The numpy code in _polynomial.py, _core.py and _result.py is the reference: every function
+ * here performs, row by row, the same IEEE operations in the same order as the numpy
+ * expressions it replaces (no fused multiply-add: the module is built with
+ * -ffp-contract=off), so a row it finishes is bit-identical to the numpy answer. Rows it
+ * cannot finish on the certified fast path are flagged and the caller gives them to numpy.
+ *
+ * Arguments are contiguous float64 (or uint8) buffers; the Python wrapper (_accel.py) checks
+ * their shapes, this file checks their byte lengths. The GIL is released while rows run.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* Row status written by polynomial(). */
+enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
+
+#define EPS DBL_EPSILON
+#define AT_EPIPOLE (16.0 * EPS)
+#define NEWTON_STEPS 3
+/* Rows per stage: the per-row temporaries of a chunk stay in L1. */
+#define CHUNK 128
+
+/*
+ * On x86-64 with GCC, the row loops are compiled for AVX2 and SSE4.2 as well as the baseline,
+ * chosen at load time (ifunc). Only the vector width differs: no FMA (-ffp-contract=off), the
+ * same IEEE operations, so every variant gives the same bits.
+ */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define ROW_LOOPS __attribute__((target_clones("arch=x86-64-v3", "arch=x86-64-v2", "default")))
+#else
+#define ROW_LOOPS
+#endif
+
+/* Finite test that vectorises (NaN compares false). */
+#define FINITE(x) (fabs(x) <= DBL_MAX)
+
+/*
+ * The Polynomial method's certified fast path and the ray intersection, CHUNK rows at a time.
+ * Each stage is a branch-free loop over the rows of the chunk (both sides of every numpy
+ * np.where are computed and one is selected), so the compiler can run rows side by side in
+ * SIMD lanes; the arithmetic of each row is exactly the numpy code's (see the file comment).
+ *
+ * Image A is the one whose point carries the pencil parameter: image 0 unless `swap`
+ * (correct_columns); then F is transposed and the roles of the epipoles exchange (_solve).
+ */
+ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *restrict e0,
+                                       const double *restrict e1, const double *restrict P0,
+                                       const double *restrict P1, const double *restrict x0,
+                                       const double *restrict x1, int n, double *restrict X,
+                                       uint8_t *restrict status)
+{
+    double cA[CHUNK], sA[CHUNK], fA[CHUNK], al0[CHUNK], al1[CHUNK], be0[CHUNK], be1[CHUNK];
+    double cc[CHUNK], dd[CHUNK], a2[CHUNK], a1[CHUNK], a0[CHUNK], tt[CHUNK], st[CHUNK];
+    double r[7][CHUNK];
+    double uA[CHUNK], vA[CHUNK], uB[CHUNK], vB[CHUNK];
+    int swap[CHUNK], unusable[CHUNK];
+    const double Ft[9] = {F[0], F[3], F[6], F[1], F[4], F[7], F[2], F[5], F[8]};
+    const double q0x = e0[0] / e0[2], q0y = e0[1] / e0[2];
+    const double q1x = e1[0] / e1[2], q1y = e1[1] / e1[2];
+    const double bound0 = fabs(e0[0]) + fabs(e0[1]);
+    const double bound1 = fabs(e1[0]) + fabs(e1[1]);
+    const double az0 = fabs(e0[2]), az1 = fabs(e1[2]);
+    const double near0 = 4.0 * az0, near1 = 4.0 * az1;
+
+    /* Stage 1: the canonical form of every row and the coefficients of r(t). */
+    for (int i = 0; i < n; ++i) {
+        double u0 = x0[2 * i], v0 = x0[2 * i + 1], u1 = x1[2 * i], v1 = x1[2 * i + 1];
+        int finite = FINITE(u0) & FINITE(v0) & FINITE(u1) & FINITE(v1);
+        double ex0 = e0[0] - e0[2] * u0;
+        double ey0 = e0[1] - e0[2] * v0;
+        double ex1 = e1[0] - e1[2] * u1;
+        double ey1 = e1[1] - e1[2] * v1;
+        double rho0 = sqrt(ex0 * ex0 + ey0 * ey0);
+        double rho1 = sqrt(ex1 * ex1 + ey1 * ey1);
+        int at0 = rho0 <= AT_EPIPOLE * (bound0 + az0 * (fabs(u0) + fabs(v0)));
+        int at1 = rho1 <= AT_EPIPOLE * (bound1 + az1 * (fabs(u1) + fabs(v1)));
+        unusable[i] = (!finite) | (at0 & at1);
+        int sw = az0 * rho1 > az1 * rho0;
+        swap[i] = sw;
+        /* Select image A and B. */
+        double ua = sw ? u1 : u0, va = sw ? v1 : v0, ub = sw ? u0 : u1, vb = sw ? v0 : v1;
+        double exA = sw ? ex1 : ex0, eyA = sw ? ey1 : ey0, rhoA = sw ? rho1 : rho0;
+        double ezA = sw ? e1[2] : e0[2];
+        double F00 = sw ? Ft[0] : F[0], F01 = sw ? Ft[1] : F[1], F02 = sw ? Ft[2] : F[2];
+        double F10 = sw ? Ft[3] : F[3], F11 = sw ? Ft[4] : F[4], F12 = sw ? Ft[5] : F[5];
+        double F20 = sw ? Ft[6] : F[6], F21 = sw ? Ft[7] : F[7], F22 = sw ? Ft[8] : F[8];
+        uA[i] = ua;
+        vA[i] = va;
+        uB[i] = ub;
+        vB[i] = vb;
+        double inv = 1.0 / rhoA;
+        double ca = exA * inv;
+        double sa = -eyA * inv;
+        double f = ezA * inv;
+        double l0 = F00 * sa + F01 * ca;
+        double l1 = F10 * sa + F11 * ca;
+        /* Near a finite epipole, F x = F (x - e) from the offsets (_near_epipole). */
+        int nearA = (sw ? near1 : near0) * ((fabs(ua) + fabs(va)) + 1.0) >= (sw ? bound1 : bound0);
+        double dAx = -exA / ezA;
+        double dAy = -eyA / ezA;
+        double b0 = nearA ? F00 * dAx + F01 * dAy : (F00 * ua + F01 * va) + F02;
+        double b1 = nearA ? F10 * dAx + F11 * dAy : (F10 * ua + F11 * va) + F12;
+        double b2 = nearA ? F20 * dAx + F21 * dAy : (F20 * ua + F21 * va) + F22;
+        int nearB = (sw ? near0 : near1) * ((fabs(ub) + fabs(vb)) + 1.0) >= (sw ? bound0 : bound1);
+        double dBx = ub - (sw ? q0x : q1x);
+        double dBy = vb - (sw ? q0y : q1y);
+        double c = nearB ? l0 * dBx + l1 * dBy : ((F20 * sa + F21 * ca) + l0 * ub) + l1 * vb;
+        double d = nearB ? b0 * dBx + b1 * dBy : (b2 + b0 * ub) + b1 * vb;
+        double A2 = l0 * l0 + l1 * l1;
+        double A1 = 2.0 * (l0 * b0 + l1 * b1);
+        double A0 = b0 * b0 + b1 * b1;
+        cA[i] = ca;
+        sA[i] = sa;
+        fA[i] = f;
+        al0[i] = l0;
+        al1[i] = l1;
+        be0[i] = b0;
+        be1[i] = b1;
+        cc[i] = c;
+        dd[i] = d;
+        a2[i] = A2;
+        a1[i] = A1;
+        a0[i] = A0;
+        /* r(t) of eq. 7, descending (_poly_r). */
+        double q1 = (0.5 * c) * A1 - d * A2;
+        double q0 = c * A0 - (0.5 * d) * A1;
+        double h2 = c * q1;
+        double h1 = c * q0 + d * q1;
+        double h0 = d * q0;
+        double f2 = f * f;
+        double f4 = f2 * f2;
+        r[0][i] = f4 * h2;
+        r[1][i] = A2 * A2 + f4 * h1;
+        r[2][i] = ((2.0 * A2) * A1 + f4 * h0) + (2.0 * f2) * h2;
+        r[3][i] = (A1 * A1 + (2.0 * A2) * A0) + (2.0 * f2) * h1;
+        r[4][i] = ((2.0 * A1) * A0 + (2.0 * f2) * h0) + h2;
+        r[5][i] = A0 * A0 + h1;
+        r[6][i] = h0;
+        /* The linearised cost's minimiser starts Newton (_minimise_l2). */
+        double t = (-c * d) / (A0 + c * c);
+        tt[i] = FINITE(t) ? t : 0.0;
+    }
+
+    /* Stage 2: Newton's method on r, over the whole chunk (a fixed trip count vectorises
+     * without a scalar remainder; the padding rows compute NaN that is never read). */
+    for (int i = n; i < CHUNK; ++i) {
+        for (int k = 0; k < 7; ++k)
+            r[k][i] = 0.0;
+        tt[i] = 0.0;
+    }
+    for (int it = 0; it < NEWTON_STEPS; ++it) {
+        for (int i = 0; i < CHUNK; ++i) {
+            double t = tt[i];
+            double dp = r[0][i];
+            double p = r[0][i] * t + r[1][i];
+            dp = dp * t + p;
+            p = p * t + r[2][i];
+            dp = dp * t + p;
+            p = p * t + r[3][i];
+            dp = dp * t + p;
+            p = p * t + r[4][i];
+            dp = dp * t + p;
+            p = p * t + r[5][i];
+            dp = dp * t + p;
+            p = p * t + r[6][i];
+            double step = p / dp;
+            st[i] = step;
+            tt[i] = t - step;
+        }
+    }
+
+    /* Stage 3: certificate, corrected points, intersection. */
+    for (int i = 0; i < n; ++i) {
+        double t = tt[i], c = cc[i], d = dd[i], f = fA[i];
+        int settled = fabs(st[i]) <= 1e-9 * (fabs(t) + 1e-3);
+        /* s(t*) of eq. 5 (_cost_l2), NaN -> inf. */
+        double k = c * t + d;
+        double ft = f * t;
+        double s = (t * t) / (1.0 + ft * ft) + (k * k) / ((a2[i] * t + a1[i]) * t + a0[i]);
+        s = (s == s) ? s : INFINITY;
+        /* One root of r in |t| <= T (_certify). */
+        double room = 1.0 - (f * f) * s;
+        double T = sqrt(s / room);
+        double power = T;
+        double bound = 0.0 + (2.0 * fabs(r[4][i])) * power;
+        power = power * T;
+        bound = bound + (3.0 * fabs(r[3][i])) * power;
+        power = power * T;
+        bound = bound + (4.0 * fabs(r[2][i])) * power;
+        power = power * T;
+        bound = bound + (5.0 * fabs(r[1][i])) * power;
+        power = power * T;
+        bound = bound + (6.0 * fabs(r[0][i])) * power;
+        int certified = (room > 1e-9) & FINITE(bound) &
+                        (fabs(r[5][i]) * (1.0 - 64.0 * EPS) > bound * (1.0 + 1e-6));
+        /* Feet of the perpendiculars (_foot_a, then image B's). */
+        double den = 1.0 / (1.0 + ft * ft);
+        double qA = t * den;
+        double pA = ft * qA;
+        double l0 = al0[i] * t + be0[i];
+        double l1 = al1[i] * t + be1[i];
+        double w = -k / (l0 * l0 + l1 * l1);
+        w = FINITE(w) ? w : 0.0;
+        double ca = cA[i], sa = sA[i];
+        double ua = (uA[i] + ca * pA) + sa * qA;
+        double va = (vA[i] - sa * pA) + ca * qA;
+        double ub = uB[i] + w * l0;
+        double vb = vB[i] + w * l1;
+        int sw = swap[i];
+        uA[i] = sw ? ub : ua; /* from here on: image 0 and image 1 again */
+        vA[i] = sw ? vb : va;
+        uB[i] = sw ? ua : ub;
+        vB[i] = sw ? va : vb;
+        swap[i] = certified & settled;
+    }
+
+    /* Stage 4: ray intersection (intersect_corrected). */
+    for (int i = 0; i < n; ++i) {
+        double u0 = uA[i], v0 = vA[i], u1 = uB[i], v1 = vB[i];
+        double lx = (F[0] * u0 + F[1] * v0) + F[2];
+        double ly = (F[3] * u0 + F[4] * v0) + F[5];
+        double k3 = lx * v1 - ly * u1;
+        /* Planes of the ray of x0 (p, q) and of the perpendicular through x1 (r). */
+        double p0 = u0 * P0[8] - P0[0], p1 = u0 * P0[9] - P0[1];
+        double p2 = u0 * P0[10] - P0[2], p3 = u0 * P0[11] - P0[3];
+        double q0 = v0 * P0[8] - P0[4], q1 = v0 * P0[9] - P0[5];
+        double q2 = v0 * P0[10] - P0[6], q3 = v0 * P0[11] - P0[7];
+        double r0 = k3 * P1[8] + (ly * P1[0] - lx * P1[4]);
+        double r1 = k3 * P1[9] + (ly * P1[1] - lx * P1[5]);
+        double r2 = k3 * P1[10] + (ly * P1[2] - lx * P1[6]);
+        double r3 = k3 * P1[11] + (ly * P1[3] - lx * P1[7]);
+        double m01 = p0 * q1 - p1 * q0;
+        double m02 = p0 * q2 - p2 * q0;
+        double m03 = p0 * q3 - p3 * q0;
+        double m12 = p1 * q2 - p2 * q1;
+        double m13 = p1 * q3 - p3 * q1;
+        double m23 = p2 * q3 - p3 * q2;
+        int nondegenerate = lx * lx + ly * ly > 1e-24 * ((u0 * u0 + v0 * v0) + 1.0);
+        int bad = unusable[i];
+        double *Xi = X + 4 * i;
+        Xi[0] = (r1 * m23 - r2 * m13) + r3 * m12;
+        Xi[1] = (r2 * m03 - r0 * m23) - r3 * m02;
+        Xi[2] = (r0 * m13 - r1 * m03) + r3 * m01;
+        Xi[3] = (r1 * m02 - r0 * m12) - r2 * m01;
+        int done = swap[i] & nondegenerate;
+        /* ROW_UNUSABLE = 1, ROW_DONE = 0, ROW_FALLBACK = 2, without a branch. */
+        status[i] = (uint8_t)(bad | ((1 - bad) * (2 - 2 * done)));
+    }
+    for (int i = 0; i < n; ++i)
+        if (unusable[i])
+            X[4 * i] = X[4 * i + 1] = X[4 * i + 2] = X[4 * i + 3] = NAN;
+}
+
+/* ---- Splitting rows over threads -------------------------------------------------------- */
+
+typedef void (*range_fn)(void *ctx, Py_ssize_t lo, Py_ssize_t hi);
+
+typedef struct {
+    range_fn fn;
+    void *ctx;
+    Py_ssize_t lo, hi;
+} range_job;
+
+#if !defined(_WIN32)
+#include <pthread.h>
+static void *run_job(void *arg)
+{
+    range_job *job = arg;
+    job->fn(job->ctx, job->lo, job->hi);
+    return NULL;
+}
+#endif
+
+#define MAX_THREADS 8
+
+/*
+ * fn over [0, n) in `threads` contiguous ranges (multiples of CHUNK rows), the calling thread
+ * taking the first. Rows are independent, so the result does not depend on the split. Where a
+ * thread cannot be started its range runs on the calling thread.
+ */
+static void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads)
+{
+    if (threads > MAX_THREADS)
+        threads = MAX_THREADS;
+    Py_ssize_t chunks = (n + CHUNK - 1) / CHUNK;
+    if (threads > chunks)
+        threads = (int)chunks;
+    if (threads <= 1) {
+        fn(ctx, 0, n);
+        return;
+    }
+    range_job jobs[MAX_THREADS];
+    Py_ssize_t per = (chunks + threads - 1) / threads * CHUNK;
+    for (int k = 0; k < threads; ++k) {
+        jobs[k].fn = fn;
+        jobs[k].ctx = ctx;
+        jobs[k].lo = k * per < n ? k * per : n;
+        jobs[k].hi = (k + 1) * per < n ? (k + 1) * per : n;
+    }
+#if defined(_WIN32)
+    for (int k = 0; k < threads; ++k)
+        fn(ctx, jobs[k].lo, jobs[k].hi);
+#else
+    pthread_t ids[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int k = 1; k < threads; ++k)
+        started[k] = pthread_create(&ids[k], NULL, run_job, &jobs[k]) == 0;
+    fn(ctx, jobs[0].lo, jobs[0].hi);
+    for (int k = 1; k < threads; ++k) {
+        if (started[k])
+            pthread_join(ids[k], NULL);
+        else
+            fn(ctx, jobs[k].lo, jobs[k].hi);
+    }
+#endif
+}
+
+typedef struct {
+    const double *F, *e0, *e1, *P0, *P1, *x0, *x1;
+    double *X;
+    uint8_t *status;
+} polynomial_args;
+
+static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    const polynomial_args *a = ctx;
+    for (Py_ssize_t start = lo; start < hi; start += CHUNK) {
+        int m = (int)(hi - start < CHUNK ? hi - start : CHUNK);
+        polynomial_chunk(a->F, a->e0, a->e1, a->P0, a->P1, a->x0 + 2 * start,
+                         a->x1 + 2 * start, m, a->X + 4 * start, a->status + start);
+    }
+}
+
+/*
+ * Derived fields of two-view results (build_result, Triangulation.points,
+ * reprojection_error, in_front) for cameras P0, P1 and observations x0, x1.
+ */
+ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *restrict P1,
+                                   const double *restrict facts, const double *restrict x0,
+                                   const double *restrict x1, const double *restrict X,
+                                   const uint8_t *restrict ok, int n, double *restrict unit,
+                                   uint8_t *restrict valid, double *restrict points,
+                                   double *restrict error, uint8_t *restrict in_front)
+{
+    /* Stages over the chunk's rows, as in polynomial_chunk: short loops keep the vectorised
+     * code out of register spills. */
+    double h0[CHUNK], h1[CHUNK], h2[CHUNK], h3[CHUNK], e[CHUNK];
+    int code[CHUNK];
+    const double sign0 = facts[0], sign1 = facts[1];
+    const double floor0 = 1e-12 * facts[2], floor1 = 1e-12 * facts[3];
+    const double inv_tol = 1.0 / 1e-12;
+    /* Stage 1: unit norm, deterministic sign (build_result). */
+    for (int i = 0; i < n; ++i) {
+        double x = X[4 * i], y = X[4 * i + 1], z = X[4 * i + 2], w = X[4 * i + 3];
+        double norm = sqrt(((x * x + y * y) + z * z) + w * w);
+        double scale = copysign(1.0 / norm, w);
+        int good = (ok[i] != 0) & FINITE(scale) & (norm > 0);
+        int is_valid = good & (fabs(w) * inv_tol > norm);
+        h0[i] = x * scale;
+        h1[i] = y * scale;
+        h2[i] = z * scale;
+        h3[i] = w * scale;
+        code[i] = good | (is_valid << 1);
+    }
+    /* Stage 2: reprojection error and cheirality (Triangulation.reprojection_error, in_front). */
+    for (int i = 0; i < n; ++i) {
+        double X0 = h0[i], X1 = h1[i], X2 = h2[i], X3 = h3[i];
+        double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
+        double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
+        double a2 = ((P0[8] * X0 + P0[9] * X1) + P0[10] * X2) + P0[11] * X3;
+        double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
+        double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
+        double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
+        double du0 = a0 / a2 - x0[2 * i], dv0 = a1 / a2 - x0[2 * i + 1];
+        double du1 = b0 / b2 - x1[2 * i], dv1 = b1 / b2 - x1[2 * i + 1];
+        double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
+        e[i] = sqrt((sq0 + sq1) / 2.0);
+        int front = ((sign0 * a2) * X3 > floor0) & ((sign1 * b2) * X3 > floor1);
+        code[i] |= front << 2;
+    }
+    /* Stage 3: the outputs, NaN where invalid (rows are rarely invalid: a branch is cheap). */
+    for (int i = 0; i < n; ++i) {
+        int c = code[i];
+        int good = c & 1, is_valid = (c >> 1) & 1;
+        valid[i] = (uint8_t)is_valid;
+        in_front[i] = (uint8_t)(is_valid & (c >> 2));
+        if (good) {
+            unit[4 * i] = h0[i];
+            unit[4 * i + 1] = h1[i];
+            unit[4 * i + 2] = h2[i];
+            unit[4 * i + 3] = h3[i];
+        } else {
+            unit[4 * i] = unit[4 * i + 1] = unit[4 * i + 2] = unit[4 * i + 3] = NAN;
+        }
+        if (is_valid) {
+            points[3 * i] = h0[i] / h3[i];
+            points[3 * i + 1] = h1[i] / h3[i];
+            points[3 * i + 2] = h2[i] / h3[i];
+            error[i] = e[i];
+        } else {
+            points[3 * i] = points[3 * i + 1] = points[3 * i + 2] = NAN;
+            error[i] = NAN;
+        }
+    }
+}
+
+static void finish_rows(const double *P0, const double *P1, const double *facts,
+                        const double *x0, const double *x1, const double *X, const uint8_t *ok,
+                        Py_ssize_t n, double *unit, uint8_t *valid, double *points,
+                        double *error, uint8_t *in_front)
+{
+    for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
+        int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
+        finish_chunk(P0, P1, facts, x0 + 2 * lo, x1 + 2 * lo, X + 4 * lo, ok + lo, m,
+                     unit + 4 * lo, valid + lo, points + 3 * lo, error + lo, in_front + lo);
+    }
+}
+
+typedef struct {
+    const double *P0, *P1, *facts, *x0, *x1, *X;
+    const uint8_t *ok;
+    double *unit, *points, *error;
+    uint8_t *valid, *in_front;
+} finish_args;
+
+static void finish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    const finish_args *a = ctx;
+    finish_rows(a->P0, a->P1, a->facts, a->x0 + 2 * lo, a->x1 + 2 * lo, a->X + 4 * lo,
+                a->ok + lo, hi - lo, a->unit + 4 * lo, a->valid + lo, a->points + 3 * lo,
+                a->error + lo, a->in_front + lo);
+}
+
+/* ---- Hartley normalisation (_polynomial._normalising) ------------------------------------ */
+
+static void swap_d(double *a, double *b)
+{
+    double t = *a;
+    *a = *b;
+    *b = t;
+}
+
+/* The k-th smallest of a[0..n) (the array is reordered); Hoare's selection. */
+static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
+{
+    Py_ssize_t lo = 0, hi = n - 1;
+    while (lo < hi) {
+        Py_ssize_t mid = lo + (hi - lo) / 2;
+        /* Median of three as pivot, moved to a[hi]. */
+        if (a[mid] < a[lo])
+            swap_d(&a[mid], &a[lo]);
+        if (a[hi] < a[lo])
+            swap_d(&a[hi], &a[lo]);
+        if (a[mid] < a[hi])
+            swap_d(&a[mid], &a[hi]);
+        double pivot = a[hi];
+        Py_ssize_t store = lo;
+        for (Py_ssize_t i = lo; i < hi; ++i)
+            if (a[i] < pivot)
+                swap_d(&a[i], &a[store++]);
+        swap_d(&a[store], &a[hi]);
+        if (store == k)
+            return a[k];
+        if (store < k)
+            lo = store + 1;
+        else
+            hi = store - 1;
+    }
+    return a[k];
+}
+
+/* np.median of n > 0 finite values (reorders a): the middle one, or the mean of the two. */
+static double median(double *a, Py_ssize_t n)
+{
+    double upper = select_kth(a, n, n / 2);
+    if (n % 2)
+        return upper;
+    /* The largest of the lower half is the other middle value. */
+    double lower = a[0];
+    for (Py_ssize_t i = 1; i < n / 2; ++i)
+        lower = a[i] > lower ? a[i] : lower;
+    return (lower + upper) / 2.0;
+}
+
+static PyObject *py_normalising(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *uo, *vo;
+    Py_ssize_t sample;
+    if (!PyArg_ParseTuple(args, "OOn", &uo, &vo, &sample))
+        return NULL;
+    Py_buffer ub, vb;
+    if (PyObject_GetBuffer(uo, &ub, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0)
+        return NULL;
+    if (PyObject_GetBuffer(vo, &vb, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0) {
+        PyBuffer_Release(&ub);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    double k = 1.0, cu = 0.0, cv = 0.0;
+    if (ub.ndim != 1 || vb.ndim != 1 || ub.itemsize != 8 || vb.itemsize != 8 ||
+        strcmp(ub.format, "d") != 0 || strcmp(vb.format, "d") != 0 ||
+        ub.shape[0] != vb.shape[0] || sample < 1) {
+        PyErr_SetString(PyExc_ValueError, "u, v: two float64 vectors of one length");
+        goto done;
+    }
+    Py_ssize_t n = ub.shape[0];
+    Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
+    Py_ssize_t m = (n + step - 1) / step;
+    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
+    if (!buf) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
+    Py_ssize_t count = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const char *up = ub.buf, *vp = vb.buf;
+    for (Py_ssize_t i = 0; i < n; i += step) {
+        double u = *(const double *)(up + i * ub.strides[0]);
+        double v = *(const double *)(vp + i * vb.strides[0]);
+        if (isfinite(u) && isfinite(v)) {
+            us[count] = u;
+            vs[count] = v;
+            ++count;
+        }
+    }
+    if (count > 0) {
+        /* Select in a copy: us and vs stay paired for the spread. */
+        double mu, mv;
+        memcpy(ds, us, (size_t)count * sizeof(double));
+        mu = median(ds, count);
+        memcpy(ds, vs, (size_t)count * sizeof(double));
+        mv = median(ds, count);
+        if (isfinite(mu) && isfinite(mv)) {
+            for (Py_ssize_t i = 0; i < count; ++i)
+            {
+                double du = us[i] - mu, dv = vs[i] - mv;
+                ds[i] = sqrt(du * du + dv * dv);
+            }
+            double spread = median(ds, count);
+            if (isfinite(spread)) {
+                k = 1.0 / (spread > 1.0 ? spread : 1.0);
+                cu = mu;
+                cv = mv;
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_Free(buf);
+    result = Py_BuildValue("(ddd)", k, cu, cv);
+done:
+    PyBuffer_Release(&ub);
+    PyBuffer_Release(&vb);
+    return result;
+}
+
+/* ---- Python glue ------------------------------------------------------------------------ */
+
+static int check_len(const Py_buffer *buf, Py_ssize_t items, Py_ssize_t itemsize,
+                     const char *name)
+{
+    if (buf->len != items * itemsize) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd bytes, got %zd", name,
+                     items * itemsize, buf->len);
+        return 0;
+    }
+    return 1;
+}
+
+static PyObject *py_polynomial(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer F, e0, e1, P0, P1, x0, x1, X, status;
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*w*|i", &F, &e0, &e1, &P0, &P1, &x0, &x1, &X,
+                          &status, &threads))
+        return NULL;
+    Py_buffer *all[] = {&F, &e0, &e1, &P0, &P1, &x0, &x1, &X, &status};
+    PyObject *result = NULL;
+    Py_ssize_t n = status.len;
+    if (check_len(&F, 9, 8, "F") && check_len(&e0, 3, 8, "e0") && check_len(&e1, 3, 8, "e1") &&
+        check_len(&P0, 12, 8, "P0") && check_len(&P1, 12, 8, "P1") &&
+        check_len(&x0, 2 * n, 8, "x0") && check_len(&x1, 2 * n, 8, "x1") &&
+        check_len(&X, 4 * n, 8, "X")) {
+        polynomial_args a = {F.buf, e0.buf, e1.buf, P0.buf, P1.buf, x0.buf, x1.buf, X.buf,
+                             status.buf};
+        Py_BEGIN_ALLOW_THREADS
+        parallel_rows(polynomial_range, &a, n, threads);
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    for (size_t i = 0; i < sizeof all / sizeof all[0]; ++i)
+        PyBuffer_Release(all[i]);
+    return result;
+}
+
+static PyObject *py_finish(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer P0, P1, facts, x0, x1, X, ok, unit, valid, points, error, in_front;
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*w*w*w*w*|i", &P0, &P1, &facts, &x0, &x1, &X,
+                          &ok, &unit, &valid, &points, &error, &in_front, &threads))
+        return NULL;
+    Py_buffer *all[] = {&P0, &P1, &facts, &x0, &x1, &X, &ok, &unit, &valid, &points, &error,
+                        &in_front};
+    PyObject *result = NULL;
+    Py_ssize_t n = ok.len;
+    if (check_len(&P0, 12, 8, "P0") && check_len(&P1, 12, 8, "P1") &&
+        check_len(&facts, 4, 8, "facts") && check_len(&x0, 2 * n, 8, "x0") &&
+        check_len(&x1, 2 * n, 8, "x1") && check_len(&X, 4 * n, 8, "X") &&
+        check_len(&unit, 4 * n, 8, "unit") && check_len(&valid, n, 1, "valid") &&
+        check_len(&points, 3 * n, 8, "points") && check_len(&error, n, 8, "error") &&
+        check_len(&in_front, n, 1, "in_front")) {
+        finish_args a = {P0.buf, P1.buf, facts.buf, x0.buf, x1.buf, X.buf, ok.buf,
+                         unit.buf, points.buf, error.buf, valid.buf, in_front.buf};
+        Py_BEGIN_ALLOW_THREADS
+        parallel_rows(finish_range, &a, n, threads);
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    for (size_t i = 0; i < sizeof all / sizeof all[0]; ++i)
+        PyBuffer_Release(all[i]);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"polynomial", py_polynomial, METH_VARARGS,
+     "polynomial(F, e0, e1, P0, P1, x0, x1, X, status[, threads]): certified fast path of the\n"
+     "Polynomial method and the ray intersection, row by row. Status per row: 0 done (X written),\n"
+     "1 unusable (X NaN), 2 to be solved by the numpy root set."},
+    {"finish", py_finish, METH_VARARGS,
+     "finish(P0, P1, facts, x0, x1, X, ok, unit, valid, points, error, in_front[, threads]):\n"
+     "derived fields of a two-view result; facts = (sign det M0, sign det M1, |P0 row 3|, |P1 row 3|)."},
+    {"normalising", py_normalising, METH_VARARGS,
+     "normalising(u, v, sample) -> (k, cu, cv): _polynomial._normalising of two float64\n"
+     "vectors (any stride)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernel", "Compiled per-row kernels of the two-view core.", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }

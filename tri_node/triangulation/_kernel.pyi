@@ -1,0 +1,36 @@
+"""Type stub of the compiled module built from ``_kernel.c`` (see ``_accel.py``)."""
+
+from _typeshed import ReadableBuffer, WriteableBuffer
+
+def polynomial(
+    F: ReadableBuffer,
+    e0: ReadableBuffer,
+    e1: ReadableBuffer,
+    P0: ReadableBuffer,
+    P1: ReadableBuffer,
+    x0: ReadableBuffer,
+    x1: ReadableBuffer,
+    X: WriteableBuffer,
+    status: WriteableBuffer,
+    threads: int = 1,
+    /,
+) -> None: ...
+def finish(
+    P0: ReadableBuffer,
+    P1: ReadableBuffer,
+    facts: ReadableBuffer,
+    x0: ReadableBuffer,
+    x1: ReadableBuffer,
+    X: WriteableBuffer,
+    ok: ReadableBuffer,
+    unit: WriteableBuffer,
+    valid: WriteableBuffer,
+    points: WriteableBuffer,
+    error: WriteableBuffer,
+    in_front: WriteableBuffer,
+    threads: int = 1,
+    /,
+) -> None: ...
+def normalising(
+    u: ReadableBuffer, v: ReadableBuffer, sample: int, /
+) -> tuple[float, float, float]: ...
