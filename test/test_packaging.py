@@ -137,7 +137,8 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     ws = tmp_path_factory.mktemp("colcon_ws")
     src = ws / "src" / PACKAGE
     src.mkdir(parents=True)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    # Not the checkout's compiled kernel either: colcon must build its own.
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "*.so", "*.pyd")
     for name in SOURCES:
         path = ROOT / name
         if path.is_dir():
@@ -180,6 +181,29 @@ def test_colcon_installs_ament_layout(colcon_install: Path) -> None:
     ):
         assert (site / module).is_file(), f"{module} was not installed"
     assert not (site / "test").exists(), "the test directory must not be installed as a package"
+
+
+def test_colcon_builds_and_installs_the_compiled_kernel(colcon_install: Path) -> None:
+    site = colcon_install / PACKAGE / SITE_PACKAGES / "tri_node" / "triangulation"
+    assert list(site.glob("_kernel*.so")), "colcon did not build tri_node.triangulation._kernel"
+    assert (site / "_kernel.pyi").is_file()
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from tri_node.triangulation import _accel, _kernel; "
+            "print(_accel.enabled(), _kernel.__file__)",
+        ],
+        env=_installed_env(colcon_install),
+        cwd=colcon_install,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    enabled, path = done.stdout.split()
+    assert enabled == "True" and Path(path).is_relative_to(colcon_install), done.stdout
 
 
 def test_colcon_installs_launch_and_config_files(colcon_install: Path) -> None:

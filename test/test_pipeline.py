@@ -26,6 +26,7 @@ from tri_node.pipeline import (
     RIGHT,
     Frame,
     FrameAssembler,
+    MEDIAN_SAMPLE,
     FrameError,
     PipelineConfig,
     Problem,
@@ -350,6 +351,43 @@ def test_real_camera_info_messages_are_accepted() -> None:
 # --------------------------------------------------------------------------------------------
 # Per-frame processing
 # --------------------------------------------------------------------------------------------
+
+
+def test_median_of_a_large_frame_is_taken_over_an_even_sample() -> None:
+    big = demo_scene(np.random.default_rng(8), n=3 * MEDIAN_SAMPLE + 7, sigma=0.5)
+    out = process_frame(
+        frame(matches(big.x0, big.x1), P0=big.P0, P1=big.P1), PipelineConfig()
+    )
+    expected = triangulate(big.P0, big.P1, big.x0, big.x1).reprojection_error
+    assert out.valid.all()
+    step = -(-expected.size // MEDIAN_SAMPLE)
+    sample = expected[::step]
+    assert sample.size <= MEDIAN_SAMPLE
+    assert out.stats.median_reprojection_error == float(np.median(sample))
+    # and it is a fair stand-in for the median of all points
+    assert out.stats.median_reprojection_error == pytest.approx(np.median(expected), rel=0.1)
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 4, 40])
+def test_median_of_a_small_frame_is_exact(size: int) -> None:
+    out = process_frame(frame(matches(SCENE.x0[:size], SCENE.x1[:size])), PipelineConfig())
+    expected = triangulate(SCENE.P0, SCENE.P1, SCENE.x0[:size], SCENE.x1[:size])
+    assert out.stats.median_reprojection_error == float(np.median(expected.reprojection_error))
+
+
+def test_counts_are_right_with_and_without_non_finite_input() -> None:
+    x0 = SCENE.x0.copy()
+    clean = process_frame(frame(matches(x0, SCENE.x1)), PipelineConfig())
+    assert (clean.stats.n_nonfinite, clean.stats.n_behind) == (0, 0)
+    x0[3] = np.nan
+    x0[5, 1] = np.inf
+    x0[7] = -1e300  # finite but absurd: counted as behind / degenerate, not as non-finite
+    dirty = process_frame(frame(matches(x0, SCENE.x1)), PipelineConfig())
+    assert dirty.stats.n_nonfinite == 2
+    assert dirty.stats.n_behind == 1
+    assert dirty.stats.n_valid == SCENE.x0.shape[0] - 3
+    assert not dirty.is_dense
+
 
 
 def test_output_equals_the_core_on_the_same_inputs() -> None:
