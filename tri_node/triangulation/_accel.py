@@ -134,16 +134,30 @@ def polynomial(
 
 
 def finish(
-    P0: Array, P1: Array, facts: Array, x0: Array, x1: Array, X: Array, ok: NDArray[np.bool_]
+    P0: Array,
+    P1: Array,
+    facts: Array,
+    x0: Array,
+    x1: Array,
+    X: Array,
+    ok: NDArray[np.bool_],
+    *,
+    overwrite: bool = False,
 ) -> tuple[Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:
     """Compute the derived fields of a two-view result (see ``_result.build_two_view``).
 
     Returns ``(points_h, valid, points, reprojection_error, in_front)`` with the shapes of the
-    :class:`~tri_node.triangulation.Triangulation` fields of the same names.
+    :class:`~tri_node.triangulation.Triangulation` fields of the same names. With
+    ``overwrite``, ``X`` (N, 4) itself is normalised into ``points_h`` when it is a writeable
+    C-contiguous float64 array (the caller's own temporary), which saves an array per call.
     """
     assert _module is not None
     n = X.shape[0]
-    unit = np.empty((n, 4))
+    source = X
+    X = _c(X)
+    # Only an array that owns its memory and was not converted: never a view into other data.
+    in_place = overwrite and X is source and X.flags.writeable and X.flags.owndata
+    unit = X if in_place else np.empty((n, 4))
     valid = np.empty(n, dtype=np.bool_)
     points = np.empty((n, 3))
     error = np.empty(n)

@@ -344,13 +344,14 @@ static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
  */
 ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *restrict P1,
                                    const double *restrict facts, const double *restrict x0,
-                                   const double *restrict x1, const double *restrict X,
-                                   const uint8_t *restrict ok, int n, double *restrict unit,
+                                   const double *restrict x1, const double *X,
+                                   const uint8_t *restrict ok, int n, double *unit,
                                    uint8_t *restrict valid, double *restrict points,
                                    double *restrict error, uint8_t *restrict in_front)
 {
     /* Stages over the chunk's rows, as in polynomial_chunk: short loops keep the vectorised
-     * code out of register spills. */
+     * code out of register spills. X and unit may be the same array (normalised in place):
+     * stage 1 reads every row of X before stage 3 writes unit. */
     double h0[CHUNK], h1[CHUNK], h2[CHUNK], h3[CHUNK], e[CHUNK];
     int code[CHUNK];
     const double sign0 = facts[0], sign1 = facts[1];

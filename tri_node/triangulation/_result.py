@@ -281,7 +281,8 @@ def build_two_view(
     With the compiled kernels, ``points``, ``reprojection_error`` and ``in_front`` are computed
     in the same pass as the normalisation and stored in the result's cache (the values
     :class:`Triangulation` would compute lazily, to rounding: the reprojections are summed in a
-    fixed order rather than by BLAS). Without them this is :func:`build_result`.
+    fixed order rather than by BLAS). Without them this is :func:`build_result`. ``points_h`` is
+    the solver's own array: it may be normalised in place.
     """
     if not _accel.enabled() or cameras.shape[0] != 2:
         return build_result(
@@ -290,7 +291,8 @@ def build_two_view(
     facts = _camera_facts(cameras.tobytes(), 2)
     packed = np.concatenate((facts.det_sign, facts.row3_norm))
     unit, valid, points, error, in_front = _accel.finish(
-        cameras[0], cameras[1], packed, observations[0], observations[1], points_h, ok
+        cameras[0], cameras[1], packed, observations[0], observations[1], points_h, ok,
+        overwrite=True,
     )
     covariance = None
     if sigma_px is not None:
