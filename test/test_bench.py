@@ -65,7 +65,10 @@ def test_quick_run_json_has_every_method(quick_run: tuple[str, dict[str, object]
     _, report = quick_run
     results = report["results"]
     assert isinstance(results, list)
-    assert [r["case"] for r in results] == [*METHODS, bench.OPENCV_OPTIMAL, bench.OPENCV_LINEAR]
+    assert [r["case"] for r in results] == list(bench.CASES)
+    assert list(bench.CASES) == [
+        *METHODS, bench.POLYNOMIAL_NUMPY, bench.OPENCV_OPTIMAL, bench.OPENCV_LINEAR
+    ]
     for r in results:
         assert r["n"] == 200
         assert r["note"] == ""

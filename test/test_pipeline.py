@@ -22,11 +22,11 @@ from tri_node.demo import DEMO_K, camera_info_message, demo_scene
 from tri_node.pipeline import (
     COVARIANCE_FIELDS,
     LEFT,
+    MEDIAN_SAMPLE,
     OUTPUT_FIELDS,
     RIGHT,
     Frame,
     FrameAssembler,
-    MEDIAN_SAMPLE,
     FrameError,
     PipelineConfig,
     Problem,

@@ -47,6 +47,7 @@ from numpy.typing import NDArray  # noqa: E402
 from tri_node.triangulation import (  # noqa: E402
     METHODS,
     Method,
+    _accel,
     fundamental_from_projections,
     triangulate,
 )
@@ -54,8 +55,12 @@ from tri_node.triangulation import (  # noqa: E402
 #: The two OpenCV reference cases, after the methods of :data:`METHODS`.
 OPENCV_OPTIMAL = "opencv_optimal"
 OPENCV_LINEAR = "opencv_linear"
-CASES: tuple[str, ...] = (*METHODS, OPENCV_OPTIMAL, OPENCV_LINEAR)
+#: The Polynomial method with the compiled kernel switched off, its derived fields included (the
+#: kernel computes them in the same pass): the numpy reference, side by side.
+POLYNOMIAL_NUMPY = "polynomial_numpy"
+CASES: tuple[str, ...] = (*METHODS, POLYNOMIAL_NUMPY, OPENCV_OPTIMAL, OPENCV_LINEAR)
 CASE_LABELS = {
+    POLYNOMIAL_NUMPY: "polynomial, numpy only (kernel off; with derived fields)",
     OPENCV_OPTIMAL: "OpenCV correctMatches + triangulatePoints",
     OPENCV_LINEAR: "OpenCV triangulatePoints alone",
 }
@@ -291,6 +296,15 @@ def _runner(case: str, scene: StereoScene, F: Array) -> Callable[[], float]:
         return lambda: homogeneous_valid(opencv_optimal(P0, P1, F, x0, x1))
     if case == OPENCV_LINEAR:
         return lambda: homogeneous_valid(opencv_linear(P0, P1, x0, x1))
+    if case == POLYNOMIAL_NUMPY:
+
+        def numpy_only() -> float:
+            with _accel.use_kernel(False):
+                result = triangulate(P0, P1, x0, x1, method="polynomial")
+                _ = result.points, result.reprojection_error, result.in_front
+            return float(result.valid.mean())
+
+        return numpy_only
     method = cast(Method, case)
     return lambda: float(triangulate(P0, P1, x0, x1, method=method).valid.mean())
 
