@@ -192,6 +192,24 @@ def _covariance(
     return out
 
 
+def _covariance_field(
+    cameras: NDArray[np.float64],
+    observations: NDArray[np.float64],
+    valid: NDArray[np.bool_],
+    points: NDArray[np.float64],
+    sigma_px: float,
+) -> NDArray[np.float64]:
+    """``Triangulation.covariance``: (N, 3, 3), NaN except at the ``valid`` rows.
+
+    ``points`` holds the Euclidean points of the valid rows only, shape (M, 3).
+    """
+    _check_sigma(sigma_px)
+    covariance = np.full((valid.shape[0], 3, 3), np.nan)
+    if points.shape[0]:
+        covariance[valid] = _covariance(cameras, observations[:, valid], points, sigma_px)
+    return covariance
+
+
 def _check_sigma(sigma_px: object) -> None:
     """Raise ValueError unless ``sigma_px`` is a real number with 0 < sigma^2 < inf."""
     ok = isinstance(sigma_px, int | float | np.integer | np.floating) and not isinstance(
@@ -252,11 +270,8 @@ def build_result(
     conv = np.ones(n, dtype=bool) if converged is None else np.asarray(converged, dtype=bool)
     covariance = None
     if sigma_px is not None:
-        _check_sigma(sigma_px)
-        covariance = np.full((n, 3, 3), np.nan)
-        if np.any(valid):
-            eucl = unit[valid, :3] / unit[valid, 3:]
-            covariance[valid] = _covariance(cameras, observations[:, valid], eucl, sigma_px)
+        eucl = unit[valid, :3] / unit[valid, 3:]
+        covariance = _covariance_field(cameras, observations, valid, eucl, sigma_px)
     return Triangulation(
         points_h=unit,
         valid=valid,
@@ -296,12 +311,7 @@ def build_two_view(
     )
     covariance = None
     if sigma_px is not None:
-        _check_sigma(sigma_px)
-        covariance = np.full((points_h.shape[0], 3, 3), np.nan)
-        if np.any(valid):
-            covariance[valid] = _covariance(
-                cameras, observations[:, valid], points[valid], sigma_px
-            )
+        covariance = _covariance_field(cameras, observations, valid, points[valid], sigma_px)
     result = Triangulation(
         points_h=unit,
         valid=valid,
