@@ -1048,9 +1048,6 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     all_valid = bool(valid.all())
     if all_valid:  # the usual case: nothing to count
         n_finite, n_behind = n, 0
-    elif _all_finite(x0) and _all_finite(x1):
-        n_finite = n
-        n_behind = n - int(np.count_nonzero(valid))
     else:
         # Column by column: numpy's all(axis=1) over two columns is ten times slower.
         finite_input = _finite_rows(x0) & _finite_rows(x1)
@@ -1176,16 +1173,6 @@ def _median(values: NDArray[np.floating]) -> float:
         return float(np.partition(values, half)[half])
     part = np.partition(values, (half - 1, half))
     return float((part[half - 1] + part[half]) / 2.0)
-
-
-def _all_finite(x: NDArray[np.floating]) -> bool:
-    """Tell whether every entry is finite (one pass, no temporary mask for float arrays)."""
-    if x.size == 0:
-        return True
-    # max - min is NaN for any NaN or infinity (inf - inf, inf - x, NaN), finite otherwise...
-    # except for huge finite values whose difference overflows: then test exactly.
-    spread = float(x.max()) - float(x.min())
-    return bool(np.isfinite(spread)) or bool(np.isfinite(x).all())
 
 
 def _is_dense(points: NDArray[np.void], *, skip: tuple[str, ...] = ()) -> bool:

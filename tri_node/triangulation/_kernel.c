@@ -576,6 +576,12 @@ static int check_len(const Py_buffer *buf, Py_ssize_t items, Py_ssize_t itemsize
     return 1;
 }
 
+static void release_all(Py_buffer **buffers, size_t count)
+{
+    for (size_t i = 0; i < count; ++i)
+        PyBuffer_Release(buffers[i]);
+}
+
 static PyObject *py_polynomial(PyObject *self, PyObject *args)
 {
     (void)self;
@@ -599,8 +605,7 @@ static PyObject *py_polynomial(PyObject *self, PyObject *args)
         result = Py_None;
         Py_INCREF(result);
     }
-    for (size_t i = 0; i < sizeof all / sizeof all[0]; ++i)
-        PyBuffer_Release(all[i]);
+    release_all(all, sizeof all / sizeof all[0]);
     return result;
 }
 
@@ -630,8 +635,7 @@ static PyObject *py_finish(PyObject *self, PyObject *args)
         result = Py_None;
         Py_INCREF(result);
     }
-    for (size_t i = 0; i < sizeof all / sizeof all[0]; ++i)
-        PyBuffer_Release(all[i]);
+    release_all(all, sizeof all / sizeof all[0]);
     return result;
 }
 
