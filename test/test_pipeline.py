@@ -30,6 +30,7 @@ from tri_node.pipeline import (
     FrameError,
     PipelineConfig,
     Problem,
+    median_of,
     ns_to_stamp,
     output_dtype,
     process_frame,
@@ -642,3 +643,14 @@ def test_pipeline_imports_without_rclpy() -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 9, 10, 1001, 1002])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_median_of_is_numpys_median(n: int, dtype: type) -> None:
+    values = np.random.default_rng(n).normal(size=n).astype(dtype)
+    assert median_of(values) == np.median(values)
+    values[n // 2] = np.nan
+    assert np.isnan(median_of(values))
+    assert np.isnan(median_of(np.zeros(0)))
+

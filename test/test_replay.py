@@ -183,6 +183,42 @@ def test_replay_function_returns_a_summary_consistent_with_the_output(tmp_path: 
     assert 0 < result.summary.median_error_3d < 0.05
 
 
+
+def test_summary_counts_and_medians_match_a_direct_computation() -> None:
+    rng = np.random.default_rng(5)
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("reprojection_error", "<f4"), ("id", "<u4")]
+    clouds = []
+    for size in (7, 10, 1):
+        cloud = np.zeros(size, dtype=dtype)
+        for name in ("x", "y", "z", "reprojection_error"):
+            cloud[name] = rng.random(size)
+        cloud["id"] = np.arange(size)
+        cloud["z"][:: 3] = np.nan  # invalid points published as NaN
+        clouds.append(cloud)
+    truth = clouds[0][["x", "y", "z", "id"]].copy()
+    truth["z"] = 1.0
+    for compare in (True, False):
+        evaluation = replay.EvaluationBuilder(compare=compare)
+        evaluation.add_ground_truth(0, truth)
+        for stamp, cloud in enumerate(clouds):
+            evaluation.add_output(stamp, cloud, n_matches=cloud.shape[0] + 2)
+        summary = evaluation.summary()
+        valid = [c[np.isfinite(c["z"])] for c in clouds]
+        assert summary.frames == 3
+        assert summary.matches == 24
+        assert summary.points == 18
+        assert summary.valid == sum(v.shape[0] for v in valid) == 10
+        errors = np.concatenate([v["reprojection_error"] for v in valid])
+        assert summary.median_reprojection_error == float(np.median(errors))
+        if compare:  # the valid points of frame 0 against z = 1
+            assert summary.compared == valid[0].shape[0]
+            expected = np.median(np.abs(valid[0]["z"].astype(np.float64) - 1.0))
+            assert summary.median_depth_error == pytest.approx(expected)
+        else:
+            assert summary.compared == 0
+            assert np.isnan(summary.median_depth_error)
+
+
 # --------------------------------------------------------------------------------------------
 # Broken bags and refusals
 # --------------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
+from functools import lru_cache
 from typing import Any, Generic, Literal, Protocol, TypeVar, cast, get_args
 
 import cv2
@@ -54,6 +55,7 @@ __all__ = [
     "Problem",
     "Report",
     "SyncMode",
+    "median_of",
     "ns_to_stamp",
     "output_dtype",
     "process_frame",
@@ -950,6 +952,10 @@ class FrameOutput:
     reports: tuple[Report, ...]
 
 
+#: Output fields that hold finite values wherever a point is valid (never scanned for NaN).
+_FINITE_FIELDS = frozenset(("x", "y", "z"))
+
+
 def output_dtype(
     extra: np.dtype[Any] | None = None, *, covariance: bool = False
 ) -> tuple[np.dtype[np.void], tuple[str, ...]]:
@@ -971,6 +977,19 @@ def output_dtype(
     dropped : tuple of str
         Carried fields left out because their name is an output field's.
     """
+    dtype, dropped, _ = _output_layout(extra, covariance)
+    return dtype, dropped
+
+
+@lru_cache(maxsize=64)
+def _output_layout(
+    extra: np.dtype[Any] | None, covariance: bool
+) -> tuple[np.dtype[np.void], tuple[str, ...], tuple[str, ...]]:
+    """:func:`output_dtype`, cached per layout, and the carried floating-point fields.
+
+    The third item names the floating-point fields that :func:`process_frame` scans for NaN to
+    set ``is_dense``: all but x, y and z, which are finite for a valid point.
+    """
     names = list(OUTPUT_FIELDS) + (list(COVARIANCE_FIELDS) if covariance else [])
     formats: list[Any] = [np.float32] * len(names)
     dropped: list[str] = []
@@ -985,7 +1004,13 @@ def output_dtype(
             base = sub.base.newbyteorder("=") if sub.base.byteorder not in "=|" else sub.base
             names.append(name)
             formats.append((base, sub.shape) if sub.shape else base)
-    return np.dtype({"names": names, "formats": formats}), tuple(dropped)
+    dtype = np.dtype({"names": names, "formats": formats})
+    scanned = tuple(
+        name
+        for name in dtype.names or ()
+        if name not in _FINITE_FIELDS and np.issubdtype(dtype[name].base, np.floating)
+    )
+    return dtype, tuple(dropped), scanned
 
 
 def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
@@ -1065,7 +1090,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
 
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
-    dtype, dropped = output_dtype(extra_dtype, covariance=config.publish_covariance)
+    dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
     all_valid = bool(valid.all())  # the filters above may have cleared some
     # Rows of the core's arrays that are published: all of them, or only the valid ones.
     rows: slice | NDArray[np.bool_] = slice(None) if config.keep_invalid or all_valid else valid
@@ -1141,7 +1166,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         n_high_error=int(np.count_nonzero(high_error)),
         n_low_parallax=int(np.count_nonzero(low_parallax)),
         median_reprojection_error=(
-            _median(published_error) if published_error.size else math.nan
+            median_of(published_error)
         ),
     )
     return FrameOutput(
@@ -1151,7 +1176,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         valid=valid[rows].copy(),
         # Invalid points published as NaN make the cloud non-dense without looking further;
         # the coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid).
-        is_dense=invalid_out is None and _is_dense(out, skip=("x", "y", "z")),
+        is_dense=invalid_out is None and not any(np.isnan(out[name]).any() for name in scanned),
         stats=stats,
         reports=tuple(reports),
     )
@@ -1165,25 +1190,19 @@ def _finite_rows(x: NDArray[np.floating]) -> NDArray[np.bool_]:
     return finite
 
 
-def _median(values: NDArray[np.floating]) -> float:
-    """``np.median`` of a non-empty 1-D array without NaN, for a fraction of its overhead."""
-    m = values.shape[0]
-    half = m // 2
-    if m % 2:
-        return float(np.partition(values, half)[half])
-    part = np.partition(values, (half - 1, half))
-    return float((part[half - 1] + part[half]) / 2.0)
+def median_of(values: NDArray[np.floating]) -> float:
+    """``np.median`` of a 1-D array (NaN if it is empty or holds a NaN), with one partition.
 
-
-def _is_dense(points: NDArray[np.void], *, skip: tuple[str, ...] = ()) -> bool:
-    """Tell whether no floating-point field holds a NaN (loops over fields, not points).
-
-    Fields named in ``skip`` are known to be finite and are not scanned.
+    numpy partitions once per requested index, and a second partition of a large array costs
+    several times the first; the lower middle of an even count is the maximum of the lower half.
     """
-    for name in points.dtype.names or ():
-        if name in skip:
-            continue
-        column = points[name]
-        if np.issubdtype(column.dtype, np.floating) and np.isnan(column).any():
-            return False
-    return True
+    m = values.shape[0]
+    if m == 0:
+        return math.nan
+    half = m // 2
+    part = np.partition(values, half)
+    if np.isnan(part[-1]):  # NaN sorts last
+        return math.nan
+    if m % 2:
+        return float(part[half])
+    return float((part[:half].max() + part[half]) / 2.0)

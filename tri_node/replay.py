@@ -49,6 +49,7 @@ from tri_node.pipeline import (
     PipelineConfig,
     Problem,
     Report,
+    median_of,
     process_frame,
     read_frame_matches,
     stamp_to_ns,
@@ -163,11 +164,20 @@ class EvaluationBuilder:
     """Accumulate output clouds and ground truth into a :class:`Summary`.
 
     Output points and ground truth are matched by stamp and ``id`` (the matches' ``id`` field
-    that the pipeline carries into the output); either may arrive first.
+    that the pipeline carries into the output); either may arrive first. A later cloud with the
+    stamp of an earlier one replaces it.
+
+    Parameters
+    ----------
+    compare : bool, optional
+        Keep the coordinates and ids of the output for the comparison with ground truth (the
+        default). Without it ground truth is still counted but nothing is compared, and each
+        cloud costs only its counts and the reprojection errors of its valid points.
     """
 
-    def __init__(self) -> None:
-        self._outputs: dict[int, NDArray[np.void]] = {}
+    def __init__(self, *, compare: bool = True) -> None:
+        self._compare = compare
+        self._outputs: dict[int, _FrameEvaluation] = {}
         self._truth: dict[int, NDArray[np.void]] = {}
         self._matches = 0
         self._problems: Counter[str] = Counter()
@@ -185,7 +195,17 @@ class EvaluationBuilder:
         n_matches : int
             Matches of the frame (>= M).
         """
-        self._outputs[int(stamp)] = _columns(points, ("x", "y", "z", "reprojection_error", "id"))
+        names = points.dtype.names or ()
+        ok = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
+        n_valid = int(np.count_nonzero(ok))
+        error = points["reprojection_error"]
+        valid_error = error.copy() if n_valid == ok.shape[0] else error[ok]
+        kept = None
+        if self._compare and "id" in names:
+            kept = _columns(points, ("x", "y", "z", "id"))
+        self._outputs[int(stamp)] = _FrameEvaluation(
+            points=int(points.shape[0]), valid=n_valid, valid_error=valid_error, columns=kept
+        )
         self._matches += int(n_matches)
 
     def add_ground_truth(self, stamp: int, points: NDArray[np.void]) -> None:
@@ -219,9 +239,10 @@ class EvaluationBuilder:
         """
         e3: list[NDArray[np.float64]] = []
         ez: list[NDArray[np.float64]] = []
-        for stamp, out in self._outputs.items():
+        for stamp, frame in self._outputs.items():
             truth = self._truth.get(stamp)
-            if truth is None or "id" not in (out.dtype.names or ()) or truth.size == 0:
+            out = frame.columns
+            if truth is None or out is None or truth.size == 0:
                 continue
             order = np.argsort(truth["id"], kind="stable")
             ids = truth["id"][order]
@@ -241,26 +262,30 @@ class EvaluationBuilder:
 
     def summary(self) -> Summary:
         """Build the summary of everything added so far."""
-        points = valid = 0
-        errors: list[NDArray[np.floating]] = []
-        for out in self._outputs.values():
-            xyz_ok = np.isfinite(out["x"]) & np.isfinite(out["y"]) & np.isfinite(out["z"])
-            points += int(out.shape[0])
-            valid += int(np.count_nonzero(xyz_ok))
-            errors.append(out["reprojection_error"][xyz_ok])
-        reproj = np.concatenate(errors) if errors else np.zeros(0)
+        frames = self._outputs.values()
+        reproj = np.concatenate([f.valid_error for f in frames]) if frames else np.zeros(0)
         e3, ez = self.errors()
         return Summary(
             frames=len(self._outputs),
             matches=self._matches,
-            points=points,
-            valid=valid,
-            median_reprojection_error=float(np.median(reproj)) if reproj.size else math.nan,
+            points=sum(f.points for f in frames),
+            valid=sum(f.valid for f in frames),
+            median_reprojection_error=median_of(reproj),
             compared=int(e3.size),
-            median_error_3d=float(np.median(e3)) if e3.size else math.nan,
-            median_depth_error=float(np.median(ez)) if ez.size else math.nan,
+            median_error_3d=median_of(e3),
+            median_depth_error=median_of(ez),
             problems=dict(self._problems),
         )
+
+
+@dataclass(frozen=True)
+class _FrameEvaluation:
+    """What the summary needs of one output cloud."""
+
+    points: int
+    valid: int
+    valid_error: NDArray[np.floating]
+    columns: NDArray[np.void] | None
 
 
 def _columns(points: NDArray[np.void], names: Iterable[str]) -> NDArray[np.void]:
@@ -463,11 +488,11 @@ def replay(
     fixed = cfg.fixed_projections
     required = [MATCHES_TOPIC] + [t for t, P in zip(CAMERA_TOPICS, fixed, strict=True) if P is None]
     assembler: FrameAssembler[MatchesLike] = FrameAssembler(cfg)
-    evaluation = EvaluationBuilder()
     reports: list[Report] = []
     read = 0
     with bagio.BagReader(in_path, require=required) as bag:
         topics = bag.topics
+        evaluation = EvaluationBuilder(compare=GROUND_TRUTH_TOPIC in topics)
         world_units = bag.custom_data.get("tri_node.world_units", "")
         needed = {MATCHES_TOPIC, GROUND_TRUTH_TOPIC, *CAMERA_TOPICS}
         wanted = list(topics) if copy_inputs else [t for t in topics if t in needed]
