@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from tri_node.allocator import keep_freed_memory
 from tri_node.triangulation import _accel, _polynomial, triangulate
-from tri_node.triangulation._core import _pair_fundamental
+from tri_node.triangulation._core import _pair
 
 FloatArray = NDArray[np.float64]
 
@@ -108,7 +108,7 @@ def _rig() -> tuple[FloatArray, FloatArray]:
 
 
 def _epipoles_px(P0: FloatArray, P1: FloatArray) -> tuple[FloatArray, FloatArray]:
-    F = _pair_fundamental(P0.tobytes(), P1.tobytes())
+    F, _ = _pair(P0.tobytes(), P1.tobytes())
     assert F is not None
     U, _, Vt = np.linalg.svd(F)
     e0, e1 = Vt[2], U[:, 2]
@@ -151,7 +151,7 @@ def test_the_three_row_outcomes_happen_and_fallback_rows_match_numpy() -> None:
     P0, P1 = blocks[0].P0, blocks[0].P1
     x0 = np.concatenate([b.x0 for b in blocks if np.array_equal(b.P0, P0)])
     x1 = np.concatenate([b.x1 for b in blocks if np.array_equal(b.P0, P0)])
-    F = _pair_fundamental(P0.tobytes(), P1.tobytes())
+    F, _ = _pair(P0.tobytes(), P1.tobytes())
     assert F is not None
     epi = _polynomial.conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
     # Both points on the kernel's own epipoles (to rounding): no optimum.
@@ -212,6 +212,27 @@ def test_normalising_matches_numpy_exactly() -> None:
         assert got == ref, (u.shape, ref, got)
 
 
+def test_frames_match_the_quantised_numpy_frames_exactly() -> None:
+    cases = list(_normalising_cases())
+    for (u0, v0), (u1, v1) in zip(cases, cases[1:] + cases[:1], strict=True):
+        if u0.shape != u1.shape:
+            continue
+        with _accel.use_kernel(False):
+            ref = (
+                _polynomial._quantised(*_polynomial._normalising(u0, v0)),
+                _polynomial._quantised(*_polynomial._normalising(u1, v1)),
+            )
+        got = _accel.frames(u0, v0, u1, v1, _polynomial.SAMPLE)
+        assert np.array(got).tobytes() == np.array(ref).tobytes(), (u0.shape, ref, got)
+    # Rounding half to even, as Python's round: centres on odd and even multiples of half a grid.
+    for centre in (0.0625, 0.1875, -0.0625, -0.01, -0.0, 1e300, -1e300):
+        u = np.full(3, centre)
+        with _accel.use_kernel(False):
+            ref = _polynomial._quantised(*_polynomial._normalising(u, u))
+        got = _accel.frames(u, u, u, u, 256)
+        assert np.array(got).tobytes() == np.array((ref, ref)).tobytes(), (centre, ref, got)
+
+
 def test_quantised_frame_is_coarse_and_shared_by_similar_batches() -> None:
     for k, cu, cv in [(1.0, 0.3, -7.9), (1 / 300.0, 320.4, 241.0), (1 / 3e6, 1e5, -2e5)]:
         kq, cuq, cvq = _polynomial._quantised(k, cu, cv)
@@ -219,7 +240,7 @@ def test_quantised_frame_is_coarse_and_shared_by_similar_batches() -> None:
         grid = 0.125 / kq
         assert abs(cuq - cu) <= grid / 2 and abs(cvq - cv) <= grid / 2
     P0, P1 = _rig()
-    F = _pair_fundamental(P0.tobytes(), P1.tobytes())
+    F, _ = _pair(P0.tobytes(), P1.tobytes())
     assert F is not None
     rng = np.random.default_rng(1)
     x = rng.uniform(0, 640, (2000, 2))
@@ -244,6 +265,8 @@ def test_kernel_rejects_buffers_of_the_wrong_size() -> None:
         _kernel.polynomial(F, e, e, P0[:2], P1, x, x, np.empty((4, 4)), np.empty(4, np.uint8))
     with pytest.raises(ValueError, match="two float64 vectors"):
         _kernel.normalising(np.zeros(3), np.zeros(4), 256)
+    with pytest.raises(ValueError, match="four float64 vectors"):
+        _kernel.frames(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.float32), 256)
     with pytest.raises(TypeError):
         _kernel.polynomial(F, e, e, P0, P1, x, x, X)  # missing status
 

@@ -1079,19 +1079,21 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         valid = valid & finite_input
         n_finite = int(np.count_nonzero(finite_input))
         n_behind = int(np.count_nonzero(finite_input & ~valid))
-    high_error = np.zeros(n, dtype=bool)
+    n_high_error = n_low_parallax = 0
     if config.max_reprojection_error > 0:
         high_error = valid & ~(error <= config.max_reprojection_error)
         valid = valid & ~high_error
-    low_parallax = np.zeros(n, dtype=bool)
+        n_high_error = int(np.count_nonzero(high_error))
     if config.min_parallax_deg > 0:
         low_parallax = valid & ~(result.parallax_deg >= config.min_parallax_deg)
         valid = valid & ~low_parallax
+        n_low_parallax = int(np.count_nonzero(low_parallax))
 
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
-    all_valid = bool(valid.all())  # the filters above may have cleared some
+    if n_high_error or n_low_parallax:  # the filters above cleared some
+        all_valid = False
     # Rows of the core's arrays that are published: all of them, or only the valid ones.
     rows: slice | NDArray[np.bool_] = slice(None) if config.keep_invalid or all_valid else valid
     m = n if isinstance(rows, slice) else int(np.count_nonzero(valid))
@@ -1140,7 +1142,7 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
                 f"of output fields and are not carried through; rename them upstream",
             )
         )
-    n_valid = int(np.count_nonzero(valid))
+    n_valid = n if all_valid else int(np.count_nonzero(valid))
     if n_valid == 0 and n > n_nonfinite:
         reports.append(
             Report(
@@ -1148,8 +1150,8 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
                 stamp,
                 f"frame with stamp {stamp} ns: none of its {n - n_nonfinite} finite matches gave "
                 f"a valid point ({n_behind} behind a camera or degenerate, "
-                f"{int(np.count_nonzero(high_error))} above max_reprojection_error, "
-                f"{int(np.count_nonzero(low_parallax))} below min_parallax_deg). Check that the "
+                f"{n_high_error} above max_reprojection_error, "
+                f"{n_low_parallax} below min_parallax_deg). Check that the "
                 f"cameras have distinct centres, that left and right are not swapped, and the "
                 f"thresholds",
             )
@@ -1163,17 +1165,15 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         n_published=int(out.shape[0]),
         n_nonfinite=n_nonfinite,
         n_behind=n_behind,
-        n_high_error=int(np.count_nonzero(high_error)),
-        n_low_parallax=int(np.count_nonzero(low_parallax)),
-        median_reprojection_error=(
-            median_of(published_error)
-        ),
+        n_high_error=n_high_error,
+        n_low_parallax=n_low_parallax,
+        median_reprojection_error=median_of(published_error),
     )
     return FrameOutput(
         stamp_ns=stamp,
         frame_id=frame.frame_id,
         points=out,
-        valid=valid[rows].copy(),
+        valid=valid if isinstance(rows, slice) else valid[rows],  # a mask indexes a copy
         # Invalid points published as NaN make the cloud non-dense without looking further;
         # the coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid).
         is_dense=invalid_out is None and not any(np.isnan(out[name]).any() for name in scanned),

@@ -14,8 +14,9 @@ them on one core.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from types import ModuleType
 
 import numpy as np
@@ -189,6 +190,18 @@ def normalising(u: Array, v: Array, sample: int) -> tuple[float, float, float]:
     return float(k), float(cu), float(cv)
 
 
-def _c(a: Array) -> Array:
-    """C-contiguous float64 view or copy."""
-    return np.ascontiguousarray(a, dtype=np.float64)
+def frames(
+    u0: Array, v0: Array, u1: Array, v1: Array, sample: int
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """``_polynomial._quantised(*_polynomial._normalising(u, v))`` of both images in one call.
+
+    ``u0, v0, u1, v1`` are float64 vectors of one length (any stride: columns of the (N, 2)
+    pixel arrays).
+    """
+    assert _module is not None
+    f0, f1 = _module.frames(u0, v0, u1, v1, sample)
+    return f0, f1
+
+
+#: C-contiguous float64 view or copy of an array (a partial: no Python frame per call).
+_c: Callable[[Array], Array] = partial(np.ascontiguousarray, dtype=np.float64)

@@ -117,8 +117,10 @@ def _optimal(
         return _optimal_numpy(P0, P1, F, x0, x1, method, epi)
     # The compiled fast path gives numpy's rows bit for bit; numpy solves the rows it flags.
     X, status = _accel.polynomial(F, epi[0], epi[1], P0, P1, x0, x1)
-    ok = np.asarray(status != _accel.UNUSABLE, dtype=bool)
     converged = np.ones(x0.shape[0], dtype=bool)
+    if not status.any():  # every row done on the fast path (the usual case)
+        return X, converged.copy(), converged
+    ok = np.asarray(status != _accel.UNUSABLE, dtype=bool)
     rows = np.flatnonzero(status == _accel.FALLBACK)
     if rows.size:
         X[rows], ok[rows], _ = _optimal_numpy(P0, P1, F, x0[rows], x1[rows], method, epi)
@@ -215,17 +217,19 @@ def _solve_finite(
 
 
 @lru_cache(maxsize=64)
-def _pair_fundamental(P0: bytes, P1: bytes) -> Array | None:
-    """Return the prepared F of two (3, 4) float64 cameras as bytes; None for a shared centre.
+def _pair(P0: bytes, P1: bytes) -> tuple[Array | None, Array]:
+    """Return the prepared F of two (3, 4) float64 cameras (bytes) and the stacked cameras.
 
+    F is None for a shared centre; the cameras have shape (2, 3, 4); both are read-only.
     Cached, so that a node triangulating frame after frame of a fixed rig does this once.
     """
-    F_raw = _fundamental_raw(np.frombuffer(P0).reshape(3, 4), np.frombuffer(P1).reshape(3, 4))
+    cameras = np.frombuffer(P0 + P1).reshape(2, 3, 4)
+    F_raw = _fundamental_raw(cameras[0], cameras[1])
     if not np.linalg.norm(F_raw) > BASELINE_TOL:
-        return None
+        return None, cameras
     F = prepare_fundamental(F_raw)
     F.flags.writeable = False
-    return F
+    return F, cameras
 
 
 def triangulate(
@@ -283,9 +287,9 @@ def triangulate(
     B = as_camera(P1, "P1")
     p0, p1 = as_point_pair(x0, x1)
     n = p0.shape[0]
-    cameras = np.stack((A, B))
-    observations = np.stack((p0, p1))
-    F = _pair_fundamental(A.tobytes(), B.tobytes())
+    F, cameras = _pair(A.tobytes(), B.tobytes())
+    observations = np.empty((2, n, 2))
+    observations[0], observations[1] = p0, p1
     if F is not None and n:
         # Absurd but finite pixels (1e160) overflow in their own rows only; those rows come
         # out non-finite and so invalid, without warnings for the rest of the batch.

@@ -491,6 +491,87 @@ static double median(double *a, Py_ssize_t n)
     return (lower + upper) / 2.0;
 }
 
+/* Check that a buffer is a 1-D float64 vector (any stride). */
+static int is_float64_vector(const Py_buffer *b)
+{
+    return b->ndim == 1 && b->itemsize == 8 && b->format && strcmp(b->format, "d") == 0;
+}
+
+/*
+ * _polynomial._normalising of the vectors u, v (n values each, any stride): (k, cu, cv) into
+ * out. Returns -1 (with MemoryError set, the GIL held) if the sample cannot be allocated.
+ */
+static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample, double out[3])
+{
+    Py_ssize_t n = ub->shape[0];
+    Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
+    Py_ssize_t m = (n + step - 1) / step;
+    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
+    if (!buf) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    double k = 1.0, cu = 0.0, cv = 0.0;
+    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
+    Py_ssize_t count = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const char *up = ub->buf, *vp = vb->buf;
+    for (Py_ssize_t i = 0; i < n; i += step) {
+        double u = *(const double *)(up + i * ub->strides[0]);
+        double v = *(const double *)(vp + i * vb->strides[0]);
+        if (isfinite(u) && isfinite(v)) {
+            us[count] = u;
+            vs[count] = v;
+            ++count;
+        }
+    }
+    if (count > 0) {
+        /* Select in a copy: us and vs stay paired for the spread. */
+        double mu, mv;
+        memcpy(ds, us, (size_t)count * sizeof(double));
+        mu = median(ds, count);
+        memcpy(ds, vs, (size_t)count * sizeof(double));
+        mv = median(ds, count);
+        if (isfinite(mu) && isfinite(mv)) {
+            for (Py_ssize_t i = 0; i < count; ++i) {
+                double du = us[i] - mu, dv = vs[i] - mv;
+                ds[i] = sqrt(du * du + dv * dv);
+            }
+            double spread = median(ds, count);
+            if (isfinite(spread)) {
+                k = 1.0 / (spread > 1.0 ? spread : 1.0);
+                cu = mu;
+                cv = mv;
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_Free(buf);
+    out[0] = k;
+    out[1] = cu;
+    out[2] = cv;
+    return 0;
+}
+
+/*
+ * _polynomial._quantised: k to the power of two at or below it, the centre to a multiple of
+ * 0.125 / k (rint rounds half to even, as Python's round does); unchanged if that grid
+ * overflows. The same bits as the Python code, signs of zero included.
+ */
+static void quantise(double frame[3])
+{
+    int exponent;
+    (void)frexp(frame[0], &exponent);
+    double kq = ldexp(1.0, exponent - 1);
+    double grid = 0.125 / kq;
+    if (!isfinite(grid))
+        return;
+    frame[0] = kq;
+    /* + 0.0: Python's round gives the integer 0, never -0, for -0.5 <= x <= 0. */
+    frame[1] = (rint(frame[1] / grid) + 0.0) * grid;
+    frame[2] = (rint(frame[2] / grid) + 0.0) * grid;
+}
+
 static PyObject *py_normalising(PyObject *self, PyObject *args)
 {
     (void)self;
@@ -506,61 +587,48 @@ static PyObject *py_normalising(PyObject *self, PyObject *args)
         return NULL;
     }
     PyObject *result = NULL;
-    double k = 1.0, cu = 0.0, cv = 0.0;
-    if (ub.ndim != 1 || vb.ndim != 1 || ub.itemsize != 8 || vb.itemsize != 8 ||
-        strcmp(ub.format, "d") != 0 || strcmp(vb.format, "d") != 0 ||
-        ub.shape[0] != vb.shape[0] || sample < 1) {
+    double frame[3];
+    if (!is_float64_vector(&ub) || !is_float64_vector(&vb) || ub.shape[0] != vb.shape[0] ||
+        sample < 1)
         PyErr_SetString(PyExc_ValueError, "u, v: two float64 vectors of one length");
-        goto done;
-    }
-    Py_ssize_t n = ub.shape[0];
-    Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
-    Py_ssize_t m = (n + step - 1) / step;
-    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
-    if (!buf) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
-    Py_ssize_t count = 0;
-    Py_BEGIN_ALLOW_THREADS
-    const char *up = ub.buf, *vp = vb.buf;
-    for (Py_ssize_t i = 0; i < n; i += step) {
-        double u = *(const double *)(up + i * ub.strides[0]);
-        double v = *(const double *)(vp + i * vb.strides[0]);
-        if (isfinite(u) && isfinite(v)) {
-            us[count] = u;
-            vs[count] = v;
-            ++count;
-        }
-    }
-    if (count > 0) {
-        /* Select in a copy: us and vs stay paired for the spread. */
-        double mu, mv;
-        memcpy(ds, us, (size_t)count * sizeof(double));
-        mu = median(ds, count);
-        memcpy(ds, vs, (size_t)count * sizeof(double));
-        mv = median(ds, count);
-        if (isfinite(mu) && isfinite(mv)) {
-            for (Py_ssize_t i = 0; i < count; ++i)
-            {
-                double du = us[i] - mu, dv = vs[i] - mv;
-                ds[i] = sqrt(du * du + dv * dv);
-            }
-            double spread = median(ds, count);
-            if (isfinite(spread)) {
-                k = 1.0 / (spread > 1.0 ? spread : 1.0);
-                cu = mu;
-                cv = mv;
-            }
-        }
-    }
-    Py_END_ALLOW_THREADS
-    PyMem_Free(buf);
-    result = Py_BuildValue("(ddd)", k, cu, cv);
-done:
+    else if (normalise(&ub, &vb, sample, frame) == 0)
+        result = Py_BuildValue("(ddd)", frame[0], frame[1], frame[2]);
     PyBuffer_Release(&ub);
     PyBuffer_Release(&vb);
+    return result;
+}
+
+static PyObject *py_frames(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *objects[4];
+    Py_ssize_t sample;
+    if (!PyArg_ParseTuple(args, "OOOOn", &objects[0], &objects[1], &objects[2], &objects[3],
+                          &sample))
+        return NULL;
+    Py_buffer bufs[4];
+    int got = 0;
+    PyObject *result = NULL;
+    for (; got < 4; ++got)
+        if (PyObject_GetBuffer(objects[got], &bufs[got], PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0)
+            goto done;
+    int shapes_ok = sample >= 1;
+    for (int i = 0; i < 4; ++i)
+        shapes_ok &= is_float64_vector(&bufs[i]) && bufs[i].shape[0] == bufs[0].shape[0];
+    if (!shapes_ok) {
+        PyErr_SetString(PyExc_ValueError, "u0, v0, u1, v1: four float64 vectors of one length");
+        goto done;
+    }
+    double f0[3], f1[3];
+    if (normalise(&bufs[0], &bufs[1], sample, f0) < 0 ||
+        normalise(&bufs[2], &bufs[3], sample, f1) < 0)
+        goto done;
+    quantise(f0);
+    quantise(f1);
+    result = Py_BuildValue("((ddd)(ddd))", f0[0], f0[1], f0[2], f1[0], f1[1], f1[2]);
+done:
+    for (int i = 0; i < got; ++i)
+        PyBuffer_Release(&bufs[i]);
     return result;
 }
 
@@ -651,6 +719,9 @@ static PyMethodDef methods[] = {
     {"normalising", py_normalising, METH_VARARGS,
      "normalising(u, v, sample) -> (k, cu, cv): _polynomial._normalising of two float64\n"
      "vectors (any stride)."},
+    {"frames", py_frames, METH_VARARGS,
+     "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
+     "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -34,3 +34,6 @@ def finish(
 def normalising(
     u: ReadableBuffer, v: ReadableBuffer, sample: int, /
 ) -> tuple[float, float, float]: ...
+def frames(
+    u0: ReadableBuffer, v0: ReadableBuffer, u1: ReadableBuffer, v1: ReadableBuffer, sample: int, /
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]: ...

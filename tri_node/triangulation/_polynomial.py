@@ -196,8 +196,11 @@ def conditioned_epipoles(
     e0, e1 : ndarray, shape (3,)
         Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
     """
-    frame0 = _quantised(*_normalising(u0, v0))
-    frame1 = _quantised(*_normalising(u1, v1))
+    if _accel.enabled() and u0.dtype == v0.dtype == u1.dtype == v1.dtype == np.float64:
+        frame0, frame1 = _accel.frames(u0, v0, u1, v1, SAMPLE)  # the same numbers, in C
+    else:
+        frame0 = _quantised(*_normalising(u0, v0))
+        frame1 = _quantised(*_normalising(u1, v1))
     return _epipoles_in_frame(F.tobytes(), frame0, frame1)
 
 

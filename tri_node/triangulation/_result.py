@@ -36,7 +36,8 @@ class Triangulation:
         Gaussian image noise of ``sigma_px`` pixels per axis; None unless ``sigma_px`` was given.
         NaN rows where the point is invalid or the Jacobian is singular.
     cameras : ndarray, shape (V, 3, 4)
-        The camera matrices used.
+        The camera matrices used (for two views a read-only array shared by the results of one
+        pair of cameras).
     observations : ndarray, shape (V, N, 2)
         The measured pixels (NaN where a view did not observe the point).
     """
@@ -141,18 +142,23 @@ class _CameraFacts:
     det_sign: NDArray[np.float64]
     row3_norm: NDArray[np.float64]
     centres: NDArray[np.float64]
+    #: ``det_sign`` then ``row3_norm``, as the compiled kernel's ``finish`` takes them.
+    packed: NDArray[np.float64]
 
 
 @lru_cache(maxsize=64)
 def _camera_facts(cameras: bytes, views: int) -> _CameraFacts:
     """Sign of det M, |P row 3| and the homogeneous centre of each camera (cached per rig)."""
     Ps = np.frombuffer(cameras).reshape(views, 3, 4)
+    det_sign = np.sign(np.linalg.det(Ps[:, :, :3]))
+    row3_norm = np.linalg.norm(Ps[:, 2, :], axis=1)
     facts = _CameraFacts(
-        det_sign=np.sign(np.linalg.det(Ps[:, :, :3])),
-        row3_norm=np.linalg.norm(Ps[:, 2, :], axis=1),
+        det_sign=det_sign,
+        row3_norm=row3_norm,
         centres=np.array([camera_centre(P) for P in Ps]),
+        packed=np.concatenate((det_sign, row3_norm)),
     )
-    for array in (facts.det_sign, facts.row3_norm, facts.centres):
+    for array in (facts.det_sign, facts.row3_norm, facts.centres, facts.packed):
         array.flags.writeable = False
     return facts
 
@@ -304,9 +310,8 @@ def build_two_view(
             cameras, observations, points_h, ok=ok, converged=converged, sigma_px=sigma_px
         )
     facts = _camera_facts(cameras.tobytes(), 2)
-    packed = np.concatenate((facts.det_sign, facts.row3_norm))
     unit, valid, points, error, in_front = _accel.finish(
-        cameras[0], cameras[1], packed, observations[0], observations[1], points_h, ok,
+        cameras[0], cameras[1], facts.packed, observations[0], observations[1], points_h, ok,
         overwrite=True,
     )
     covariance = None

@@ -16,6 +16,8 @@ RANK_TOL = 1e-12
 
 
 def _as_real_float64(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value  # the usual case, without the dtype tests
     array = np.asarray(value)
     if array.dtype == np.bool_ or not (
         np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)
