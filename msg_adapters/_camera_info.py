@@ -52,6 +52,9 @@ def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
             f"{p.size} (shape {p.shape})"
         )
     P = p.reshape(3, 4)
+    key = P.tobytes()
+    if key in _VALID:  # a camera streams one matrix over and over: check it once
+        return P
     if not np.isfinite(P).all():
         bad = [int(i) for i in np.flatnonzero(~np.isfinite(P))]
         raise CameraInfoError(
@@ -71,7 +74,15 @@ def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
             f"(singular values, relative to its largest entry, {singular_values.tolist()}): "
             f"{P.ravel().tolist()}"
         )
+    if len(_VALID) >= _VALID_MAX:
+        _VALID.clear()
+    _VALID.add(key)
     return P
+
+
+#: Bytes of projection matrices that passed the checks, and how many are remembered.
+_VALID: set[bytes] = set()
+_VALID_MAX = 256
 
 
 @lru_cache(maxsize=64)

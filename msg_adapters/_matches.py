@@ -7,6 +7,7 @@ further fields (an ``id``, a ``score``, ...) ride along untouched.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Final, TypeVar
@@ -82,8 +83,23 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
         raise MatchesError(
             f"a matches cloud must have height 1 (one point per match), got height {height}"
         )
-    fields: Mapping[str, tuple[Any, ...]] = cloud.dtype.fields or {}
-    present = list(cloud.dtype.names or ())
+    extra_dtype = _extra_dtype(cloud.dtype)
+    x0 = np.empty((cloud.shape[0], 2), dtype=np.float64)
+    x1 = np.empty((cloud.shape[0], 2), dtype=np.float64)
+    x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
+    x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
+    return Matches(x0=x0, x1=x1, extra=cloud.view(extra_dtype))
+
+
+@functools.lru_cache(maxsize=64)
+def _extra_dtype(cloud_dtype: np.dtype[np.void]) -> np.dtype[np.void]:
+    """Check the coordinate fields of a matches layout; return the view of the other fields.
+
+    Cached per layout (a stream carries one layout over and over); a bad layout raises on
+    every call.
+    """
+    fields: Mapping[str, tuple[Any, ...]] = cloud_dtype.fields or {}
+    present = list(cloud_dtype.names or ())
     missing = [name for name in MATCH_FIELDS if name not in fields]
     if missing:
         raise MatchesError(
@@ -97,20 +113,16 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
                 f"matches field {name!r} must be FLOAT32 or FLOAT64 with count 1, "
                 f"got {describe_field_dtype(field_dtype)}"
             )
-    x0 = np.empty((cloud.shape[0], 2), dtype=np.float64)
-    x1 = np.empty((cloud.shape[0], 2), dtype=np.float64)
-    x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
-    x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
     others = [name for name in present if name not in MATCH_FIELDS]
     extra_dtype: np.dtype[np.void] = np.dtype(
         {
             "names": others,
             "formats": [fields[name][0] for name in others],
             "offsets": [fields[name][1] for name in others],
-            "itemsize": cloud.dtype.itemsize,
+            "itemsize": cloud_dtype.itemsize,
         }
     )
-    return Matches(x0=x0, x1=x1, extra=cloud.view(extra_dtype))
+    return extra_dtype
 
 
 def _pixel_array(x: npt.ArrayLike, name: str) -> npt.NDArray[Any]:

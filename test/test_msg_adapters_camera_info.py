@@ -77,6 +77,20 @@ def test_good_projection_is_returned_as_a_fresh_3x4_copy(make_msg: Callable[[Any
     assert msg.p[0] == P[0, 0]
 
 
+def test_a_repeated_matrix_is_a_fresh_copy_every_time(make_msg: Callable[[Any], Any]) -> None:
+    P = stereo_right_projection(np.random.default_rng(7))
+    msg = make_msg(P.ravel())
+    first = projection_from_camera_info(msg)  # checked, then remembered by its bytes
+    second = projection_from_camera_info(msg)
+    np.testing.assert_array_equal(second, P)
+    assert not np.shares_memory(first, second) and not np.shares_memory(second, msg.p)
+    first[0, 0] = -1.0
+    assert second[0, 0] == P[0, 0]
+    for _ in range(2):  # a bad matrix is never remembered: it fails every time
+        with pytest.raises(CameraInfoError, match="all zeros"):
+            projection_from_camera_info(make_msg(np.zeros(12)))
+
+
 def test_accepts_a_plain_list_and_a_3x4_array() -> None:
     P = stereo_right_projection(np.random.default_rng(1))
     for p in (P.ravel().tolist(), P):
