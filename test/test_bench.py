@@ -179,3 +179,20 @@ def test_bench_rejects_bad_options(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--repeats must be >= 1, got 0" in capsys.readouterr().err
     assert bench.main(["core", "--methods", "no_such_method"]) == 2
     assert bench.main([]) == 2
+
+
+def test_bench_frame_reports_hot_and_cold_times(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench.main(["frame", "--sizes", "50", "300", "--frames", "3", "--calls", "9"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if re.match(r"\| [\d,]+ \|", line)]
+    assert [row.split("|")[1].strip() for row in rows] == ["50", "300"]
+    for row in rows:
+        hot, cold, ratio, core = (float(cell) for cell in row.strip().strip("|").split("|")[1:])
+        assert hot > 0 and cold > 0 and core > 0
+        assert ratio == pytest.approx(cold / hot, abs=0.02)
+
+
+def test_bench_frame_rejects_bad_options() -> None:
+    assert bench.main(["frame", "--sizes", "0"]) == 2
+    assert bench.main(["frame", "--evict-mb", "-1"]) == 2
+    assert bench.main(["frame", "--method", "best"]) == 2

@@ -554,6 +554,10 @@ EXTERNAL_SUITES: dict[str, tuple[str, str]] = {
         "tri_node.bench_replay",
         "offline replay vs a pure read-and-write of the same bag (see --help)",
     ),
+    "frame": (
+        "tri_node.bench_frame",
+        "one frame of the node's pipeline, with warm and with evicted caches (see --help)",
+    ),
 }
 
 
