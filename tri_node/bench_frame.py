@@ -185,22 +185,10 @@ def format_results(results: Sequence[FrameTiming], *, evict_mb: float, method: s
     return "\n".join(lines)
 
 
-def _count(text: str) -> int:
-    value = float(text)
-    if not value.is_integer() or value < 1:
-        raise argparse.ArgumentTypeError(f"expected a count >= 1, got {text!r}")
-    return int(value)
-
-
-def _positive(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def main(argv: Sequence[str]) -> int:
     """Run ``tri_node bench frame``; returns 0, or 2 for a usage error."""
+    from tri_node.bench import _positive, _size  # the argument types of ``bench core``
+
     parser = argparse.ArgumentParser(
         prog="tri_node bench frame",
         description="Thread CPU time of one frame of the node's pipeline (process_frame), with "
@@ -208,13 +196,13 @@ def main(argv: Sequence[str]) -> int:
     )
     parser.add_argument(
         "--sizes",
-        type=_count,
+        type=_size,
         nargs="+",
         metavar="N",
         help="matches per frame (default 100 2000 10000; --quick: 100 1000)",
     )
-    parser.add_argument("--frames", type=_count, default=DEFAULT_FRAMES, help="distinct frames")
-    parser.add_argument("--calls", type=_count, default=DEFAULT_CALLS, help="timed calls each")
+    parser.add_argument("--frames", type=_size, default=DEFAULT_FRAMES, help="distinct frames")
+    parser.add_argument("--calls", type=_size, default=DEFAULT_CALLS, help="timed calls each")
     parser.add_argument(
         "--evict-mb",
         type=_positive,
