@@ -265,6 +265,15 @@ def test_kernel_rejects_buffers_of_the_wrong_size() -> None:
         _kernel.polynomial(F, e, e, P0[:2], P1, x, x, np.empty((4, 4)), np.empty(4, np.uint8))
     with pytest.raises(ValueError, match="two float64 vectors"):
         _kernel.normalising(np.zeros(3), np.zeros(4), 256)
+    out = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("e", "<f4")])
+    with pytest.raises(ValueError, match="wrong size"):  # error one row short
+        _kernel.records(F, e, e, P0, P1, np.ones(4), x, x, out, np.empty(3), 1e12)
+    with pytest.raises(ValueError, match="float64"):
+        x32 = x.astype(np.float32)
+        _kernel.records(F, e, e, P0, P1, np.ones(4), x32, x, out, np.empty(4), 1e12)
+    with pytest.raises(ValueError, match="wrong size"):  # records shorter than 16 bytes
+        small = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4")])
+        _kernel.records(F, e, e, P0, P1, np.ones(4), x, x, small, np.empty(4), 1e12)
     with pytest.raises(ValueError, match="four float64 vectors"):
         _kernel.frames(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.float32), 256)
     with pytest.raises(TypeError):

@@ -654,3 +654,72 @@ def test_median_of_is_numpys_median(n: int, dtype: type) -> None:
     assert np.isnan(median_of(values))
     assert np.isnan(median_of(np.zeros(0)))
 
+
+
+# --------------------------------------------------------------------------------------------
+# The fast path (triangulate_records) against the general one
+# --------------------------------------------------------------------------------------------
+
+
+def _carried(n: int, rng: np.random.Generator) -> NDArray[np.void]:
+    """Carried fields of several types, one of them named like an output field."""
+    dtype = np.dtype(
+        [("id", "<u4"), ("score", "<f4"), ("weight", ">f8"), ("x", "<f4"), ("flag", "u1")]
+    )
+    extra = np.zeros(n, dtype=dtype)
+    extra["id"] = np.arange(n)
+    extra["score"] = rng.random(n)
+    extra["weight"] = rng.random(n)
+    extra["score"][::7] = np.nan  # a NaN carried through makes the cloud non-dense
+    return extra
+
+
+@pytest.mark.parametrize("keep_invalid", [True, False])
+@pytest.mark.parametrize("max_error", [0.0, 0.4])
+@pytest.mark.parametrize("bad_row", [None, "nan", "implausible", "behind"])
+@pytest.mark.parametrize("with_extra", [False, True])
+def test_fast_path_gives_the_general_paths_output_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch,
+    keep_invalid: bool,
+    max_error: float,
+    bad_row: str | None,
+    with_extra: bool,
+) -> None:
+    from tri_node import pipeline
+
+    rng = np.random.default_rng(11)
+    scene = demo_scene(rng, n=300, sigma=0.5)
+    x0, x1 = scene.x0.copy(), scene.x1.copy()
+    if bad_row == "nan":
+        x0[5, 1] = np.nan
+    elif bad_row == "implausible":
+        x1[17, 0] = 1e13
+    elif bad_row == "behind":  # the match of a point behind the cameras
+        X = np.array([0.1, -0.2, -3.0, 1.0])
+        for x, P in ((x0, scene.P0), (x1, scene.P1)):
+            h = P @ X
+            x[9] = h[:2] / h[2]
+    m = matches(x0, x1, _carried(300, rng) if with_extra else None)
+    config = PipelineConfig(keep_invalid=keep_invalid, max_reprojection_error=max_error)
+    f = frame(m, P0=scene.P0, P1=scene.P1)
+    calls: list[bool] = []
+    real = pipeline.triangulate_records
+
+    def spy(*args: Any) -> bool:
+        calls.append(real(*args))
+        return calls[-1]
+
+    monkeypatch.setattr(pipeline, "triangulate_records", spy)
+    fast = process_frame(f, config)
+    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args: False)
+    general = process_frame(f, config)
+    # The fast path takes the frame exactly when every point is valid before the filters.
+    assert calls == [bad_row is None]
+    assert fast.points.dtype == general.points.dtype
+    assert fast.points.tobytes() == general.points.tobytes()
+    assert np.array_equal(fast.valid, general.valid)
+    assert fast.is_dense == general.is_dense
+    assert fast.stats == general.stats
+    assert fast.reports == general.reports
+    if max_error:
+        assert 0 < fast.stats.n_high_error < 300  # the filter had work to do

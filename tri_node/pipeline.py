@@ -36,7 +36,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, projection_from_camera_info, read_matches
-from tri_node.triangulation import METHODS, Method, triangulate
+from tri_node.triangulation import METHODS, Method, Triangulation, triangulate
+from tri_node.triangulation._core import triangulate_records  # the pipeline's fast path
 
 __all__ = [
     "COVARIANCE_FIELDS",
@@ -1055,67 +1056,75 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     if config.undistort:
         x0 = undistort_pixels(x0, frame.camera_infos[LEFT], stamp_ns=stamp)
         x1 = undistort_pixels(x1, frame.camera_infos[RIGHT], stamp_ns=stamp)
-    sigma = config.pixel_sigma if config.publish_covariance else None
-    try:
-        result = triangulate(frame.P0, frame.P1, x0, x1, method=config.method, sigma_px=sigma)
-    except ValueError as err:
-        raise FrameError(
-            Problem.TRIANGULATION_FAILED,
-            stamp,
-            f"dropped frame with stamp {stamp} ns: triangulation failed: {err}. Check the "
-            f"camera matrices (two distinct centres, rank 3) and the matches' shape",
-        ) from err
-
-    points = result.points
-    error = result.reprojection_error
-    # in_front implies valid, and valid implies finite input.
-    valid = result.in_front
-    all_valid = bool(valid.all())
-    if all_valid:  # the usual case: nothing to count
-        n_finite, n_behind = n, 0
-    else:
-        # Column by column: numpy's all(axis=1) over two columns is ten times slower.
-        finite_input = _finite_rows(x0) & _finite_rows(x1)
-        valid = valid & finite_input
-        n_finite = int(np.count_nonzero(finite_input))
-        n_behind = int(np.count_nonzero(finite_input & ~valid))
-    n_high_error = n_low_parallax = 0
-    if config.max_reprojection_error > 0:
-        high_error = valid & ~(error <= config.max_reprojection_error)
-        valid = valid & ~high_error
-        n_high_error = int(np.count_nonzero(high_error))
-    if config.min_parallax_deg > 0:
-        low_parallax = valid & ~(result.parallax_deg >= config.min_parallax_deg)
-        valid = valid & ~low_parallax
-        n_low_parallax = int(np.count_nonzero(low_parallax))
-
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
-    if n_high_error or n_low_parallax:  # the filters above cleared some
-        all_valid = False
-    # Rows of the core's arrays that are published: all of them, or only the valid ones.
-    rows: slice | NDArray[np.bool_] = slice(None) if config.keep_invalid or all_valid else valid
-    m = n if isinstance(rows, slice) else int(np.count_nonzero(valid))
-    # Every byte of ``out`` is written below (the layout is packed), so no zero-fill.
-    out = np.empty(m, dtype=dtype)
-    invalid_out = None if all_valid or not config.keep_invalid else ~valid
-    for k, name in enumerate(("x", "y", "z")):
-        column = out[name]
-        column[...] = points[rows, k]
+    fast = _fast_frame(frame, x0, x1, dtype, config)
+    if fast is not None:  # every point valid before the filters (the usual frame)
+        out, error = fast
+        valid = np.ones(n, dtype=bool)
+        n_finite, n_behind = n, 0
+        n_high_error = 0
+        if config.max_reprojection_error > 0:
+            valid = error <= config.max_reprojection_error
+            n_high_error = n - int(np.count_nonzero(valid))
+        all_valid = n_high_error == 0
+        rows: slice | NDArray[np.bool_] = slice(None) if config.keep_invalid or all_valid else valid
+        invalid_out = None if all_valid or not config.keep_invalid else ~valid
         if invalid_out is not None:
-            column[invalid_out] = np.nan
-    out["reprojection_error"] = error[rows]
-    if config.publish_covariance:
-        cov = result.covariance
-        for name, (i, j) in zip(COVARIANCE_FIELDS, _COVARIANCE_INDEX, strict=True):
+            for name in ("x", "y", "z"):
+                out[name][invalid_out] = np.nan
+        elif not isinstance(rows, slice):
+            out = out[rows]
+        n_low_parallax = 0
+    else:
+        result = _triangulate_frame(frame, x0, x1, config)
+        points = result.points
+        error = result.reprojection_error
+        # in_front implies valid, and valid implies finite input.
+        valid = result.in_front
+        all_valid = bool(valid.all())
+        if all_valid:  # the usual case: nothing to count
+            n_finite, n_behind = n, 0
+        else:
+            # Column by column: numpy's all(axis=1) over two columns is ten times slower.
+            finite_input = _finite_rows(x0) & _finite_rows(x1)
+            valid = valid & finite_input
+            n_finite = int(np.count_nonzero(finite_input))
+            n_behind = int(np.count_nonzero(finite_input & ~valid))
+        n_high_error = n_low_parallax = 0
+        if config.max_reprojection_error > 0:
+            high_error = valid & ~(error <= config.max_reprojection_error)
+            valid = valid & ~high_error
+            n_high_error = int(np.count_nonzero(high_error))
+        if config.min_parallax_deg > 0:
+            low_parallax = valid & ~(result.parallax_deg >= config.min_parallax_deg)
+            valid = valid & ~low_parallax
+            n_low_parallax = int(np.count_nonzero(low_parallax))
+        if n_high_error or n_low_parallax:  # the filters above cleared some
+            all_valid = False
+        # Rows of the core's arrays that are published: all of them, or only the valid ones.
+        rows = slice(None) if config.keep_invalid or all_valid else valid
+        m = n if isinstance(rows, slice) else int(np.count_nonzero(valid))
+        # Every byte of ``out`` is written below (the layout is packed), so no zero-fill.
+        out = np.empty(m, dtype=dtype)
+        invalid_out = None if all_valid or not config.keep_invalid else ~valid
+        for k, name in enumerate(("x", "y", "z")):
             column = out[name]
-            if cov is None:  # not expected: the core returns it when sigma_px is given
-                column[...] = np.nan
-                continue
-            column[...] = cov[rows, i, j]
+            column[...] = points[rows, k]
             if invalid_out is not None:
                 column[invalid_out] = np.nan
+        out["reprojection_error"] = error[rows]
+        if config.publish_covariance:
+            cov = result.covariance
+            for name, (i, j) in zip(COVARIANCE_FIELDS, _COVARIANCE_INDEX, strict=True):
+                column = out[name]
+                if cov is None:  # not expected: the core returns it when sigma_px is given
+                    column[...] = np.nan
+                    continue
+                column[...] = cov[rows, i, j]
+                if invalid_out is not None:
+                    column[invalid_out] = np.nan
     if extra is not None and extra_dtype is not None:
         for name in extra_dtype.names or ():
             if name not in dropped:
@@ -1180,6 +1189,53 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         stats=stats,
         reports=tuple(reports),
     )
+
+
+def _fast_frame(
+    frame: Frame[Any],
+    x0: NDArray[np.float64],
+    x1: NDArray[np.float64],
+    dtype: np.dtype[np.void],
+    config: PipelineConfig,
+) -> tuple[NDArray[np.void], NDArray[np.float64]] | None:
+    """Return the output records and float64 errors of a frame whose points are all valid.
+
+    The core's ``triangulate_records`` writes the points straight into the output layout: the
+    same values as :func:`triangulate`, without its result object, for the Polynomial method
+    without covariance or a parallax filter. Returns None when that does not apply or some point
+    is not valid (the general path then handles the frame, and reports why).
+    """
+    if (
+        config.method != "polynomial"
+        or config.publish_covariance
+        or config.min_parallax_deg > 0
+        or x0.ndim != 2
+        or x0.shape[0] == 0
+    ):
+        return None
+    n = x0.shape[0]
+    out = np.empty(n, dtype=dtype)
+    error = np.empty(n)
+    if not triangulate_records(frame.P0, frame.P1, x0, x1, out, error):
+        return None
+    return out, error
+
+
+def _triangulate_frame(
+    frame: Frame[Any], x0: NDArray[np.float64], x1: NDArray[np.float64], config: PipelineConfig
+) -> Triangulation:
+    """``triangulate`` for :func:`process_frame`, its ValueError turned into a FrameError."""
+    sigma = config.pixel_sigma if config.publish_covariance else None
+    try:
+        return triangulate(frame.P0, frame.P1, x0, x1, method=config.method, sigma_px=sigma)
+    except ValueError as err:
+        stamp = frame.stamp_ns
+        raise FrameError(
+            Problem.TRIANGULATION_FAILED,
+            stamp,
+            f"dropped frame with stamp {stamp} ns: triangulation failed: {err}. Check the "
+            f"camera matrices (two distinct centres, rank 3) and the matches' shape",
+        ) from err
 
 
 def _finite_rows(x: NDArray[np.floating]) -> NDArray[np.bool_]:

@@ -203,5 +203,50 @@ def frames(
     return f0, f1
 
 
+def records(
+    F: Array,
+    e0: Array,
+    e1: Array,
+    P0: Array,
+    P1: Array,
+    facts: Array,
+    x0: Array,
+    x1: Array,
+    out: NDArray[np.void],
+    error: Array,
+    max_pixel: float,
+) -> bool:
+    """:func:`polynomial` and :func:`finish` in one pass, written into output records.
+
+    Parameters
+    ----------
+    F, e0, e1, P0, P1 : ndarray
+        As for :func:`polynomial` (C-contiguous float64).
+    facts : ndarray, shape (4,)
+        The cameras' packed facts, as for :func:`finish`.
+    x0, x1 : ndarray, shape (N, 2)
+        Pixels, C-contiguous float64, N >= 1.
+    out : structured ndarray, shape (N,)
+        C-contiguous records whose first 16 bytes are ``x, y, z, reprojection_error``
+        float32; only those bytes are written.
+    error : ndarray, shape (N,)
+        Receives the float64 reprojection errors.
+    max_pixel : float
+        Largest plausible coordinate magnitude (``_core.MAX_PIXEL``).
+
+    Returns
+    -------
+    bool
+        True when every row was plausible, finished on the certified fast path and in front of
+        both cameras: then ``out`` holds exactly ``Triangulation.points`` and
+        ``reprojection_error`` cast to float32, and ``error`` the latter. False otherwise
+        (``out`` and ``error`` partly written): the caller takes the general path.
+    """
+    assert _module is not None
+    n = x0.shape[0]
+    done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
+    return bool(done == n)
+
+
 #: C-contiguous float64 view or copy of an array (a partial: no Python frame per call).
 _c: Callable[[Array], Array] = partial(np.ascontiguousarray, dtype=np.float64)

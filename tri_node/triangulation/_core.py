@@ -12,7 +12,7 @@ from . import _accel, _linear
 from ._fundamental import BASELINE_TOL, _fundamental_raw
 from ._lindstrom import lindstrom_columns
 from ._polynomial import Cost, conditioned_epipoles, correct_columns, prepare_fundamental
-from ._result import Triangulation, build_result, build_two_view
+from ._result import Triangulation, _camera_facts, build_result, build_two_view
 from ._validate import as_camera, as_point_pair
 
 Array = NDArray[np.float64]
@@ -230,6 +230,62 @@ def _pair(P0: bytes, P1: bytes) -> tuple[Array | None, Array]:
     F = prepare_fundamental(F_raw)
     F.flags.writeable = False
     return F, cameras
+
+
+def triangulate_records(
+    P0: ArrayLike,
+    P1: ArrayLike,
+    x0: NDArray[np.float64],
+    x1: NDArray[np.float64],
+    out: NDArray[np.void],
+    error: NDArray[np.float64],
+) -> bool:
+    """Polynomial triangulation of a frame straight into output records, when it is the usual one.
+
+    The pipeline's fast path (``tri_node.pipeline.process_frame``): with the compiled kernel,
+    if every match is a plausible pixel pair that the certified fast path finishes and whose
+    point lies in front of both cameras, ``out["x"]``, ``["y"]``, ``["z"]`` and
+    ``["reprojection_error"]`` receive exactly what ``triangulate(P0, P1, x0, x1)`` gives as
+    ``points`` and ``reprojection_error``, cast to float32, and ``error`` the float64 errors.
+
+    Parameters
+    ----------
+    P0, P1 : array_like, shape (3, 4)
+        Camera matrices.
+    x0, x1 : ndarray, shape (N, 2)
+        Matched pixels, float64, N >= 1.
+    out : structured ndarray, shape (N,)
+        C-contiguous records with ``x, y, z, reprojection_error`` float32 at offsets 0, 4, 8
+        and 12.
+    error : ndarray, shape (N,)
+        float64, C-contiguous.
+
+    Returns
+    -------
+    bool
+        True if the frame was done this way; False (nothing promised about ``out`` and
+        ``error``) when any row needs :func:`triangulate`'s general path, when the kernel is
+        off, or for cameras that :func:`triangulate` would reject or that share a centre.
+    """
+    if not _accel.enabled() or x0.shape[0] == 0:
+        return False
+    try:
+        A = as_camera(P0, "P0")
+        B = as_camera(P1, "P1")
+    except ValueError:
+        return False  # triangulate() says why
+    F, cameras = _pair(A.tobytes(), B.tobytes())
+    if F is None:
+        return False
+    u = np.ascontiguousarray(x0, dtype=np.float64)
+    v = np.ascontiguousarray(x1, dtype=np.float64)
+    if u.shape != v.shape or u.ndim != 2 or u.shape[1] != 2:
+        return False
+    e0, e1 = conditioned_epipoles(F, u[:, 0], u[:, 1], v[:, 0], v[:, 1])
+    facts = _camera_facts(cameras.tobytes(), 2)
+    return _accel.records(
+        F, e0, e1, cameras[0], cameras[1], facts.packed, u, v, out, error, MAX_PIXEL
+    )
 
 
 def triangulate(

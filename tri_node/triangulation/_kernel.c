@@ -440,6 +440,88 @@ static void finish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
                 a->error + lo, a->in_front + lo);
 }
 
+/*
+ * The pipeline's usual frame in one pass: per chunk, polynomial_chunk and finish_chunk as
+ * polynomial() and finish() run them, then x, y, z and reprojection_error converted to float32
+ * (as numpy's astype does: round to nearest) at offsets 0, 4, 8, 12 of each `itemsize`-byte
+ * record of `out`, and the float64 error into `error`. Returns n, or the index of the first row
+ * that is implausible (|coordinate| > max_pixel or not finite), not done on the fast path, or
+ * not in front of both cameras: the caller then takes the general path for the whole frame.
+ */
+static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
+                               const double *P0, const double *P1, const double *facts,
+                               const double *x0, const double *x1, Py_ssize_t n,
+                               double max_pixel, char *out, Py_ssize_t itemsize, double *error)
+{
+    double X[4 * CHUNK], pts[3 * CHUNK];
+    uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
+    memset(ok, 1, sizeof ok);
+    for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
+        int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
+        const double *a = x0 + 2 * lo, *b = x1 + 2 * lo;
+        for (int i = 0; i < 2 * m; ++i)
+            if (!(fabs(a[i]) <= max_pixel) || !(fabs(b[i]) <= max_pixel))
+                return lo + i / 2;
+        polynomial_chunk(F, e0, e1, P0, P1, a, b, m, X, st);
+        for (int i = 0; i < m; ++i)
+            if (st[i] != ROW_DONE)
+                return lo + i;
+        finish_chunk(P0, P1, facts, a, b, X, ok, m, X, valid, pts, error + lo, front);
+        for (int i = 0; i < m; ++i)
+            if (!front[i])
+                return lo + i;
+        for (int i = 0; i < m; ++i) {
+            float r[4] = {(float)pts[3 * i], (float)pts[3 * i + 1], (float)pts[3 * i + 2],
+                          (float)error[lo + i]};
+            memcpy(out + (lo + i) * itemsize, r, sizeof r); /* records need not be aligned */
+        }
+    }
+    return n;
+}
+
+/* records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel) -> rows done (see above). */
+static PyObject *py_records(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *o[10];
+    double max_pixel;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
+                          &o[7], &o[8], &o[9], &max_pixel))
+        return NULL;
+    Py_buffer b[10];
+    int got = 0;
+    PyObject *result = NULL;
+    for (; got < 10; ++got) {
+        /* out (8) is any writable C-contiguous buffer of records; the rest are float64. */
+        int flags = PyBUF_C_CONTIGUOUS | (got == 8 ? 0 : PyBUF_FORMAT) |
+                    (got >= 8 ? PyBUF_WRITABLE : 0);
+        if (PyObject_GetBuffer(o[got], &b[got], flags) < 0)
+            goto done;
+        if (got != 8 && (b[got].itemsize != 8 || strcmp(b[got].format, "d") != 0)) {
+            PyErr_SetString(PyExc_ValueError, "records: expected float64 arrays");
+            ++got;
+            goto done;
+        }
+    }
+    Py_ssize_t n = b[6].len / 16;
+    if (b[0].len != 72 || b[1].len != 24 || b[2].len != 24 || b[3].len != 96 || b[4].len != 96 ||
+        b[5].len != 32 || b[6].len != 16 * n || b[7].len != 16 * n || b[9].len != 8 * n ||
+        n == 0 || b[8].len % n != 0 || b[8].len / n < 16) {
+        PyErr_SetString(PyExc_ValueError, "records: buffers of the wrong size");
+        goto done;
+    }
+    Py_ssize_t itemsize = b[8].len / n, r;
+    Py_BEGIN_ALLOW_THREADS
+    r = records_rows(b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, b[6].buf,
+                     b[7].buf, n, max_pixel, b[8].buf, itemsize, b[9].buf);
+    Py_END_ALLOW_THREADS
+    result = PyLong_FromSsize_t(r);
+done:
+    for (int i = 0; i < got; ++i)
+        PyBuffer_Release(&b[i]);
+    return result;
+}
+
 /* ---- Hartley normalisation (_polynomial._normalising) ------------------------------------ */
 
 static void swap_d(double *a, double *b)
@@ -719,6 +801,10 @@ static PyMethodDef methods[] = {
     {"normalising", py_normalising, METH_VARARGS,
      "normalising(u, v, sample) -> (k, cu, cv): _polynomial._normalising of two float64\n"
      "vectors (any stride)."},
+    {"records", py_records, METH_VARARGS,
+     "records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel) -> int: polynomial and\n"
+     "finish in one pass, x, y, z, reprojection_error written as float32 at offsets 0-12 of each\n"
+     "record of out; returns n, or the first row that needs the general path."},
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},

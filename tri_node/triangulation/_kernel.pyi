@@ -37,3 +37,17 @@ def normalising(
 def frames(
     u0: ReadableBuffer, v0: ReadableBuffer, u1: ReadableBuffer, v1: ReadableBuffer, sample: int, /
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]: ...
+def records(
+    F: ReadableBuffer,
+    e0: ReadableBuffer,
+    e1: ReadableBuffer,
+    P0: ReadableBuffer,
+    P1: ReadableBuffer,
+    facts: ReadableBuffer,
+    x0: ReadableBuffer,
+    x1: ReadableBuffer,
+    out: WriteableBuffer,
+    error: WriteableBuffer,
+    max_pixel: float,
+    /,
+) -> int: ...
