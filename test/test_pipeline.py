@@ -714,7 +714,9 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     monkeypatch.setattr(pipeline, "triangulate_records", lambda *args: False)
     general = process_frame(f, config)
     # The fast path takes the frame exactly when every point is valid before the filters.
-    assert calls == [bad_row is None]
+    from tri_node.triangulation import _accel
+
+    assert calls == [bad_row is None and _accel.enabled()]
     assert fast.points.dtype == general.points.dtype
     assert fast.points.tobytes() == general.points.tobytes()
     assert np.array_equal(fast.valid, general.valid)
@@ -723,3 +725,22 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     assert fast.reports == general.reports
     if max_error:
         assert 0 < fast.stats.n_high_error < 300  # the filter had work to do
+
+
+def test_fast_path_leaves_frames_for_the_kernels_threads_to_the_general_path() -> None:
+    from tri_node.triangulation import _accel
+    from tri_node.triangulation._core import triangulate_records
+
+    if not _accel.enabled():
+        pytest.skip("the compiled kernel is not built or switched off")
+    scene = demo_scene(np.random.default_rng(12), n=_accel.PARALLEL_MIN_ROWS, sigma=0.5)
+    dtype, _ = output_dtype()
+    out, error = np.empty(scene.x0.shape[0], dtype=dtype), np.empty(scene.x0.shape[0])
+    args = (scene.P0, scene.P1, scene.x0, scene.x1, out, error)
+    with _accel.use_threads(2):
+        assert not triangulate_records(*args)  # the general path splits it over threads
+    with _accel.use_threads(1):
+        assert triangulate_records(*args)
+        reference = triangulate(scene.P0, scene.P1, scene.x0, scene.x1)
+    assert np.array_equal(out["x"], reference.points[:, 0].astype(np.float32))
+    assert np.array_equal(error, reference.reprojection_error)

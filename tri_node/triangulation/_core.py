@@ -265,10 +265,13 @@ def triangulate_records(
     bool
         True if the frame was done this way; False (nothing promised about ``out`` and
         ``error``) when any row needs :func:`triangulate`'s general path, when the kernel is
-        off, or for cameras that :func:`triangulate` would reject or that share a centre.
+        off, when the frame is large enough for the kernels to use several threads (this call
+        runs on one), or for cameras that :func:`triangulate` would reject or that share a
+        centre.
     """
-    if not _accel.enabled() or x0.shape[0] == 0:
-        return False
+    n = x0.shape[0]
+    if not _accel.enabled() or n == 0 or _accel.threads_for(n) > 1:
+        return False  # (a frame large enough for the kernels' threads takes the general path)
     try:
         A = as_camera(P0, "P0")
         B = as_camera(P1, "P1")
