@@ -1021,7 +1021,9 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     ``undistort``; ``triangulate(P0, P1, x0, x1, method=..., sigma_px=...)``; flag points that
     are invalid in the core (non-finite input, at infinity), behind a camera, above
     ``max_reprojection_error`` or below ``min_parallax_deg``; keep them as NaN or drop them.
-    Everything is vectorised over the points.
+    Everything is vectorised over the points. The usual frame (Polynomial method, every point
+    valid, no covariance or parallax filter) is triangulated by one kernel call straight into
+    the output records (:func:`_fast_frame`), with the same output bit for bit.
 
     Parameters
     ----------
