@@ -477,7 +477,14 @@ def test_node_status_warns_for_some_drops_then_recovers(
             send_good(feeder, stamp)
             stamps.append(stamp)
     assert all(feeder.cloud_for(s) is not None for s in stamps)
-    status = wait_status(session, diagnostics, node, lambda s: s.level == DiagnosticStatus.WARN)
+    # A status published while the eight were still arriving may count fewer (2 of 7 is a WARN
+    # too): wait for one that has seen them all.
+    status = wait_status(
+        session,
+        diagnostics,
+        node,
+        lambda s: s.level == DiagnosticStatus.WARN and "of 8 matches" in s.message,
+    )
     assert "dropped 2 of 8 matches" in status.message
     assert values(status)["dropped: malformed_matches"] == "2"
     # The drops leave the 1.5 s window while good frames keep coming.
