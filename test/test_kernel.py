@@ -188,6 +188,99 @@ def test_small_calls_stay_on_one_thread() -> None:
         assert _accel.threads_for(_accel.PARALLEL_MIN_ROWS) == 4
 
 
+def _records_case(
+    n: int, seed: int, bad: int | None = None
+) -> tuple[tuple[FloatArray, ...], NDArray[np.void], FloatArray]:
+    """Return the inputs of ``_kernel.records`` for n rows of the rig, row ``bad`` behind."""
+    from tri_node.triangulation._core import _records_arguments
+
+    P0, P1 = _rig()
+    rng = np.random.default_rng(seed)
+    X = np.column_stack((rng.uniform(-1, 1, (n, 2)), rng.uniform(2, 6, n), np.ones(n)))
+    if bad is not None:
+        X[bad, 2] = -3.0
+    x0 = (X @ P0.T)[:, :2] / (X @ P0.T)[:, 2:]
+    x1 = (X @ P1.T)[:, :2] / (X @ P1.T)[:, 2:]
+    x0 += rng.normal(0, 0.5, x0.shape)
+    x1 += rng.normal(0, 0.5, x1.shape)
+    arguments = _records_arguments(P0, P1, x0, x1)
+    assert arguments is not None
+    out = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("e", "f4"), ("id", "u4")])
+    return arguments, out, np.zeros(n)
+
+
+@pytest.mark.parametrize("bad", [None, 0, 129, 5000, 9999])
+def test_records_split_over_threads_and_run_as_jobs_give_the_same_answer(bad: int | None) -> None:
+    from tri_node.triangulation import _kernel
+
+    n = 10_000
+    arguments, out, error = _records_case(n, 3, bad)
+    answers = []
+    for threads in (1, 2, 3, 7):
+        out[...], error[...] = 0, 0.0
+        rows = _kernel.records(*arguments, out, error, 1e12, threads)
+        answers.append((rows, out.tobytes(), error.tobytes()))
+    out[...], error[...] = 0, 0.0
+    rows = _kernel.records_start(*arguments, out, error, 1e12).wait()
+    answers.append((rows, out.tobytes(), error.tobytes()))
+    # The first row that needs the general path, whatever the split (the rows after it may
+    # differ: each thread stops at its own first bad row).
+    assert {a[0] for a in answers} == {n if bad is None else bad}
+    if bad is None:
+        assert len({a[1:] for a in answers}) == 1
+        r = triangulate(arguments[3], arguments[4], arguments[6], arguments[7])
+        assert np.array_equal(out["x"], r.points[:, 0].astype(np.float32))
+        assert np.array_equal(error, r.reprojection_error)
+
+
+def test_jobs_keep_their_arrays_alive_finish_in_any_wait_order_and_can_be_dropped() -> None:
+    import gc
+
+    from tri_node.triangulation import _kernel
+
+    expected, jobs, outputs = [], [], []
+    for seed in range(12):
+        arguments, out, error = _records_case(3000 + 17 * seed, seed)
+        _kernel.records(*arguments, out, error, 1e12)
+        expected.append((out.tobytes(), error.tobytes()))
+        fresh_out, fresh_error = np.zeros_like(out), np.zeros_like(error)
+        copies = tuple(np.array(a) for a in arguments)  # only the job refers to these
+        jobs.append(_kernel.records_start(*copies, fresh_out, fresh_error, 1e12))
+        outputs.append((fresh_out, fresh_error))
+        del copies
+    gc.collect()
+    arguments, out, error = _records_case(5000, 99)
+    dropped = _kernel.records_start(*arguments, out, error, 1e12)
+    del dropped  # freed unwaited: it waits for its rows first
+    assert np.isfinite(error).all() and (error > 0).all()
+    for k in (5, 0, 11, 3, 1, 2, 4, 6, 7, 8, 9, 10):  # any order
+        assert jobs[k].wait() == len(outputs[k][1])
+        assert jobs[k].wait() == len(outputs[k][1])  # again: the same answer
+        assert (outputs[k][0].tobytes(), outputs[k][1].tobytes()) == expected[k]
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork on this platform")
+def test_a_job_started_before_fork_finishes_in_the_child() -> None:
+    from tri_node.triangulation import _kernel
+
+    arguments, out, error = _records_case(50_000, 4)
+    reference_out, reference_error = np.zeros_like(out), np.zeros_like(error)
+    _kernel.records(*arguments, reference_out, reference_error, 1e12)
+    job = _kernel.records_start(*arguments, out, error, 1e12)
+    pid = os.fork()
+    if pid == 0:  # the child: the pool's workers did not come along
+        ok = job.wait() == 50_000 and out.tobytes() == reference_out.tobytes()
+        fresh = _kernel.records_start(*arguments, np.zeros_like(out), np.zeros_like(error), 1e12)
+        ok = ok and fresh.wait() == 50_000
+        with _accel.use_threads(2):
+            ok = ok and _kernel.records(*arguments, out, error, 1e12, 2) == 50_000
+        os._exit(0 if ok else 1)
+    assert job.wait() == 50_000
+    assert out.tobytes() == reference_out.tobytes()
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+
+
 def _normalising_cases() -> Iterator[tuple[FloatArray, FloatArray]]:
     rng = np.random.default_rng(5)
     for trial in range(600):

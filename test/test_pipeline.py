@@ -727,20 +727,23 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
         assert 0 < fast.stats.n_high_error < 300  # the filter had work to do
 
 
-def test_fast_path_leaves_frames_for_the_kernels_threads_to_the_general_path() -> None:
+def test_fast_path_splits_a_large_frame_over_threads_with_the_same_bits() -> None:
     from tri_node.triangulation import _accel
     from tri_node.triangulation._core import triangulate_records
 
     if not _accel.enabled():
         pytest.skip("the compiled kernel is not built or switched off")
-    scene = demo_scene(np.random.default_rng(12), n=_accel.PARALLEL_MIN_ROWS, sigma=0.5)
+    scene = demo_scene(np.random.default_rng(12), n=_accel.PARALLEL_MIN_ROWS + 300, sigma=0.5)
     dtype, _ = output_dtype()
-    out, error = np.empty(scene.x0.shape[0], dtype=dtype), np.empty(scene.x0.shape[0])
-    args = (scene.P0, scene.P1, scene.x0, scene.x1, out, error)
-    with _accel.use_threads(2):
-        assert not triangulate_records(*args)  # the general path splits it over threads
-    with _accel.use_threads(1):
-        assert triangulate_records(*args)
-        reference = triangulate(scene.P0, scene.P1, scene.x0, scene.x1)
+    n = scene.x0.shape[0]
+    got = {}
+    for threads in (1, 2, 3):
+        out, error = np.zeros(n, dtype=dtype), np.zeros(n)
+        with _accel.use_threads(threads):
+            assert _accel.threads_for(n) == threads
+            assert triangulate_records(scene.P0, scene.P1, scene.x0, scene.x1, out, error)
+        got[threads] = (out.tobytes(), error.tobytes())
+    assert got[1] == got[2] == got[3]
+    reference = triangulate(scene.P0, scene.P1, scene.x0, scene.x1)
     assert np.array_equal(out["x"], reference.points[:, 0].astype(np.float32))
     assert np.array_equal(error, reference.reprojection_error)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict, deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from functools import lru_cache
@@ -37,7 +37,11 @@ from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, projection_from_camera_info, read_matches
 from tri_node.triangulation import METHODS, Method, Triangulation, triangulate
-from tri_node.triangulation._core import triangulate_records  # the pipeline's fast path
+from tri_node.triangulation._accel import RecordsJob
+from tri_node.triangulation._core import (  # the pipeline's fast path
+    start_records,
+    triangulate_records,
+)
 
 __all__ = [
     "COVARIANCE_FIELDS",
@@ -60,6 +64,7 @@ __all__ = [
     "ns_to_stamp",
     "output_dtype",
     "process_frame",
+    "process_stream",
     "projection_from_values",
     "read_frame_matches",
     "stamp_to_ns",
@@ -97,6 +102,7 @@ _RANK_TOL = 1e-12
 _PINHOLE_D_LENGTHS = (0, 4, 5, 8, 12, 14)
 
 M = TypeVar("M")
+T = TypeVar("T")
 
 
 # --------------------------------------------------------------------------------------------
@@ -1043,6 +1049,83 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     FrameError
         For too many matches, a failed undistortion, or cameras the core rejects.
     """
+    return _finish_frame(_start_frame(frame, config, background=False), config)
+
+
+def process_stream(
+    items: Iterable[tuple[T, Any]], config: PipelineConfig
+) -> Iterator[tuple[T, Any]]:
+    """Process the frames of a stream in order, each one's kernel overlapping the caller's work.
+
+    The offline replay's loop: the items are ``(tag, item)`` pairs (a tag such as the log time
+    travels with its item). Each :class:`Frame` comes out as what :func:`process_frame` gives
+    for it, its :class:`FrameOutput`, or the :class:`FrameError` it would raise (yielded, not
+    raised); every other item comes out unchanged; the order is the input's. The output of a
+    frame is produced once the next frame has been read, so that the frame's kernel (the fast
+    path's, on a worker thread) runs while ``items`` is read on and while the caller handles
+    the items before it. The outputs are those of :func:`process_frame`, bit for bit.
+
+    Parameters
+    ----------
+    items : iterable of (tag, item)
+        Frames and anything else, e.g. reports to log in order.
+    config : PipelineConfig
+        Method and filters.
+
+    Yields
+    ------
+    (tag, FrameOutput or FrameError or item)
+        One pair per input pair, in order.
+    """
+    waiting: deque[tuple[T, Any]] = deque()
+    for tag, item in items:
+        if not isinstance(item, Frame):
+            waiting.append((tag, item))
+            continue
+        started: _Started | FrameError
+        try:
+            started = _start_frame(item, config, background=True)
+        except FrameError as err:
+            started = err
+        while waiting:  # everything before this frame (its kernel runs meanwhile)
+            yield _collect(waiting.popleft(), config)
+        waiting.append((tag, started))
+    while waiting:
+        yield _collect(waiting.popleft(), config)
+
+
+def _collect(entry: tuple[T, Any], config: PipelineConfig) -> tuple[T, Any]:
+    tag, item = entry
+    if not isinstance(item, _Started):
+        return entry
+    try:
+        return tag, _finish_frame(item, config)
+    except FrameError as err:
+        return tag, err
+
+
+@dataclass(frozen=True, eq=False)
+class _Started:
+    """A frame between :func:`_start_frame` and :func:`_finish_frame`."""
+
+    frame: Frame[Any]
+    x0: FloatArray
+    x1: FloatArray
+    extra: NDArray[np.void] | None
+    extra_dtype: np.dtype[np.void] | None
+    dtype: np.dtype[np.void]
+    dropped: tuple[str, ...]
+    scanned: tuple[str, ...]
+    #: The fast path's output records, float64 errors and answer (a job until it is waited).
+    fast: tuple[NDArray[np.void], FloatArray, bool | RecordsJob] | None
+
+
+def _start_frame(frame: Frame[Any], config: PipelineConfig, *, background: bool) -> _Started:
+    """Run the first half of :func:`process_frame`: checks, layout, the fast path's kernel.
+
+    With ``background`` the kernel runs on a worker thread and :func:`_finish_frame` waits for
+    it; else it runs here. Raises the FrameErrors of the checks (too many matches, undistortion).
+    """
     stamp = frame.stamp_ns
     matches = cast(MatchesLike, frame.matches)
     x0 = np.asarray(matches.x0, dtype=np.float64)
@@ -1061,7 +1144,22 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
-    fast = _fast_frame(frame, x0, x1, dtype, config)
+    fast = _fast_frame(frame, x0, x1, dtype, config, background=background)
+    return _Started(frame, x0, x1, extra, extra_dtype, dtype, dropped, scanned, fast)
+
+
+def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
+    """Run the second half of :func:`process_frame` (the general path if the fast one failed)."""
+    frame, x0, x1 = started.frame, started.x0, started.x1
+    extra, extra_dtype, dtype = started.extra, started.extra_dtype, started.dtype
+    dropped, scanned = started.dropped, started.scanned
+    stamp = frame.stamp_ns
+    n = int(x0.shape[0]) if x0.ndim == 2 else 0
+    fast = None
+    if started.fast is not None:
+        records, errors, answer = started.fast
+        if answer if isinstance(answer, bool) else answer.wait():
+            fast = records, errors
     if fast is not None:  # every point valid before the filters (the usual frame)
         out, error = fast
         valid = np.ones(n, dtype=bool)
@@ -1199,13 +1297,16 @@ def _fast_frame(
     x1: NDArray[np.float64],
     dtype: np.dtype[np.void],
     config: PipelineConfig,
-) -> tuple[NDArray[np.void], NDArray[np.float64]] | None:
-    """Return the output records and float64 errors of a frame whose points are all valid.
+    *,
+    background: bool,
+) -> tuple[NDArray[np.void], NDArray[np.float64], bool | RecordsJob] | None:
+    """Start the fast path of a frame: output records, float64 errors and the kernel's answer.
 
     The core's ``triangulate_records`` writes the points straight into the output layout: the
     same values as :func:`triangulate`, without its result object, for the Polynomial method
-    without covariance or a parallax filter. Returns None when that does not apply or some point
-    is not valid (the general path then handles the frame, and reports why).
+    without covariance or a parallax filter. The answer is True when every point is valid (a
+    job that says so when waited, with ``background``); None or a False answer means the general
+    path handles the frame (and reports why).
     """
     if (
         config.method != "polynomial"
@@ -1218,9 +1319,12 @@ def _fast_frame(
     n = x0.shape[0]
     out = np.empty(n, dtype=dtype)
     error = np.empty(n)
+    if background:
+        job = start_records(frame.P0, frame.P1, x0, x1, out, error)
+        return None if job is None else (out, error, job)
     if not triangulate_records(frame.P0, frame.P1, x0, x1, out, error):
         return None
-    return out, error
+    return out, error, True
 
 
 def _triangulate_frame(

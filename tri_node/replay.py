@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TextIO
@@ -42,15 +42,16 @@ from tri_node.pipeline import (
     LEFT,
     RIGHT,
     SYNC_MODES,
-    Assembly,
+    Frame,
     FrameAssembler,
     FrameError,
+    FrameOutput,
     MatchesLike,
     PipelineConfig,
     Problem,
     Report,
     median_of,
-    process_frame,
+    process_stream,
     read_frame_matches,
     stamp_to_ns,
 )
@@ -509,29 +510,36 @@ def replay(
                             "--copy-inputs"
                         )
                     out.add_topic(info.name, info.msgtype, qos=info.qos or (bagio.RELIABLE_QOS,))
-            for message in bag.messages(wanted):
-                read += 1
-                bar.update(read)
-                if copy_inputs:
-                    out.write_raw(message.topic, message.log_time, message.data)
-                name = bagio.normalize_topic(message.topic)
-                assembly = _feed(name, message, assembler, evaluation, reports)
-                if assembly is None:
-                    continue
-                for report in assembly.reports:
-                    _record(report, reports, evaluation)
-                for frame in assembly.frames:
-                    try:
-                        output = process_frame(frame, cfg)
-                    except FrameError as err:
-                        _record(err.report, reports, evaluation)
-                        continue
+
+            def stream() -> Iterator[tuple[int, Any]]:
+                """Yield the bag's messages as frames, reports and raw copies, in log-time order."""
+                nonlocal read
+                for message in bag.messages(wanted):
+                    read += 1
+                    bar.update(read)
+                    if copy_inputs:
+                        yield message.log_time, message
+                    name = bagio.normalize_topic(message.topic)
+                    for item in _feed(name, message, assembler, evaluation):
+                        yield message.log_time, item
+
+            # Each frame's kernel runs on a worker thread while the next messages are read and
+            # the previous frame is written (process_stream keeps the order).
+            for log_time, item in process_stream(stream(), cfg):
+                if isinstance(item, bagio.BagMessage):
+                    out.write_raw(item.topic, item.log_time, item.data)
+                elif isinstance(item, Report):
+                    _record(item, reports, evaluation)
+                elif isinstance(item, FrameError):
+                    _record(item.report, reports, evaluation)
+                else:
+                    output: FrameOutput = item
                     for report in output.reports:
                         _record(report, reports, evaluation)
                     msg = bagio.cloud(
                         output.stamp_ns, output.frame_id, output.points, is_dense=output.is_dense
                     )
-                    out.write(POINTS_TOPIC, message.log_time, msg)
+                    out.write(POINTS_TOPIC, log_time, msg)
                     evaluation.add_output(
                         output.stamp_ns, output.points, n_matches=output.stats.n_matches
                     )
@@ -559,11 +567,10 @@ def _feed(
     message: bagio.BagMessage,
     assembler: FrameAssembler[MatchesLike],
     evaluation: EvaluationBuilder,
-    reports: list[Report],
-) -> Assembly[MatchesLike] | None:
-    """Hand one bag message to the assembler (or the evaluation); None if nothing to do."""
+) -> list[Report | Frame[MatchesLike]]:
+    """Hand one bag message to the assembler (or the evaluation): its reports, then its frames."""
     if name not in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC, *CAMERA_TOPICS):
-        return None
+        return []
     msg = message.decode()
     try:
         stamp = stamp_to_ns(msg.header.stamp)
@@ -576,16 +583,17 @@ def _feed(
             evaluation.add_ground_truth(stamp, read_points(msg))
         except AdapterError as err:
             raise bagio.BagError(f"malformed ground truth at stamp {stamp} ns: {err}") from err
-        return None
+        return []
     if name == MATCHES_TOPIC:
         try:
             matches = read_frame_matches(stamp, msg)
         except FrameError as err:
-            _record(err.report, reports, evaluation)
-            return None
-        return assembler.add_matches(stamp, matches, frame_id=str(msg.header.frame_id))
-    camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
-    return assembler.add_camera_info(camera, stamp, msg)
+            return [err.report]
+        assembly = assembler.add_matches(stamp, matches, frame_id=str(msg.header.frame_id))
+    else:
+        camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
+        assembly = assembler.add_camera_info(camera, stamp, msg)
+    return [*assembly.reports, *assembly.frames]
 
 
 def _record(report: Report, reports: list[Report], evaluation: EvaluationBuilder) -> None:

@@ -8,7 +8,9 @@ by numpy. Without a C compiler at install time the module is absent and numpy do
 
 ``TRI_NODE_KERNEL=0`` in the environment, or :func:`use_kernel` (False), turns it off. Calls
 over many rows split them over threads (the GIL is released); ``TRI_NODE_THREADS=1`` keeps
-them on one core.
+them on one core. The threads are a pool started on first use and kept (``_kernel.c``), which
+also runs :func:`records_start` jobs, so that a caller can triangulate a frame while its own
+Python code goes on.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,8 +38,9 @@ DONE, UNUSABLE, FALLBACK = 0, 1, 2
 
 _enabled = _module is not None and os.environ.get("TRI_NODE_KERNEL", "1") != "0"
 
-#: Calls with at least this many rows split them over threads (below it, starting threads
-#: costs more than it saves).
+#: Calls with at least this many rows split them over threads (below it, waking a pool thread
+#: can cost more than it saves: on this project's 2-vCPU virtual machine a wake-up costs tens
+#: of microseconds, see docs/BENCHMARKS.md).
 PARALLEL_MIN_ROWS = 32768
 
 
@@ -244,8 +248,48 @@ def records(
     """
     assert _module is not None
     n = x0.shape[0]
-    done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
+    done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, threads_for(n))
     return bool(done == n)
+
+
+class RecordsJob:
+    """:func:`records` running on a worker thread (see :func:`records_start`).
+
+    Holds the arrays until :meth:`wait`; a job that is dropped unwaited waits when it is freed.
+    """
+
+    def __init__(self, job: Any, n: int) -> None:  # job: the compiled module's RecordsJob
+        self._job = job
+        self._n = n
+
+    def wait(self) -> bool:
+        """Block until the rows are done (the GIL released); then what :func:`records` returns."""
+        return bool(self._job.wait() == self._n)
+
+
+def records_start(
+    F: Array,
+    e0: Array,
+    e1: Array,
+    P0: Array,
+    P1: Array,
+    facts: Array,
+    x0: Array,
+    x1: Array,
+    out: NDArray[np.void],
+    error: Array,
+    max_pixel: float,
+) -> RecordsJob:
+    """Start :func:`records` (same arguments) on a worker thread of the kernels' pool.
+
+    The caller goes on (its Python code runs meanwhile on another core) and collects the answer
+    with :meth:`RecordsJob.wait`; ``out`` and ``error`` must not be touched before that. Rows are
+    computed as by :func:`records`, bit for bit. Jobs run one after the other in the order they
+    were started; where no thread can be started the job runs at once, here.
+    """
+    assert _module is not None
+    job = _module.records_start(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
+    return RecordsJob(job, x0.shape[0])
 
 
 #: C-contiguous float64 view or copy of an array (a partial: no Python frame per call).

@@ -247,6 +247,7 @@ def triangulate_records(
     point lies in front of both cameras, ``out["x"]``, ``["y"]``, ``["z"]`` and
     ``["reprojection_error"]`` receive exactly what ``triangulate(P0, P1, x0, x1)`` gives as
     ``points`` and ``reprojection_error``, cast to float32, and ``error`` the float64 errors.
+    Large frames are split over the kernels' threads, as :func:`triangulate` splits them.
 
     Parameters
     ----------
@@ -265,30 +266,60 @@ def triangulate_records(
     bool
         True if the frame was done this way; False (nothing promised about ``out`` and
         ``error``) when any row needs :func:`triangulate`'s general path, when the kernel is
-        off, when the frame is large enough for the kernels to use several threads (this call
-        runs on one), or for cameras that :func:`triangulate` would reject or that share a
-        centre.
+        off, or for cameras that :func:`triangulate` would reject or that share a centre.
     """
-    n = x0.shape[0]
-    if not _accel.enabled() or n == 0 or _accel.threads_for(n) > 1:
-        return False  # (a frame large enough for the kernels' threads takes the general path)
+    arguments = _records_arguments(P0, P1, x0, x1)
+    if arguments is None:
+        return False
+    return _accel.records(*arguments, out, error, MAX_PIXEL)
+
+
+def start_records(
+    P0: ArrayLike,
+    P1: ArrayLike,
+    x0: NDArray[np.float64],
+    x1: NDArray[np.float64],
+    out: NDArray[np.void],
+    error: NDArray[np.float64],
+) -> _accel.RecordsJob | None:
+    """:func:`triangulate_records` on a worker thread: the caller goes on meanwhile.
+
+    The conditioning (epipoles) is done here; the rows run on one thread of the kernels' pool,
+    without the GIL. Returns None where :func:`triangulate_records` would return False before
+    looking at any row (kernel off, cameras rejected or sharing a centre, bad shapes); else a
+    job whose ``wait()`` returns what :func:`triangulate_records` would have returned, with the
+    same bits in ``out`` and ``error``. Do not touch ``out`` or ``error`` before ``wait()``.
+    """
+    arguments = _records_arguments(P0, P1, x0, x1)
+    if arguments is None:
+        return None
+    return _accel.records_start(*arguments, out, error, MAX_PIXEL)
+
+
+def _records_arguments(
+    P0: ArrayLike, P1: ArrayLike, x0: NDArray[np.float64], x1: NDArray[np.float64]
+) -> tuple[Array, Array, Array, Array, Array, Array, Array, Array] | None:
+    """Return the kernel's inputs for :func:`triangulate_records`, or None where it cannot run.
+
+    The inputs are F, e0, e1, P0, P1, facts, x0, x1 (see ``_accel.records``).
+    """
+    if not _accel.enabled() or x0.shape[0] == 0:
+        return None
     try:
         A = as_camera(P0, "P0")
         B = as_camera(P1, "P1")
     except ValueError:
-        return False  # triangulate() says why
+        return None  # triangulate() says why
     F, cameras = _pair(A.tobytes(), B.tobytes())
     if F is None:
-        return False
+        return None
     u = np.ascontiguousarray(x0, dtype=np.float64)
     v = np.ascontiguousarray(x1, dtype=np.float64)
     if u.shape != v.shape or u.ndim != 2 or u.shape[1] != 2:
-        return False
+        return None
     e0, e1 = conditioned_epipoles(F, u[:, 0], u[:, 1], v[:, 0], v[:, 1])
     facts = _camera_facts(cameras.tobytes(), 2)
-    return _accel.records(
-        F, e0, e1, cameras[0], cameras[1], facts.packed, u, v, out, error, MAX_PIXEL
-    )
+    return F, e0, e1, cameras[0], cameras[1], facts.packed, u, v
 
 
 def triangulate(

@@ -263,28 +263,196 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
 
 typedef void (*range_fn)(void *ctx, Py_ssize_t lo, Py_ssize_t hi);
 
-typedef struct {
-    range_fn fn;
-    void *ctx;
-    Py_ssize_t lo, hi;
-} range_job;
-
-#if !defined(_WIN32)
-#include <pthread.h>
-static void *run_job(void *arg)
-{
-    range_job *job = arg;
-    job->fn(job->ctx, job->lo, job->hi);
-    return NULL;
-}
-#endif
-
 #define MAX_THREADS 8
 
 /*
+ * A pool of worker threads, started on first use and kept: a call hands rows to threads that
+ * are already running instead of starting (and joining) new ones, which on a virtual machine
+ * costs about as much as a few thousand rows. Workers never touch Python objects and hold no
+ * GIL. A task that no worker has picked up yet when its owner waits for it is taken back and
+ * run by the owner, so waiting never queues behind other work.
+ */
+typedef struct task {
+    range_fn fn;
+    void *ctx;
+    Py_ssize_t lo, hi;
+    int started, done;
+    unsigned generation; /* pool generation at submission (a fork starts a new one) */
+    struct task *next;
+} task;
+
+#if !defined(_WIN32)
+#include <pthread.h>
+#include <time.h>
+
+static pthread_mutex_t pool_lock = PTHREAD_MUTEX_INITIALIZER;
+static pthread_cond_t pool_work = PTHREAD_COND_INITIALIZER;
+static pthread_cond_t pool_done = PTHREAD_COND_INITIALIZER;
+static task *queue_head, *queue_tail;
+static int pool_workers;
+static unsigned pool_generation;
+
+/*
+ * Waking a sleeping thread costs tens of microseconds on a virtual machine (its vCPU has to be
+ * scheduled again), so a worker that ran out of tasks, and an owner waiting for its task, poll
+ * for up to SPIN_NS before they sleep: back-to-back calls (the two kernels of one frame, frames
+ * in a tight loop) then find each other awake.
+ */
+#define SPIN_NS 200000
+
+static long long now_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (long long)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+static void cpu_relax(void)
+{
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#endif
+}
+
+/* Poll *flag (a pointer or int read atomically) until it is non-zero or SPIN_NS passed. */
+#define SPIN_UNTIL(expr)                                                                   \
+    do {                                                                                   \
+        long long spin_end = now_ns() + SPIN_NS;                                           \
+        for (int spin_i = 1; !(expr); ++spin_i) {                                          \
+            cpu_relax();                                                                   \
+            if ((spin_i & 63) == 0 && now_ns() > spin_end)                                 \
+                break;                                                                     \
+        }                                                                                  \
+    } while (0)
+
+static int pool_sleepers; /* workers blocked on pool_work */
+
+static void *worker_main(void *arg)
+{
+    (void)arg;
+    pthread_mutex_lock(&pool_lock);
+    for (;;) {
+        if (queue_head == NULL) {
+            pthread_mutex_unlock(&pool_lock);
+            SPIN_UNTIL(__atomic_load_n(&queue_head, __ATOMIC_ACQUIRE) != NULL);
+            pthread_mutex_lock(&pool_lock);
+            while (queue_head == NULL) {
+                ++pool_sleepers;
+                pthread_cond_wait(&pool_work, &pool_lock);
+                --pool_sleepers;
+            }
+        }
+        task *t = queue_head;
+        queue_head = t->next;
+        if (queue_head == NULL)
+            queue_tail = NULL;
+        t->started = 1;
+        pthread_mutex_unlock(&pool_lock);
+        t->fn(t->ctx, t->lo, t->hi);
+        pthread_mutex_lock(&pool_lock);
+        __atomic_store_n(&t->done, 1, __ATOMIC_RELEASE);
+        pthread_cond_broadcast(&pool_done);
+    }
+    return NULL;
+}
+
+/* In a forked child only the forking thread exists: forget the parent's workers and queue. */
+static void pool_after_fork(void)
+{
+    pthread_mutex_init(&pool_lock, NULL);
+    pthread_cond_init(&pool_work, NULL);
+    pthread_cond_init(&pool_done, NULL);
+    queue_head = queue_tail = NULL;
+    pool_workers = pool_sleepers = 0;
+    ++pool_generation;
+}
+
+/* Queue t for one of `workers` threads (started if fewer run); 0 if none could be started. */
+static int pool_submit(task *t, int workers)
+{
+    if (workers > MAX_THREADS - 1)
+        workers = MAX_THREADS - 1;
+    pthread_mutex_lock(&pool_lock);
+    while (pool_workers < workers) {
+        pthread_t id;
+        pthread_attr_t attr;
+        int ok = pthread_attr_init(&attr) == 0;
+        ok = ok && pthread_attr_setdetachstate(&attr, PTHREAD_CREATE_DETACHED) == 0 &&
+             pthread_create(&id, &attr, worker_main, NULL) == 0;
+        pthread_attr_destroy(&attr);
+        if (!ok)
+            break;
+        ++pool_workers;
+    }
+    if (pool_workers == 0) {
+        pthread_mutex_unlock(&pool_lock);
+        return 0;
+    }
+    t->started = t->done = 0;
+    t->generation = pool_generation;
+    t->next = NULL;
+    if (queue_tail != NULL)
+        queue_tail->next = t;
+    else
+        queue_head = t;
+    queue_tail = t;
+    if (pool_sleepers > 0)
+        pthread_cond_signal(&pool_work);
+    pthread_mutex_unlock(&pool_lock);
+    return 1;
+}
+
+/* Wait until t has run; run it here if no worker has started it (or a fork lost it). */
+static void pool_wait(task *t)
+{
+    pthread_mutex_lock(&pool_lock);
+    int run_here = 0;
+    if (t->generation != pool_generation) {
+        run_here = !t->done; /* submitted before a fork: its worker is gone */
+    } else if (!t->started) {
+        task **link = &queue_head;
+        task *previous = NULL;
+        while (*link != NULL && *link != t) {
+            previous = *link;
+            link = &(*link)->next;
+        }
+        if (*link == t) {
+            *link = t->next;
+            if (queue_tail == t)
+                queue_tail = previous;
+            run_here = 1;
+        }
+    }
+    if (!run_here && !t->done) {
+        pthread_mutex_unlock(&pool_lock);
+        SPIN_UNTIL(__atomic_load_n(&t->done, __ATOMIC_ACQUIRE));
+        pthread_mutex_lock(&pool_lock);
+        while (!t->done)
+            pthread_cond_wait(&pool_done, &pool_lock);
+    }
+    pthread_mutex_unlock(&pool_lock);
+    if (run_here) {
+        t->fn(t->ctx, t->lo, t->hi);
+        t->done = 1;
+    }
+}
+
+static int pool_init(void) { return pthread_atfork(NULL, NULL, pool_after_fork) == 0; }
+#else
+static int pool_submit(task *t, int workers)
+{
+    (void)t;
+    (void)workers;
+    return 0;
+}
+static void pool_wait(task *t) { (void)t; }
+static int pool_init(void) { return 1; }
+#endif
+
+/*
  * fn over [0, n) in `threads` contiguous ranges (multiples of CHUNK rows), the calling thread
- * taking the first. Rows are independent, so the result does not depend on the split. Where a
- * thread cannot be started its range runs on the calling thread.
+ * taking the first and the pool the others. Rows are independent, so the result does not
+ * depend on the split. A range no worker can take runs on the calling thread.
  */
 static void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads)
 {
@@ -297,30 +465,24 @@ static void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads)
         fn(ctx, 0, n);
         return;
     }
-    range_job jobs[MAX_THREADS];
+    task tasks[MAX_THREADS];
+    int queued[MAX_THREADS] = {0};
     Py_ssize_t per = (chunks + threads - 1) / threads * CHUNK;
     for (int k = 0; k < threads; ++k) {
-        jobs[k].fn = fn;
-        jobs[k].ctx = ctx;
-        jobs[k].lo = k * per < n ? k * per : n;
-        jobs[k].hi = (k + 1) * per < n ? (k + 1) * per : n;
+        tasks[k].fn = fn;
+        tasks[k].ctx = ctx;
+        tasks[k].lo = k * per < n ? k * per : n;
+        tasks[k].hi = (k + 1) * per < n ? (k + 1) * per : n;
     }
-#if defined(_WIN32)
-    for (int k = 0; k < threads; ++k)
-        fn(ctx, jobs[k].lo, jobs[k].hi);
-#else
-    pthread_t ids[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
     for (int k = 1; k < threads; ++k)
-        started[k] = pthread_create(&ids[k], NULL, run_job, &jobs[k]) == 0;
-    fn(ctx, jobs[0].lo, jobs[0].hi);
+        queued[k] = pool_submit(&tasks[k], threads - 1);
+    fn(ctx, tasks[0].lo, tasks[0].hi);
     for (int k = 1; k < threads; ++k) {
-        if (started[k])
-            pthread_join(ids[k], NULL);
+        if (queued[k])
+            pool_wait(&tasks[k]);
         else
-            fn(ctx, jobs[k].lo, jobs[k].hi);
+            fn(ctx, tasks[k].lo, tasks[k].hi);
     }
-#endif
 }
 
 typedef struct {
@@ -479,28 +641,61 @@ static Py_ssize_t records_rows(const double *F, const double *e0, const double *
     return n;
 }
 
-/* records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel) -> rows done (see above). */
-static PyObject *py_records(PyObject *self, PyObject *args)
+/* *slot = min(*slot, value), safe when several threads store into one slot. */
+static void store_min(Py_ssize_t *slot, Py_ssize_t value)
 {
-    (void)self;
+#if defined(__GNUC__)
+    Py_ssize_t seen = __atomic_load_n(slot, __ATOMIC_RELAXED);
+    while (value < seen &&
+           !__atomic_compare_exchange_n(slot, &seen, value, 0, __ATOMIC_RELAXED, __ATOMIC_RELAXED))
+        ;
+#else
+    if (value < *slot)
+        *slot = value;
+#endif
+}
+
+typedef struct {
+    const double *F, *e0, *e1, *P0, *P1, *facts, *x0, *x1;
+    char *out;
+    double *error;
+    Py_ssize_t n, itemsize, first_bad;
+    double max_pixel;
+} records_args;
+
+static void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    records_args *a = ctx;
+    Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts, a->x0 + 2 * lo,
+                                a->x1 + 2 * lo, hi - lo, a->max_pixel, a->out + lo * a->itemsize,
+                                a->itemsize, a->error + lo);
+    if (r < hi - lo)
+        store_min(&a->first_bad, lo + r);
+}
+
+/*
+ * Parse the arguments of records() and records_start(): ten buffers, max_pixel and an optional
+ * thread count. On success b[0..9] are held and `a` points into them; on failure none is held.
+ */
+static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, int *threads)
+{
     PyObject *o[10];
     double max_pixel;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
-                          &o[7], &o[8], &o[9], &max_pixel))
-        return NULL;
-    Py_buffer b[10];
+    *threads = 1;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd|i", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &max_pixel, threads))
+        return 0;
     int got = 0;
-    PyObject *result = NULL;
     for (; got < 10; ++got) {
         /* out (8) is any writable C-contiguous buffer of records; the rest are float64. */
         int flags = PyBUF_C_CONTIGUOUS | (got == 8 ? 0 : PyBUF_FORMAT) |
                     (got >= 8 ? PyBUF_WRITABLE : 0);
         if (PyObject_GetBuffer(o[got], &b[got], flags) < 0)
-            goto done;
+            goto fail;
         if (got != 8 && (b[got].itemsize != 8 || strcmp(b[got].format, "d") != 0)) {
             PyErr_SetString(PyExc_ValueError, "records: expected float64 arrays");
             ++got;
-            goto done;
+            goto fail;
         }
     }
     Py_ssize_t n = b[6].len / 16;
@@ -508,18 +703,116 @@ static PyObject *py_records(PyObject *self, PyObject *args)
         b[5].len != 32 || b[6].len != 16 * n || b[7].len != 16 * n || b[9].len != 8 * n ||
         n == 0 || b[8].len % n != 0 || b[8].len / n < 16) {
         PyErr_SetString(PyExc_ValueError, "records: buffers of the wrong size");
-        goto done;
+        goto fail;
     }
-    Py_ssize_t itemsize = b[8].len / n, r;
-    Py_BEGIN_ALLOW_THREADS
-    r = records_rows(b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, b[6].buf,
-                     b[7].buf, n, max_pixel, b[8].buf, itemsize, b[9].buf);
-    Py_END_ALLOW_THREADS
-    result = PyLong_FromSsize_t(r);
-done:
+    records_args r = {b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, b[6].buf,
+                      b[7].buf, b[8].buf, b[9].buf, n, b[8].len / n, n, max_pixel};
+    *a = r;
+    return 1;
+fail:
     for (int i = 0; i < got; ++i)
         PyBuffer_Release(&b[i]);
-    return result;
+    return 0;
+}
+
+/* records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads]) -> rows done. */
+static PyObject *py_records(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer b[10];
+    records_args a;
+    int threads;
+    if (!records_arguments(args, b, &a, &threads))
+        return NULL;
+    Py_BEGIN_ALLOW_THREADS
+    parallel_rows(records_range, &a, a.n, threads);
+    Py_END_ALLOW_THREADS
+    for (int i = 0; i < 10; ++i)
+        PyBuffer_Release(&b[i]);
+    return PyLong_FromSsize_t(a.first_bad);
+}
+
+/*
+ * A records() call running on a pool thread (records_start). It holds its buffers, so the
+ * arrays stay alive, until wait() (or its deallocation, which waits too).
+ */
+typedef struct {
+    PyObject_HEAD
+    Py_buffer b[10];
+    records_args a;
+    task t;
+    int held, queued;
+} RecordsJob;
+
+static void job_settle(RecordsJob *job)
+{
+    if (!job->held)
+        return;
+    if (job->queued) {
+        Py_BEGIN_ALLOW_THREADS
+        pool_wait(&job->t);
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 10; ++i)
+        PyBuffer_Release(&job->b[i]);
+    job->held = 0;
+}
+
+static PyObject *job_wait(PyObject *self, PyObject *unused)
+{
+    (void)unused;
+    RecordsJob *job = (RecordsJob *)self;
+    job_settle(job);
+    return PyLong_FromSsize_t(job->a.first_bad);
+}
+
+static void job_dealloc(PyObject *self)
+{
+    job_settle((RecordsJob *)self);
+    Py_TYPE(self)->tp_free(self);
+}
+
+static PyMethodDef job_methods[] = {
+    {"wait", job_wait, METH_NOARGS,
+     "wait() -> int: block until the rows are done (the GIL released), release the buffers and\n"
+     "return what records() returns; later calls return it again."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject RecordsJobType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "tri_node.triangulation._kernel.RecordsJob",
+    .tp_basicsize = sizeof(RecordsJob),
+    .tp_dealloc = job_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "A records() call running on a worker thread; see records_start.",
+    .tp_methods = job_methods,
+};
+
+/* records_start(<the arguments of records>) -> RecordsJob: the same rows on a pool thread. */
+static PyObject *py_records_start(PyObject *self, PyObject *args)
+{
+    (void)self;
+    RecordsJob *job = PyObject_New(RecordsJob, &RecordsJobType);
+    if (job == NULL)
+        return NULL;
+    job->held = job->queued = 0;
+    int threads;
+    if (!records_arguments(args, job->b, &job->a, &threads)) {
+        Py_DECREF(job);
+        return NULL;
+    }
+    job->held = 1;
+    job->t.fn = records_range;
+    job->t.ctx = &job->a;
+    job->t.lo = 0;
+    job->t.hi = job->a.n;
+    job->queued = pool_submit(&job->t, 1);
+    if (!job->queued) { /* no thread could be started: do it now */
+        Py_BEGIN_ALLOW_THREADS
+        records_range(&job->a, 0, job->a.n);
+        Py_END_ALLOW_THREADS
+    }
+    return (PyObject *)job;
 }
 
 /* ---- Hartley normalisation (_polynomial._normalising) ------------------------------------ */
@@ -802,9 +1095,13 @@ static PyMethodDef methods[] = {
      "normalising(u, v, sample) -> (k, cu, cv): _polynomial._normalising of two float64\n"
      "vectors (any stride)."},
     {"records", py_records, METH_VARARGS,
-     "records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel) -> int: polynomial and\n"
-     "finish in one pass, x, y, z, reprojection_error written as float32 at offsets 0-12 of each\n"
-     "record of out; returns n, or the first row that needs the general path."},
+     "records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads]) -> int:\n"
+     "polynomial and finish in one pass, x, y, z, reprojection_error written as float32 at\n"
+     "offsets 0-12 of each record of out; returns n, or the first row that needs the general\n"
+     "path. threads (default 1) splits the rows over the worker pool."},
+    {"records_start", py_records_start, METH_VARARGS,
+     "records_start(<the arguments of records>) -> RecordsJob: the same work on a worker\n"
+     "thread; its wait() returns what records() would."},
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},
@@ -816,4 +1113,13 @@ static struct PyModuleDef module = {
     methods, NULL, NULL, NULL, NULL,
 };
 
-PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__kernel(void)
+{
+    if (PyType_Ready(&RecordsJobType) < 0)
+        return NULL;
+    if (!pool_init()) {
+        PyErr_SetString(PyExc_RuntimeError, "_kernel: cannot register the fork handler");
+        return NULL;
+    }
+    return PyModule_Create(&module);
+}

@@ -49,5 +49,24 @@ def records(
     out: WriteableBuffer,
     error: WriteableBuffer,
     max_pixel: float,
+    threads: int = 1,
     /,
 ) -> int: ...
+
+class RecordsJob:
+    def wait(self) -> int: ...
+
+def records_start(
+    F: ReadableBuffer,
+    e0: ReadableBuffer,
+    e1: ReadableBuffer,
+    P0: ReadableBuffer,
+    P1: ReadableBuffer,
+    facts: ReadableBuffer,
+    x0: ReadableBuffer,
+    x1: ReadableBuffer,
+    out: WriteableBuffer,
+    error: WriteableBuffer,
+    max_pixel: float,
+    /,
+) -> RecordsJob: ...
