@@ -747,3 +747,87 @@ def test_fast_path_splits_a_large_frame_over_threads_with_the_same_bits() -> Non
     reference = triangulate(scene.P0, scene.P1, scene.x0, scene.x1)
     assert np.array_equal(out["x"], reference.points[:, 0].astype(np.float32))
     assert np.array_equal(error, reference.reprojection_error)
+
+
+# --------------------------------------------------------------------------------------------
+# process_stream: the replay's loop, each frame's kernel on a worker thread
+# --------------------------------------------------------------------------------------------
+
+
+def _outputs_equal(a: Any, b: Any) -> bool:
+    return (
+        a.points.dtype == b.points.dtype
+        and a.points.tobytes() == b.points.tobytes()
+        and np.array_equal(a.valid, b.valid)
+        and (a.stamp_ns, a.frame_id, a.is_dense, a.stats, a.reports)
+        == (b.stamp_ns, b.frame_id, b.is_dense, b.stats, b.reports)
+    )
+
+
+def test_process_stream_keeps_the_order_and_gives_process_frames_answers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from tri_node import pipeline
+    from tri_node.pipeline import process_stream
+    from tri_node.triangulation import _accel
+
+    jobs: list[Any] = []
+    real = pipeline.start_records
+
+    def spy(*args: Any) -> Any:
+        jobs.append(real(*args))
+        return jobs[-1]
+
+    monkeypatch.setattr(pipeline, "start_records", spy)
+
+    rng = np.random.default_rng(21)
+    config = PipelineConfig(max_points=2500, max_reprojection_error=0.6)
+    items: list[tuple[int, Any]] = []
+    for k in range(14):
+        n = int(rng.integers(1, 2400))
+        scene = demo_scene(rng, n=n, sigma=0.5)
+        x0, x1 = scene.x0.copy(), scene.x1.copy()
+        if k % 4 == 1:  # a NaN match: the general path
+            x0[n // 2, 0] = np.nan
+        extra = np.zeros(n, dtype=[("id", "<u4")])
+        extra["id"] = np.arange(n)
+        if k % 5 == 3:  # too many matches: a FrameError
+            x0, x1 = np.tile(x0, (3, 1)), np.tile(x1, (3, 1))
+            extra = np.zeros(3 * n, dtype=[("id", "<u4")])
+        f = Frame(S0 + k, scene.P0, scene.P1, "cam", matches(x0, x1, extra), (None, None))
+        items.append((k, f))
+        if k % 3 == 0:
+            items.append((k, f"note after frame {k}"))  # passed through in place
+    results = list(process_stream(iter(items), config))
+    assert [tag for tag, _ in results] == [tag for tag, _ in items]
+    kinds = set()
+    for (_, item), (_, result) in zip(items, results, strict=True):
+        if not isinstance(item, Frame):
+            assert result is item
+            continue
+        try:
+            expected = process_frame(item, config)
+        except FrameError as err:
+            assert isinstance(result, FrameError)
+            assert result.report == err.report
+            kinds.add("error")
+            continue
+        assert _outputs_equal(result, expected)
+        kinds.add("nan" if expected.stats.n_nonfinite else "usual")
+    assert kinds == {"error", "nan", "usual"}
+    # The frames that got past the checks ran as background jobs (when the kernel is built).
+    processed = sum(1 for _, r in results if hasattr(r, "stats"))
+    assert len(jobs) == (processed if _accel.enabled() else 0)
+
+
+def test_process_stream_without_the_kernel_is_process_frame() -> None:
+    from tri_node.pipeline import process_stream
+    from tri_node.triangulation import _accel
+
+    scene = demo_scene(np.random.default_rng(22), n=500, sigma=0.5)
+    f = Frame(S0, scene.P0, scene.P1, "cam", matches(scene.x0, scene.x1), (None, None))
+    config = PipelineConfig()
+    with _accel.use_kernel(False):
+        ((tag, result),) = list(process_stream([("only", f)], config))
+        assert tag == "only"
+        assert _outputs_equal(result, process_frame(f, config))
