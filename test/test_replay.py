@@ -197,11 +197,12 @@ def test_summary_counts_and_medians_match_a_direct_computation() -> None:
         clouds.append(cloud)
     truth = clouds[0][["x", "y", "z", "id"]].copy()
     truth["z"] = 1.0
-    for compare in (True, False):
+    for compare, given in ((True, False), (False, False), (True, True)):
         evaluation = replay.EvaluationBuilder(compare=compare)
         evaluation.add_ground_truth(0, truth)
         for stamp, cloud in enumerate(clouds):
-            evaluation.add_output(stamp, cloud, n_matches=cloud.shape[0] + 2)
+            mask = np.isfinite(cloud["z"]) if given else None  # the pipeline's valid, if given
+            evaluation.add_output(stamp, cloud, n_matches=cloud.shape[0] + 2, valid=mask)
         summary = evaluation.summary()
         valid = [c[np.isfinite(c["z"])] for c in clouds]
         assert summary.frames == 3

@@ -183,7 +183,14 @@ class EvaluationBuilder:
         self._matches = 0
         self._problems: Counter[str] = Counter()
 
-    def add_output(self, stamp: int, points: NDArray[np.void], *, n_matches: int) -> None:
+    def add_output(
+        self,
+        stamp: int,
+        points: NDArray[np.void],
+        *,
+        n_matches: int,
+        valid: NDArray[np.bool_] | None = None,
+    ) -> None:
         """Add one output cloud.
 
         Parameters
@@ -195,12 +202,16 @@ class EvaluationBuilder:
             ground truth, ``id``.
         n_matches : int
             Matches of the frame (>= M).
+        valid : ndarray of bool, shape (M,), optional
+            Which points are valid, if known (``FrameOutput.valid``); else a point is valid
+            where x, y and z are finite.
         """
         names = points.dtype.names or ()
-        ok = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
-        n_valid = int(np.count_nonzero(ok))
+        if valid is None:
+            valid = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
+        n_valid = int(np.count_nonzero(valid))
         error = points["reprojection_error"]
-        valid_error = error.copy() if n_valid == ok.shape[0] else error[ok]
+        valid_error = error.copy() if n_valid == valid.shape[0] else error[valid]
         kept = None
         if self._compare and "id" in names:
             kept = _columns(points, ("x", "y", "z", "id"))
@@ -541,7 +552,10 @@ def replay(
                     )
                     out.write(POINTS_TOPIC, log_time, msg)
                     evaluation.add_output(
-                        output.stamp_ns, output.points, n_matches=output.stats.n_matches
+                        output.stamp_ns,
+                        output.points,
+                        n_matches=output.stats.n_matches,
+                        valid=output.valid,
                     )
             bar.update(read, final=True)
         for _ in range(assembler.waiting):
