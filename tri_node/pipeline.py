@@ -1104,7 +1104,7 @@ def _collect(entry: tuple[T, Any], config: PipelineConfig) -> tuple[T, Any]:
         return tag, err
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)  # not frozen: a frozen dataclass's __init__ costs ~2 µs more
 class _Started:
     """A frame between :func:`_start_frame` and :func:`_finish_frame`."""
 
