@@ -379,3 +379,36 @@ def test_keep_freed_memory_applies_on_linux() -> None:
     applied = keep_freed_memory()
     assert applied is sys.platform.startswith("linux")  # glibc here
     assert keep_freed_memory() is applied  # idempotent
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc")
+@pytest.mark.parametrize(("threads", "expected"), [("1", 1), ("2", 2)])
+def test_tri_node_threads_1_keeps_background_jobs_on_the_calling_thread(
+    threads: str, expected: int
+) -> None:
+    import subprocess
+    import sys
+
+    script = (
+        "import os, numpy as np\n"
+        "from test_kernel import _records_case\n"
+        "from tri_node.triangulation import _accel, _core\n"
+        "arguments, out, error = _records_case(2000, 1)\n"
+        "job = _accel.records_start(*arguments, out, error, 1e12)\n"
+        "assert job.wait()\n"
+        "print(len(os.listdir('/proc/self/task')))\n"
+    )
+    env = dict(
+        os.environ,
+        TRI_NODE_THREADS=threads,
+        OPENBLAS_NUM_THREADS="1",
+        OMP_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
+    )
+    here = os.path.dirname(__file__)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [here, env.get("PYTHONPATH", "")]))
+    result = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert int(result.stdout.strip()) == expected  # the main thread (+ one pool worker)

@@ -258,13 +258,14 @@ class RecordsJob:
     Holds the arrays until :meth:`wait`; a job that is dropped unwaited waits when it is freed.
     """
 
-    def __init__(self, job: Any, n: int) -> None:  # job: the compiled module's RecordsJob
+    def __init__(self, job: Any, n: int) -> None:  # the compiled RecordsJob, or rows done
         self._job = job
         self._n = n
 
     def wait(self) -> bool:
         """Block until the rows are done (the GIL released); then what :func:`records` returns."""
-        return bool(self._job.wait() == self._n)
+        done = self._job if isinstance(self._job, int) else self._job.wait()
+        return bool(done == self._n)
 
 
 def records_start(
@@ -285,9 +286,13 @@ def records_start(
     The caller goes on (its Python code runs meanwhile on another core) and collects the answer
     with :meth:`RecordsJob.wait`; ``out`` and ``error`` must not be touched before that. Rows are
     computed as by :func:`records`, bit for bit. Jobs run one after the other in the order they
-    were started; where no thread can be started the job runs at once, here.
+    were started; where no thread can be started, or the kernels are kept on one thread
+    (``TRI_NODE_THREADS=1``, :func:`use_threads`), the job runs at once, here.
     """
     assert _module is not None
+    if _threads <= 1:
+        done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
+        return RecordsJob(done, x0.shape[0])
     job = _module.records_start(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
     return RecordsJob(job, x0.shape[0])
 
