@@ -178,6 +178,11 @@ def test_replay_quick_run_reports_every_job_and_the_ratio(tmp_path: Path) -> Non
         jobs[bench_replay.REPLAY]["wall_median_s"] / jobs[bench_replay.READ_WRITE]["wall_median_s"]
     )
     assert f"replay / read + write = {ratio:.2f}" in stdout
+    # The replay runs with the kernels' default threads (as `tri_node replay`), not bench's 1.
+    from tri_node.triangulation import _accel
+
+    assert report["threads"] == _accel.default_threads()
+    assert f"the replay's kernels {_accel.default_threads()} thread" in stdout
 
 
 def test_read_write_baseline_writes_every_matches_message_unchanged(tmp_path: Path) -> None:

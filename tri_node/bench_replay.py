@@ -40,7 +40,7 @@ from tri_node import bagio
 from tri_node.allocator import keep_freed_memory
 from tri_node.pipeline import PipelineConfig
 from tri_node.replay import CAMERA_TOPICS, MATCHES_TOPIC, POINTS_TOPIC, replay
-from tri_node.triangulation import METHODS
+from tri_node.triangulation import METHODS, _accel
 
 __all__ = [
     "JOBS",
@@ -362,6 +362,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="also profile one replay with pyinstrument and write the text report here",
     )
+    parser.add_argument(
+        "--threads",
+        type=_positive_int,
+        help="threads of the core's kernels during the replay (default: what `tri_node replay` "
+        "uses, the usable cores up to 4; `tri_node bench` keeps BLAS on one thread)",
+    )
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the results here")
     return parser
 
@@ -402,6 +408,7 @@ def main(argv: Sequence[str]) -> int:
     matches = args.matches or (500 if args.quick else DEFAULT_MATCHES)
     repeats = args.repeats or (1 if args.quick else DEFAULT_REPEATS)
     config = PipelineConfig(method=args.method)
+    threads = args.threads or _accel.default_threads()
     keep_freed_memory()  # as `tri_node replay` does; the jobs share this process
 
     def progress(line: str) -> None:
@@ -418,19 +425,23 @@ def main(argv: Sequence[str]) -> int:
                 generate_bag(bag, frames=frames, matches=matches, seed=args.seed)
                 progress(f"generated {bag} in {time.perf_counter() - start:.1f} s")
             size_mb = sum(f.stat().st_size for f in bag.iterdir()) / 1e6
-            results = run_benchmark(
-                bag, frames=frames, repeats=repeats, config=config, progress=progress
-            )
-            if args.profile is not None:
-                args.profile.parent.mkdir(parents=True, exist_ok=True)
-                profile_replay(bag, args.profile, config=config)
+            # `tri_node bench` sets TRI_NODE_THREADS=1 for the core benchmark; the replay runs
+            # as `tri_node replay` does unless --threads says otherwise.
+            with _accel.use_threads(threads):
+                results = run_benchmark(
+                    bag, frames=frames, repeats=repeats, config=config, progress=progress
+                )
+                if args.profile is not None:
+                    args.profile.parent.mkdir(parents=True, exist_ok=True)
+                    profile_replay(bag, args.profile, config=config)
         except bagio.BagError as err:
             print(f"tri_node bench replay: {err}", file=sys.stderr)
             return 1
     print("# tri_node bench replay\n")
     print(
         f"CPU: {machine.cpu} ({machine.cpu_count} usable cores; BLAS "
-        f"{'1 thread' if THREADS_LIMITED else 'default threads'})  \n"
+        f"{'1 thread' if THREADS_LIMITED else 'default threads'}; the replay's kernels "
+        f"{threads} thread{'s' if threads > 1 else ''})  \n"
         f"Python {machine.python}, numpy {machine.numpy}, rosbags "
         f"{_version('rosbags')} (MCAP)  \n"
         f"Bag: {frames:,} frames × {matches:,} matches (+ 2 camera_info per frame), "
@@ -442,6 +453,7 @@ def main(argv: Sequence[str]) -> int:
             "frames": frames,
             "matches": matches,
             "method": args.method,
+            "threads": threads,
             "bag_mb": size_mb,
             "results": [
                 {

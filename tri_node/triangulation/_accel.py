@@ -44,19 +44,24 @@ _enabled = _module is not None and os.environ.get("TRI_NODE_KERNEL", "1") != "0"
 PARALLEL_MIN_ROWS = 32768
 
 
+def default_threads() -> int:
+    """Threads the kernels use when ``TRI_NODE_THREADS`` is not set: the usable cores, at most 4."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 4))
+
+
 def _thread_limit() -> int:
-    """Threads the kernels may use: ``TRI_NODE_THREADS`` if set, else the usable cores (<= 4)."""
+    """Threads the kernels may use: ``TRI_NODE_THREADS`` if set, else :func:`default_threads`."""
     text = os.environ.get("TRI_NODE_THREADS", "").strip()
     if text:
         try:
             return max(1, int(text))
         except ValueError:
             pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, 4))
+    return default_threads()
 
 
 _threads = _thread_limit()
