@@ -11,6 +11,7 @@ kernel.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterator
 
@@ -412,3 +413,24 @@ def test_tri_node_threads_1_keeps_background_jobs_on_the_calling_thread(
     )
     assert result.returncode == 0, result.stderr
     assert int(result.stdout.strip()) == expected  # the main thread (+ one pool worker)
+
+
+def test_sample_median_is_the_pipelines_numpy_median_bit_for_bit() -> None:
+    from tri_node.pipeline import MEDIAN_SAMPLE, median_of
+
+    rng = np.random.default_rng(8)
+    sizes = [0, 1, 2, 3, 4, 1023, 1024, 1025, 2047, 2048, 2049, 5000, 100_003]
+    sizes += [int(k) for k in rng.integers(1, 20_000, 60)]
+    for trial, n in enumerate(sizes):
+        values = rng.gamma(2.0, 0.3, n)  # reprojection errors: non-negative
+        if trial % 4 == 1:
+            values = np.round(values, 1)  # ties
+        if trial % 7 == 2 and n:
+            values[int(rng.integers(0, n))] = np.inf
+        if trial % 5 == 3 and n:
+            values[:: max(1, n // 3)] = np.nan  # NaN in the sample (index 0 is always in it)
+        step = -(-n // MEDIAN_SAMPLE) if n > MEDIAN_SAMPLE else 1
+        expected = median_of(values[::step])
+        got = _accel.sample_median(values, MEDIAN_SAMPLE)
+        assert (math.isnan(got) and math.isnan(expected)) or got == expected, (n, got, expected)
+        assert math.isnan(expected) or np.float64(got).tobytes() == np.float64(expected).tobytes()

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, projection_from_camera_info, read_matches
-from tri_node.triangulation import METHODS, Method, Triangulation, triangulate
+from tri_node.triangulation import METHODS, Method, Triangulation, _accel, triangulate
 from tri_node.triangulation._accel import RecordsJob
 from tri_node.triangulation._core import (  # the pipeline's fast path
     start_records,
@@ -1266,8 +1266,6 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
             )
         )
     published_error = error[valid] if n_valid < n else error
-    if published_error.size > MEDIAN_SAMPLE:  # an even sample: the statistic, not the cost
-        published_error = published_error[:: -(-published_error.size // MEDIAN_SAMPLE)]
     stats = FrameStats(
         n_matches=n,
         n_valid=n_valid,
@@ -1276,7 +1274,7 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
         n_behind=n_behind,
         n_high_error=n_high_error,
         n_low_parallax=n_low_parallax,
-        median_reprojection_error=median_of(published_error),
+        median_reprojection_error=_median_error(published_error),
     )
     return FrameOutput(
         stamp_ns=stamp,
@@ -1350,6 +1348,19 @@ def _finite_rows(x: NDArray[np.floating]) -> NDArray[np.bool_]:
         return np.asarray(np.isfinite(x).all(axis=-1), dtype=bool).reshape(-1)
     finite: NDArray[np.bool_] = np.isfinite(x[:, 0]) & np.isfinite(x[:, 1])
     return finite
+
+
+def _median_error(errors: NDArray[np.floating]) -> float:
+    """Median of an even sample of at most ``MEDIAN_SAMPLE`` errors: the statistic, not the cost.
+
+    The kernel computes the same number in one call (``_accel.sample_median``); numpy's
+    partition path is the reference (the tests compare the two).
+    """
+    if _accel.enabled() and errors.dtype == np.float64:
+        return _accel.sample_median(errors, MEDIAN_SAMPLE)
+    if errors.size > MEDIAN_SAMPLE:
+        errors = errors[:: -(-errors.size // MEDIAN_SAMPLE)]
+    return median_of(errors)
 
 
 def median_of(values: NDArray[np.floating]) -> float:

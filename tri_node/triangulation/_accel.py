@@ -302,5 +302,16 @@ def records_start(
     return RecordsJob(job, x0.shape[0])
 
 
+def sample_median(values: Array, max_sample: int) -> float:
+    """``np.median(values[::step])``, ``step = ceil(N / max_sample)`` when N > max_sample.
+
+    NaN for no values or a NaN in the sample. ``values``: float64, shape (N,), non-negative or
+    NaN (as reprojection errors are; the sign of a zero is not kept). One C call instead of
+    numpy's partition, which costs more than the selection itself on a frame's thousand errors.
+    """
+    assert _module is not None
+    return float(_module.sample_median(_c(values), int(max_sample)))
+
+
 #: C-contiguous float64 view or copy of an array (a partial: no Python frame per call).
 _c: Callable[[Array], Array] = partial(np.ascontiguousarray, dtype=np.float64)

@@ -866,6 +866,50 @@ static double median(double *a, Py_ssize_t n)
     return (lower + upper) / 2.0;
 }
 
+/*
+ * sample_median(values, max_sample) -> float: np.median of values[::step], step = ceil(n /
+ * max_sample) when n > max_sample (else every value), NaN if that sample is empty or holds a
+ * NaN: tri_node.pipeline's median of a frame's reprojection errors (non-negative values, so
+ * the sign of a zero never matters). values: contiguous float64.
+ */
+static PyObject *py_sample_median(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer v;
+    Py_ssize_t max_sample;
+    if (!PyArg_ParseTuple(args, "y*n", &v, &max_sample))
+        return NULL;
+    PyObject *result = NULL;
+    if (v.len % 8 != 0 || max_sample < 1) {
+        PyErr_SetString(PyExc_ValueError, "sample_median: float64 values and max_sample >= 1");
+        goto done;
+    }
+    Py_ssize_t n = v.len / 8;
+    if (n == 0) {
+        result = PyFloat_FromDouble(NAN);
+        goto done;
+    }
+    Py_ssize_t step = n > max_sample ? (n + max_sample - 1) / max_sample : 1;
+    Py_ssize_t m = (n + step - 1) / step;
+    double *sample = PyMem_Malloc((size_t)m * sizeof(double));
+    if (sample == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const double *values = v.buf;
+    int nan = 0;
+    for (Py_ssize_t i = 0, j = 0; i < n; i += step, ++j) {
+        sample[j] = values[i];
+        nan |= values[i] != values[i];
+    }
+    double answer = nan ? NAN : median(sample, m);
+    PyMem_Free(sample);
+    result = PyFloat_FromDouble(answer);
+done:
+    PyBuffer_Release(&v);
+    return result;
+}
+
 /* Check that a buffer is a 1-D float64 vector (any stride). */
 static int is_float64_vector(const Py_buffer *b)
 {
@@ -1102,6 +1146,9 @@ static PyMethodDef methods[] = {
     {"records_start", py_records_start, METH_VARARGS,
      "records_start(<the arguments of records>) -> RecordsJob: the same work on a worker\n"
      "thread; its wait() returns what records() would."},
+    {"sample_median", py_sample_median, METH_VARARGS,
+     "sample_median(values, max_sample) -> float: np.median of an even sample of at most\n"
+     "max_sample of the float64 values (NaN if empty or any NaN in the sample)."},
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},
