@@ -439,6 +439,7 @@ def create_cloud(
     msg_class: Callable[..., CloudT],
     field_class: Callable[..., Any],
     is_dense: bool | None = None,
+    copy: bool = True,
 ) -> CloudT:
     """Pack a numpy structured array into a PointCloud2 message.
 
@@ -460,6 +461,11 @@ def create_cloud(
         The matching PointField class of the same library.
     is_dense : bool or None, optional
         Stored as ``is_dense``; if None, True exactly when no float field holds a NaN.
+    copy : bool, optional
+        With False, a rosbags message's ``data`` may be a view of ``points`` (when it is
+        C-contiguous in native byte order) instead of a copy: for a caller that serialises the
+        message and does not modify ``points`` while the message lives. rclpy messages always
+        copy. Default True.
 
     Returns
     -------
@@ -467,7 +473,7 @@ def create_cloud(
         ``height, width`` from the shape (``height = 1`` for shape (N,)), ``row_step =
         width * point_step``, ``is_bigendian`` the host's byte order, ``data`` an
         ``array.array('B')`` (rclpy, built from bytes in one copy; never a numpy array) or a
-        ``np.uint8`` array (rosbags) not shared with ``points``.
+        ``np.uint8`` array (rosbags) not shared with ``points`` unless ``copy`` is False.
 
     Raises
     ------
@@ -482,5 +488,5 @@ def create_cloud(
         msg_class=msg_class,
         field_class=field_class,
         is_dense=is_dense,
-        owned=False,
+        owned=not copy,
     )

@@ -436,6 +436,23 @@ def test_create_cloud_native_contiguous_input_is_not_shared(flavour: Flavour) ->
     np.testing.assert_array_equal(read_points(msg)["x"], 0.0)
 
 
+def test_create_cloud_copy_false_views_native_input_in_rosbags_only(flavour: Flavour) -> None:
+    points = np.zeros(8, dtype=[("x", "<f8"), ("n", "<u2")])
+    points["x"] = np.arange(8)
+    msg = create_cloud(
+        flavour.header(), points, msg_class=flavour.cloud, field_class=flavour.field, copy=False
+    )
+    shared = np.shares_memory(np.frombuffer(msg.data, np.uint8), points)
+    assert shared == (flavour.name == "rosbags")  # rclpy messages always own their bytes
+    np.testing.assert_array_equal(read_points(msg), points)
+    swapped = points.astype([("x", ">f8"), ("n", "<u2")])  # not native: converted, so a copy
+    msg = create_cloud(
+        flavour.header(), swapped, msg_class=flavour.cloud, field_class=flavour.field, copy=False
+    )
+    assert not np.shares_memory(np.frombuffer(msg.data, np.uint8), swapped)
+    np.testing.assert_array_equal(read_points(msg)["x"], np.arange(8))
+
+
 def test_create_cloud_data_type_per_flavour(flavour: Flavour) -> None:
     points = np.zeros(4, dtype=[("x", "<f4")])
     msg = create_cloud(flavour.header(), points, msg_class=flavour.cloud, field_class=flavour.field)

@@ -292,7 +292,12 @@ def image(array: NDArray[Any], *, stamp: int, frame_id: str, encoding: str) -> A
 
 
 def cloud(
-    stamp: int, frame_id: str, points: NDArray[np.void], *, is_dense: bool | None = None
+    stamp: int,
+    frame_id: str,
+    points: NDArray[np.void],
+    *,
+    is_dense: bool | None = None,
+    copy: bool = True,
 ) -> Any:
     """Pack a structured array into a rosbags ``sensor_msgs/msg/PointCloud2``.
 
@@ -306,6 +311,9 @@ def cloud(
         One field per PointField, as for ``msg_adapters.create_cloud``.
     is_dense : bool, optional
         Passed to ``create_cloud``; None means "no NaN in any float field".
+    copy : bool, optional
+        Passed to ``create_cloud``: False lets ``data`` view ``points`` (for a message that is
+        written at once while ``points`` stays unchanged).
 
     Returns
     -------
@@ -319,6 +327,7 @@ def cloud(
         msg_class=types[POINT_CLOUD2],
         field_class=types["sensor_msgs/msg/PointField"],
         is_dense=is_dense,
+        copy=copy,
     )
 
 

@@ -547,8 +547,12 @@ def replay(
                     output: FrameOutput = item
                     for report in output.reports:
                         _record(report, reports, evaluation)
-                    msg = bagio.cloud(
-                        output.stamp_ns, output.frame_id, output.points, is_dense=output.is_dense
+                    msg = bagio.cloud(  # written at once; nothing modifies the points
+                        output.stamp_ns,
+                        output.frame_id,
+                        output.points,
+                        is_dense=output.is_dense,
+                        copy=False,
                     )
                     out.write(POINTS_TOPIC, log_time, msg)
                     evaluation.add_output(
