@@ -15,6 +15,9 @@ The flow per message is::
     for report in assembly.reports + output.reports:
         ...                                          # log report.message, throttled per problem
 
+An offline loop (the replay) hands its frames to :func:`process_stream` instead, which gives
+the same outputs and overlaps each frame's triangulation with reading the next one.
+
 Every way a message can fail (no camera for its stamp, a degenerate camera, a malformed cloud,
 too many matches, ...) is a :class:`Problem`; the assembler returns it as a :class:`Report` and
 :func:`process_frame` raises it as a :class:`FrameError`. Each message names the problem and the
