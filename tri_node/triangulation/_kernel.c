@@ -1168,5 +1168,10 @@ PyMODINIT_FUNC PyInit__kernel(void)
         PyErr_SetString(PyExc_RuntimeError, "_kernel: cannot register the fork handler");
         return NULL;
     }
-    return PyModule_Create(&module);
+    PyObject *m = PyModule_Create(&module);
+    if (m != NULL && PyModule_AddObjectRef(m, "RecordsJob", (PyObject *)&RecordsJobType) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }
