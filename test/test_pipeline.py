@@ -831,3 +831,27 @@ def test_process_stream_without_the_kernel_is_process_frame() -> None:
         ((tag, result),) = list(process_stream([("only", f)], config))
         assert tag == "only"
         assert _outputs_equal(result, process_frame(f, config))
+
+
+def test_process_stream_holds_back_at_most_one_frame_and_stream_lag_items() -> None:
+    from tri_node.pipeline import STREAM_LAG, process_stream
+
+    scene = demo_scene(np.random.default_rng(23), n=200, sigma=0.5)
+    f = Frame(S0, scene.P0, scene.P1, "cam", matches(scene.x0, scene.x1), (None, None))
+    consumed = 0
+
+    def items() -> Any:
+        nonlocal consumed
+        for k in range(200):  # a frame, then a long run of other messages (say, images)
+            consumed += 1
+            yield k, f if k in (0, 150) else f"message {k}"
+
+    seen = []
+    for tag, result in process_stream(items(), PipelineConfig()):
+        seen.append(tag)
+        assert consumed - len(seen) <= STREAM_LAG + 1  # never more held than promised
+        if tag in (0, 150):
+            assert result.stats.n_matches == 200
+        else:
+            assert result == f"message {tag}"
+    assert seen == list(range(200))

@@ -95,6 +95,8 @@ OUTPUT_FIELDS: tuple[str, ...] = ("x", "y", "z", "reprojection_error")
 #: Frames with more valid points take ``median_reprojection_error`` over an even sample of
 #: at most this many of them.
 MEDIAN_SAMPLE = 1024
+#: :func:`process_stream` finishes a frame at the latest this many items after it.
+STREAM_LAG = 16
 #: Covariance fields appended when ``publish_covariance`` is set (world units squared).
 COVARIANCE_FIELDS: tuple[str, ...] = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _COVARIANCE_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -1064,9 +1066,10 @@ def process_stream(
     travels with its item). Each :class:`Frame` comes out as what :func:`process_frame` gives
     for it, its :class:`FrameOutput`, or the :class:`FrameError` it would raise (yielded, not
     raised); every other item comes out unchanged; the order is the input's. The output of a
-    frame is produced once the next frame has been read, so that the frame's kernel (the fast
-    path's, on a worker thread) runs while ``items`` is read on and while the caller handles
-    the items before it. The outputs are those of :func:`process_frame`, bit for bit.
+    frame is produced once the next frame has been read (or ``STREAM_LAG`` items after it), so
+    that the frame's kernel (the fast path's, on a worker thread) runs while ``items`` is read
+    on and while the caller handles the items before it; at most one frame and ``STREAM_LAG``
+    items are held. The outputs are those of :func:`process_frame`, bit for bit.
 
     Parameters
     ----------
@@ -1080,19 +1083,24 @@ def process_stream(
     (tag, FrameOutput or FrameError or item)
         One pair per input pair, in order.
     """
-    waiting: deque[tuple[T, Any]] = deque()
+    waiting: deque[tuple[T, Any]] = deque()  # the frame in flight, then the items after it
     for tag, item in items:
-        if not isinstance(item, Frame):
+        if isinstance(item, Frame):
+            started: _Started | FrameError
+            try:
+                started = _start_frame(item, config, background=True)
+            except FrameError as err:
+                started = err
+            while waiting:  # everything before this frame (its kernel runs meanwhile)
+                yield _collect(waiting.popleft(), config)
+            waiting.append((tag, started))
+        elif not waiting:  # no frame in flight: nothing to keep in order with
+            yield tag, item
+        else:
             waiting.append((tag, item))
-            continue
-        started: _Started | FrameError
-        try:
-            started = _start_frame(item, config, background=True)
-        except FrameError as err:
-            started = err
-        while waiting:  # everything before this frame (its kernel runs meanwhile)
-            yield _collect(waiting.popleft(), config)
-        waiting.append((tag, started))
+            if len(waiting) > STREAM_LAG:  # no next frame soon: do not hold the stream back
+                while waiting:
+                    yield _collect(waiting.popleft(), config)
     while waiting:
         yield _collect(waiting.popleft(), config)
 
