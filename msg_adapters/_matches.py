@@ -65,8 +65,9 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
     Returns
     -------
     Matches
-        ``x0, x1`` as fresh float64 arrays of shape (N, 2) (pixels; cast, so copied) and
-        ``extra``, a zero-copy view of the remaining fields.
+        ``x0, x1`` as fresh float64 arrays of shape (N, 2) (pixels; cast, so copied: when the
+        four coordinates lie side by side in one type, the two are views of one (N, 4) array,
+        rows 32 bytes apart) and ``extra``, a zero-copy view of the remaining fields.
 
     Raises
     ------
@@ -83,20 +84,38 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
         raise MatchesError(
             f"a matches cloud must have height 1 (one point per match), got height {height}"
         )
-    extra_dtype = _extra_dtype(cloud.dtype)
-    x0 = np.empty((cloud.shape[0], 2), dtype=np.float64)
-    x1 = np.empty((cloud.shape[0], 2), dtype=np.float64)
-    x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
-    x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
+    extra_dtype, block = _match_layout(cloud.dtype)
+    n = cloud.shape[0]
+    if block is not None and n > 0:
+        # u0, v0, u1, v1 side by side in one type: one cast of an (N, 4) view of them.
+        offset, coordinate = block
+        columns = np.ndarray(
+            (n, 4),
+            coordinate,
+            buffer=cloud,
+            offset=offset,
+            strides=(cloud.strides[0], coordinate.itemsize),
+        )
+        both = columns.astype(np.float64)
+        x0, x1 = both[:, :2], both[:, 2:]
+    else:
+        x0 = np.empty((n, 2), dtype=np.float64)
+        x1 = np.empty((n, 2), dtype=np.float64)
+        x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
+        x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
     return Matches(x0=x0, x1=x1, extra=cloud.view(extra_dtype))
 
 
 @functools.lru_cache(maxsize=64)
-def _extra_dtype(cloud_dtype: np.dtype[np.void]) -> np.dtype[np.void]:
-    """Check the coordinate fields of a matches layout; return the view of the other fields.
+def _match_layout(
+    cloud_dtype: np.dtype[np.void],
+) -> tuple[np.dtype[np.void], tuple[int, np.dtype[Any]] | None]:
+    """Check the coordinate fields of a matches layout.
 
-    Cached per layout (a stream carries one layout over and over); a bad layout raises on
-    every call.
+    Returns the view of the other fields and, when ``u0, v0, u1, v1`` follow each other in
+    that order with one type and no gap (the usual layout), the offset of ``u0`` and that
+    type; else None. Cached per layout (a stream carries one layout over and over); a bad
+    layout raises on every call.
     """
     fields: Mapping[str, tuple[Any, ...]] = cloud_dtype.fields or {}
     present = list(cloud_dtype.names or ())
@@ -122,7 +141,13 @@ def _extra_dtype(cloud_dtype: np.dtype[np.void]) -> np.dtype[np.void]:
             "itemsize": cloud_dtype.itemsize,
         }
     )
-    return extra_dtype
+    coordinate = fields["u0"][0]
+    start = fields["u0"][1]
+    side_by_side = all(
+        fields[name][0] == coordinate and fields[name][1] == start + k * coordinate.itemsize
+        for k, name in enumerate(MATCH_FIELDS)
+    )
+    return extra_dtype, ((start, coordinate) if side_by_side else None)
 
 
 def _pixel_array(x: npt.ArrayLike, name: str) -> npt.NDArray[Any]:

@@ -234,6 +234,54 @@ def test_records_split_over_threads_and_run_as_jobs_give_the_same_answer(bad: in
         assert np.array_equal(error, r.reprojection_error)
 
 
+def _row_layouts(x: FloatArray) -> Iterator[tuple[str, FloatArray]]:
+    """``x`` (N, 2) as the kernel may get it: packed, rows apart, rows apart and unaligned."""
+    n = x.shape[0]
+    yield "packed", np.ascontiguousarray(x)
+    wide = np.zeros((n, 4))
+    wide[:, 2:] = x  # x1 of read_matches' (N, 4) array: rows 32 bytes apart
+    yield "rows 32 bytes apart", wide[:, 2:]
+    raw = bytearray(n * 20 + 4)
+    odd: FloatArray = np.ndarray((n, 2), np.float64, buffer=raw, offset=4, strides=(20, 8))
+    odd[...] = x
+    yield "rows 20 bytes apart, unaligned", odd
+
+
+def test_records_read_pixel_rows_in_any_row_layout_with_the_same_bits() -> None:
+    from tri_node.triangulation import _kernel
+
+    n = 1_000
+    arguments, out, error = _records_case(n, 5, None)
+    x0, x1 = arguments[6], arguments[7]
+    want = None
+    for (name0, a), (name1, b) in zip(_row_layouts(x0), _row_layouts(x1), strict=True):
+        out[...], error[...] = 0, 0.0
+        rows = _kernel.records(*arguments[:6], a, b, out, error, 1e12, 2)
+        got = (rows, out.tobytes(), error.tobytes())
+        want = got if want is None else want
+        assert got == want, (name0, name1)
+    assert want is not None and want[0] == n
+    # x1 alone strided, x0 packed; and a job.
+    out[...], error[...] = 0, 0.0
+    rows = _kernel.records_start(*arguments[:7], list(_row_layouts(x1))[2][1], out, error, 1e12)
+    assert (rows.wait(), out.tobytes(), error.tobytes()) == want
+
+
+def test_records_refuse_pixel_arrays_whose_pairs_are_not_adjacent() -> None:
+    from tri_node.triangulation import _kernel
+
+    arguments, out, error = _records_case(100, 5, None)
+    x0 = arguments[6]
+    for bad in (x0[::-1], np.asfortranarray(x0), np.ascontiguousarray(x0.T).T, x0.reshape(-1)):
+        with pytest.raises(ValueError, match="x0 and x1 must be"):
+            _kernel.records(*arguments[:6], bad, arguments[7], out, error, 1e12)
+    # _core hands such arrays over as a contiguous copy instead.
+    from tri_node.triangulation._core import _pixel_rows
+
+    assert _pixel_rows(x0[::-1]).flags.c_contiguous
+    assert np.array_equal(_pixel_rows(x0[::-1]), x0[::-1])
+
+
 def test_jobs_keep_their_arrays_alive_finish_in_any_wait_order_and_can_be_dropped() -> None:
     import gc
 
@@ -429,6 +477,8 @@ def test_sample_median_is_the_pipelines_numpy_median_bit_for_bit() -> None:
             values[int(rng.integers(0, n))] = np.inf
         if trial % 5 == 3 and n:
             values[:: max(1, n // 3)] = np.nan  # NaN in the sample (index 0 is always in it)
+        if trial % 9 == 4:
+            values = np.zeros(n) if trial % 2 else rng.integers(0, 2, n) * 0.5  # few values
         step = -(-n // MEDIAN_SAMPLE) if n > MEDIAN_SAMPLE else 1
         expected = median_of(values[::step])
         got = _accel.sample_median(values, MEDIAN_SAMPLE)

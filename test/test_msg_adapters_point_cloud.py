@@ -793,6 +793,51 @@ MATCH_XY = [("u0", 0, 7, 1), ("v0", 4, 7, 1), ("u1", 8, 7, 1), ("v1", 12, 7, 1)]
 
 
 @pytest.mark.parametrize(
+    ("fields", "one_cast"),
+    [
+        (MATCH_XY, True),  # side by side: one cast of an (N, 4) view
+        ([("id", 0, 6, 1), *[(n, o + 4, 7, 1) for n, o, _, _ in MATCH_XY]], True),
+        ([(n, 2 * o + 8, 8, 1) for n, o, _, _ in MATCH_XY], True),  # FLOAT64 after 8 bytes
+        ([("u0", 0, 7, 1), ("v0", 4, 7, 1), ("u1", 12, 7, 1), ("v1", 16, 7, 1)], False),  # gap
+        ([("u0", 0, 7, 1), ("u1", 4, 7, 1), ("v0", 8, 7, 1), ("v1", 12, 7, 1)], False),  # order
+        ([("u0", 0, 7, 1), ("v0", 4, 7, 1), ("u1", 8, 8, 1), ("v1", 16, 8, 1)], False),  # types
+    ],
+)
+@pytest.mark.parametrize("byte_order", ["<", ">"])
+def test_matches_in_any_field_layout_read_the_same_pixels(
+    flavour: Flavour, fields: list[tuple[str, int, int, int]], one_cast: bool, byte_order: str
+) -> None:
+    rng = np.random.default_rng(11)
+    n = 7
+    pixels = np.round(rng.uniform(-50, 700, (n, 4)), 2).astype(np.float32).astype(np.float64)
+    column = {"u0": 0, "v0": 1, "u1": 2, "v1": 3}
+    rows = [
+        tuple(7 + i if name == "id" else pixels[i, column[name]] for name, *_ in fields)
+        for i in range(n)
+    ]
+    step = 40
+    msg = flavour.message(
+        fields,
+        pack_points(fields, rows, step, byte_order),
+        width=n,
+        point_step=step,
+        is_bigendian=byte_order == ">",
+    )
+    before = data_bytes(msg)
+
+    matches = read_matches(msg)
+
+    np.testing.assert_array_equal(matches.x0, pixels[:, :2])
+    np.testing.assert_array_equal(matches.x1, pixels[:, 2:])
+    assert matches.x0.dtype == matches.x1.dtype == np.float64
+    assert not np.shares_memory(matches.x0, np.frombuffer(data_bytes(msg), np.uint8))
+    # One cast gives two views of one (N, 4) array, rows 32 bytes apart; else two arrays.
+    assert (matches.x0.base is not None and matches.x0.base is matches.x1.base) == one_cast
+    assert matches.x0.strides == ((32, 8) if one_cast else (16, 8))
+    assert data_bytes(msg) == before
+
+
+@pytest.mark.parametrize(
     ("fields", "height", "pattern"),
     [
         (MATCH_XY[:3], 1, r"missing field\(s\) \['v1'\]; fields present: \['u0', 'v0', 'u1'\]"),

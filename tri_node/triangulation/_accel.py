@@ -234,7 +234,8 @@ def records(
     facts : ndarray, shape (4,)
         The cameras' packed facts, as for :func:`finish`.
     x0, x1 : ndarray, shape (N, 2)
-        Pixels, C-contiguous float64, N >= 1.
+        Pixels, float64, N >= 1: rows in order with each row's two values adjacent (strides
+        ``(s, 8)``, ``s >= 16``); rows that are not packed and aligned are gathered per chunk.
     out : structured ndarray, shape (N,)
         C-contiguous records whose first 16 bytes are ``x, y, z, reprojection_error``
         float32; only those bytes are written.

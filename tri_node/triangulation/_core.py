@@ -254,7 +254,8 @@ def triangulate_records(
     P0, P1 : array_like, shape (3, 4)
         Camera matrices.
     x0, x1 : ndarray, shape (N, 2)
-        Matched pixels, float64, N >= 1.
+        Matched pixels, float64, N >= 1 (rows may lie apart, as in a view of the columns of a
+        larger array; any other layout is copied).
     out : structured ndarray, shape (N,)
         C-contiguous records with ``x, y, z, reprojection_error`` float32 at offsets 0, 4, 8
         and 12.
@@ -313,13 +314,26 @@ def _records_arguments(
     F, cameras = _pair(A.tobytes(), B.tobytes())
     if F is None:
         return None
-    u = np.ascontiguousarray(x0, dtype=np.float64)
-    v = np.ascontiguousarray(x1, dtype=np.float64)
+    u, v = _pixel_rows(x0), _pixel_rows(x1)
     if u.shape != v.shape or u.ndim != 2 or u.shape[1] != 2:
         return None
     e0, e1 = conditioned_epipoles(F, u[:, 0], u[:, 1], v[:, 0], v[:, 1])
     facts = _camera_facts(cameras.tobytes(), 2)
     return F, e0, e1, cameras[0], cameras[1], facts.packed, u, v
+
+
+def _pixel_rows(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x`` as the kernel reads pixels: float64 (N, 2) rows in order, each row's pair adjacent.
+
+    Rows may lie apart (the (N, 4) float64 array that ``msg_adapters.read_matches`` casts the
+    four coordinates into, viewed as x0 and x1): the kernel gathers them. Anything else is
+    copied into a C-contiguous array.
+    """
+    if x.dtype == np.float64 and x.ndim == 2 and x.shape[1] == 2:
+        s0, s1 = x.strides
+        if s1 == 8 and s0 >= 16:
+            return x
+    return np.ascontiguousarray(x, dtype=np.float64)
 
 
 def triangulate(

@@ -612,15 +612,29 @@ static void finish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
  */
 static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
                                const double *P0, const double *P1, const double *facts,
-                               const double *x0, const double *x1, Py_ssize_t n,
-                               double max_pixel, char *out, Py_ssize_t itemsize, double *error)
+                               const char *x0, const char *x1, Py_ssize_t stride0,
+                               Py_ssize_t stride1, Py_ssize_t n, double max_pixel, char *out,
+                               Py_ssize_t itemsize, double *error)
 {
-    double X[4 * CHUNK], pts[3 * CHUNK];
+    double X[4 * CHUNK], pts[3 * CHUNK], g0[2 * CHUNK], g1[2 * CHUNK];
     uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
     memset(ok, 1, sizeof ok);
     for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
         int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
-        const double *a = x0 + 2 * lo, *b = x1 + 2 * lo;
+        /* Rows of (u, v) pairs `stride` bytes apart: packed, aligned rows are read where they
+         * lie, any others gathered (the same values, so the same bits). */
+        const double *a = (const double *)(x0 + lo * stride0);
+        const double *b = (const double *)(x1 + lo * stride1);
+        if (stride0 != 16 || (uintptr_t)x0 % 8 != 0) {
+            for (int i = 0; i < m; ++i)
+                memcpy(g0 + 2 * i, x0 + (lo + i) * stride0, 16);
+            a = g0;
+        }
+        if (stride1 != 16 || (uintptr_t)x1 % 8 != 0) {
+            for (int i = 0; i < m; ++i)
+                memcpy(g1 + 2 * i, x1 + (lo + i) * stride1, 16);
+            b = g1;
+        }
         for (int i = 0; i < 2 * m; ++i)
             if (!(fabs(a[i]) <= max_pixel) || !(fabs(b[i]) <= max_pixel))
                 return lo + i / 2;
@@ -656,18 +670,20 @@ static void store_min(Py_ssize_t *slot, Py_ssize_t value)
 }
 
 typedef struct {
-    const double *F, *e0, *e1, *P0, *P1, *facts, *x0, *x1;
+    const double *F, *e0, *e1, *P0, *P1, *facts;
+    const char *x0, *x1;
     char *out;
     double *error;
-    Py_ssize_t n, itemsize, first_bad;
+    Py_ssize_t n, itemsize, first_bad, stride0, stride1;
     double max_pixel;
 } records_args;
 
 static void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
     records_args *a = ctx;
-    Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts, a->x0 + 2 * lo,
-                                a->x1 + 2 * lo, hi - lo, a->max_pixel, a->out + lo * a->itemsize,
+    Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts,
+                                a->x0 + lo * a->stride0, a->x1 + lo * a->stride1, a->stride0,
+                                a->stride1, hi - lo, a->max_pixel, a->out + lo * a->itemsize,
                                 a->itemsize, a->error + lo);
     if (r < hi - lo)
         store_min(&a->first_bad, lo + r);
@@ -687,26 +703,43 @@ static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, i
         return 0;
     int got = 0;
     for (; got < 10; ++got) {
-        /* out (8) is any writable C-contiguous buffer of records; the rest are float64. */
-        int flags = PyBUF_C_CONTIGUOUS | (got == 8 ? 0 : PyBUF_FORMAT) |
-                    (got >= 8 ? PyBUF_WRITABLE : 0);
+        /* out (8) is any writable C-contiguous buffer of records; x0 and x1 (6, 7) are float64
+         * (N, 2) arrays whose rows may be apart (strides (s, 8), s >= 16); the rest are
+         * C-contiguous float64. */
+        int pixels = got == 6 || got == 7;
+        int flags = (pixels ? PyBUF_STRIDED_RO : PyBUF_C_CONTIGUOUS) |
+                    (got == 8 ? 0 : PyBUF_FORMAT) | (got >= 8 ? PyBUF_WRITABLE : 0);
         if (PyObject_GetBuffer(o[got], &b[got], flags) < 0)
             goto fail;
-        if (got != 8 && (b[got].itemsize != 8 || strcmp(b[got].format, "d") != 0)) {
+        /* "=d": numpy's format for a native float64 array that is not aligned (pixels only:
+         * those are gathered with memcpy when unaligned). */
+        if (got != 8 && (b[got].itemsize != 8 ||
+                         (strcmp(b[got].format, "d") != 0 &&
+                          !(pixels && strcmp(b[got].format, "=d") == 0)))) {
             PyErr_SetString(PyExc_ValueError, "records: expected float64 arrays");
             ++got;
             goto fail;
         }
+        if (pixels && (b[got].ndim != 2 || b[got].shape[1] != 2 || b[got].strides[1] != 8 ||
+                       b[got].strides[0] < 16)) {
+            PyErr_SetString(PyExc_ValueError,
+                            "records: x0 and x1 must be (N, 2) float64 arrays with rows in order "
+                            "and each row's two values adjacent");
+            ++got;
+            goto fail;
+        }
     }
-    Py_ssize_t n = b[6].len / 16;
+    Py_ssize_t n = b[6].shape[0];
     if (b[0].len != 72 || b[1].len != 24 || b[2].len != 24 || b[3].len != 96 || b[4].len != 96 ||
-        b[5].len != 32 || b[6].len != 16 * n || b[7].len != 16 * n || b[9].len != 8 * n ||
-        n == 0 || b[8].len % n != 0 || b[8].len / n < 16) {
+        b[5].len != 32 || b[7].shape[0] != n || b[9].len != 8 * n || n == 0 ||
+        b[8].len % n != 0 || b[8].len / n < 16) {
         PyErr_SetString(PyExc_ValueError, "records: buffers of the wrong size");
         goto fail;
     }
-    records_args r = {b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, b[6].buf,
-                      b[7].buf, b[8].buf, b[9].buf, n, b[8].len / n, n, max_pixel};
+    records_args r = {b[0].buf,         b[1].buf, b[2].buf, b[3].buf, b[4].buf,
+                      b[5].buf,         b[6].buf, b[7].buf, b[8].buf, b[9].buf,
+                      n,                b[8].len / n, n, b[6].strides[0], b[7].strides[0],
+                      max_pixel};
     *a = r;
     return 1;
 fail:
@@ -817,38 +850,65 @@ static PyObject *py_records_start(PyObject *self, PyObject *args)
 
 /* ---- Hartley normalisation (_polynomial._normalising) ------------------------------------ */
 
-static void swap_d(double *a, double *b)
+/* The median of a, b and c (no NaN). */
+static double median3(double a, double b, double c)
 {
-    double t = *a;
-    *a = *b;
-    *b = t;
+    double lo = a < b ? a : b, hi = a < b ? b : a;
+    return c < lo ? lo : (c > hi ? hi : c);
 }
 
-/* The k-th smallest of a[0..n) (the array is reordered); Hoare's selection. */
+/*
+ * Move the values of a[lo..hi] that satisfy `x < p` (strict) or `x <= p` (!strict) to the
+ * front of the range; return the index after them. Branch-free (the swap is unconditional), so
+ * fresh data cost no mispredicted branches.
+ */
+static Py_ssize_t partition_front(double *a, Py_ssize_t lo, Py_ssize_t hi, double p, int strict)
+{
+    Py_ssize_t s = lo;
+    if (strict)
+        for (Py_ssize_t i = lo; i <= hi; ++i) {
+            double x = a[i];
+            a[i] = a[s];
+            a[s] = x;
+            s += x < p;
+        }
+    else
+        for (Py_ssize_t i = lo; i <= hi; ++i) {
+            double x = a[i];
+            a[i] = a[s];
+            a[s] = x;
+            s += x <= p;
+        }
+    return s;
+}
+
+/*
+ * The k-th smallest of a[0..n) (no NaN; the array is reordered so that a[0..k) <= a[k]).
+ * Quickselect with a median-of-three pivot and a three-way split (values below, equal to and
+ * above the pivot), so runs of equal values (all-zero errors) take linear time; small ranges
+ * are finished by insertion sort.
+ */
 static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
 {
     Py_ssize_t lo = 0, hi = n - 1;
-    while (lo < hi) {
-        Py_ssize_t mid = lo + (hi - lo) / 2;
-        /* Median of three as pivot, moved to a[hi]. */
-        if (a[mid] < a[lo])
-            swap_d(&a[mid], &a[lo]);
-        if (a[hi] < a[lo])
-            swap_d(&a[hi], &a[lo]);
-        if (a[mid] < a[hi])
-            swap_d(&a[mid], &a[hi]);
-        double pivot = a[hi];
-        Py_ssize_t store = lo;
-        for (Py_ssize_t i = lo; i < hi; ++i)
-            if (a[i] < pivot)
-                swap_d(&a[i], &a[store++]);
-        swap_d(&a[store], &a[hi]);
-        if (store == k)
-            return a[k];
-        if (store < k)
-            lo = store + 1;
-        else
-            hi = store - 1;
+    while (hi - lo > 16) {
+        double p = median3(a[lo], a[lo + (hi - lo) / 2], a[hi]);
+        Py_ssize_t below = partition_front(a, lo, hi, p, 1); /* [lo, below) < p */
+        if (k < below) {
+            hi = below - 1;
+            continue;
+        }
+        Py_ssize_t equal = partition_front(a, below, hi, p, 0); /* [below, equal) == p */
+        if (k < equal)
+            return a[k]; /* == p (a zero keeps the sign it has in a) */
+        lo = equal; /* p itself is in [below, equal): the range shrinks */
+    }
+    for (Py_ssize_t i = lo + 1; i <= hi; ++i) {
+        double x = a[i];
+        Py_ssize_t j = i;
+        for (; j > lo && a[j - 1] > x; --j)
+            a[j] = a[j - 1];
+        a[j] = x;
     }
     return a[k];
 }
