@@ -11,6 +11,7 @@ from __future__ import annotations
 import array
 import dataclasses
 import functools
+import itertools
 import math
 import operator
 import sys
@@ -120,15 +121,16 @@ def _layout_key(fields: list[Any], is_bigendian: bool, point_step: int) -> tuple
     None (no caching) when a field lacks an attribute or holds an unhashable value.
     """
     try:
-        key = tuple(
-            (type(v), v)
-            for field in fields
-            for v in (field.name, field.offset, field.datatype, field.count)
-        )
+        values = tuple(map(_FIELD_ATTRIBUTES, fields))  # (name, offset, datatype, count) each
+        key = (values, tuple(map(type, _chain(values))))
         hash(key)
     except (AttributeError, TypeError):
         return None
     return (is_bigendian, point_step, key)
+
+
+_FIELD_ATTRIBUTES: Final = operator.attrgetter("name", "offset", "datatype", "count")
+_chain: Final = itertools.chain.from_iterable
 
 
 def _point_dtype(fields: object, *, is_bigendian: bool, point_step: int) -> np.dtype[np.void]:
@@ -309,7 +311,18 @@ def read_points(
 
 def _is_rosbags_class(cls: object) -> bool:
     """Tell a rosbags message dataclass from an rclpy (or other bytes-backed) message class."""
+    try:
+        return _is_rosbags_type(cls)
+    except TypeError:  # unhashable: not a class
+        return _rosbags_like(cls)
+
+
+def _rosbags_like(cls: object) -> bool:
     return dataclasses.is_dataclass(cls) and isinstance(getattr(cls, "__msgtype__", None), str)
+
+
+#: :func:`_rosbags_like`, cached per class (a stream packs with one class over and over).
+_is_rosbags_type: Final = functools.lru_cache(maxsize=64)(_rosbags_like)
 
 
 @functools.lru_cache(maxsize=64)

@@ -1293,8 +1293,14 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
         points=out,
         valid=valid if isinstance(rows, slice) else valid[rows],  # a mask indexes a copy
         # Invalid points published as NaN make the cloud non-dense without looking further;
-        # the coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid).
-        is_dense=invalid_out is None and not any(np.isnan(out[name]).any() for name in scanned),
+        # the coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid), and
+        # so are the errors of a frame the fast path did (the kernel checks them).
+        is_dense=invalid_out is None
+        and not any(
+            np.isnan(out[name]).any()
+            for name in scanned
+            if fast is None or name != "reprojection_error"
+        ),
         stats=stats,
         reports=tuple(reports),
     )

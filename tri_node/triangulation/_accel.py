@@ -247,8 +247,9 @@ def records(
     Returns
     -------
     bool
-        True when every row was plausible, finished on the certified fast path and in front of
-        both cameras: then ``out`` holds exactly ``Triangulation.points`` and
+        True when every row was plausible, finished on the certified fast path, in front of
+        both cameras and with a finite error: then ``out`` holds exactly
+        ``Triangulation.points`` and
         ``reprojection_error`` cast to float32, and ``error`` the latter. False otherwise
         (``out`` and ``error`` partly written): the caller takes the general path.
     """

@@ -265,9 +265,10 @@ def triangulate_records(
     Returns
     -------
     bool
-        True if the frame was done this way; False (nothing promised about ``out`` and
-        ``error``) when any row needs :func:`triangulate`'s general path, when the kernel is
-        off, or for cameras that :func:`triangulate` would reject or that share a centre.
+        True if the frame was done this way (then every error is finite); False (nothing
+        promised about ``out`` and ``error``) when any row needs :func:`triangulate`'s general
+        path or has a non-finite error, when the kernel is off, or for cameras that
+        :func:`triangulate` would reject or that share a centre.
     """
     arguments = _records_arguments(P0, P1, x0, x1)
     if arguments is None:

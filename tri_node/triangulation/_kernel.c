@@ -607,8 +607,9 @@ static void finish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
  * polynomial() and finish() run them, then x, y, z and reprojection_error converted to float32
  * (as numpy's astype does: round to nearest) at offsets 0, 4, 8, 12 of each `itemsize`-byte
  * record of `out`, and the float64 error into `error`. Returns n, or the index of the first row
- * that is implausible (|coordinate| > max_pixel or not finite), not done on the fast path, or
- * not in front of both cameras: the caller then takes the general path for the whole frame.
+ * that is implausible (|coordinate| > max_pixel or not finite), not done on the fast path, not
+ * in front of both cameras or without a finite error: the caller then takes the general path
+ * for the whole frame. So on success every error is finite.
  */
 static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
                                const double *P0, const double *P1, const double *facts,
@@ -644,7 +645,7 @@ static Py_ssize_t records_rows(const double *F, const double *e0, const double *
                 return lo + i;
         finish_chunk(P0, P1, facts, a, b, X, ok, m, X, valid, pts, error + lo, front);
         for (int i = 0; i < m; ++i)
-            if (!front[i])
+            if (!front[i] || !isfinite(error[lo + i])) /* a done row has a finite error */
                 return lo + i;
         for (int i = 0; i < m; ++i) {
             float r[4] = {(float)pts[3 * i], (float)pts[3 * i + 1], (float)pts[3 * i + 2],
