@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any, Final, TypeVar
 
 import numpy as np
@@ -32,9 +31,12 @@ CloudT = TypeVar("CloudT")
 MATCH_FIELDS: Final = ("u0", "v0", "u1", "v1")
 
 
-@dataclass(frozen=True, eq=False)
 class Matches:
     """Stereo correspondences read from a matches cloud.
+
+    ``Matches(x0, x1, extra)`` holds the given arrays; :func:`read_matches` builds one whose
+    ``x0`` and ``x1`` are cast from the message when first read, so that a consumer that can
+    read ``pixels`` (the triangulation kernel) never pays for the cast. Attributes are read-only.
 
     Attributes
     ----------
@@ -45,11 +47,75 @@ class Matches:
     extra : ndarray, shape (N,), structured dtype
         Every other field of the cloud, names and dtypes preserved (a dtype with no fields if
         there are none); a read-only view on the message buffer.
+    pixels : ndarray, shape (N, 4), float32 or float64, or None
+        ``u0, v0, u1, v1`` as a read-only view on the message buffer (rows ``point_step``
+        bytes apart) when the cloud stores them side by side in one native-order type, the
+        usual layout; else None. ``x0`` and ``x1`` hold the same values as float64.
     """
 
-    x0: npt.NDArray[np.float64]
-    x1: npt.NDArray[np.float64]
-    extra: npt.NDArray[np.void]
+    __slots__ = ("_extra", "_pixels", "_x0", "_x1")
+
+    def __init__(
+        self,
+        x0: npt.NDArray[np.float64],
+        x1: npt.NDArray[np.float64],
+        extra: npt.NDArray[np.void],
+    ) -> None:
+        self._x0: npt.NDArray[np.float64] | None = x0
+        self._x1: npt.NDArray[np.float64] | None = x1
+        self._pixels: npt.NDArray[np.floating[Any]] | None = None
+        self._extra = extra
+
+    @classmethod
+    def _from_pixels(
+        cls, pixels: npt.NDArray[np.floating[Any]], extra: npt.NDArray[np.void]
+    ) -> Matches:
+        """Build Matches that view the (N, 4) ``pixels``; x0 and x1 are cast on first use."""
+        matches = cls.__new__(cls)
+        matches._x0 = matches._x1 = None
+        matches._pixels = pixels
+        matches._extra = extra
+        return matches
+
+    def _cast(self) -> None:
+        assert self._pixels is not None
+        # Column by column: one cast of the (N, 4) view has an inner loop of 4 and is slower.
+        x0 = np.empty((self._pixels.shape[0], 2), dtype=np.float64)
+        x1 = np.empty_like(x0)
+        x0[:, 0], x0[:, 1] = self._pixels[:, 0], self._pixels[:, 1]
+        x1[:, 0], x1[:, 1] = self._pixels[:, 2], self._pixels[:, 3]
+        self._x0, self._x1 = x0, x1
+
+    @property
+    def x0(self) -> npt.NDArray[np.float64]:
+        """ndarray, shape (N, 2), float64: ``(u0, v0)``, pixels in image 0 (left camera)."""
+        if self._x0 is None:
+            self._cast()
+        assert self._x0 is not None
+        return self._x0
+
+    @property
+    def x1(self) -> npt.NDArray[np.float64]:
+        """ndarray, shape (N, 2), float64: ``(u1, v1)``, pixels in image 1 (right camera)."""
+        if self._x1 is None:
+            self._cast()
+        assert self._x1 is not None
+        return self._x1
+
+    @property
+    def extra(self) -> npt.NDArray[np.void]:
+        """Structured ndarray, shape (N,): the other fields (a view on the message buffer)."""
+        return self._extra
+
+    @property
+    def pixels(self) -> npt.NDArray[np.floating[Any]] | None:
+        """ndarray, shape (N, 4), or None: ``u0, v0, u1, v1`` viewed in the message."""
+        return self._pixels
+
+    def __repr__(self) -> str:
+        n = self._extra.shape[0]
+        fields = list(self._extra.dtype.names or ())
+        return f"Matches(N={n}, extra fields {fields})"
 
 
 def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Matches:
@@ -66,8 +132,9 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
     -------
     Matches
         ``x0, x1`` as fresh float64 arrays of shape (N, 2) (pixels; cast, so copied: when the
-        four coordinates lie side by side in one type, the two are views of one (N, 4) array,
-        rows 32 bytes apart) and ``extra``, a zero-copy view of the remaining fields.
+        four coordinates lie side by side in one native type, on first use) and ``extra``, a
+        zero-copy view of the remaining fields; ``pixels`` views the four coordinates in that
+        layout.
 
     Raises
     ------
@@ -85,25 +152,24 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
             f"a matches cloud must have height 1 (one point per match), got height {height}"
         )
     extra_dtype, block = _match_layout(cloud.dtype)
+    extra = cloud.view(extra_dtype)
     n = cloud.shape[0]
-    if block is not None and n > 0:
-        # u0, v0, u1, v1 side by side in one type: one cast of an (N, 4) view of them.
+    if block is not None:
+        # u0, v0, u1, v1 side by side in one native type: an (N, 4) view of them, cast later.
         offset, coordinate = block
-        columns = np.ndarray(
+        pixels = np.ndarray(
             (n, 4),
             coordinate,
             buffer=cloud,
-            offset=offset,
+            offset=offset if n else 0,
             strides=(cloud.strides[0], coordinate.itemsize),
         )
-        both = columns.astype(np.float64)
-        x0, x1 = both[:, :2], both[:, 2:]
-    else:
-        x0 = np.empty((n, 2), dtype=np.float64)
-        x1 = np.empty((n, 2), dtype=np.float64)
-        x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
-        x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
-    return Matches(x0=x0, x1=x1, extra=cloud.view(extra_dtype))
+        return Matches._from_pixels(pixels, extra)
+    x0 = np.empty((n, 2), dtype=np.float64)
+    x1 = np.empty((n, 2), dtype=np.float64)
+    x0[:, 0], x0[:, 1] = cloud["u0"], cloud["v0"]
+    x1[:, 0], x1[:, 1] = cloud["u1"], cloud["v1"]
+    return Matches(x0=x0, x1=x1, extra=extra)
 
 
 @functools.lru_cache(maxsize=64)
@@ -113,8 +179,8 @@ def _match_layout(
     """Check the coordinate fields of a matches layout.
 
     Returns the view of the other fields and, when ``u0, v0, u1, v1`` follow each other in
-    that order with one type and no gap (the usual layout), the offset of ``u0`` and that
-    type; else None. Cached per layout (a stream carries one layout over and over); a bad
+    that order with one native-order type and no gap (the usual layout), the offset of ``u0``
+    and that type; else None. Cached per layout (a stream carries one layout over and over); a bad
     layout raises on every call.
     """
     fields: Mapping[str, tuple[Any, ...]] = cloud_dtype.fields or {}
@@ -143,7 +209,7 @@ def _match_layout(
     )
     coordinate = fields["u0"][0]
     start = fields["u0"][1]
-    side_by_side = all(
+    side_by_side = coordinate.isnative and all(
         fields[name][0] == coordinate and fields[name][1] == start + k * coordinate.itemsize
         for k, name in enumerate(MATCH_FIELDS)
     )

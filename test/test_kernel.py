@@ -247,6 +247,17 @@ def _row_layouts(x: FloatArray) -> Iterator[tuple[str, FloatArray]]:
     yield "rows 20 bytes apart, unaligned", odd
 
 
+def _float32_layouts(x: FloatArray) -> Iterator[tuple[str, NDArray[np.float32]]]:
+    """float32 ``x`` as a message holds it: packed, or u, v inside 20-byte records."""
+    yield "float32 packed", np.ascontiguousarray(x, dtype=np.float32)
+    records = np.zeros(x.shape[0], dtype=[("id", "<u4"), ("u", "<f4"), ("v", "<f4"), ("w", "<f8")])
+    records["u"], records["v"] = x[:, 0], x[:, 1]
+    flat: NDArray[np.float32] = np.ndarray(
+        (x.shape[0], 2), np.float32, buffer=records, offset=4, strides=(20, 4)
+    )
+    yield "float32 in records", flat
+
+
 def test_records_read_pixel_rows_in_any_row_layout_with_the_same_bits() -> None:
     from tri_node.triangulation import _kernel
 
@@ -261,6 +272,26 @@ def test_records_read_pixel_rows_in_any_row_layout_with_the_same_bits() -> None:
         want = got if want is None else want
         assert got == want, (name0, name1)
     assert want is not None and want[0] == n
+    # float32 pixels give the bits of their float64 cast (the widening is exact), down to the
+    # conditioning frame that the epipoles are computed in.
+    from tri_node.triangulation._core import _records_arguments
+
+    P0, P1 = arguments[3], arguments[4]
+    a32, b32 = x0.astype(np.float32), x1.astype(np.float32)
+    cast64 = _records_arguments(P0, P1, a32.astype(np.float64), b32.astype(np.float64))
+    assert cast64 is not None
+    out[...], error[...] = 0, 0.0
+    rows = _kernel.records(*cast64, out, error, 1e12, 2)
+    want32 = (rows, out.tobytes(), error.tobytes())
+    assert rows == n
+    for (name0, a), (name1, b) in zip(_float32_layouts(a32), _float32_layouts(b32), strict=True):
+        direct = _records_arguments(P0, P1, a, b)
+        assert direct is not None and direct[6] is a and direct[7] is b  # read in place
+        for mine, theirs in zip(direct[:6], cast64[:6], strict=True):
+            assert mine.tobytes() == theirs.tobytes()
+        out[...], error[...] = 0, 0.0
+        rows = _kernel.records(*direct, out, error, 1e12, 2)
+        assert (rows, out.tobytes(), error.tobytes()) == want32, (name0, name1)
     # x1 alone strided, x0 packed; and a job.
     out[...], error[...] = 0, 0.0
     rows = _kernel.records_start(*arguments[:7], list(_row_layouts(x1))[2][1], out, error, 1e12)
@@ -405,19 +436,22 @@ def test_kernel_rejects_buffers_of_the_wrong_size() -> None:
         _kernel.polynomial(F, e, e, P0, P1, x, x, X, np.empty(4, dtype=np.uint8))
     with pytest.raises(ValueError, match="P0: expected"):
         _kernel.polynomial(F, e, e, P0[:2], P1, x, x, np.empty((4, 4)), np.empty(4, np.uint8))
-    with pytest.raises(ValueError, match="two float64 vectors"):
+    with pytest.raises(ValueError, match="two float64 or float32 vectors"):
         _kernel.normalising(np.zeros(3), np.zeros(4), 256)
     out = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("e", "<f4")])
     with pytest.raises(ValueError, match="wrong size"):  # error one row short
         _kernel.records(F, e, e, P0, P1, np.ones(4), x, x, out, np.empty(3), 1e12)
-    with pytest.raises(ValueError, match="float64"):
-        x32 = x.astype(np.float32)
-        _kernel.records(F, e, e, P0, P1, np.ones(4), x32, x, out, np.empty(4), 1e12)
+    with pytest.raises(ValueError, match="float64 or float32"):  # pixels: no other type
+        x16 = x.astype(np.float16)
+        _kernel.records(F, e, e, P0, P1, np.ones(4), x16, x, out, np.empty(4), 1e12)
+    with pytest.raises(ValueError, match="expected float64"):  # the rest: float64 only
+        e32 = e.astype(np.float32)
+        _kernel.records(F, e32, e, P0, P1, np.ones(4), x, x, out, np.empty(4), 1e12)
     with pytest.raises(ValueError, match="wrong size"):  # records shorter than 16 bytes
         small = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4")])
         _kernel.records(F, e, e, P0, P1, np.ones(4), x, x, small, np.empty(4), 1e12)
-    with pytest.raises(ValueError, match="four float64 vectors"):
-        _kernel.frames(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.float32), 256)
+    with pytest.raises(ValueError, match="four float64 or float32 vectors"):
+        _kernel.frames(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.int32), 256)
     with pytest.raises(TypeError):
         _kernel.polynomial(F, e, e, P0, P1, x, x, X)  # missing status
 

@@ -793,9 +793,9 @@ MATCH_XY = [("u0", 0, 7, 1), ("v0", 4, 7, 1), ("u1", 8, 7, 1), ("v1", 12, 7, 1)]
 
 
 @pytest.mark.parametrize(
-    ("fields", "one_cast"),
+    ("fields", "viewed"),
     [
-        (MATCH_XY, True),  # side by side: one cast of an (N, 4) view
+        (MATCH_XY, True),  # side by side: ``pixels`` views them
         ([("id", 0, 6, 1), *[(n, o + 4, 7, 1) for n, o, _, _ in MATCH_XY]], True),
         ([(n, 2 * o + 8, 8, 1) for n, o, _, _ in MATCH_XY], True),  # FLOAT64 after 8 bytes
         ([("u0", 0, 7, 1), ("v0", 4, 7, 1), ("u1", 12, 7, 1), ("v1", 16, 7, 1)], False),  # gap
@@ -805,7 +805,7 @@ MATCH_XY = [("u0", 0, 7, 1), ("v0", 4, 7, 1), ("u1", 8, 7, 1), ("v1", 12, 7, 1)]
 )
 @pytest.mark.parametrize("byte_order", ["<", ">"])
 def test_matches_in_any_field_layout_read_the_same_pixels(
-    flavour: Flavour, fields: list[tuple[str, int, int, int]], one_cast: bool, byte_order: str
+    flavour: Flavour, fields: list[tuple[str, int, int, int]], viewed: bool, byte_order: str
 ) -> None:
     rng = np.random.default_rng(11)
     n = 7
@@ -824,16 +824,27 @@ def test_matches_in_any_field_layout_read_the_same_pixels(
         is_bigendian=byte_order == ">",
     )
     before = data_bytes(msg)
+    buffer = np.frombuffer(memoryview(msg.data).cast("B"), np.uint8)
 
     matches = read_matches(msg)
 
+    # ``pixels`` views u0, v0, u1, v1 in the message (native byte order only) ...
+    view = matches.pixels
+    if viewed and byte_order == "<":
+        assert view is not None and view.shape == (n, 4) and not view.flags.writeable
+        assert np.shares_memory(view, buffer)
+        np.testing.assert_array_equal(view, pixels)
+    else:
+        assert view is None
+    # ... and x0, x1 are the same values, cast into fresh float64 arrays, in any layout.
     np.testing.assert_array_equal(matches.x0, pixels[:, :2])
     np.testing.assert_array_equal(matches.x1, pixels[:, 2:])
     assert matches.x0.dtype == matches.x1.dtype == np.float64
-    assert not np.shares_memory(matches.x0, np.frombuffer(data_bytes(msg), np.uint8))
-    # One cast gives two views of one (N, 4) array, rows 32 bytes apart; else two arrays.
-    assert (matches.x0.base is not None and matches.x0.base is matches.x1.base) == one_cast
-    assert matches.x0.strides == ((32, 8) if one_cast else (16, 8))
+    assert matches.x0.flags.c_contiguous and matches.x1.flags.c_contiguous
+    assert not np.shares_memory(matches.x0, buffer)
+    assert matches.x0 is matches.x0  # cast once
+    with pytest.raises(AttributeError):
+        matches.x0 = pixels[:, :2]  # type: ignore[misc]
     assert data_bytes(msg) == before
 
 

@@ -678,12 +678,14 @@ def _carried(n: int, rng: np.random.Generator) -> NDArray[np.void]:
 @pytest.mark.parametrize("max_error", [0.0, 0.4])
 @pytest.mark.parametrize("bad_row", [None, "nan", "implausible", "behind"])
 @pytest.mark.parametrize("with_extra", [False, True])
+@pytest.mark.parametrize("from_message", [False, True])
 def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     monkeypatch: pytest.MonkeyPatch,
     keep_invalid: bool,
     max_error: float,
     bad_row: str | None,
     with_extra: bool,
+    from_message: bool,
 ) -> None:
     from tri_node import pipeline
 
@@ -700,6 +702,12 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
             h = P @ X
             x[9] = h[:2] / h[2]
     m = matches(x0, x1, _carried(300, rng) if with_extra else None)
+    if from_message:  # FLOAT32 pixels that the kernel reads in the message (Matches.pixels)
+        from msg_adapters import read_matches
+        from tri_node import bagio
+
+        m = read_matches(bagio.matches(S0, "cam", x0, x1, m.extra))
+        assert m.pixels is not None and m.pixels.dtype == np.float32
     config = PipelineConfig(keep_invalid=keep_invalid, max_reprojection_error=max_error)
     f = frame(m, P0=scene.P0, P1=scene.P1)
     calls: list[bool] = []

@@ -787,6 +787,9 @@ class MatchesLike(Protocol):
     def extra(self) -> NDArray[np.void] | None:
         """Structured ndarray, shape (N,): the other fields, carried to the output."""
 
+    # Optional: ``pixels``, an (N, 4) float32/float64 view of u0, v0, u1, v1 with the values
+    # of x0 and x1 (``msg_adapters.Matches.pixels``), which the fast path reads instead.
+
 
 def read_frame_matches(stamp_ns: int, cloud: Any) -> MatchesLike:
     """Read a matches cloud, turning adapter errors into a :class:`FrameError`.
@@ -1120,8 +1123,9 @@ class _Started:
     """A frame between :func:`_start_frame` and :func:`_finish_frame`."""
 
     frame: Frame[Any]
-    x0: FloatArray
-    x1: FloatArray
+    #: Pixels as the kernel reads them: float64, or float32 views of the message.
+    x0: NDArray[np.floating[Any]]
+    x1: NDArray[np.floating[Any]]
     extra: NDArray[np.void] | None
     extra_dtype: np.dtype[np.void] | None
     dtype: np.dtype[np.void]
@@ -1139,8 +1143,14 @@ def _start_frame(frame: Frame[Any], config: PipelineConfig, *, background: bool)
     """
     stamp = frame.stamp_ns
     matches = cast(MatchesLike, frame.matches)
-    x0 = np.asarray(matches.x0, dtype=np.float64)
-    x1 = np.asarray(matches.x1, dtype=np.float64)
+    pixels = None if config.undistort else getattr(matches, "pixels", None)
+    x0: NDArray[np.floating[Any]]
+    x1: NDArray[np.floating[Any]]
+    if pixels is not None:  # the message's own u0, v0, u1, v1 (Matches.pixels): no cast here
+        x0, x1 = pixels[:, :2], pixels[:, 2:]
+    else:
+        x0 = np.asarray(matches.x0, dtype=np.float64)
+        x1 = np.asarray(matches.x1, dtype=np.float64)
     n = int(x0.shape[0]) if x0.ndim == 2 else 0
     if config.max_points and n > config.max_points:
         raise FrameError(
@@ -1189,7 +1199,11 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
             out = out[rows]
         n_low_parallax = 0
     else:
-        result = _triangulate_frame(frame, x0, x1, config)
+        if x0.dtype != np.float64:  # views of the message (pixels): its float64 cast
+            matches = cast(MatchesLike, frame.matches)
+            x0 = np.asarray(matches.x0, dtype=np.float64)
+            x1 = np.asarray(matches.x1, dtype=np.float64)
+        result = _triangulate_frame(frame, cast(FloatArray, x0), cast(FloatArray, x1), config)
         points = result.points
         error = result.reprojection_error
         # in_front implies valid, and valid implies finite input.
@@ -1308,8 +1322,8 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
 
 def _fast_frame(
     frame: Frame[Any],
-    x0: NDArray[np.float64],
-    x1: NDArray[np.float64],
+    x0: NDArray[np.floating[Any]],
+    x1: NDArray[np.floating[Any]],
     dtype: np.dtype[np.void],
     config: PipelineConfig,
     *,

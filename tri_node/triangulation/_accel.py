@@ -26,6 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+#: float64, or float32 that the kernel widens (pixels of a message).
+Pixels = NDArray[np.floating[Any]]
 
 _module: ModuleType | None
 try:
@@ -190,7 +192,7 @@ def finish(
     return unit, valid, points, error, in_front
 
 
-def normalising(u: Array, v: Array, sample: int) -> tuple[float, float, float]:
+def normalising(u: Pixels, v: Pixels, sample: int) -> tuple[float, float, float]:
     """``_polynomial._normalising`` of two float64 vectors of one length (any stride)."""
     assert _module is not None
     k, cu, cv = _module.normalising(
@@ -200,12 +202,13 @@ def normalising(u: Array, v: Array, sample: int) -> tuple[float, float, float]:
 
 
 def frames(
-    u0: Array, v0: Array, u1: Array, v1: Array, sample: int
+    u0: Pixels, v0: Pixels, u1: Pixels, v1: Pixels, sample: int
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """``_polynomial._quantised(*_polynomial._normalising(u, v))`` of both images in one call.
 
-    ``u0, v0, u1, v1`` are float64 vectors of one length (any stride: columns of the (N, 2)
-    pixel arrays).
+    ``u0, v0, u1, v1`` are float64 or float32 vectors of one length (any stride: columns of
+    the (N, 2) pixel arrays); float32 values are widened exactly, so they give the frames of
+    their float64 cast.
     """
     assert _module is not None
     f0, f1 = _module.frames(u0, v0, u1, v1, sample)
@@ -219,8 +222,8 @@ def records(
     P0: Array,
     P1: Array,
     facts: Array,
-    x0: Array,
-    x1: Array,
+    x0: Pixels,
+    x1: Pixels,
     out: NDArray[np.void],
     error: Array,
     max_pixel: float,
@@ -234,8 +237,10 @@ def records(
     facts : ndarray, shape (4,)
         The cameras' packed facts, as for :func:`finish`.
     x0, x1 : ndarray, shape (N, 2)
-        Pixels, float64, N >= 1: rows in order with each row's two values adjacent (strides
-        ``(s, 8)``, ``s >= 16``); rows that are not packed and aligned are gathered per chunk.
+        Pixels, float64 or float32, N >= 1: rows in order with each row's two values adjacent
+        (strides ``(s, itemsize)``, ``s >= 2 itemsize``); rows that are not packed, aligned
+        float64 are gathered per chunk (float32 widened exactly, so the same bits as for the
+        float64 cast).
     out : structured ndarray, shape (N,)
         C-contiguous records whose first 16 bytes are ``x, y, z, reprojection_error``
         float32; only those bytes are written.
@@ -282,8 +287,8 @@ def records_start(
     P0: Array,
     P1: Array,
     facts: Array,
-    x0: Array,
-    x1: Array,
+    x0: Pixels,
+    x1: Pixels,
     out: NDArray[np.void],
     error: Array,
     max_pixel: float,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -16,6 +16,8 @@ from ._result import Triangulation, _camera_facts, build_result, build_two_view
 from ._validate import as_camera, as_point_pair
 
 Array = NDArray[np.float64]
+#: Pixels as the kernel reads them (float64, or float32 views of a message).
+Pixels = NDArray[np.floating[Any]]
 
 Method = Literal[
     "polynomial",
@@ -235,8 +237,8 @@ def _pair(P0: bytes, P1: bytes) -> tuple[Array | None, Array]:
 def triangulate_records(
     P0: ArrayLike,
     P1: ArrayLike,
-    x0: NDArray[np.float64],
-    x1: NDArray[np.float64],
+    x0: NDArray[np.floating[Any]],
+    x1: NDArray[np.floating[Any]],
     out: NDArray[np.void],
     error: NDArray[np.float64],
 ) -> bool:
@@ -254,8 +256,8 @@ def triangulate_records(
     P0, P1 : array_like, shape (3, 4)
         Camera matrices.
     x0, x1 : ndarray, shape (N, 2)
-        Matched pixels, float64, N >= 1 (rows may lie apart, as in a view of the columns of a
-        larger array; any other layout is copied).
+        Matched pixels, float64 or float32, N >= 1 (rows may lie apart, as in a view of a
+        message's fields; any other layout is copied). float32 values are read as float64.
     out : structured ndarray, shape (N,)
         C-contiguous records with ``x, y, z, reprojection_error`` float32 at offsets 0, 4, 8
         and 12.
@@ -279,8 +281,8 @@ def triangulate_records(
 def start_records(
     P0: ArrayLike,
     P1: ArrayLike,
-    x0: NDArray[np.float64],
-    x1: NDArray[np.float64],
+    x0: NDArray[np.floating[Any]],
+    x1: NDArray[np.floating[Any]],
     out: NDArray[np.void],
     error: NDArray[np.float64],
 ) -> _accel.RecordsJob | None:
@@ -299,8 +301,8 @@ def start_records(
 
 
 def _records_arguments(
-    P0: ArrayLike, P1: ArrayLike, x0: NDArray[np.float64], x1: NDArray[np.float64]
-) -> tuple[Array, Array, Array, Array, Array, Array, Array, Array] | None:
+    P0: ArrayLike, P1: ArrayLike, x0: NDArray[np.floating[Any]], x1: NDArray[np.floating[Any]]
+) -> tuple[Array, Array, Array, Array, Array, Array, Pixels, Pixels] | None:
     """Return the kernel's inputs for :func:`triangulate_records`, or None where it cannot run.
 
     The inputs are F, e0, e1, P0, P1, facts, x0, x1 (see ``_accel.records``).
@@ -323,18 +325,22 @@ def _records_arguments(
     return F, e0, e1, cameras[0], cameras[1], facts.packed, u, v
 
 
-def _pixel_rows(x: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``x`` as the kernel reads pixels: float64 (N, 2) rows in order, each row's pair adjacent.
+def _pixel_rows(x: NDArray[np.floating[Any]]) -> NDArray[np.floating[Any]]:
+    """``x`` as the kernel reads pixels: (N, 2) float64 or float32 rows in order, pairs adjacent.
 
-    Rows may lie apart (the (N, 4) float64 array that ``msg_adapters.read_matches`` casts the
-    four coordinates into, viewed as x0 and x1): the kernel gathers them. Anything else is
-    copied into a C-contiguous array.
+    Rows may lie apart, as in the view of a message's ``u0, v0`` (``Matches.pixels``): the
+    kernel gathers them (and widens float32, which is exact). Anything else is copied into a
+    C-contiguous float64 array.
     """
-    if x.dtype == np.float64 and x.ndim == 2 and x.shape[1] == 2:
+    if x.ndim == 2 and x.shape[1] == 2 and x.dtype in _KERNEL_PIXELS:
         s0, s1 = x.strides
-        if s1 == 8 and s0 >= 16:
+        if s1 == x.itemsize and s0 >= 2 * x.itemsize:
             return x
     return np.ascontiguousarray(x, dtype=np.float64)
+
+
+#: Pixel types the kernel reads in place (native byte order).
+_KERNEL_PIXELS = (np.dtype(np.float64), np.dtype(np.float32))
 
 
 def triangulate(

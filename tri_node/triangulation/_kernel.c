@@ -611,31 +611,65 @@ static void finish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
  * in front of both cameras or without a finite error: the caller then takes the general path
  * for the whole frame. So on success every error is finite.
  */
+/*
+ * Whether a buffer holds native float64 or float32 values: format "d" / "f", maybe after "@",
+ * "=" or the host's own byte-order mark (numpy writes "=f" for an unaligned native array and
+ * "<f" for an explicitly little-endian one, e.g. a PointField's type).
+ */
+static int native_float(const Py_buffer *b)
+{
+    const char *f = b->format;
+    if (f == NULL)
+        return 0;
+    const uint16_t one = 1;
+    char own = *(const char *)&one ? '<' : '>';
+    if (*f == '@' || *f == '=' || *f == own)
+        ++f;
+    return (b->itemsize == 8 && !strcmp(f, "d")) || (b->itemsize == 4 && !strcmp(f, "f"));
+}
+
+/* Pixel rows of records(): (u, v) pairs of float64 or float32, `stride` bytes apart. */
+typedef struct {
+    const char *p;
+    Py_ssize_t stride;
+    int single; /* float32 */
+} pixel_rows;
+
+/*
+ * Rows lo .. lo + m of `r` as packed float64 pairs: in place when they are packed, aligned
+ * float64, else gathered into g (float32 widened, which is exact: the same values as numpy's
+ * cast, so the same bits downstream).
+ */
+static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *g)
+{
+    const char *p = r.p + lo * r.stride;
+    if (r.single) {
+        for (int i = 0; i < m; ++i) {
+            float f[2];
+            memcpy(f, p + i * r.stride, sizeof f);
+            g[2 * i] = f[0];
+            g[2 * i + 1] = f[1];
+        }
+    } else if (r.stride == 16 && (uintptr_t)p % 8 == 0) {
+        return (const double *)p;
+    } else {
+        for (int i = 0; i < m; ++i)
+            memcpy(g + 2 * i, p + i * r.stride, 16);
+    }
+    return g;
+}
+
 static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
                                const double *P0, const double *P1, const double *facts,
-                               const char *x0, const char *x1, Py_ssize_t stride0,
-                               Py_ssize_t stride1, Py_ssize_t n, double max_pixel, char *out,
-                               Py_ssize_t itemsize, double *error)
+                               pixel_rows x0, pixel_rows x1, Py_ssize_t n, double max_pixel,
+                               char *out, Py_ssize_t itemsize, double *error)
 {
     double X[4 * CHUNK], pts[3 * CHUNK], g0[2 * CHUNK], g1[2 * CHUNK];
     uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
     memset(ok, 1, sizeof ok);
     for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
         int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
-        /* Rows of (u, v) pairs `stride` bytes apart: packed, aligned rows are read where they
-         * lie, any others gathered (the same values, so the same bits). */
-        const double *a = (const double *)(x0 + lo * stride0);
-        const double *b = (const double *)(x1 + lo * stride1);
-        if (stride0 != 16 || (uintptr_t)x0 % 8 != 0) {
-            for (int i = 0; i < m; ++i)
-                memcpy(g0 + 2 * i, x0 + (lo + i) * stride0, 16);
-            a = g0;
-        }
-        if (stride1 != 16 || (uintptr_t)x1 % 8 != 0) {
-            for (int i = 0; i < m; ++i)
-                memcpy(g1 + 2 * i, x1 + (lo + i) * stride1, 16);
-            b = g1;
-        }
+        const double *a = pixel_chunk(x0, lo, m, g0), *b = pixel_chunk(x1, lo, m, g1);
         for (int i = 0; i < 2 * m; ++i)
             if (!(fabs(a[i]) <= max_pixel) || !(fabs(b[i]) <= max_pixel))
                 return lo + i / 2;
@@ -672,20 +706,22 @@ static void store_min(Py_ssize_t *slot, Py_ssize_t value)
 
 typedef struct {
     const double *F, *e0, *e1, *P0, *P1, *facts;
-    const char *x0, *x1;
+    pixel_rows x0, x1;
     char *out;
     double *error;
-    Py_ssize_t n, itemsize, first_bad, stride0, stride1;
+    Py_ssize_t n, itemsize, first_bad;
     double max_pixel;
 } records_args;
 
 static void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
     records_args *a = ctx;
-    Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts,
-                                a->x0 + lo * a->stride0, a->x1 + lo * a->stride1, a->stride0,
-                                a->stride1, hi - lo, a->max_pixel, a->out + lo * a->itemsize,
-                                a->itemsize, a->error + lo);
+    pixel_rows x0 = a->x0, x1 = a->x1;
+    x0.p += lo * x0.stride;
+    x1.p += lo * x1.stride;
+    Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts, x0, x1, hi - lo,
+                                a->max_pixel, a->out + lo * a->itemsize, a->itemsize,
+                                a->error + lo);
     if (r < hi - lo)
         store_min(&a->first_bad, lo + r);
 }
@@ -704,28 +740,26 @@ static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, i
         return 0;
     int got = 0;
     for (; got < 10; ++got) {
-        /* out (8) is any writable C-contiguous buffer of records; x0 and x1 (6, 7) are float64
-         * (N, 2) arrays whose rows may be apart (strides (s, 8), s >= 16); the rest are
-         * C-contiguous float64. */
+        /* out (8) is any writable C-contiguous buffer of records; x0 and x1 (6, 7) are (N, 2)
+         * native float64 or float32 arrays whose rows may lie apart (strides (s, itemsize),
+         * s >= 2 itemsize); the rest are C-contiguous float64. */
         int pixels = got == 6 || got == 7;
         int flags = (pixels ? PyBUF_STRIDED_RO : PyBUF_C_CONTIGUOUS) |
                     (got == 8 ? 0 : PyBUF_FORMAT) | (got >= 8 ? PyBUF_WRITABLE : 0);
         if (PyObject_GetBuffer(o[got], &b[got], flags) < 0)
             goto fail;
-        /* "=d": numpy's format for a native float64 array that is not aligned (pixels only:
-         * those are gathered with memcpy when unaligned). */
-        if (got != 8 && (b[got].itemsize != 8 ||
-                         (strcmp(b[got].format, "d") != 0 &&
-                          !(pixels && strcmp(b[got].format, "=d") == 0)))) {
+        if (pixels) {
+            Py_ssize_t size = b[got].itemsize;
+            if (!native_float(&b[got]) || b[got].ndim != 2 || b[got].shape[1] != 2 ||
+                b[got].strides[1] != size || b[got].strides[0] < 2 * size) {
+                PyErr_SetString(PyExc_ValueError,
+                                "records: x0 and x1 must be (N, 2) float64 or float32 arrays "
+                                "with rows in order and each row's two values adjacent");
+                ++got;
+                goto fail;
+            }
+        } else if (got != 8 && (b[got].itemsize != 8 || strcmp(b[got].format, "d") != 0)) {
             PyErr_SetString(PyExc_ValueError, "records: expected float64 arrays");
-            ++got;
-            goto fail;
-        }
-        if (pixels && (b[got].ndim != 2 || b[got].shape[1] != 2 || b[got].strides[1] != 8 ||
-                       b[got].strides[0] < 16)) {
-            PyErr_SetString(PyExc_ValueError,
-                            "records: x0 and x1 must be (N, 2) float64 arrays with rows in order "
-                            "and each row's two values adjacent");
             ++got;
             goto fail;
         }
@@ -737,10 +771,10 @@ static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, i
         PyErr_SetString(PyExc_ValueError, "records: buffers of the wrong size");
         goto fail;
     }
-    records_args r = {b[0].buf,         b[1].buf, b[2].buf, b[3].buf, b[4].buf,
-                      b[5].buf,         b[6].buf, b[7].buf, b[8].buf, b[9].buf,
-                      n,                b[8].len / n, n, b[6].strides[0], b[7].strides[0],
-                      max_pixel};
+    pixel_rows x0 = {b[6].buf, b[6].strides[0], b[6].itemsize == 4};
+    pixel_rows x1 = {b[7].buf, b[7].strides[0], b[7].itemsize == 4};
+    records_args r = {b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, x0, x1,
+                      b[8].buf, b[9].buf, n, b[8].len / n, n, max_pixel};
     *a = r;
     return 1;
 fail:
@@ -971,10 +1005,24 @@ done:
     return result;
 }
 
-/* Check that a buffer is a 1-D float64 vector (any stride). */
-static int is_float64_vector(const Py_buffer *b)
+/* Check that a buffer is a 1-D float64 or float32 vector (any stride, aligned or not). */
+static int is_float_vector(const Py_buffer *b)
 {
-    return b->ndim == 1 && b->itemsize == 8 && b->format && strcmp(b->format, "d") == 0;
+    return b->ndim == 1 && native_float(b);
+}
+
+/* Element i of such a vector, as a double (a float32 widens exactly). */
+static double vector_at(const Py_buffer *b, Py_ssize_t i)
+{
+    const char *p = (const char *)b->buf + i * b->strides[0];
+    if (b->itemsize == 4) {
+        float f;
+        memcpy(&f, p, sizeof f);
+        return f;
+    }
+    double d;
+    memcpy(&d, p, sizeof d);
+    return d;
 }
 
 /*
@@ -995,10 +1043,8 @@ static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample
     double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
     Py_ssize_t count = 0;
     Py_BEGIN_ALLOW_THREADS
-    const char *up = ub->buf, *vp = vb->buf;
     for (Py_ssize_t i = 0; i < n; i += step) {
-        double u = *(const double *)(up + i * ub->strides[0]);
-        double v = *(const double *)(vp + i * vb->strides[0]);
+        double u = vector_at(ub, i), v = vector_at(vb, i);
         if (isfinite(u) && isfinite(v)) {
             us[count] = u;
             vs[count] = v;
@@ -1068,9 +1114,9 @@ static PyObject *py_normalising(PyObject *self, PyObject *args)
     }
     PyObject *result = NULL;
     double frame[3];
-    if (!is_float64_vector(&ub) || !is_float64_vector(&vb) || ub.shape[0] != vb.shape[0] ||
+    if (!is_float_vector(&ub) || !is_float_vector(&vb) || ub.shape[0] != vb.shape[0] ||
         sample < 1)
-        PyErr_SetString(PyExc_ValueError, "u, v: two float64 vectors of one length");
+        PyErr_SetString(PyExc_ValueError, "u, v: two float64 or float32 vectors of one length");
     else if (normalise(&ub, &vb, sample, frame) == 0)
         result = Py_BuildValue("(ddd)", frame[0], frame[1], frame[2]);
     PyBuffer_Release(&ub);
@@ -1094,9 +1140,10 @@ static PyObject *py_frames(PyObject *self, PyObject *args)
             goto done;
     int shapes_ok = sample >= 1;
     for (int i = 0; i < 4; ++i)
-        shapes_ok &= is_float64_vector(&bufs[i]) && bufs[i].shape[0] == bufs[0].shape[0];
+        shapes_ok &= is_float_vector(&bufs[i]) && bufs[i].shape[0] == bufs[0].shape[0];
     if (!shapes_ok) {
-        PyErr_SetString(PyExc_ValueError, "u0, v0, u1, v1: four float64 vectors of one length");
+        PyErr_SetString(PyExc_ValueError,
+                        "u0, v0, u1, v1: four float64 or float32 vectors of one length");
         goto done;
     }
     double f0[3], f1[3];

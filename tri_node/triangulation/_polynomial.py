@@ -27,7 +27,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,6 +37,8 @@ from ._fundamental import epipoles, normalise_fundamental
 from ._validate import as_fundamental, as_point_pair
 
 Array = NDArray[np.float64]
+#: float64 or float32 vector (columns of the pixel arrays).
+Vector = NDArray[np.floating[Any]]
 Cost = Literal["l2", "l1"]
 
 _EPS = np.finfo(np.float64).eps
@@ -153,7 +155,7 @@ def correct(F: Array, x0: Array, x1: Array, *, cost: Cost = "l2") -> Correction:
 SAMPLE = 256
 
 
-def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
+def _normalising(u: Vector, v: Vector) -> tuple[float, float, float]:
     """Hartley similarity of the points as ``(k, cu, cv)``: ``x' = k (x - c)``.
 
     Median centre 0 and median distance 1, but never magnifying (``k <= 1``: clustered points keep
@@ -180,8 +182,12 @@ def _normalising(u: Array, v: Array) -> tuple[float, float, float]:
     return 1.0 / max(spread, 1.0), cu, cv
 
 
+#: Vector types the kernel's ``frames`` reads (float32 widened exactly: the same frames).
+_KERNEL_VECTORS = (np.dtype(np.float64), np.dtype(np.float32))
+
+
 def conditioned_epipoles(
-    F: Array, u0: Array, v0: Array, u1: Array, v1: Array
+    F: Array, u0: Vector, v0: Vector, u1: Vector, v1: Vector
 ) -> tuple[Array, Array]:
     """Epipoles of ``F`` computed in the data's normalised frames (Hartley normalisation).
 
@@ -196,9 +202,10 @@ def conditioned_epipoles(
     e0, e1 : ndarray, shape (3,)
         Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
     """
-    if _accel.enabled() and u0.dtype == v0.dtype == u1.dtype == v1.dtype == np.float64:
+    if _accel.enabled() and all(x.dtype in _KERNEL_VECTORS for x in (u0, v0, u1, v1)):
         frame0, frame1 = _accel.frames(u0, v0, u1, v1, SAMPLE)  # the same numbers, in C
-    else:
+    else:  # in float64, as the kernel computes (float32 pixels widened exactly)
+        u0, v0, u1, v1 = (np.asarray(x, dtype=np.float64) for x in (u0, v0, u1, v1))
         frame0 = _quantised(*_normalising(u0, v0))
         frame1 = _quantised(*_normalising(u1, v1))
     return _epipoles_in_frame(F.tobytes(), frame0, frame1)
