@@ -167,8 +167,9 @@ def bench_qos(*, reliable: bool, depth: int) -> QoSProfile:
 class RelayNode(Node):
     """Subscribe to ``matches``, convert to numpy and back, publish a same-size cloud on ``points``.
 
-    The matches are read with the node's reader (``read_matches``: zero-copy view, float64
-    pixels) and packed into the node's output layout (``output_dtype``), ``x, y, z,
+    The matches are read with the node's reader (``read_matches``: zero-copy views; the pixels
+    from ``Matches.pixels`` without a cast, as the node's kernel reads them, else the float64
+    arrays) and packed into the node's output layout (``output_dtype``), ``x, y, z,
     reprojection_error`` being filled with ``u0, v0, u1, v1``, so that the bytes on the wire
     and the conversions are the node's. QoS defaults and overrides are the node's
     (``qos_overrides.*`` parameters).
@@ -198,9 +199,14 @@ class RelayNode(Node):
             return
         extra = matches.extra
         dtype, _ = output_dtype(extra.dtype if extra.dtype.names else None)
-        out = np.empty(matches.x0.shape[0], dtype=dtype)
-        out["x"], out["y"] = matches.x0[:, 0], matches.x0[:, 1]
-        out["z"], out["reprojection_error"] = matches.x1[:, 0], matches.x1[:, 1]
+        # The pixels as the node's kernel reads them: the view of the message when there is
+        # one (no cast, as in the node), else the float64 arrays.
+        pixels = matches.pixels
+        if pixels is None:
+            pixels = np.concatenate((matches.x0, matches.x1), axis=1)
+        out = np.empty(pixels.shape[0], dtype=dtype)
+        for k, name in enumerate(("x", "y", "z", "reprojection_error")):
+            out[name] = pixels[:, k]
         for name in extra.dtype.names or ():
             out[name] = extra[name]
         cloud = create_cloud(
