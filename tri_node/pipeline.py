@@ -1388,7 +1388,7 @@ def _median_error(errors: NDArray[np.floating]) -> float:
     partition path is the reference (the tests compare the two).
     """
     if _accel.enabled() and errors.dtype == np.float64:
-        return _accel.sample_median(errors, MEDIAN_SAMPLE)
+        return _accel.sample_median(cast(FloatArray, errors), MEDIAN_SAMPLE)
     if errors.size > MEDIAN_SAMPLE:
         errors = errors[:: -(-errors.size // MEDIAN_SAMPLE)]
     return median_of(errors)
