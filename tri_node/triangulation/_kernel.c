@@ -603,15 +603,6 @@ static void finish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 }
 
 /*
- * The pipeline's usual frame in one pass: per chunk, polynomial_chunk and finish_chunk as
- * polynomial() and finish() run them, then x, y, z and reprojection_error converted to float32
- * (as numpy's astype does: round to nearest) at offsets 0, 4, 8, 12 of each `itemsize`-byte
- * record of `out`, and the float64 error into `error`. Returns n, or the index of the first row
- * that is implausible (|coordinate| > max_pixel or not finite), not done on the fast path, not
- * in front of both cameras or without a finite error: the caller then takes the general path
- * for the whole frame. So on success every error is finite.
- */
-/*
  * Whether a buffer holds native float64 or float32 values: format "d" / "f", maybe after "@",
  * "=" or the host's own byte-order mark (numpy writes "=f" for an unaligned native array and
  * "<f" for an explicitly little-endian one, e.g. a PointField's type).
@@ -659,6 +650,15 @@ static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *g)
     return g;
 }
 
+/*
+ * The pipeline's usual frame in one pass: per chunk, polynomial_chunk and finish_chunk as
+ * polynomial() and finish() run them, then x, y, z and reprojection_error converted to float32
+ * (as numpy's astype does: round to nearest) at offsets 0, 4, 8, 12 of each `itemsize`-byte
+ * record of `out`, and the float64 error into `error`. Returns n, or the index of the first row
+ * that is implausible (|coordinate| > max_pixel or not finite), not done on the fast path, not
+ * in front of both cameras or without a finite error: the caller then takes the general path
+ * for the whole frame. So on success every error is finite.
+ */
 static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
                                const double *P0, const double *P1, const double *facts,
                                pixel_rows x0, pixel_rows x1, Py_ssize_t n, double max_pixel,
