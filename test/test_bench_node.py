@@ -185,6 +185,52 @@ def test_replay_quick_run_reports_every_job_and_the_ratio(tmp_path: Path) -> Non
     assert f"the replay's kernels {_accel.default_threads()} thread" in stdout
 
 
+def test_replay_bound_job_replays_every_frame_without_triangulating(tmp_path: Path) -> None:
+    from tri_node import pipeline
+    from tri_node.replay import replay
+
+    bag = tmp_path / "in"
+    bench_replay.generate_bag(bag, frames=5, matches=40, seed=2)
+    real = replay(bag, tmp_path / "real")
+    calls: list[int] = []
+    spied = pipeline._start_frame
+
+    def spy(*args: object, **kwargs: object) -> object:
+        calls.append(1)
+        return spied(*args, **kwargs)  # type: ignore[arg-type]
+
+    pipeline._start_frame = spy  # type: ignore[assignment]
+    try:
+        with bench_replay.without_triangulation():
+            stubbed = replay(bag, tmp_path / "stub")
+        assert calls == [1]  # the first frame only, for the output that stands in for all
+        assert pipeline._start_frame is spy  # restored on exit
+    finally:
+        pipeline._start_frame = spied
+    # One cloud per frame, each with its frame's stamp, all holding the first frame's points.
+    with bagio.BagReader(tmp_path / "real") as a, bagio.BagReader(tmp_path / "stub") as b:
+        real_clouds = [m.decode() for m in a.messages(["points"])]
+        stub_clouds = [m.decode() for m in b.messages(["points"])]
+    assert len(stub_clouds) == len(real_clouds) == 5
+    for r, t in zip(real_clouds, stub_clouds, strict=True):
+        assert (t.header.stamp.sec, t.header.stamp.nanosec) == (
+            r.header.stamp.sec,
+            r.header.stamp.nanosec,
+        )
+        assert bytes(t.data) == bytes(stub_clouds[0].data)
+    assert bytes(stub_clouds[0].data) == bytes(real_clouds[0].data)
+    assert bytes(real_clouds[1].data) != bytes(real_clouds[0].data)  # fresh noise per frame
+    assert stubbed.summary.frames == real.summary.frames == 5
+    # And the command line's --bound runs it as a fourth job.
+    results = bench_replay.run_benchmark(
+        bag, frames=5, repeats=1, config=pipeline.PipelineConfig(), bound=True
+    )
+    assert [r.job for r in results] == [*bench_replay.JOBS, bench_replay.GLUE]
+    assert "replay without triangulation / read + write = " in bench_replay.format_results(
+        results, repeats=1
+    )
+
+
 def test_read_write_baseline_writes_every_matches_message_unchanged(tmp_path: Path) -> None:
     bag = tmp_path / "in"
     bench_replay.generate_bag(bag, frames=4, matches=50, seed=1)

@@ -13,7 +13,10 @@ run on it in alternation, ``--repeats`` times each, in this process, all through
   every matches message serialised again (``BagWriter.write``): the replay minus the pipeline,
   i.e. the pure read-and-write of the same messages with the same library;
 * ``replay``: :func:`tri_node.replay.replay` with the node's defaults (``--method``): decode,
-  read the matches, pair them with their camera_infos, triangulate, pack and write ``/points``.
+  read the matches, pair them with their camera_infos, triangulate, pack and write ``/points``;
+* with ``--bound``, ``replay, no triangulation``: the replay :func:`without_triangulation`, a
+  lower bound of what its per-frame glue costs (the ratio the replay could reach with a free
+  triangulation).
 
 Reported: the median wall time and CPU time of each job, frames per second, and the ratio
 replay / read + write (target of issue 6: at most 1.5). The input bag is read once before the
@@ -23,13 +26,15 @@ timed runs so that every run reads it from the page cache.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,11 +43,12 @@ import numpy as np
 
 from tri_node import bagio
 from tri_node.allocator import keep_freed_memory
-from tri_node.pipeline import PipelineConfig
+from tri_node.pipeline import Frame, FrameError, FrameOutput, PipelineConfig
 from tri_node.replay import CAMERA_TOPICS, MATCHES_TOPIC, POINTS_TOPIC, replay
 from tri_node.triangulation import METHODS, _accel
 
 __all__ = [
+    "GLUE",
     "JOBS",
     "JobResult",
     "format_results",
@@ -50,6 +56,7 @@ __all__ = [
     "main",
     "read_write",
     "run_benchmark",
+    "without_triangulation",
 ]
 
 DEFAULT_FRAMES = 1_000
@@ -70,7 +77,9 @@ LOG_DELAY_NS = {
 RAW_COPY = "raw copy"
 READ_WRITE = "read + write"
 REPLAY = "replay"
-#: The jobs, in the order they run in each repeat.
+#: With ``--bound``: the replay with every frame's triangulation replaced by a copy.
+GLUE = "replay, no triangulation"
+#: The jobs, in the order they run in each repeat (and :data:`GLUE` last with ``--bound``).
 JOBS: tuple[str, ...] = (RAW_COPY, READ_WRITE, REPLAY)
 
 
@@ -200,6 +209,45 @@ class JobResult:
         return 1e3 * self.wall_median_s / self.frames
 
 
+@contextmanager
+def without_triangulation() -> Iterator[None]:
+    """Run the replay's frames without their triangulation: a bound, not a result.
+
+    Inside the block, :func:`tri_node.pipeline.process_stream` starts no work for a frame and
+    returns, for every frame, the first frame's :class:`~tri_node.pipeline.FrameOutput` with
+    the frame's stamp; everything else (reading, pairing, packing, writing, evaluating) runs as
+    in the replay. The time is a lower bound of what the replay's per-frame glue costs, the
+    same array being packed frame after frame (so it stays in the caches). The pipeline's
+    functions are restored on exit.
+    """
+    from tri_node import pipeline
+
+    real_start, real_collect = pipeline._start_frame, pipeline._collect
+    first: list[FrameOutput] = []
+
+    def start(frame: Frame[Any], config: PipelineConfig, *, background: bool) -> Any:
+        return frame  # no work: the frame stands for itself until it is collected
+
+    def collect(entry: tuple[Any, Any], config: PipelineConfig) -> tuple[Any, Any]:
+        tag, item = entry
+        if not isinstance(item, Frame):
+            return entry
+        if not first:
+            first.append(real_collect((tag, real_start(item, config, background=False)), config)[1])
+        output = first[0]
+        if isinstance(output, FrameError):
+            return tag, output
+        return tag, dataclasses.replace(output, stamp_ns=item.stamp_ns)
+
+    pipeline._start_frame = start
+    pipeline._collect = collect
+    try:
+        yield
+    finally:
+        pipeline._start_frame = real_start
+        pipeline._collect = real_collect
+
+
 def _time(job: Callable[[], Any]) -> tuple[float, float]:
     cpu0, wall0 = time.process_time(), time.perf_counter()
     job()
@@ -213,6 +261,7 @@ def run_benchmark(
     repeats: int,
     config: PipelineConfig,
     progress: Callable[[str], None] | None = None,
+    bound: bool = False,
 ) -> list[JobResult]:
     """Time every job of :data:`JOBS` on ``bag``, ``repeats`` times each, in alternation.
 
@@ -228,13 +277,16 @@ def run_benchmark(
         Options of the replay.
     progress : callable, optional
         Called with a line of text after each run.
+    bound : bool, optional
+        Also time :data:`GLUE`, the replay :func:`without_triangulation`.
 
     Returns
     -------
     list of JobResult
-        One per job, in the order of :data:`JOBS`.
+        One per job, in the order of :data:`JOBS` (then :data:`GLUE`).
     """
-    times: dict[str, tuple[list[float], list[float]]] = {job: ([], []) for job in JOBS}
+    jobs = (*JOBS, GLUE) if bound else JOBS
+    times: dict[str, tuple[list[float], list[float]]] = {job: ([], []) for job in jobs}
     with tempfile.TemporaryDirectory(prefix="tri_bench_replay_", dir=bag.parent) as tmp:
         out = Path(tmp) / "out"
         read_write(bag, out, decode=False)  # page cache, imports
@@ -243,9 +295,10 @@ def run_benchmark(
             RAW_COPY: lambda: read_write(bag, out, decode=False),
             READ_WRITE: lambda: read_write(bag, out, decode=True),
             REPLAY: lambda: replay(bag, out, config=config, force=True),
+            GLUE: lambda: _replay_without_triangulation(bag, out, config),
         }
         for k in range(repeats):
-            for job in JOBS:
+            for job in jobs:
                 wall, cpu = _time(runs[job])
                 shutil.rmtree(out)
                 times[job][0].append(wall)
@@ -253,6 +306,11 @@ def run_benchmark(
                 if progress is not None:
                     progress(f"run {k + 1}/{repeats} {job:<12} {wall:7.2f} s (CPU {cpu:.2f} s)")
     return [JobResult(job, tuple(w), tuple(c), frames) for job, (w, c) in times.items()]
+
+
+def _replay_without_triangulation(bag: Path, out: Path, config: PipelineConfig) -> None:
+    with without_triangulation():
+        replay(bag, out, config=config, force=True)
 
 
 def profile_replay(bag: Path, out_txt: Path, *, config: PipelineConfig) -> None:
@@ -311,6 +369,11 @@ def format_results(results: Sequence[JobResult], *, repeats: int) -> str:
         f"replay / read + write = {ratio:.2f} (target ≤ {RATIO_TARGET:g}: {verdict}); "
         f"replay / raw copy = {by_job[REPLAY].wall_median_s / by_job[RAW_COPY].wall_median_s:.2f}",
     ]
+    if GLUE in by_job:
+        lines.append(
+            f"replay without triangulation / read + write = "
+            f"{by_job[GLUE].wall_median_s / base:.2f} (a lower bound of the replay's glue)"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -367,6 +430,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         help="threads of the core's kernels during the replay (default: what `tri_node replay` "
         "uses, the usable cores up to 4; `tri_node bench` keeps BLAS on one thread)",
+    )
+    parser.add_argument(
+        "--bound",
+        action="store_true",
+        help=f"also time {GLUE!r}: the replay with every frame's triangulation replaced by a "
+        "copy of the first frame's output, a lower bound of the per-frame glue",
     )
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the results here")
     return parser
@@ -429,7 +498,12 @@ def main(argv: Sequence[str]) -> int:
             # as `tri_node replay` does unless --threads says otherwise.
             with _accel.use_threads(threads):
                 results = run_benchmark(
-                    bag, frames=frames, repeats=repeats, config=config, progress=progress
+                    bag,
+                    frames=frames,
+                    repeats=repeats,
+                    config=config,
+                    progress=progress,
+                    bound=args.bound,
                 )
                 if args.profile is not None:
                     args.profile.parent.mkdir(parents=True, exist_ok=True)
