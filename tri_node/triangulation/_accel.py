@@ -28,6 +28,8 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 #: float64, or float32 that the kernel widens (pixels of a message).
 Pixels = NDArray[np.floating[Any]]
+#: Pixel types the kernels read in place (native byte order; float32 widened exactly).
+PIXEL_TYPES = (np.dtype(np.float64), np.dtype(np.float32))
 
 _module: ModuleType | None
 try:

@@ -332,15 +332,11 @@ def _pixel_rows(x: NDArray[np.floating[Any]]) -> NDArray[np.floating[Any]]:
     kernel gathers them (and widens float32, which is exact). Anything else is copied into a
     C-contiguous float64 array.
     """
-    if x.ndim == 2 and x.shape[1] == 2 and x.dtype in _KERNEL_PIXELS:
+    if x.ndim == 2 and x.shape[1] == 2 and x.dtype in _accel.PIXEL_TYPES:
         s0, s1 = x.strides
         if s1 == x.itemsize and s0 >= 2 * x.itemsize:
             return x
     return np.ascontiguousarray(x, dtype=np.float64)
-
-
-#: Pixel types the kernel reads in place (native byte order).
-_KERNEL_PIXELS = (np.dtype(np.float64), np.dtype(np.float32))
 
 
 def triangulate(

@@ -182,10 +182,6 @@ def _normalising(u: Vector, v: Vector) -> tuple[float, float, float]:
     return 1.0 / max(spread, 1.0), cu, cv
 
 
-#: Vector types the kernel's ``frames`` reads (float32 widened exactly: the same frames).
-_KERNEL_VECTORS = (np.dtype(np.float64), np.dtype(np.float32))
-
-
 def conditioned_epipoles(
     F: Array, u0: Vector, v0: Vector, u1: Vector, v1: Vector
 ) -> tuple[Array, Array]:
@@ -202,7 +198,7 @@ def conditioned_epipoles(
     e0, e1 : ndarray, shape (3,)
         Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
     """
-    if _accel.enabled() and all(x.dtype in _KERNEL_VECTORS for x in (u0, v0, u1, v1)):
+    if _accel.enabled() and all(x.dtype in _accel.PIXEL_TYPES for x in (u0, v0, u1, v1)):
         frame0, frame1 = _accel.frames(u0, v0, u1, v1, SAMPLE)  # the same numbers, in C
     else:  # in float64, as the kernel computes (float32 pixels widened exactly)
         u0, v0, u1, v1 = (np.asarray(x, dtype=np.float64) for x in (u0, v0, u1, v1))
