@@ -17,6 +17,7 @@ from msg_adapters._point_cloud import (
     read_points,
 )
 from msg_adapters._protocols import CameraInfoLike, PointCloud2Like, PointFieldLike
+from msg_adapters._wire import SerializedCloud
 from msg_adapters.errors import AdapterError, CameraInfoError, MatchesError, PointCloudError
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "PointCloud2Like",
     "PointCloudError",
     "PointFieldLike",
+    "SerializedCloud",
     "create_cloud",
     "create_matches",
     "projection_from_camera_info",

@@ -550,10 +550,10 @@ def test_an_unexpected_error_is_counted_and_spares_the_other_frames(
     first, second = next_stamp(), next_stamp()
     real = node_module.process_frame
 
-    def flaky(frame: Any, config: Any) -> Any:
+    def flaky(frame: Any, config: Any, **options: Any) -> Any:
         if frame.stamp_ns == first:
             raise ZeroDivisionError("float division by zero")
-        return real(frame, config)
+        return real(frame, config, **options)
 
     monkeypatch.setattr(node_module, "process_frame", flaky)
     node = start_node(camera_sync="latest")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -210,7 +211,7 @@ def _records_case(
     return arguments, out, np.zeros(n)
 
 
-@pytest.mark.parametrize("bad", [None, 0, 129, 5000, 9999])
+@pytest.mark.parametrize("bad", [None, 0, 129, 511, 512, 513, 5000, 9999])
 def test_records_split_over_threads_and_run_as_jobs_give_the_same_answer(bad: int | None) -> None:
     from tri_node.triangulation import _kernel
 
@@ -221,9 +222,13 @@ def test_records_split_over_threads_and_run_as_jobs_give_the_same_answer(bad: in
         out[...], error[...] = 0, 0.0
         rows = _kernel.records(*arguments, out, error, 1e12, threads)
         answers.append((rows, out.tobytes(), error.tobytes()))
-    out[...], error[...] = 0, 0.0
-    rows = _kernel.records_start(*arguments, out, error, 1e12).wait()
-    answers.append((rows, out.tobytes(), error.tobytes()))
+    # Jobs: the pool thread and the waiting owner share the rows in blocks of 512, in an order
+    # that depends on timing; waited at once (the owner takes most blocks) or after a while.
+    for pause in (0.0, 0.0, 0.0, 1e-4, 1e-3, 0.0):
+        out[...], error[...] = 0, 0.0
+        job = _kernel.records_start(*arguments, out, error, 1e12)
+        time.sleep(pause)
+        answers.append((job.wait(), out.tobytes(), error.tobytes()))
     # The first row that needs the general path, whatever the split (the rows after it may
     # differ: each thread stops at its own first bad row).
     assert {a[0] for a in answers} == {n if bad is None else bad}

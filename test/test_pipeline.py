@@ -733,6 +733,24 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     assert fast.reports == general.reports
     if max_error:
         assert 0 < fast.stats.n_high_error < 300  # the filter had work to do
+    # Serialised output: the bytes rosbags gives for the same cloud, on both paths; the fast
+    # path writes its records straight into the message unless rows were dropped.
+    from tri_node import bagio
+
+    monkeypatch.setattr(pipeline, "triangulate_records", spy)
+    fast_wire = process_frame(f, config, serialized=True)
+    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args: False)
+    general_wire = process_frame(f, config, serialized=True)
+    cloud = bagio.cloud(f.stamp_ns, f.frame_id, general.points, is_dense=general.is_dense)
+    expected = bytes(bagio.typestore().serialize_cdr(cloud, bagio.POINT_CLOUD2))
+    assert fast_wire.serialized is not None and general_wire.serialized is not None
+    assert bytes(fast_wire.serialized.data) == expected
+    assert bytes(general_wire.serialized.data) == expected
+    assert fast_wire.points.tobytes() == fast.points.tobytes()
+    assert (fast_wire.stats, fast_wire.is_dense) == (fast.stats, fast.is_dense)
+    in_place = calls[-1] and fast.points.shape[0] == 300
+    assert np.shares_memory(fast_wire.points, fast_wire.serialized.data) == in_place
+    assert fast.serialized is None  # only when asked for
 
 
 def test_fast_path_splits_a_large_frame_over_threads_with_the_same_bits() -> None:
@@ -763,8 +781,10 @@ def test_fast_path_splits_a_large_frame_over_threads_with_the_same_bits() -> Non
 
 
 def _outputs_equal(a: Any, b: Any) -> bool:
+    wires = [None if o.serialized is None else bytes(o.serialized.data) for o in (a, b)]
     return (
-        a.points.dtype == b.points.dtype
+        wires[0] == wires[1]
+        and a.points.dtype == b.points.dtype
         and a.points.tobytes() == b.points.tobytes()
         and np.array_equal(a.valid, b.valid)
         and (a.stamp_ns, a.frame_id, a.is_dense, a.stats, a.reports)
@@ -806,26 +826,29 @@ def test_process_stream_keeps_the_order_and_gives_process_frames_answers(
         items.append((k, f))
         if k % 3 == 0:
             items.append((k, f"note after frame {k}"))  # passed through in place
-    results = list(process_stream(iter(items), config))
-    assert [tag for tag, _ in results] == [tag for tag, _ in items]
-    kinds = set()
-    for (_, item), (_, result) in zip(items, results, strict=True):
-        if not isinstance(item, Frame):
-            assert result is item
-            continue
-        try:
-            expected = process_frame(item, config)
-        except FrameError as err:
-            assert isinstance(result, FrameError)
-            assert result.report == err.report
-            kinds.add("error")
-            continue
-        assert _outputs_equal(result, expected)
-        kinds.add("nan" if expected.stats.n_nonfinite else "usual")
-    assert kinds == {"error", "nan", "usual"}
-    # The frames that got past the checks ran as background jobs (when the kernel is built).
-    processed = sum(1 for _, r in results if hasattr(r, "stats"))
-    assert len(jobs) == (processed if _accel.enabled() else 0)
+    for serialized in (False, True):
+        jobs.clear()
+        results = list(process_stream(iter(items), config, serialized=serialized))
+        assert [tag for tag, _ in results] == [tag for tag, _ in items]
+        kinds = set()
+        for (_, item), (_, result) in zip(items, results, strict=True):
+            if not isinstance(item, Frame):
+                assert result is item
+                continue
+            try:
+                expected = process_frame(item, config, serialized=serialized)
+            except FrameError as err:
+                assert isinstance(result, FrameError)
+                assert result.report == err.report
+                kinds.add("error")
+                continue
+            assert _outputs_equal(result, expected)
+            assert (result.serialized is not None) == serialized
+            kinds.add("nan" if expected.stats.n_nonfinite else "usual")
+        assert kinds == {"error", "nan", "usual"}
+        # The frames that got past the checks ran as background jobs (with the kernel built).
+        processed = sum(1 for _, r in results if hasattr(r, "stats"))
+        assert len(jobs) == (processed if _accel.enabled() else 0)
 
 
 def test_process_stream_without_the_kernel_is_process_frame() -> None:

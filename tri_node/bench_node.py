@@ -6,8 +6,9 @@ processes under test, started by the driver, sit between:
 * **relay** (:class:`RelayNode`): subscribes to ``matches``, reads the cloud into numpy
   (``msg_adapters.read_matches``, the node's own reader), packs a cloud of the node's output
   layout and size (``x, y, z, reprojection_error`` FLOAT32 plus the carried fields, one point
-  per match) with ``msg_adapters.create_cloud`` and publishes it on ``points``: everything the
-  node does except triangulating;
+  per match) with ``msg_adapters.SerializedCloud`` (the records written into the serialised
+  message) and publishes it as bytes on ``points``: everything the node does except
+  triangulating;
 * **node**: ``triangulation_node`` itself (``python -m tri_node.node``), cameras given as the
   ``left_p`` / ``right_p`` parameters so that only the matches travel.
 
@@ -73,7 +74,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from msg_adapters import AdapterError, create_cloud, create_matches, read_matches
+from msg_adapters import AdapterError, SerializedCloud, create_matches, read_matches
 from tri_node.allocator import keep_freed_memory
 from tri_node.node import points_qos, sensor_qos
 from tri_node.pipeline import output_dtype
@@ -171,7 +172,8 @@ class RelayNode(Node):
     from ``Matches.pixels`` without a cast, as the node's kernel reads them, else the float64
     arrays) and packed into the node's output layout (``output_dtype``), ``x, y, z,
     reprojection_error`` being filled with ``u0, v0, u1, v1``, so that the bytes on the wire
-    and the conversions are the node's. QoS defaults and overrides are the node's
+    and the conversions are the node's; the cloud is built serialised and published as bytes,
+    as the node publishes its own. QoS defaults and overrides are the node's
     (``qos_overrides.*`` parameters).
 
     Parameters
@@ -204,19 +206,17 @@ class RelayNode(Node):
         pixels = matches.pixels
         if pixels is None:
             pixels = np.concatenate((matches.x0, matches.x1), axis=1)
-        out = np.empty(pixels.shape[0], dtype=dtype)
+        # Packed as the node packs its output: records written into the serialised message,
+        # which is published as bytes.
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        cloud = SerializedCloud(stamp, msg.header.frame_id, dtype, pixels.shape[0])
+        out = cloud.points
         for k, name in enumerate(("x", "y", "z", "reprojection_error")):
             out[name] = pixels[:, k]
         for name in extra.dtype.names or ():
             out[name] = extra[name]
-        cloud = create_cloud(
-            Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id),
-            out,
-            msg_class=PointCloud2,
-            field_class=PointField,
-            is_dense=True,
-        )
-        self._pub.publish(cloud)
+        cloud.is_dense = True
+        self._pub.publish(cloud.data.tobytes())
         self.relayed += 1
 
 

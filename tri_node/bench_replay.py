@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from msg_adapters import SerializedCloud
 from tri_node import bagio
 from tri_node.allocator import keep_freed_memory
 from tri_node.pipeline import Frame, FrameError, FrameOutput, PipelineConfig
@@ -215,7 +216,8 @@ def without_triangulation() -> Iterator[None]:
 
     Inside the block, :func:`tri_node.pipeline.process_stream` starts no work for a frame and
     returns, for every frame, the first frame's :class:`~tri_node.pipeline.FrameOutput` with
-    the frame's stamp; everything else (reading, pairing, packing, writing, evaluating) runs as
+    the frame's stamp (and its points copied into the frame's own serialised message when the
+    stream is serialised); everything else (reading, pairing, packing, writing, evaluating) runs as
     in the replay. The time is a lower bound of what the replay's per-frame glue costs, the
     same array being packed frame after frame (so it stays in the caches). The pipeline's
     functions are restored on exit.
@@ -225,19 +227,28 @@ def without_triangulation() -> Iterator[None]:
     real_start, real_collect = pipeline._start_frame, pipeline._collect
     first: list[FrameOutput] = []
 
-    def start(frame: Frame[Any], config: PipelineConfig, *, background: bool) -> Any:
-        return frame  # no work: the frame stands for itself until it is collected
+    def start(
+        frame: Frame[Any], config: PipelineConfig, *, background: bool, serialized: bool = False
+    ) -> Any:
+        return frame, serialized  # no work: the frame stands for itself until it is collected
 
     def collect(entry: tuple[Any, Any], config: PipelineConfig) -> tuple[Any, Any]:
         tag, item = entry
-        if not isinstance(item, Frame):
+        if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], Frame)):
             return entry
+        frame, serialized = item
         if not first:
-            first.append(real_collect((tag, real_start(item, config, background=False)), config)[1])
+            started = real_start(frame, config, background=False)
+            first.append(real_collect((tag, started), config)[1])
         output = first[0]
         if isinstance(output, FrameError):
             return tag, output
-        return tag, dataclasses.replace(output, stamp_ns=item.stamp_ns)
+        wire = None
+        if serialized:  # the first frame's points copied into this frame's message
+            wire = SerializedCloud.from_points(
+                frame.stamp_ns, frame.frame_id, output.points, is_dense=output.is_dense
+            )
+        return tag, dataclasses.replace(output, stamp_ns=frame.stamp_ns, serialized=wire)
 
     pipeline._start_frame = start
     pipeline._collect = collect

@@ -53,10 +53,8 @@ from rclpy.qos import (
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
-from std_msgs.msg import Header
+from sensor_msgs.msg import CameraInfo, PointCloud2
 
-from msg_adapters import AdapterError, create_cloud
 from tri_node.allocator import keep_freed_memory
 from tri_node.diagnostics import (
     DIAGNOSTICS_PARAMETERS,
@@ -79,7 +77,6 @@ from tri_node.pipeline import (
     PipelineConfig,
     Problem,
     Report,
-    ns_to_stamp,
     process_frame,
     read_frame_matches,
     stamp_to_ns,
@@ -466,7 +463,9 @@ class TriangulationNode(Node):
     def _publish(self, frame: Frame[MatchesLike]) -> None:
         started = time.perf_counter()
         try:
-            output = process_frame(frame, self._config)
+            # The cloud comes out serialised (the fast path writes the points into it), and is
+            # published as such: no message object to build, convert and serialise again.
+            output = process_frame(frame, self._config, serialized=True)
         except FrameError as err:
             self._drop(err.report)
             return
@@ -474,28 +473,8 @@ class TriangulationNode(Node):
             if report.problem in FLAG_PROBLEMS:
                 self._diagnostics.flagged(report.problem)
             self._warn(report)
-        sec, nanosec = ns_to_stamp(output.stamp_ns)
-        header = Header(frame_id=output.frame_id)
-        header.stamp.sec, header.stamp.nanosec = sec, nanosec
-        try:
-            cloud = create_cloud(
-                header,
-                output.points,
-                msg_class=PointCloud2,
-                field_class=PointField,
-                is_dense=output.is_dense,
-            )
-        except AdapterError as err:
-            self._drop(
-                Report(
-                    Problem.FIELD_COLLISION,
-                    output.stamp_ns,
-                    f"dropped frame with stamp {output.stamp_ns} ns: cannot pack the output "
-                    f"cloud: {err}",
-                )
-            )
-            return
-        self._points_pub.publish(cloud)
+        assert output.serialized is not None  # process_frame(serialized=True)
+        self._points_pub.publish(output.serialized.data.tobytes())
         self._frames_published += 1
         stats = output.stats
         self._diagnostics.frame_published(

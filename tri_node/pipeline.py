@@ -38,7 +38,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters import AdapterError, projection_from_camera_info, read_matches
+from msg_adapters import (
+    AdapterError,
+    PointCloudError,
+    SerializedCloud,
+    projection_from_camera_info,
+    read_matches,
+)
 from tri_node.triangulation import METHODS, Method, Triangulation, _accel, triangulate
 from tri_node.triangulation._accel import RecordsJob
 from tri_node.triangulation._core import (  # the pipeline's fast path
@@ -956,6 +962,11 @@ class FrameOutput:
     reports : tuple of Report
         Problems worth a warning that did not stop the frame (non-finite matches, dropped
         carried-through fields).
+    serialized : msg_adapters.SerializedCloud or None
+        With ``serialized=True`` (:func:`process_frame`, :func:`process_stream`): the output
+        as a serialised ``sensor_msgs/PointCloud2`` (header from ``stamp_ns`` and
+        ``frame_id``, ``is_dense``), whose records ``points`` views when the fast path wrote
+        them in place (then nothing was copied to pack the message); else None.
     """
 
     stamp_ns: int
@@ -965,6 +976,7 @@ class FrameOutput:
     is_dense: bool
     stats: FrameStats
     reports: tuple[Report, ...]
+    serialized: SerializedCloud | None = None
 
 
 #: Output fields that hold finite values wherever a point is valid (never scanned for NaN).
@@ -1028,7 +1040,9 @@ def _output_layout(
     return dtype, tuple(dropped), scanned
 
 
-def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
+def process_frame(
+    frame: Frame[Any], config: PipelineConfig, *, serialized: bool = False
+) -> FrameOutput:
     """Triangulate one frame and lay the result out as output points.
 
     Steps: reject a frame with more than ``max_points`` matches; undistort the pixels if
@@ -1046,6 +1060,10 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
         of shape (N, 2) (pixels in image 0 and 1).
     config : PipelineConfig
         Method and filters.
+    serialized : bool, optional
+        Also give the output as a serialised PointCloud2 (``FrameOutput.serialized``), for a
+        publisher or bag writer that takes bytes: the fast path then writes the points
+        straight into the message (no packing or serialisation afterwards).
 
     Returns
     -------
@@ -1055,13 +1073,15 @@ def process_frame(frame: Frame[Any], config: PipelineConfig) -> FrameOutput:
     Raises
     ------
     FrameError
-        For too many matches, a failed undistortion, or cameras the core rejects.
+        For too many matches, a failed undistortion, or cameras the core rejects; with
+        ``serialized``, for an output the message cannot carry (a ``frame_id`` with a NUL).
     """
-    return _finish_frame(_start_frame(frame, config, background=False), config)
+    started = _start_frame(frame, config, background=False, serialized=serialized)
+    return _finish_frame(started, config)
 
 
 def process_stream(
-    items: Iterable[tuple[T, Any]], config: PipelineConfig
+    items: Iterable[tuple[T, Any]], config: PipelineConfig, *, serialized: bool = False
 ) -> Iterator[tuple[T, Any]]:
     """Process the frames of a stream in order, each one's kernel overlapping the caller's work.
 
@@ -1080,6 +1100,8 @@ def process_stream(
         Frames and anything else, e.g. reports to log in order.
     config : PipelineConfig
         Method and filters.
+    serialized : bool, optional
+        As for :func:`process_frame`.
 
     Yields
     ------
@@ -1091,7 +1113,7 @@ def process_stream(
         if isinstance(item, Frame):
             started: _Started | FrameError
             try:
-                started = _start_frame(item, config, background=True)
+                started = _start_frame(item, config, background=True, serialized=serialized)
             except FrameError as err:
                 started = err
             while waiting:  # everything before this frame (its kernel runs meanwhile)
@@ -1133,13 +1155,20 @@ class _Started:
     scanned: tuple[str, ...]
     #: The fast path's output records, float64 errors and answer (a job until it is waited).
     fast: tuple[NDArray[np.void], FloatArray, bool | RecordsJob] | None
+    #: Whether the output is wanted serialised, and the message the fast path writes into.
+    serialized: bool
+    wire: SerializedCloud | None
 
 
-def _start_frame(frame: Frame[Any], config: PipelineConfig, *, background: bool) -> _Started:
+def _start_frame(
+    frame: Frame[Any], config: PipelineConfig, *, background: bool, serialized: bool = False
+) -> _Started:
     """Run the first half of :func:`process_frame`: checks, layout, the fast path's kernel.
 
     With ``background`` the kernel runs on a worker thread and :func:`_finish_frame` waits for
-    it; else it runs here. Raises the FrameErrors of the checks (too many matches, undistortion).
+    it; else it runs here. With ``serialized`` the fast path's records are allocated inside the
+    output message. Raises the FrameErrors of the checks (too many matches, undistortion, a
+    frame_id the message cannot carry).
     """
     stamp = frame.stamp_ns
     matches = cast(MatchesLike, frame.matches)
@@ -1165,8 +1194,11 @@ def _start_frame(frame: Frame[Any], config: PipelineConfig, *, background: bool)
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
-    fast = _fast_frame(frame, x0, x1, dtype, config, background=background)
-    return _Started(frame, x0, x1, extra, extra_dtype, dtype, dropped, scanned, fast)
+    wire = _wire_for(frame, dtype, n) if serialized and _fast_applies(x0, config) else None
+    fast = _fast_frame(frame, x0, x1, dtype, config, background=background, wire=wire)
+    return _Started(
+        frame, x0, x1, extra, extra_dtype, dtype, dropped, scanned, fast, serialized, wire
+    )
 
 
 def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
@@ -1301,22 +1333,62 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
         n_low_parallax=n_low_parallax,
         median_reprojection_error=_median_error(published_error),
     )
+    # Invalid points published as NaN make the cloud non-dense without looking further; the
+    # coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid), and so are
+    # the errors of a frame the fast path did (the kernel checks them).
+    is_dense = invalid_out is None and not any(
+        np.isnan(out[name]).any()
+        for name in scanned
+        if fast is None or name != "reprojection_error"
+    )
+    wire = None
+    if started.serialized:
+        wire = started.wire
+        if wire is not None and out is wire.points:  # written in place by the fast path
+            wire.is_dense = is_dense
+        else:  # the general path's records, or the fast path's minus dropped rows: one copy
+            wire = _wire_for(frame, dtype, out, is_dense=is_dense)
     return FrameOutput(
         stamp_ns=stamp,
         frame_id=frame.frame_id,
         points=out,
         valid=valid if isinstance(rows, slice) else valid[rows],  # a mask indexes a copy
-        # Invalid points published as NaN make the cloud non-dense without looking further;
-        # the coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid), and
-        # so are the errors of a frame the fast path did (the kernel checks them).
-        is_dense=invalid_out is None
-        and not any(
-            np.isnan(out[name]).any()
-            for name in scanned
-            if fast is None or name != "reprojection_error"
-        ),
+        is_dense=is_dense,
         stats=stats,
         reports=tuple(reports),
+        serialized=wire,
+    )
+
+
+def _wire_for(
+    frame: Frame[Any],
+    dtype: np.dtype[np.void],
+    points: int | NDArray[np.void],
+    *,
+    is_dense: bool = True,
+) -> SerializedCloud:
+    """Allocate the frame's output message for ``points`` records, or holding a copy of them."""
+    stamp = frame.stamp_ns
+    try:
+        if isinstance(points, int):
+            return SerializedCloud(stamp, frame.frame_id, dtype, points)
+        return SerializedCloud.from_points(stamp, frame.frame_id, points, is_dense=is_dense)
+    except PointCloudError as err:
+        raise FrameError(
+            Problem.FIELD_COLLISION,
+            stamp,
+            f"dropped frame with stamp {stamp} ns: cannot pack the output cloud: {err}",
+        ) from err
+
+
+def _fast_applies(x0: NDArray[np.floating[Any]], config: PipelineConfig) -> bool:
+    """Whether :func:`_fast_frame` may take the frame (else the general path does)."""
+    return not (
+        config.method != "polynomial"
+        or config.publish_covariance
+        or config.min_parallax_deg > 0
+        or x0.ndim != 2
+        or x0.shape[0] == 0
     )
 
 
@@ -1328,6 +1400,7 @@ def _fast_frame(
     config: PipelineConfig,
     *,
     background: bool,
+    wire: SerializedCloud | None = None,
 ) -> tuple[NDArray[np.void], NDArray[np.float64], bool | RecordsJob] | None:
     """Start the fast path of a frame: output records, float64 errors and the kernel's answer.
 
@@ -1335,18 +1408,12 @@ def _fast_frame(
     same values as :func:`triangulate`, without its result object, for the Polynomial method
     without covariance or a parallax filter. The answer is True when every point is valid (a
     job that says so when waited, with ``background``); None or a False answer means the general
-    path handles the frame (and reports why).
+    path handles the frame (and reports why). With ``wire`` the records are its points.
     """
-    if (
-        config.method != "polynomial"
-        or config.publish_covariance
-        or config.min_parallax_deg > 0
-        or x0.ndim != 2
-        or x0.shape[0] == 0
-    ):
+    if not _fast_applies(x0, config):
         return None
     n = x0.shape[0]
-    out = np.empty(n, dtype=dtype)
+    out = np.empty(n, dtype=dtype) if wire is None else wire.points
     error = np.empty(n)
     if background:
         job = start_records(frame.P0, frame.P1, x0, x1, out, error)

@@ -536,7 +536,7 @@ def replay(
 
             # Each frame's kernel runs on a worker thread while the next messages are read and
             # the previous frame is written (process_stream keeps the order).
-            for log_time, item in process_stream(stream(), cfg):
+            for log_time, item in process_stream(stream(), cfg, serialized=True):
                 if isinstance(item, bagio.BagMessage):
                     out.write_raw(item.topic, item.log_time, item.data)
                 elif isinstance(item, Report):
@@ -547,14 +547,9 @@ def replay(
                     output: FrameOutput = item
                     for report in output.reports:
                         _record(report, reports, evaluation)
-                    msg = bagio.cloud(  # written at once; nothing modifies the points
-                        output.stamp_ns,
-                        output.frame_id,
-                        output.points,
-                        is_dense=output.is_dense,
-                        copy=False,
-                    )
-                    out.write(POINTS_TOPIC, log_time, msg)
+                    # The fast path wrote the points into the message: no packing, no copy.
+                    assert output.serialized is not None  # process_stream(serialized=True)
+                    out.write_raw(POINTS_TOPIC, log_time, output.serialized.data.data)
                     evaluation.add_output(
                         output.stamp_ns,
                         output.points,

@@ -447,6 +447,7 @@ static int pool_submit(task *t, int workers)
 }
 static void pool_wait(task *t) { (void)t; }
 static int pool_init(void) { return 1; }
+static unsigned pool_generation;
 #endif
 
 /*
@@ -802,7 +803,10 @@ static PyObject *py_records(PyObject *self, PyObject *args)
 
 /*
  * A records() call running on a pool thread (records_start). It holds its buffers, so the
- * arrays stay alive, until wait() (or its deallocation, which waits too).
+ * arrays stay alive, until wait() (or its deallocation, which waits too). The rows are taken
+ * in blocks of JOB_BLOCK from a shared counter, by the pool thread and, once it waits, by the
+ * owner too: an owner that comes back before the job is done shares what is left instead of
+ * idling. Rows are independent, so the result does not depend on who did which block.
  */
 typedef struct {
     PyObject_HEAD
@@ -810,7 +814,36 @@ typedef struct {
     records_args a;
     task t;
     int held, queued;
+    Py_ssize_t next; /* first row no thread has taken yet (atomic) */
 } RecordsJob;
+
+#define JOB_BLOCK (4 * CHUNK)
+
+/* Take blocks of the job's rows until none is left (task function; lo and hi unused). */
+static void job_rows(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    (void)lo;
+    (void)hi;
+    RecordsJob *job = ctx;
+    Py_ssize_t n = job->a.n;
+    for (;;) {
+#if defined(__GNUC__)
+        Py_ssize_t start = __atomic_fetch_add(&job->next, JOB_BLOCK, __ATOMIC_RELAXED);
+#else /* no pool without pthreads: one thread takes every block */
+        Py_ssize_t start = job->next;
+        job->next += JOB_BLOCK;
+#endif
+        if (start >= n)
+            return;
+        records_range(&job->a, start, start + JOB_BLOCK < n ? start + JOB_BLOCK : n);
+#if defined(__GNUC__)
+        /* A row needs the general path: the caller drops these records. The blocks not taken
+         * yet lie after it, so the first such row is already known. */
+        if (__atomic_load_n(&job->a.first_bad, __ATOMIC_RELAXED) < n)
+            return;
+#endif
+    }
+}
 
 static void job_settle(RecordsJob *job)
 {
@@ -818,7 +851,17 @@ static void job_settle(RecordsJob *job)
         return;
     if (job->queued) {
         Py_BEGIN_ALLOW_THREADS
-        pool_wait(&job->t);
+        if (job->t.generation != pool_generation) {
+            /* Started before a fork: this child has no pool thread, and the block that thread
+             * was doing is not done here. Do every row again (same values). */
+            if (!job->t.done) {
+                job->next = 0;
+                job_rows(job, 0, 0);
+            }
+        } else {
+            job_rows(job, 0, 0); /* share the blocks the pool thread has not taken yet */
+            pool_wait(&job->t);  /* wait for the one it is doing (or run it: nothing left) */
+        }
         Py_END_ALLOW_THREADS
     }
     for (int i = 0; i < 10; ++i)
@@ -870,14 +913,15 @@ static PyObject *py_records_start(PyObject *self, PyObject *args)
         return NULL;
     }
     job->held = 1;
-    job->t.fn = records_range;
-    job->t.ctx = &job->a;
+    job->next = 0;
+    job->t.fn = job_rows;
+    job->t.ctx = job;
     job->t.lo = 0;
     job->t.hi = job->a.n;
     job->queued = pool_submit(&job->t, 1);
     if (!job->queued) { /* no thread could be started: do it now */
         Py_BEGIN_ALLOW_THREADS
-        records_range(&job->a, 0, job->a.n);
+        job_rows(job, 0, 0);
         Py_END_ALLOW_THREADS
     }
     return (PyObject *)job;
