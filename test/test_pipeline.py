@@ -862,6 +862,33 @@ def test_process_stream_without_the_kernel_is_process_frame() -> None:
         ((tag, result),) = list(process_stream([("only", f)], config))
         assert tag == "only"
         assert _outputs_equal(result, process_frame(f, config))
+        # Serialised without the kernel: the general path's records copied into the message.
+        ((_, wired),) = list(process_stream([("only", f)], config, serialized=True))
+        assert wired.serialized is not None
+        assert not np.shares_memory(wired.points, wired.serialized.data)
+        assert wired.serialized.points.tobytes() == result.points.tobytes()
+
+
+def test_a_frame_id_the_message_cannot_carry_drops_only_that_frame_when_serialised() -> None:
+    from tri_node.pipeline import process_stream
+
+    scene = demo_scene(np.random.default_rng(24), n=50, sigma=0.5)
+    m = matches(scene.x0, scene.x1)
+    config = PipelineConfig()
+    bad = Frame(S0, scene.P0, scene.P1, "cam\0era", m, (None, None))
+    good = Frame(S0 + 1, scene.P0, scene.P1, "camera", m, (None, None))
+    assert process_frame(bad, config).points.shape == (50,)  # unserialised: no message to build
+    for fast in (True, False):
+        from tri_node.triangulation import _accel
+
+        with _accel.use_kernel(fast):
+            with pytest.raises(FrameError) as excinfo:
+                process_frame(bad, config, serialized=True)
+            assert excinfo.value.problem is Problem.FIELD_COLLISION
+            assert "NUL" in str(excinfo.value) and str(S0) in str(excinfo.value)
+            results = [r for _, r in process_stream([(0, bad), (1, good)], config, serialized=True)]
+            assert isinstance(results[0], FrameError)
+            assert results[1].serialized is not None and results[1].stats.n_matches == 50
 
 
 def test_process_stream_holds_back_at_most_one_frame_and_stream_lag_items() -> None:
