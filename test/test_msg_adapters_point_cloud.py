@@ -915,10 +915,19 @@ def test_matches_schema_example_runs() -> None:
     readme = (REPO / "README.md").read_text(encoding="utf-8")
     section = readme.split("## Message schema", 1)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, flags=re.DOTALL)
-    assert len(blocks) == 1
+    assert len(blocks) == 2  # reading matches, then a cloud built serialised (same namespace)
     namespace: dict[str, Any] = {}
     exec(compile(blocks[0], "README.md", "exec"), namespace)
     matches = namespace["matches"]
     np.testing.assert_allclose(matches.x0, namespace["x0"], rtol=1e-6)
     np.testing.assert_allclose(matches.x1, namespace["x1"], rtol=1e-6)
     assert matches.extra.dtype.names == namespace["extra"].dtype.names
+    exec(compile(blocks[1], "README.md", "exec"), namespace)
+    from rclpy.serialization import deserialize_message
+
+    header = Header(frame_id="left_camera")
+    header.stamp.sec = 1_700_000_000
+    expected = create_cloud(
+        header, namespace["points"], msg_class=PointCloud2, field_class=PointField
+    )
+    assert deserialize_message(namespace["data"], PointCloud2) == expected
