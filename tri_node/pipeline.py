@@ -1194,7 +1194,9 @@ def _start_frame(
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
-    wire = _wire_for(frame, dtype, n) if serialized and _fast_applies(x0, config) else None
+    # The fast path writes its records into the message (unless the kernel is off).
+    in_place = serialized and _accel.enabled() and _fast_applies(x0, config)
+    wire = _wire_for(frame, dtype, n) if in_place else None
     fast = _fast_frame(frame, x0, x1, dtype, config, background=background, wire=wire)
     return _Started(
         frame, x0, x1, extra, extra_dtype, dtype, dropped, scanned, fast, serialized, wire
@@ -1367,7 +1369,7 @@ def _wire_for(
     *,
     is_dense: bool = True,
 ) -> SerializedCloud:
-    """Allocate the frame's output message for ``points`` records, or holding a copy of them."""
+    """Return the frame's output message: room for ``points`` records (a count), or their copy."""
     stamp = frame.stamp_ns
     try:
         if isinstance(points, int):
