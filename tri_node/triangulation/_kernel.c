@@ -276,10 +276,26 @@ typedef struct task {
     range_fn fn;
     void *ctx;
     Py_ssize_t lo, hi;
+    long long spin_ns; /* how long the worker that ran it polls for the next task */
     int started, done;
     unsigned generation; /* pool generation at submission (a fork starts a new one) */
     struct task *next;
 } task;
+
+/*
+ * Waking a sleeping thread costs tens of microseconds on a virtual machine (its vCPU has to be
+ * scheduled again), so a worker that ran out of tasks, and an owner waiting for its task, poll
+ * for up to SPIN_NS before they sleep: back-to-back calls (the two kernels of one frame, frames
+ * in a tight loop) then find each other awake.
+ */
+#define SPIN_NS 200000
+
+/*
+ * A background job (records_start) is usually one of a stream, one a frame (the replay): the
+ * next comes a frame's worth of the caller's Python later, which is longer than SPIN_NS. The
+ * worker that ran one polls for JOB_SPIN_NS instead, so that the next finds it awake.
+ */
+#define JOB_SPIN_NS 1000000
 
 #if !defined(_WIN32)
 #include <pthread.h>
@@ -291,14 +307,6 @@ static pthread_cond_t pool_done = PTHREAD_COND_INITIALIZER;
 static task *queue_head, *queue_tail;
 static int pool_workers;
 static unsigned pool_generation;
-
-/*
- * Waking a sleeping thread costs tens of microseconds on a virtual machine (its vCPU has to be
- * scheduled again), so a worker that ran out of tasks, and an owner waiting for its task, poll
- * for up to SPIN_NS before they sleep: back-to-back calls (the two kernels of one frame, frames
- * in a tight loop) then find each other awake.
- */
-#define SPIN_NS 200000
 
 static long long now_ns(void)
 {
@@ -314,10 +322,10 @@ static void cpu_relax(void)
 #endif
 }
 
-/* Poll *flag (a pointer or int read atomically) until it is non-zero or SPIN_NS passed. */
-#define SPIN_UNTIL(expr)                                                                   \
+/* Poll *flag (a pointer or int read atomically) until it is non-zero or `ns` passed. */
+#define SPIN_UNTIL(expr, ns)                                                               \
     do {                                                                                   \
-        long long spin_end = now_ns() + SPIN_NS;                                           \
+        long long spin_end = now_ns() + (ns);                                              \
         for (int spin_i = 1; !(expr); ++spin_i) {                                          \
             cpu_relax();                                                                   \
             if ((spin_i & 63) == 0 && now_ns() > spin_end)                                 \
@@ -330,11 +338,12 @@ static int pool_sleepers; /* workers blocked on pool_work */
 static void *worker_main(void *arg)
 {
     (void)arg;
+    long long spin_ns = SPIN_NS;
     pthread_mutex_lock(&pool_lock);
     for (;;) {
         if (queue_head == NULL) {
             pthread_mutex_unlock(&pool_lock);
-            SPIN_UNTIL(__atomic_load_n(&queue_head, __ATOMIC_ACQUIRE) != NULL);
+            SPIN_UNTIL(__atomic_load_n(&queue_head, __ATOMIC_ACQUIRE) != NULL, spin_ns);
             pthread_mutex_lock(&pool_lock);
             while (queue_head == NULL) {
                 ++pool_sleepers;
@@ -347,6 +356,7 @@ static void *worker_main(void *arg)
         if (queue_head == NULL)
             queue_tail = NULL;
         t->started = 1;
+        spin_ns = t->spin_ns;
         pthread_mutex_unlock(&pool_lock);
         t->fn(t->ctx, t->lo, t->hi);
         pthread_mutex_lock(&pool_lock);
@@ -425,7 +435,7 @@ static void pool_wait(task *t)
     }
     if (!run_here && !t->done) {
         pthread_mutex_unlock(&pool_lock);
-        SPIN_UNTIL(__atomic_load_n(&t->done, __ATOMIC_ACQUIRE));
+        SPIN_UNTIL(__atomic_load_n(&t->done, __ATOMIC_ACQUIRE), SPIN_NS);
         pthread_mutex_lock(&pool_lock);
         while (!t->done)
             pthread_cond_wait(&pool_done, &pool_lock);
@@ -472,6 +482,7 @@ static void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads)
     for (int k = 0; k < threads; ++k) {
         tasks[k].fn = fn;
         tasks[k].ctx = ctx;
+        tasks[k].spin_ns = SPIN_NS;
         tasks[k].lo = k * per < n ? k * per : n;
         tasks[k].hi = (k + 1) * per < n ? (k + 1) * per : n;
     }
@@ -916,6 +927,7 @@ static PyObject *py_records_start(PyObject *self, PyObject *args)
     job->next = 0;
     job->t.fn = job_rows;
     job->t.ctx = job;
+    job->t.spin_ns = JOB_SPIN_NS;
     job->t.lo = 0;
     job->t.hi = job->a.n;
     job->queued = pool_submit(&job->t, 1);
