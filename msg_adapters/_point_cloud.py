@@ -360,6 +360,17 @@ def _native_layout(
     return native_dtype, tuple(fields)
 
 
+def has_nan(
+    points: npt.NDArray[np.void], layout: tuple[tuple[str, int, int, int], ...]
+) -> bool:
+    """Tell whether a float field (FLOAT32, FLOAT64) of ``points`` holds a NaN.
+
+    ``layout`` is the (name, offset, code, count) of each field, as :func:`_native_layout`
+    gives it.
+    """
+    return any(np.isnan(points[name]).any() for name, _, code, _ in layout if code in (7, 8))
+
+
 def pack_cloud(
     header: object,
     points: npt.NDArray[np.void],
@@ -407,9 +418,7 @@ def pack_cloud(
         packed[...] = points
         owned = True
     if is_dense is None:
-        is_dense = not any(
-            np.isnan(packed[name]).any() for name, _, code, _ in layout if code in (7, 8)
-        )
+        is_dense = not has_nan(packed, layout)
     height, width = (1, points.shape[0]) if points.ndim == 1 else points.shape
     raw = packed.reshape(-1).view(np.uint8)
     try:

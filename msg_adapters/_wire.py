@@ -20,7 +20,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from msg_adapters._point_cloud import _native_layout
+from msg_adapters._point_cloud import _native_layout, has_nan
 from msg_adapters.errors import PointCloudError
 
 __all__ = ["SerializedCloud"]
@@ -219,11 +219,6 @@ class SerializedCloud:
         else:
             cloud.points[...] = points
         if is_dense is None:
-            native = cloud.points.dtype
-            is_dense = not any(
-                np.isnan(cloud.points[name]).any()
-                for name in native.names or ()
-                if native.fields[name][0].base.kind == "f"  # type: ignore[index]
-            )
+            is_dense = not has_nan(cloud.points, _native_layout(points.dtype)[1])
         cloud.is_dense = is_dense
         return cloud

@@ -77,7 +77,7 @@ from std_msgs.msg import Header
 from msg_adapters import AdapterError, SerializedCloud, create_matches, read_matches
 from tri_node.allocator import keep_freed_memory
 from tri_node.node import points_qos, sensor_qos
-from tri_node.pipeline import output_dtype
+from tri_node.pipeline import output_dtype, stamp_to_ns
 from tri_node.triangulation import METHODS
 
 __all__ = [
@@ -208,7 +208,7 @@ class RelayNode(Node):
             pixels = np.concatenate((matches.x0, matches.x1), axis=1)
         # Packed as the node packs its output: records written into the serialised message,
         # which is published as bytes.
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        stamp = stamp_to_ns(msg.header.stamp)
         cloud = SerializedCloud(stamp, msg.header.frame_id, dtype, pixels.shape[0])
         out = cloud.points
         for k, name in enumerate(("x", "y", "z", "reprojection_error")):
