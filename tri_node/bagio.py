@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import math
 import shutil
+import struct
 import tempfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cache
 from pathlib import Path
 from types import TracebackType
@@ -67,6 +68,7 @@ __all__ = [
     "BagMessage",
     "BagReader",
     "BagWriter",
+    "StampedDecoder",
     "TopicInfo",
     "camera_info",
     "cloud",
@@ -435,6 +437,84 @@ class BagMessage:
                 f"cannot decode a {self.msgtype} message on {self.topic} recorded at "
                 f"{self.log_time} ns: {type(err).__name__}: {err}"
             ) from err
+
+
+#: CDR encapsulation headers (representation id, options) and the byte order they give.
+_CDR_BYTE_ORDER = {b"\x00\x00\x00\x00": ">", b"\x00\x01\x00\x00": "<"}
+#: In a CDR message that starts with a ``std_msgs/Header``, the stamp's ``sec`` (int32) and
+#: ``nanosec`` (uint32) are bytes 4 to 12, right after the encapsulation header.
+_STAMP = slice(4, 12)
+_AFTER_STAMP = slice(12, None)
+
+
+class StampedDecoder:
+    """Decode stamped messages, reusing the previous decode of a topic when only the stamp moved.
+
+    A camera_info topic repeats the same calibration with a new ``header.stamp`` every frame;
+    deserialising it anew each time is most of what reading it costs. When a message's bytes
+    equal the previous one's of the same topic except for the 8 bytes of the stamp (same CDR
+    encapsulation, same length, same everything after the stamp), the answer is the previous
+    message with a new ``header`` (the other fields are shared, not copied: treat them as
+    read-only); otherwise it is :meth:`BagMessage.decode`. Either way the result equals what
+    :meth:`BagMessage.decode` returns. Only for types whose first field is a
+    ``std_msgs/msg/Header`` (``CameraInfo``, ``PointCloud2``, ``Image``...); it pays off on
+    topics whose messages rarely change (the comparison reads the whole message).
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, str], tuple[bytes, Any]] = {}
+
+    def decode(self, message: BagMessage) -> Any:
+        """Return the message deserialised (see the class); raises as :meth:`BagMessage.decode`."""
+        data = bytes(message.data)
+        key = (message.topic, message.msgtype)
+        last = self._last.get(key)
+        if last is not None:
+            seen, msg = last
+            order = _CDR_BYTE_ORDER.get(data[:4])
+            if (
+                order is not None
+                and len(data) == len(seen)
+                and data[:4] == seen[:4]
+                and data[_AFTER_STAMP] == seen[_AFTER_STAMP]
+                and _starts_with_header(msg.__class__)
+            ):
+                if data[_STAMP] != seen[_STAMP]:
+                    sec, nanosec = struct.unpack_from(order + "iI", data, _STAMP.start)
+                    head = msg.header
+                    msg = _with_header(
+                        msg, type(head)(type(head.stamp)(sec, nanosec), head.frame_id)
+                    )
+                    self._last[key] = (data, msg)
+                return msg
+        msg = message.decode()
+        self._last[key] = (data, msg)
+        return msg
+
+
+def _with_header(msg: Any, head: Any) -> Any:
+    """Return a copy of a rosbags message with another ``header`` (its other fields shared)."""
+    values = [getattr(msg, name) for name in _field_names(msg.__class__)]
+    values[0] = head
+    return type(msg)(*values)
+
+
+@cache
+def _field_names(cls: Any) -> tuple[str, ...]:
+    """Field names of a rosbags message class, in order."""
+    return tuple(f.name for f in fields(cls))
+
+
+@cache
+def _starts_with_header(cls: Any) -> bool:
+    """Whether a rosbags message class's first field is a ``std_msgs/msg/Header``."""
+    first = fields(cls)[0] if fields(cls) else None
+    header_type = _types()["std_msgs/msg/Header"]
+    return (
+        first is not None
+        and first.name == "header"
+        and first.type in ("std_msgs__msg__Header", header_type)
+    )
 
 
 def normalize_topic(name: str) -> str:

@@ -522,6 +522,9 @@ def replay(
                         )
                     out.add_topic(info.name, info.msgtype, qos=info.qos or (bagio.RELIABLE_QOS,))
 
+            # The camera_infos of a fixed rig differ only in their stamps: decoded once.
+            decoder = bagio.StampedDecoder()
+
             def stream() -> Iterator[tuple[int, Any]]:
                 """Yield the bag's messages as frames, reports and raw copies, in log-time order."""
                 nonlocal read
@@ -531,7 +534,7 @@ def replay(
                     if copy_inputs:
                         yield message.log_time, message
                     name = bagio.normalize_topic(message.topic)
-                    for item in _feed(name, message, assembler, evaluation):
+                    for item in _feed(name, message, assembler, evaluation, decoder):
                         yield message.log_time, item
 
             # Each frame's kernel runs on a worker thread while the next messages are read and
@@ -580,11 +583,18 @@ def _feed(
     message: bagio.BagMessage,
     assembler: FrameAssembler[MatchesLike],
     evaluation: EvaluationBuilder,
+    decoder: bagio.StampedDecoder,
 ) -> list[Report | Frame[MatchesLike]]:
-    """Hand one bag message to the assembler (or the evaluation): its reports, then its frames."""
-    if name not in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC, *CAMERA_TOPICS):
+    """Hand one bag message to the assembler (or the evaluation): its reports, then its frames.
+
+    camera_infos are decoded by ``decoder`` (a repeated calibration is decoded once).
+    """
+    if name in CAMERA_TOPICS:
+        msg = decoder.decode(message)
+    elif name in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC):
+        msg = message.decode()
+    else:
         return []
-    msg = message.decode()
     try:
         stamp = stamp_to_ns(msg.header.stamp)
     except AttributeError as err:
