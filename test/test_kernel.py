@@ -239,6 +239,29 @@ def test_records_split_over_threads_and_run_as_jobs_give_the_same_answer(bad: in
         assert np.array_equal(error, r.reprojection_error)
 
 
+@pytest.mark.parametrize("kind", ["behind", "huge u0", "huge v1", "nan u1", "inf v0"])
+@pytest.mark.parametrize("row", [0, 1, 127, 128, 200, 299])
+def test_records_return_the_first_row_that_needs_the_general_path(kind: str, row: int) -> None:
+    # The kernel scans each chunk of 128 rows for a bad one without branching, then looks for
+    # it: the answer must still be the first such row, and the rows before it the good ones.
+    from tri_node.triangulation import _kernel
+
+    n = 300
+    arguments, good_out, good_error = _records_case(n, 5)
+    assert _kernel.records(*arguments, good_out, good_error, 1e6) == n
+    arguments, out, error = _records_case(n, 5, row if kind == "behind" else None)
+    if kind != "behind":
+        pixels = [arguments[6].copy(), arguments[7].copy()]
+        value, name = kind.split()
+        image, column = {"u0": (0, 0), "v0": (0, 1), "u1": (1, 0), "v1": (1, 1)}[name]
+        pixels[image][row, column] = 1e7 if value == "huge" else float(value)
+        arguments = (*arguments[:6], *pixels)
+    assert _kernel.records(*arguments, out, error, 1e6) == row
+    chunk_start = row - row % 128  # rows of earlier chunks are final
+    assert out[:chunk_start].tobytes() == good_out[:chunk_start].tobytes()
+    assert error[:chunk_start].tobytes() == good_error[:chunk_start].tobytes()
+
+
 def _row_layouts(x: FloatArray) -> Iterator[tuple[str, FloatArray]]:
     """``x`` (N, 2) as the kernel may get it: packed, rows apart, rows apart and unaligned."""
     n = x.shape[0]

@@ -643,7 +643,7 @@ typedef struct {
  * float64, else gathered into g (float32 widened, which is exact: the same values as numpy's
  * cast, so the same bits downstream).
  */
-static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *g)
+ROW_LOOPS static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *g)
 {
     const char *p = r.p + lo * r.stride;
     if (r.single) {
@@ -663,6 +663,51 @@ static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *g)
 }
 
 /*
+ * One chunk of records_rows: m rows of packed float64 pixels a, b. Returns m, or the first row
+ * that needs the general path (then out and error are partly written). The checks are
+ * branch-free scans of the chunk; only a chunk that fails one looks for the row.
+ */
+ROW_LOOPS static int records_chunk(const double *F, const double *e0, const double *e1,
+                                   const double *P0, const double *P1, const double *facts,
+                                   const double *restrict a, const double *restrict b, int m,
+                                   double max_pixel, char *restrict out, Py_ssize_t itemsize,
+                                   double *restrict error)
+{
+    double X[4 * CHUNK], pts[3 * CHUNK];
+    uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
+    int bad = 0;
+    for (int i = 0; i < 2 * m; ++i)
+        bad |= !(fabs(a[i]) <= max_pixel) | !(fabs(b[i]) <= max_pixel);
+    if (bad)
+        for (int i = 0; i < 2 * m; ++i)
+            if (!(fabs(a[i]) <= max_pixel) || !(fabs(b[i]) <= max_pixel))
+                return i / 2;
+    polynomial_chunk(F, e0, e1, P0, P1, a, b, m, X, st);
+    int pending = 0;
+    for (int i = 0; i < m; ++i)
+        pending |= st[i];
+    if (pending != ROW_DONE)
+        for (int i = 0; i < m; ++i)
+            if (st[i] != ROW_DONE)
+                return i;
+    memset(ok, 1, sizeof ok);
+    finish_chunk(P0, P1, facts, a, b, X, ok, m, X, valid, pts, error, front);
+    bad = 0;
+    for (int i = 0; i < m; ++i) /* a done row has a finite error */
+        bad |= (front[i] == 0) | !FINITE(error[i]);
+    if (bad)
+        for (int i = 0; i < m; ++i)
+            if (!front[i] || !FINITE(error[i]))
+                return i;
+    for (int i = 0; i < m; ++i) {
+        float r[4] = {(float)pts[3 * i], (float)pts[3 * i + 1], (float)pts[3 * i + 2],
+                      (float)error[i]};
+        memcpy(out + i * itemsize, r, sizeof r); /* records need not be aligned */
+    }
+    return m;
+}
+
+/*
  * The pipeline's usual frame in one pass: per chunk, polynomial_chunk and finish_chunk as
  * polynomial() and finish() run them, then x, y, z and reprojection_error converted to float32
  * (as numpy's astype does: round to nearest) at offsets 0, 4, 8, 12 of each `itemsize`-byte
@@ -676,28 +721,14 @@ static Py_ssize_t records_rows(const double *F, const double *e0, const double *
                                pixel_rows x0, pixel_rows x1, Py_ssize_t n, double max_pixel,
                                char *out, Py_ssize_t itemsize, double *error)
 {
-    double X[4 * CHUNK], pts[3 * CHUNK], g0[2 * CHUNK], g1[2 * CHUNK];
-    uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
-    memset(ok, 1, sizeof ok);
+    double g0[2 * CHUNK], g1[2 * CHUNK];
     for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
         int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
         const double *a = pixel_chunk(x0, lo, m, g0), *b = pixel_chunk(x1, lo, m, g1);
-        for (int i = 0; i < 2 * m; ++i)
-            if (!(fabs(a[i]) <= max_pixel) || !(fabs(b[i]) <= max_pixel))
-                return lo + i / 2;
-        polynomial_chunk(F, e0, e1, P0, P1, a, b, m, X, st);
-        for (int i = 0; i < m; ++i)
-            if (st[i] != ROW_DONE)
-                return lo + i;
-        finish_chunk(P0, P1, facts, a, b, X, ok, m, X, valid, pts, error + lo, front);
-        for (int i = 0; i < m; ++i)
-            if (!front[i] || !isfinite(error[lo + i])) /* a done row has a finite error */
-                return lo + i;
-        for (int i = 0; i < m; ++i) {
-            float r[4] = {(float)pts[3 * i], (float)pts[3 * i + 1], (float)pts[3 * i + 2],
-                          (float)error[lo + i]};
-            memcpy(out + (lo + i) * itemsize, r, sizeof r); /* records need not be aligned */
-        }
+        int done = records_chunk(F, e0, e1, P0, P1, facts, a, b, m, max_pixel,
+                                 out + lo * itemsize, itemsize, error + lo);
+        if (done < m)
+            return lo + done;
     }
     return n;
 }
