@@ -65,7 +65,7 @@ def _number(cell: str) -> float:
 
 @pytest.fixture(scope="module")
 def node_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, object]]:
-    return _run(["node", "--quick"], tmp_path_factory.mktemp("bench_node"))
+    return _run(["node", "--quick", "--bound"], tmp_path_factory.mktemp("bench_node"))
 
 
 def test_quick_run_has_a_row_per_size_and_process_with_positive_numbers(
@@ -74,7 +74,8 @@ def test_quick_run_has_a_row_per_size_and_process_with_positive_numbers(
     stdout, _ = node_run
     rows = _rows(stdout, 9)
     seen = {(int(_number(r[0])), r[1]) for r in rows}
-    assert seen == {(n, t) for n in bench_node.QUICK_SIZES for t in bench_node.TARGETS}, stdout
+    targets = (*bench_node.TARGETS, bench_node.GLUE)  # --bound adds the node without triangulation
+    assert seen == {(n, t) for n in bench_node.QUICK_SIZES for t in targets}, stdout
     for row in rows:
         fps, p50, p99, cpu, driver_cpu, frames, lost = map(_number, row[2:])
         assert fps > 0 and p50 > 0 and p99 >= p50 and cpu > 0 and driver_cpu > 0
@@ -86,13 +87,61 @@ def test_quick_run_reports_the_ratio_of_node_to_relay(
     node_run: tuple[str, dict[str, object]],
 ) -> None:
     stdout, report = node_run
-    ratios = {int(_number(r[0])): r for r in _rows(stdout, 6)}
+    section = stdout.split("### Node against relay")[1].split("### Bound")[0]
+    ratios = {int(_number(r[0])): r for r in _rows(section, 6)}
     assert set(ratios) == set(bench_node.QUICK_SIZES)
     results = report["results"]
     assert isinstance(results, list)
     fps = {(r["target"], r["n"]): r["fps"] for r in results}
     for n, row in ratios.items():
         assert _number(row[3]) == pytest.approx(fps[("node", n)] / fps[("relay", n)], abs=0.006)
+
+
+def test_bound_table_compares_the_glue_with_the_relay_and_the_node(
+    node_run: tuple[str, dict[str, object]],
+) -> None:
+    stdout, report = node_run
+    assert "### Bound: the node without its triangulation (glue)" in stdout
+    bound = stdout.split("### Bound")[1]
+    rows = {int(_number(r[0])): r for r in _rows(bound, 6)}
+    assert set(rows) == set(bench_node.QUICK_SIZES)
+    fps = {(r["target"], r["n"]): r["fps"] for r in report["results"]}  # type: ignore[attr-defined]
+    for n, row in rows.items():
+        assert _number(row[1]) == pytest.approx(fps[("glue", n)], abs=0.06)
+        assert _number(row[2]) == pytest.approx(fps[("glue", n)] / fps[("relay", n)], abs=0.006)
+        assert _number(row[3]) == pytest.approx(fps[("node", n)] / fps[("glue", n)], abs=0.006)
+
+
+def test_glue_stand_in_triangulates_the_first_frame_of_each_size_only() -> None:
+    from tri_node.bench import make_scene
+
+    calls: list[int] = []
+
+    def real(frame: Frame[Any], config: PipelineConfig, **kwargs: Any) -> Any:
+        calls.append(frame.stamp_ns)
+        return process_frame(frame, config, **kwargs)
+
+    stand_in = bench_node.glue_process_frame(real)
+    config = PipelineConfig()
+    frames = []
+    for k, n in enumerate((30, 30, 30, 50, 30)):
+        scene = make_scene(n, rng=np.random.default_rng(k), sigma_px=1.0)
+        extra = np.zeros(n, dtype=[("id", "<u4")])
+        extra["id"] = np.arange(n)
+        matches = Matches(scene.x0, scene.x1, extra)
+        frames.append(Frame(1000 + k, scene.P0, scene.P1, "left", matches, (None, None)))
+    outputs = [stand_in(f, config, serialized=True) for f in frames]
+    assert calls == [1000, 1003]  # the first frame of 30 matches and the first of 50
+    for frame, output in zip(frames, outputs, strict=True):
+        first = outputs[3] if frame.stamp_ns == 1003 else outputs[0]
+        assert output.stamp_ns == frame.stamp_ns
+        assert output.points is first.points  # the same points, not triangulated again
+        assert output.serialized is not None  # this frame's stamp, the first frame's points:
+        again = bench_node.SerializedCloud.from_points(frame.stamp_ns, "left", first.points)
+        assert output.serialized.data.tobytes() == again.data.tobytes()
+    # The first output of a size is the real one.
+    real_output = process_frame(frames[0], config)
+    assert outputs[0].points.tobytes() == real_output.points.tobytes()
 
 
 def test_quick_run_json_holds_every_latency_and_the_settings(

@@ -10,7 +10,11 @@ processes under test, started by the driver, sit between:
   message) and publishes it as bytes on ``points``: everything the node does except
   triangulating;
 * **node**: ``triangulation_node`` itself (``python -m tri_node.node``), cameras given as the
-  ``left_p`` / ``right_p`` parameters so that only the matches travel.
+  ``left_p`` / ``right_p`` parameters so that only the matches travel;
+* with ``--bound``, **glue** (:func:`glue_main`): ``triangulation_node`` with every frame's
+  triangulation replaced by a copy of the first output of its size (the points packed into
+  the frame's own serialised message): everything the node does but triangulating, so
+  glue / relay is the most the node / relay ratio can reach with a free triangulation.
 
 Both run as separate processes with a ``SingleThreadedExecutor`` (as ``ros2 run`` would start
 them), on the same DDS transport (Fast DDS over localhost), with the same QoS on both sides: the
@@ -44,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -77,11 +82,12 @@ from std_msgs.msg import Header
 from msg_adapters import AdapterError, SerializedCloud, create_matches, read_matches
 from tri_node.allocator import keep_freed_memory
 from tri_node.node import points_qos, sensor_qos
-from tri_node.pipeline import output_dtype, stamp_to_ns
+from tri_node.pipeline import FrameOutput, output_dtype, stamp_to_ns
 from tri_node.triangulation import METHODS
 
 __all__ = [
     "DEFAULT_SIZES",
+    "GLUE",
     "TARGETS",
     "LossResult",
     "Phase",
@@ -89,6 +95,7 @@ __all__ = [
     "SizeResult",
     "format_loss",
     "format_results",
+    "glue_main",
     "main",
     "namespace",
     "relay_main",
@@ -96,9 +103,11 @@ __all__ = [
     "run_loss_test",
 ]
 
-Target = Literal["relay", "node"]
+Target = Literal["relay", "node", "glue"]
 #: The processes under test, in the order they are measured.
 TARGETS: tuple[Target, ...] = ("relay", "node")
+#: With ``--bound``: the node without its triangulation (:func:`glue_main`), measured last.
+GLUE: Target = "glue"
 
 DEFAULT_SIZES = (100, 1_000, 2_000, 10_000, 100_000)
 QUICK_SIZES = (100, 1_000)
@@ -251,6 +260,69 @@ def relay_main(args: list[str] | None = None) -> int:
     return 0
 
 
+#: First argument of ``python -m tri_node.bench_node`` that runs :func:`glue_main`.
+GLUE_FLAG = "--glue"
+
+
+def glue_process_frame(
+    real: Callable[..., FrameOutput],
+) -> Callable[..., FrameOutput]:
+    """Return a stand-in for ``process_frame`` that triangulates only the first frame of a size.
+
+    Every later frame with as many matches gets that frame's output with its own stamp (and,
+    when ``serialized``, the points copied into its own serialised message, as the real fast
+    path writes them into one): a bound, not a result.
+
+    Parameters
+    ----------
+    real : callable
+        :func:`tri_node.pipeline.process_frame`.
+
+    Returns
+    -------
+    callable
+        Same signature as ``process_frame``.
+    """
+    first: dict[int, FrameOutput] = {}
+
+    def process_frame(frame: Any, config: Any, *, serialized: bool = False) -> FrameOutput:
+        n = int(frame.matches.extra.shape[0])
+        output = first.get(n)
+        if output is None:
+            output = first[n] = real(frame, config)
+        wire = None
+        if serialized:
+            wire = SerializedCloud.from_points(
+                frame.stamp_ns, frame.frame_id, output.points, is_dense=output.is_dense
+            )
+        return dataclasses.replace(output, stamp_ns=frame.stamp_ns, serialized=wire)
+
+    return process_frame
+
+
+def glue_main(args: list[str] | None = None) -> int:
+    """Run ``triangulation_node`` without its triangulation (the ``--bound`` child process).
+
+    Every frame goes through the node as usual (subscription, reading, pairing, diagnostics,
+    the output message, publishing) except that :func:`glue_process_frame` stands in for the
+    pipeline's ``process_frame``.
+
+    Parameters
+    ----------
+    args : list of str, optional
+        Command line with ROS arguments; ``sys.argv`` when omitted.
+
+    Returns
+    -------
+    int
+        What ``triangulation_node`` returns.
+    """
+    from tri_node import node
+
+    node.process_frame = glue_process_frame(node.process_frame)
+    return node.main(args)
+
+
 # --------------------------------------------------------------------------------------------
 # Child processes
 # --------------------------------------------------------------------------------------------
@@ -318,7 +390,7 @@ def params_file(
     ns = namespace(target)
     reliability = "reliable" if reliable else "best_effort"
     lines = ["/**:", "  ros__parameters:"]
-    if target == "node":
+    if target in ("node", GLUE):
         lines += [
             f"    method: {_yaml_value(method)}",
             f"    left_p: {_yaml_value([float(v) for v in cameras[0].ravel()])}",
@@ -360,7 +432,8 @@ def child_command(target: Target, params: Path, *, profile: Path | None = None) 
     if profile is not None:
         prefix += ["-m", "pyinstrument", "-r", "text", "--no-color", "-o", str(profile)]
     ros = ["--ros-args", "-r", f"__ns:={namespace(target)}", "--params-file", str(params)]
-    return [*prefix, "-m", module, *ros]
+    own = [GLUE_FLAG] if target == GLUE else []
+    return [*prefix, "-m", module, *own, *ros]
 
 
 @dataclass
@@ -1158,7 +1231,28 @@ def format_results(results: Sequence[SizeResult], settings: Settings) -> str:
                 f"| {n:,} | {_fmt(relay.fps, 1)} | {_fmt(node.fps, 1)} | {_fmt(ratio)} "
                 f"| {verdict} | {_fmt(extra_cpu)} |"
             )
+    if all((t, n) in by_key for t in (*TARGETS, GLUE) for n in sizes):
+        lines += [
+            "",
+            "### Bound: the node without its triangulation (glue)",
+            "",
+            "| matches/frame | glue fps | glue / relay | node / glue "
+            "| glue CPU - relay CPU [ms/frame] | node CPU - glue CPU [ms/frame] |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for n in sizes:
+            relay, node, glue = (by_key[(t, n)] for t in (*TARGETS, GLUE))
+            lines.append(
+                f"| {n:,} | {_fmt(glue.fps, 1)} | {_fmt(_ratio(glue.fps, relay.fps))} "
+                f"| {_fmt(_ratio(node.fps, glue.fps))} "
+                f"| {_fmt(glue.cpu_ms_per_frame - relay.cpu_ms_per_frame)} "
+                f"| {_fmt(node.cpu_ms_per_frame - glue.cpu_ms_per_frame)} |"
+            )
     return "\n".join(lines) + "\n"
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.nan
 
 
 def format_loss(result: LossResult) -> str:
@@ -1259,7 +1353,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--method", choices=METHODS, default="polynomial", help="the node's method")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
     parser.add_argument(
-        "--only", choices=TARGETS, help="measure only this process (no ratio table)"
+        "--only", choices=(*TARGETS, GLUE), help="measure only this process (no ratio table)"
+    )
+    parser.add_argument(
+        "--bound",
+        action="store_true",
+        help="also measure the node with its triangulation replaced by a copy (glue): the "
+        "ratio the node could reach with a free triangulation",
     )
     parser.add_argument(
         "--profile",
@@ -1365,6 +1465,8 @@ def main(argv: Sequence[str]) -> int:
         seed=args.seed,
     )
     targets: tuple[Target, ...] = (args.only,) if args.only else TARGETS
+    if args.bound and not args.only:
+        targets = (*targets, GLUE)
     try:
         results = run_benchmark(
             settings, targets=targets, profile_dir=args.profile, progress=progress
@@ -1401,4 +1503,4 @@ def main(argv: Sequence[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(relay_main())
+    sys.exit(glue_main() if sys.argv[1:2] == [GLUE_FLAG] else relay_main())
