@@ -25,6 +25,7 @@ import pytest
 import yaml
 from numpy.typing import NDArray
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.logging import LoggingSeverity
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import ReliabilityPolicy
@@ -320,6 +321,22 @@ def test_cameras_from_parameters_need_no_camera_info(start_node: StartNode, feed
     assert msg is not None
     assert msg.header.frame_id == "matches_frame"  # no camera_info to take it from
     assert_equals_core(cloud_array(msg))
+
+
+def test_frame_debug_line_is_logged_only_at_debug_level(
+    start_node: StartNode, feeder: Feeder, capfd: pytest.CaptureFixture[str]
+) -> None:
+    # The node skips formatting the per-frame line unless its logger is at DEBUG.
+    node = start_node(left_p=SCENE.P0.ravel().tolist(), right_p=SCENE.P1.ravel().tolist())
+    n = SCENE.x0.shape[0]
+    line = f"{n}/{n} valid, median reprojection error"
+    for level, logged in ((LoggingSeverity.DEBUG, True), (LoggingSeverity.INFO, False)):
+        node.get_logger().set_level(level)
+        stamp = next_stamp()
+        send_frame(feeder, stamp, cameras=())
+        assert feeder.cloud_for(stamp) is not None
+        err = capfd.readouterr().err
+        assert (f"frame {stamp} ns: {line}" in err) == logged, err
 
 
 def test_undistort_matches_cv2_then_triangulate(start_node: StartNode, feeder: Feeder) -> None:

@@ -42,6 +42,7 @@ from rcl_interfaces.msg import (
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
+from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -482,10 +483,12 @@ class TriangulationNode(Node):
             seconds=time.perf_counter() - started,
             median_reprojection_error=stats.median_reprojection_error,
         )
-        self.get_logger().debug(
-            f"frame {output.stamp_ns} ns: {stats.n_valid}/{stats.n_matches} valid, "
-            f"median reprojection error {stats.median_reprojection_error:.3g} px"
-        )
+        logger = self.get_logger()
+        if logger.is_enabled_for(LoggingSeverity.DEBUG):  # no formatting when it is off
+            logger.debug(
+                f"frame {output.stamp_ns} ns: {stats.n_valid}/{stats.n_matches} valid, "
+                f"median reprojection error {stats.median_reprojection_error:.3g} px"
+            )
 
     def _publish_diagnostics(self) -> None:
         """Timer callback: publish the diagnostics snapshot on ``/diagnostics``."""

@@ -198,7 +198,14 @@ def conditioned_epipoles(
     e0, e1 : ndarray, shape (3,)
         Unit homogeneous epipoles, ``F e0 = 0`` and ``e1^T F = 0``.
     """
-    if _accel.enabled() and all(x.dtype in _accel.PIXEL_TYPES for x in (u0, v0, u1, v1)):
+    types = _accel.PIXEL_TYPES  # four plain tests: a generator here costs a frame ~2 µs
+    if (
+        _accel.enabled()
+        and u0.dtype in types
+        and v0.dtype in types
+        and u1.dtype in types
+        and v1.dtype in types
+    ):
         frame0, frame1 = _accel.frames(u0, v0, u1, v1, SAMPLE)  # the same numbers, in C
     else:  # in float64, as the kernel computes (float32 pixels widened exactly)
         u0, v0, u1, v1 = (np.asarray(x, dtype=np.float64) for x in (u0, v0, u1, v1))
