@@ -891,7 +891,36 @@ def test_a_frame_id_the_message_cannot_carry_drops_only_that_frame_when_serialis
             assert results[1].serialized is not None and results[1].stats.n_matches == 50
 
 
-def test_process_stream_holds_back_at_most_one_frame_and_stream_lag_items() -> None:
+def test_process_stream_keeps_stream_frames_in_flight() -> None:
+    from tri_node.pipeline import STREAM_FRAMES, process_stream
+
+    scene = demo_scene(np.random.default_rng(25), n=100, sigma=0.5)
+    f = Frame(S0, scene.P0, scene.P1, "cam", matches(scene.x0, scene.x1), (None, None))
+    frames_read = 0
+
+    def items() -> Any:
+        nonlocal frames_read
+        for k in range(10):  # frames back to back, a note after every third
+            frames_read += 1
+            yield k, f
+            if k % 3 == 2:
+                yield k, "note"
+
+    order, read_when_out = [], []
+    for tag, result in process_stream(items(), PipelineConfig()):
+        order.append((tag, result == "note"))
+        if result != "note":
+            read_when_out.append(frames_read)
+    assert order == [
+        entry for k in range(10) for entry in [(k, False)] + ([(k, True)] if k % 3 == 2 else [])
+    ]
+    # Frame k comes out once the STREAM_FRAMES frames after it have been started (or at the
+    # end of the stream): the kernels of those run meanwhile.
+    assert STREAM_FRAMES >= 1
+    assert read_when_out == [min(k + STREAM_FRAMES, 9) + 1 for k in range(10)]
+
+
+def test_process_stream_holds_back_at_most_stream_frames_and_stream_lag_items() -> None:
     from tri_node.pipeline import STREAM_LAG, process_stream
 
     scene = demo_scene(np.random.default_rng(23), n=200, sigma=0.5)

@@ -103,6 +103,10 @@ OUTPUT_FIELDS: tuple[str, ...] = ("x", "y", "z", "reprojection_error")
 MEDIAN_SAMPLE = 1024
 #: :func:`process_stream` finishes a frame at the latest this many items after it.
 STREAM_LAG = 16
+#: :func:`process_stream` keeps at most this many frames in flight (started, not finished): a
+#: frame's kernel is queued behind the previous one's, so the worker thread is never idle
+#: when the caller comes to collect, and the caller rarely waits (or helps) for it.
+STREAM_FRAMES = 2
 #: Covariance fields appended when ``publish_covariance`` is set (world units squared).
 COVARIANCE_FIELDS: tuple[str, ...] = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _COVARIANCE_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -1089,10 +1093,11 @@ def process_stream(
     travels with its item). Each :class:`Frame` comes out as what :func:`process_frame` gives
     for it, its :class:`FrameOutput`, or the :class:`FrameError` it would raise (yielded, not
     raised); every other item comes out unchanged; the order is the input's. The output of a
-    frame is produced once the next frame has been read (or ``STREAM_LAG`` items after it), so
-    that the frame's kernel (the fast path's, on a worker thread) runs while ``items`` is read
-    on and while the caller handles the items before it; at most one frame and ``STREAM_LAG``
-    items are held. The outputs are those of :func:`process_frame`, bit for bit.
+    frame is produced once ``STREAM_FRAMES`` more frames have been read (or ``STREAM_LAG``
+    items after it), so that the frame's kernel (the fast path's, on a worker thread) runs while
+    ``items`` is read on and while the caller handles the items before it; at most
+    ``STREAM_FRAMES`` frames and ``STREAM_LAG`` items are held. The outputs are those of
+    :func:`process_frame`, bit for bit.
 
     Parameters
     ----------
@@ -1108,7 +1113,10 @@ def process_stream(
     (tag, FrameOutput or FrameError or item)
         One pair per input pair, in order.
     """
-    waiting: deque[tuple[T, Any]] = deque()  # the frame in flight, then the items after it
+    # The frames in flight, each followed by the items that came after it (the front is
+    # always a frame), and whether each entry is a frame.
+    waiting: deque[tuple[T, Any, bool]] = deque()
+    frames = 0
     for tag, item in items:
         if isinstance(item, Frame):
             started: _Started | FrameError
@@ -1116,18 +1124,27 @@ def process_stream(
                 started = _start_frame(item, config, background=True, serialized=serialized)
             except FrameError as err:
                 started = err
-            while waiting:  # everything before this frame (its kernel runs meanwhile)
-                yield _collect(waiting.popleft(), config)
-            waiting.append((tag, started))
+            waiting.append((tag, started, True))
+            frames += 1
+            while frames > STREAM_FRAMES:  # the oldest frame and the items after it
+                first_tag, first, _ = waiting.popleft()
+                frames -= 1
+                yield _collect((first_tag, first), config)
+                while waiting and not waiting[0][2]:
+                    later_tag, later, _ = waiting.popleft()
+                    yield later_tag, later
         elif not waiting:  # no frame in flight: nothing to keep in order with
             yield tag, item
         else:
-            waiting.append((tag, item))
+            waiting.append((tag, item, False))
             if len(waiting) > STREAM_LAG:  # no next frame soon: do not hold the stream back
+                frames = 0
                 while waiting:
-                    yield _collect(waiting.popleft(), config)
+                    held_tag, held, is_frame = waiting.popleft()
+                    yield _collect((held_tag, held), config) if is_frame else (held_tag, held)
     while waiting:
-        yield _collect(waiting.popleft(), config)
+        held_tag, held, is_frame = waiting.popleft()
+        yield _collect((held_tag, held), config) if is_frame else (held_tag, held)
 
 
 def _collect(entry: tuple[T, Any], config: PipelineConfig) -> tuple[T, Any]:
