@@ -17,7 +17,7 @@ from msg_adapters._point_cloud import (
     read_points,
 )
 from msg_adapters._protocols import CameraInfoLike, PointCloud2Like, PointFieldLike
-from msg_adapters._wire import SerializedCloud
+from msg_adapters._wire import CloudField, CloudView, SerializedCloud, parse_cloud
 from msg_adapters.errors import AdapterError, CameraInfoError, MatchesError, PointCloudError
 
 __all__ = [
@@ -27,6 +27,8 @@ __all__ = [
     "AdapterError",
     "CameraInfoError",
     "CameraInfoLike",
+    "CloudField",
+    "CloudView",
     "Matches",
     "MatchesError",
     "PointCloud2Like",
@@ -35,6 +37,7 @@ __all__ = [
     "SerializedCloud",
     "create_cloud",
     "create_matches",
+    "parse_cloud",
     "projection_from_camera_info",
     "read_matches",
     "read_points",

@@ -23,7 +23,7 @@ import numpy.typing as npt
 from msg_adapters._point_cloud import _native_layout, has_nan
 from msg_adapters.errors import PointCloudError
 
-__all__ = ["SerializedCloud"]
+__all__ = ["CloudField", "CloudView", "SerializedCloud", "parse_cloud"]
 
 #: Encapsulation header of little-endian plain CDR (what rmw_fastrtps writes).
 _CDR_LE: Final = b"\x00\x01\x00\x00"
@@ -222,3 +222,261 @@ class SerializedCloud:
             is_dense = not has_nan(cloud.points, _native_layout(points.dtype)[1])
         cloud.is_dense = is_dense
         return cloud
+
+
+# --------------------------------------------------------------------------------------------
+# Reading: a serialised PointCloud2 parsed in place
+# --------------------------------------------------------------------------------------------
+
+#: Byte order of the plain CDR encapsulations (big- and little-endian).
+_ENCAPSULATIONS: Final = {b"\x00\x00": ">", b"\x00\x01": "<"}
+
+
+class _Stamp:
+    """``builtin_interfaces/Time`` of a :class:`CloudView`."""
+
+    __slots__ = ("nanosec", "sec")
+
+    def __init__(self, sec: int, nanosec: int) -> None:
+        self.sec = sec
+        self.nanosec = nanosec
+
+    def __repr__(self) -> str:
+        return f"Time(sec={self.sec}, nanosec={self.nanosec})"
+
+
+class _Header:
+    """``std_msgs/Header`` of a :class:`CloudView`."""
+
+    __slots__ = ("frame_id", "stamp")
+
+    def __init__(self, stamp: _Stamp, frame_id: str) -> None:
+        self.stamp = stamp
+        self.frame_id = frame_id
+
+    def __repr__(self) -> str:
+        return f"Header(stamp={self.stamp!r}, frame_id={self.frame_id!r})"
+
+
+class CloudField:
+    """One ``sensor_msgs/PointField`` of a :class:`CloudView` (read-only)."""
+
+    __slots__ = ("count", "datatype", "name", "offset")
+
+    def __init__(self, name: str, offset: int, datatype: int, count: int) -> None:
+        self.name = name
+        self.offset = offset
+        self.datatype = datatype
+        self.count = count
+
+    def __repr__(self) -> str:
+        return (
+            f"PointField(name={self.name!r}, offset={self.offset}, datatype={self.datatype}, "
+            f"count={self.count})"
+        )
+
+
+class CloudView:
+    """A serialised ``sensor_msgs/PointCloud2`` read in place (see :func:`parse_cloud`).
+
+    It has the message's attributes (``header.stamp.sec``, ``header.stamp.nanosec``,
+    ``header.frame_id``, ``height``, ``width``, ``fields``, ``is_bigendian``, ``point_step``,
+    ``row_step``, ``data``, ``is_dense``), so ``read_points`` and ``read_matches`` take it as
+    they take an rclpy message; ``data`` is a read-only ``memoryview`` of the serialised bytes
+    (no copy), which stay alive as long as the view does.
+    """
+
+    __slots__ = (
+        "data",
+        "fields",
+        "header",
+        "height",
+        "is_bigendian",
+        "is_dense",
+        "point_step",
+        "row_step",
+        "width",
+    )
+
+    def __init__(
+        self,
+        header: _Header,
+        height: int,
+        width: int,
+        fields: tuple[CloudField, ...],
+        is_bigendian: bool,
+        point_step: int,
+        row_step: int,
+        data: memoryview,
+        is_dense: bool,
+    ) -> None:
+        self.header = header
+        self.height = height
+        self.width = width
+        self.fields = fields
+        self.is_bigendian = is_bigendian
+        self.point_step = point_step
+        self.row_step = row_step
+        self.data = data
+        self.is_dense = is_dense
+
+    def __repr__(self) -> str:
+        return (
+            f"CloudView(header={self.header!r}, height={self.height}, width={self.width}, "
+            f"fields=[{', '.join(f.name for f in self.fields)}], point_step={self.point_step}, "
+            f"{len(self.data)} bytes of points)"
+        )
+
+
+#: Per byte order: the structs of the header's stamp, of one uint32, of three, and of a
+#: PointField's offset and datatype (uint32, uint8: no padding between them).
+_STRUCTS: Final = {
+    order: (
+        struct.Struct(order + "iI"),
+        struct.Struct(order + "I"),
+        struct.Struct(order + "III"),
+        struct.Struct(order + "IB"),
+    )
+    for order in "<>"
+}
+
+
+def _truncated(what: str, at: int, size: int) -> PointCloudError:
+    return PointCloudError(
+        f"serialised PointCloud2 truncated or malformed: {what} at byte {at} of {size}"
+    )
+
+
+def _cdr_string(view: memoryview, pos: int, u32: struct.Struct, what: str) -> tuple[str, int]:
+    """Read the CDR string at the 4-aligned ``pos``: its text and the position after it."""
+    try:
+        (size,) = u32.unpack_from(view, pos)
+    except struct.error:
+        raise _truncated(f"the length of {what}", pos, len(view)) from None
+    start, end = pos + 4, pos + 4 + size
+    if size == 0 or end > len(view) or view[end - 1] != 0:
+        raise PointCloudError(
+            f"serialised PointCloud2 has a malformed {what} (length {size} at byte {pos}, "
+            f"message of {len(view)} bytes)"
+        )
+    try:
+        return str(view[start : end - 1], "utf-8"), end
+    except UnicodeDecodeError as err:
+        raise PointCloudError(f"serialised PointCloud2: {what} is not UTF-8: {err}") from err
+
+
+def _align4(pos: int) -> int:
+    """``pos`` moved to the next 4-aligned offset of the payload (which starts at byte 4)."""
+    return pos + (-pos % 4)  # the payload starts 4-aligned, so alignment is absolute
+
+
+#: The fields of the last layout parsed, with the bytes they were parsed from: a stream
+#: repeats one layout, so a message whose fields bytes equal these is not parsed again.
+_last_fields: tuple[bytes, tuple[CloudField, ...]] | None = None
+
+
+def parse_cloud(data: bytes | bytearray | memoryview | npt.NDArray[np.uint8]) -> CloudView:
+    """Read a serialised ``sensor_msgs/PointCloud2`` without deserialising its points.
+
+    The counterpart of :class:`SerializedCloud`: what a bag stores or a raw subscription
+    (``create_subscription(..., raw=True)``) delivers, plain CDR of either byte order. The
+    fields are parsed (once per layout: a stream repeats one) and the points stay where they
+    are: ``CloudView.data`` is a view of ``data``.
+
+    Parameters
+    ----------
+    data : bytes-like, shape (B,)
+        The whole message, CDR encapsulation header included.
+
+    Returns
+    -------
+    CloudView
+        The message's attributes; ``read_points(view)`` gives the points without a copy.
+
+    Raises
+    ------
+    PointCloudError
+        If the bytes are not plain CDR (encapsulation ``00 00`` or ``00 01``), are truncated,
+        hold a malformed string, or go on for more than 3 bytes (padding) after the message.
+        The layout itself (field types, sizes) is checked by ``read_points``, as for any
+        message.
+    """
+    try:
+        view = memoryview(data)  # type: ignore[arg-type]  # an ndarray is a buffer
+    except TypeError as err:
+        raise PointCloudError(
+            f"a serialised PointCloud2 is bytes-like, got {type(data).__name__}"
+        ) from err
+    if view.ndim != 1 or view.format != "B":
+        view = view.cast("B")
+    view = view.toreadonly()
+    order = _ENCAPSULATIONS.get(bytes(view[:2]))
+    if order is None or len(view) < 4:
+        raise PointCloudError(
+            f"not a plain CDR message (encapsulation {bytes(view[:4]).hex(' ') or 'missing'}; "
+            "expected 00 01 00 00 or 00 00 00 00)"
+        )
+    stamp, u32, u32x3, offset_type = _STRUCTS[order]
+    size = len(view)
+    pos = 4
+    try:
+        sec, nanosec = stamp.unpack_from(view, pos)
+    except struct.error:
+        raise _truncated("header.stamp", pos, size) from None
+    frame_id, pos = _cdr_string(view, pos + 8, u32, "header.frame_id")
+    pos = _align4(pos)
+    try:
+        height, width, n_fields = u32x3.unpack_from(view, pos)
+    except struct.error:
+        raise _truncated("height, width and the field count", pos, size) from None
+    pos += 12
+    global _last_fields
+    fields = None
+    last = _last_fields  # one read: another thread may replace it meanwhile
+    if last is not None:
+        seen, parsed = last
+        if len(parsed) == n_fields and view[pos : pos + len(seen)] == seen:
+            fields, pos = parsed, pos + len(seen)
+    if fields is None:
+        start = pos
+        if n_fields > size:
+            raise PointCloudError(f"serialised PointCloud2 claims {n_fields} fields")
+        parsed_fields = []
+        for k in range(n_fields):
+            name, pos = _cdr_string(view, _align4(pos), u32, f"fields[{k}].name")
+            pos = _align4(pos)
+            try:
+                offset, datatype = offset_type.unpack_from(view, pos)
+                (count,) = u32.unpack_from(view, _align4(pos + 5))
+            except struct.error:
+                raise _truncated(f"fields[{k}]", pos, size) from None
+            pos = _align4(pos + 5) + 4
+            parsed_fields.append(CloudField(name, offset, datatype, count))
+        fields = tuple(parsed_fields)
+        _last_fields = (bytes(view[start:pos]), fields)
+    if pos >= size:
+        raise _truncated("is_bigendian", pos, size)
+    is_bigendian = bool(view[pos])
+    pos = _align4(pos + 1)
+    try:
+        point_step, row_step, n_bytes = u32x3.unpack_from(view, pos)
+    except struct.error:
+        raise _truncated("point_step, row_step and the data length", pos, size) from None
+    pos += 12
+    if pos + n_bytes >= size:  # the points, then is_dense
+        raise PointCloudError(
+            f"serialised PointCloud2 truncated: {n_bytes} bytes of points and is_dense "
+            f"announced at byte {pos}, the message has {size}"
+        )
+    points = view[pos : pos + n_bytes]
+    is_dense = bool(view[pos + n_bytes])
+    trailing = size - (pos + n_bytes + 1)
+    if trailing > 3:  # up to 3 bytes of padding may end a message (rosbags allows as many)
+        raise PointCloudError(
+            f"serialised PointCloud2 of {size} bytes ends at byte {size - trailing}: "
+            f"{trailing} bytes follow it (a wrong length or a misread field)"
+        )
+    header = _Header(_Stamp(sec, nanosec), frame_id)
+    return CloudView(
+        header, height, width, fields, is_bigendian, point_step, row_step, points, is_dense
+    )

@@ -35,7 +35,7 @@ from typing import Any, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters import AdapterError, read_points
+from msg_adapters import AdapterError, PointCloudError, parse_cloud, read_points
 from tri_node import bagio
 from tri_node.allocator import keep_freed_memory
 from tri_node.pipeline import (
@@ -592,7 +592,7 @@ def _feed(
     if name in CAMERA_TOPICS:
         msg = decoder.decode(message)
     elif name in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC):
-        msg = message.decode()
+        msg = _read_cloud(message)
     else:
         return []
     try:
@@ -617,6 +617,20 @@ def _feed(
         camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
         assembly = assembler.add_camera_info(camera, stamp, msg)
     return [*assembly.reports, *assembly.frames]
+
+
+def _read_cloud(message: bagio.BagMessage) -> Any:
+    """Return a PointCloud2 of the bag read in place (``msg_adapters.parse_cloud``).
+
+    No copy and no deserialisation of the points; any other type, or bytes that
+    ``parse_cloud`` cannot read, go through ``BagMessage.decode``.
+    """
+    if message.msgtype == bagio.POINT_CLOUD2:
+        try:
+            return parse_cloud(message.data)
+        except PointCloudError:
+            pass  # decode() says what is wrong, or reads an encoding parse_cloud does not
+    return message.decode()
 
 
 def _record(report: Report, reports: list[Report], evaluation: EvaluationBuilder) -> None:
