@@ -507,6 +507,10 @@ class Assembly(Generic[M]):
     waiting: int = 0
 
 
+#: The Assembly of a message that completes nothing and reports nothing, with none waiting.
+_NOTHING: Assembly[Any] = Assembly()
+
+
 @dataclass(frozen=True, eq=False)
 class _CameraEntry:
     """A usable camera_info, or the reason it was rejected (``P`` is None then)."""
@@ -637,6 +641,8 @@ class FrameAssembler(Generic[M]):
         store[stamp_ns] = entry
         while len(store) > self._config.queue_size:
             store.popitem(last=False)
+        if not self._pending and not reports:  # the usual camera_info: ahead of its matches
+            return _NOTHING
         return self._resolve(reports)
 
     def add_matches(self, stamp_ns: int, matches: M, *, frame_id: str = "") -> Assembly[M]:
