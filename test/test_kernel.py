@@ -15,6 +15,7 @@ import math
 import os
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -260,6 +261,91 @@ def test_records_return_the_first_row_that_needs_the_general_path(kind: str, row
     chunk_start = row - row % 128  # rows of earlier chunks are final
     assert out[:chunk_start].tobytes() == good_out[:chunk_start].tobytes()
     assert error[:chunk_start].tobytes() == good_error[:chunk_start].tobytes()
+
+
+def _carry_case(n: int) -> tuple[Any, NDArray[np.void], NDArray[np.void], Any]:
+    """Input records with fields to carry, output records with room for them, and the plan."""
+    rng = np.random.default_rng(9)
+    layout = [("u", "<f4"), ("id", "<u4"), ("pad", "u1"), ("w", "<f8", (2,))]
+    source = np.zeros(n, dtype=layout)
+    source["id"] = rng.integers(0, 2**32, n, dtype=np.uint64)
+    source["w"] = rng.normal(size=(n, 2))
+    points = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("e", "f4")]
+    out = np.zeros(n, dtype=[*points, ("w", "<f8", (2,)), ("id", "<u4")])
+    plan = _accel.carry_plan(source.dtype, out.dtype, ["id", "w"])
+    assert plan is not None
+    return source, out, source.view(np.uint8).reshape(n, -1), plan
+
+
+@pytest.mark.parametrize("job", [False, True])
+@pytest.mark.parametrize("bad", [None, 700])
+def test_records_carry_fields_and_take_the_median_like_numpy(job: bool, bad: int | None) -> None:
+    from tri_node.triangulation import _kernel
+
+    n = 1500  # three blocks of a job, shared by the pool thread and the waiting owner
+    arguments, _, error = _records_case(n, 4, bad)
+    source, out, src, plan = _carry_case(n)
+    median = np.full(1, -1.0)
+    call = _kernel.records_start if job else _kernel.records
+    answer = call(*arguments, out, error, 1e12, 1, src, plan, 64, median)
+    rows = answer.wait() if job else answer
+    assert rows == (n if bad is None else bad)
+    done = n if bad is None else bad - bad % 128  # whole chunks before the bad one are final
+    assert np.array_equal(out["id"][:done], source["id"][:done])
+    assert out["w"][:done].tobytes() == source["w"][:done].tobytes()
+    if bad is None:
+        assert median[0] == _kernel.sample_median(error, 64)
+        plain = np.zeros_like(out)
+        assert _kernel.records(*arguments, plain, np.empty(n), 1e12) == n
+        for name in ("x", "y", "z", "e"):  # the points as without carried fields
+            assert plain[name].tobytes() == out[name].tobytes()
+    else:
+        assert median[0] == -1.0  # not every row done: no median
+
+
+def test_carry_plan_refuses_fields_a_byte_copy_would_not_convert() -> None:
+    source = np.dtype([("id", ">u4"), ("k", "<u2")])
+    points = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("e", "f4")]
+    output = np.dtype([*points, ("id", "<u4"), ("k", "<u2")])
+    plan = _accel.carry_plan(source, output, ["k"])
+    assert plan is not None and plan.tolist() == [[4, 20, 2]]
+    assert _accel.carry_plan(source, output, ["id", "k"]) is None  # another byte order
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ("into x", "over x, y, z"),
+        ("past the output", "outside its input or output"),
+        ("past the input", "outside its input or output"),
+        ("rows", "src must be"),
+        ("plan only", "go together"),
+        ("no median array", "a sample needs median"),
+    ],
+)
+def test_records_reject_a_bad_carry_or_median(change: str, needle: str) -> None:
+    from tri_node.triangulation import _kernel
+
+    n = 20
+    arguments, _, error = _records_case(n, 4)
+    _, out, src, plan = _carry_case(n)
+    plan = plan.copy()
+    extras: list[Any] = [src, plan, 0, None]
+    if change == "into x":
+        plan[0, 1] = 8
+    elif change == "past the output":
+        plan[0, 1] = out.itemsize - 2
+    elif change == "past the input":
+        plan[0, 0] = src.shape[1] - 1
+    elif change == "rows":
+        extras[0] = src[:-1]
+    elif change == "plan only":
+        extras[0] = None
+    elif change == "no median array":
+        extras[2] = 16
+    for call in (_kernel.records, _kernel.records_start):
+        with pytest.raises(ValueError, match=needle):
+            call(*arguments, out, error, 1e12, 1, *extras)
 
 
 def _row_layouts(x: FloatArray) -> Iterator[tuple[str, FloatArray]]:

@@ -713,13 +713,13 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     calls: list[bool] = []
     real = pipeline.triangulate_records
 
-    def spy(*args: Any) -> bool:
-        calls.append(real(*args))
+    def spy(*args: Any, **kwargs: Any) -> bool:
+        calls.append(real(*args, **kwargs))
         return calls[-1]
 
     monkeypatch.setattr(pipeline, "triangulate_records", spy)
     fast = process_frame(f, config)
-    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args: False)
+    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args, **kwargs: False)
     general = process_frame(f, config)
     # The fast path takes the frame exactly when every point is valid before the filters.
     from tri_node.triangulation import _accel
@@ -739,7 +739,7 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
 
     monkeypatch.setattr(pipeline, "triangulate_records", spy)
     fast_wire = process_frame(f, config, serialized=True)
-    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args: False)
+    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args, **kwargs: False)
     general_wire = process_frame(f, config, serialized=True)
     cloud = bagio.cloud(f.stamp_ns, f.frame_id, general.points, is_dense=general.is_dense)
     expected = bytes(bagio.typestore().serialize_cdr(cloud, bagio.POINT_CLOUD2))
@@ -802,8 +802,8 @@ def test_process_stream_keeps_the_order_and_gives_process_frames_answers(
     jobs: list[Any] = []
     real = pipeline.start_records
 
-    def spy(*args: Any) -> Any:
-        jobs.append(real(*args))
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        jobs.append(real(*args, **kwargs))
         return jobs[-1]
 
     monkeypatch.setattr(pipeline, "start_records", spy)

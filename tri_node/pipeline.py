@@ -1181,6 +1181,10 @@ class _Started:
     #: Whether the output is wanted serialised, and the message the fast path writes into.
     serialized: bool
     wire: SerializedCloud | None
+    #: Whether the fast path's kernel copies the carried fields into the records too, and
+    #: where it writes the errors' sample median (every row done), if it does.
+    carried: bool = False
+    median: FloatArray | None = None
 
 
 def _start_frame(
@@ -1220,10 +1224,54 @@ def _start_frame(
     # The fast path writes its records into the message (unless the kernel is off).
     in_place = serialized and _accel.enabled() and _fast_applies(x0, config)
     wire = _wire_for(frame, dtype, n) if in_place else None
-    fast = _fast_frame(frame, x0, x1, dtype, config, background=background, wire=wire)
-    return _Started(
-        frame, x0, x1, extra, extra_dtype, dtype, dropped, scanned, fast, serialized, wire
+    carry = _carry(extra, extra_dtype, dtype, dropped)
+    median = np.empty(1)
+    fast = _fast_frame(
+        frame, x0, x1, dtype, config, background=background, wire=wire, carry=carry, median=median
     )
+    return _Started(
+        frame,
+        x0,
+        x1,
+        extra,
+        extra_dtype,
+        dtype,
+        dropped,
+        scanned,
+        fast,
+        serialized,
+        wire,
+        carry is not None,
+        median,
+    )
+
+
+def _carry(
+    extra: NDArray[np.void] | None,
+    extra_dtype: np.dtype[np.void] | None,
+    dtype: np.dtype[np.void],
+    dropped: tuple[str, ...],
+) -> _accel.Carry | None:
+    """Return the carried fields as byte copies for the kernel, or None (numpy copies them)."""
+    if extra is None or extra_dtype is None or extra.ndim != 1 or extra.shape[0] == 0:
+        return None
+    if extra.strides[0] != extra.itemsize:  # not a run of whole records
+        return None
+    plan = _carry_plan(extra_dtype, dtype, dropped)
+    if plan is None:
+        return None
+    return extra.view(np.uint8).reshape(extra.shape[0], extra.itemsize), plan
+
+
+@lru_cache(maxsize=64)
+def _carry_plan(
+    extra_dtype: np.dtype[np.void], dtype: np.dtype[np.void], dropped: tuple[str, ...]
+) -> NDArray[np.int64] | None:
+    names = [name for name in extra_dtype.names or () if name not in dropped]
+    plan = _accel.carry_plan(extra_dtype, dtype, names)
+    if plan is not None:
+        plan.flags.writeable = False
+    return plan
 
 
 def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
@@ -1307,7 +1355,8 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
                 column[...] = cov[rows, i, j]
                 if invalid_out is not None:
                     column[invalid_out] = np.nan
-    if extra is not None and extra_dtype is not None:
+    carried = fast is not None and started.carried  # the kernel copied them into every record
+    if extra is not None and extra_dtype is not None and not carried:
         for name in extra_dtype.names or ():
             if name not in dropped:
                 out[name] = extra[name][rows]
@@ -1356,7 +1405,11 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
         n_behind=n_behind,
         n_high_error=n_high_error,
         n_low_parallax=n_low_parallax,
-        median_reprojection_error=_median_error(published_error),
+        median_reprojection_error=(
+            float(started.median[0])  # the kernel's, over the same sample of the same errors
+            if fast is not None and n_valid == n and started.median is not None
+            else _median_error(published_error)
+        ),
     )
     # Invalid points published as NaN make the cloud non-dense without looking further; the
     # coordinates of valid points are finite (|x| < 1e12, see Triangulation.valid), and so are
@@ -1426,6 +1479,8 @@ def _fast_frame(
     *,
     background: bool,
     wire: SerializedCloud | None = None,
+    carry: _accel.Carry | None = None,
+    median: FloatArray | None = None,
 ) -> tuple[NDArray[np.void], NDArray[np.float64], bool | RecordsJob] | None:
     """Start the fast path of a frame: output records, float64 errors and the kernel's answer.
 
@@ -1433,17 +1488,23 @@ def _fast_frame(
     same values as :func:`triangulate`, without its result object, for the Polynomial method
     without covariance or a parallax filter. The answer is True when every point is valid (a
     job that says so when waited, with ``background``); None or a False answer means the general
-    path handles the frame (and reports why). With ``wire`` the records are its points.
+    path handles the frame (and reports why). With ``wire`` the records are its points; with
+    ``carry`` the kernel copies the carried fields into them too; with ``median`` it writes
+    the errors' median (over ``MEDIAN_SAMPLE`` of them) into ``median[0]`` when every row is
+    done.
     """
     if not _fast_applies(x0, config):
         return None
     n = x0.shape[0]
     out = np.empty(n, dtype=dtype) if wire is None else wire.points
     error = np.empty(n)
+    wanted: _accel.Median | None = None if median is None else (MEDIAN_SAMPLE, median)
     if background:
-        job = start_records(frame.P0, frame.P1, x0, x1, out, error)
+        job = start_records(frame.P0, frame.P1, x0, x1, out, error, carry=carry, median=wanted)
         return None if job is None else (out, error, job)
-    if not triangulate_records(frame.P0, frame.P1, x0, x1, out, error):
+    if not triangulate_records(
+        frame.P0, frame.P1, x0, x1, out, error, carry=carry, median=wanted
+    ):
         return None
     return out, error, True
 

@@ -16,7 +16,7 @@ Python code goes on.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
 from types import ModuleType
@@ -217,6 +217,12 @@ def frames(
     return f0, f1
 
 
+#: Carried fields for :func:`records`: the (N, S) uint8 input records and the (K, 3) int64 plan.
+Carry = tuple[NDArray[np.uint8], NDArray[np.int64]]
+#: Median for :func:`records`: the sample size and the float64 array of one it is written to.
+Median = tuple[int, Array]
+
+
 def records(
     F: Array,
     e0: Array,
@@ -229,6 +235,9 @@ def records(
     out: NDArray[np.void],
     error: Array,
     max_pixel: float,
+    *,
+    carry: Carry | None = None,
+    median: Median | None = None,
 ) -> bool:
     """:func:`polynomial` and :func:`finish` in one pass, written into output records.
 
@@ -250,6 +259,13 @@ def records(
         Receives the float64 reprojection errors.
     max_pixel : float
         Largest plausible coordinate magnitude (``_core.MAX_PIXEL``).
+    carry : (src, plan), optional
+        Fields to copy into each record of ``out`` with its points (see :func:`carry_plan`):
+        ``src`` (N, S) uint8, the input records, and ``plan`` (K, 3) int64 triples
+        ``(source offset, output offset, size)`` in bytes, outputs past the first 16.
+    median : (sample, into), optional
+        With every row done, ``into[0] = sample_median(error, sample)`` (``into``: float64,
+        shape (1,)); untouched otherwise.
 
     Returns
     -------
@@ -262,8 +278,36 @@ def records(
     """
     assert _module is not None
     n = x0.shape[0]
-    done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, threads_for(n))
+    done = _module.records(
+        F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, threads_for(n),
+        *_extras(carry, median),
+    )
     return bool(done == n)
+
+
+def _extras(carry: Carry | None, median: Median | None) -> tuple[Any, Any, int, Any]:
+    src, plan = (None, None) if carry is None else carry
+    sample, into = (0, None) if median is None else median
+    return src, plan, sample, into
+
+
+def carry_plan(
+    source: np.dtype[np.void], output: np.dtype[np.void], names: Sequence[str]
+) -> NDArray[np.int64] | None:
+    """Return the byte copies that move the fields ``names`` from ``source`` to ``output`` records.
+
+    One ``(source offset, output offset, size)`` row per field, shape (K, 3), for
+    :func:`records`; None if a field's type differs between the two (another byte order, say),
+    which a byte copy would not convert.
+    """
+    rows = []
+    for name in names:
+        src_type, src_offset = source.fields[name][:2]  # type: ignore[index]
+        out_type, out_offset = output.fields[name][:2]  # type: ignore[index]
+        if src_type != out_type:
+            return None
+        rows.append((src_offset, out_offset, out_type.itemsize))
+    return np.array(rows, dtype=np.int64).reshape(-1, 3)
 
 
 class RecordsJob:
@@ -294,6 +338,9 @@ def records_start(
     out: NDArray[np.void],
     error: Array,
     max_pixel: float,
+    *,
+    carry: Carry | None = None,
+    median: Median | None = None,
 ) -> RecordsJob:
     """Start :func:`records` (same arguments) on a worker thread of the kernels' pool.
 
@@ -304,10 +351,13 @@ def records_start(
     (``TRI_NODE_THREADS=1``, :func:`use_threads`), the job runs at once, here.
     """
     assert _module is not None
+    extras = _extras(carry, median)
     if _threads <= 1:
-        done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
+        done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, 1, *extras)
         return RecordsJob(done, x0.shape[0])
-    job = _module.records_start(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel)
+    job = _module.records_start(
+        F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, 1, *extras
+    )
     return RecordsJob(job, x0.shape[0])
 
 

@@ -241,6 +241,9 @@ def triangulate_records(
     x1: NDArray[np.floating[Any]],
     out: NDArray[np.void],
     error: NDArray[np.float64],
+    *,
+    carry: _accel.Carry | None = None,
+    median: _accel.Median | None = None,
 ) -> bool:
     """Polynomial triangulation of a frame straight into output records, when it is the usual one.
 
@@ -263,6 +266,9 @@ def triangulate_records(
         and 12.
     error : ndarray, shape (N,)
         float64, C-contiguous.
+    carry, median : optional
+        Carried fields copied into the records, and the errors' sample median, as for
+        ``_accel.records``.
 
     Returns
     -------
@@ -275,7 +281,7 @@ def triangulate_records(
     arguments = _records_arguments(P0, P1, x0, x1)
     if arguments is None:
         return False
-    return _accel.records(*arguments, out, error, MAX_PIXEL)
+    return _accel.records(*arguments, out, error, MAX_PIXEL, carry=carry, median=median)
 
 
 def start_records(
@@ -285,6 +291,9 @@ def start_records(
     x1: NDArray[np.floating[Any]],
     out: NDArray[np.void],
     error: NDArray[np.float64],
+    *,
+    carry: _accel.Carry | None = None,
+    median: _accel.Median | None = None,
 ) -> _accel.RecordsJob | None:
     """:func:`triangulate_records` on a worker thread: the caller goes on meanwhile.
 
@@ -297,7 +306,7 @@ def start_records(
     arguments = _records_arguments(P0, P1, x0, x1)
     if arguments is None:
         return None
-    return _accel.records_start(*arguments, out, error, MAX_PIXEL)
+    return _accel.records_start(*arguments, out, error, MAX_PIXEL, carry=carry, median=median)
 
 
 def _records_arguments(

@@ -16,6 +16,7 @@
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 /* Row status written by polynomial(). */
@@ -667,11 +668,19 @@ ROW_LOOPS static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, d
  * that needs the general path (then out and error are partly written). The checks are
  * branch-free scans of the chunk; only a chunk that fails one looks for the row.
  */
+/* Bytes of the input records copied into each output record: the carried fields. */
+typedef struct {
+    const char *src;        /* the first input record */
+    Py_ssize_t stride;      /* bytes from one input record to the next */
+    const int64_t *plan;    /* (source offset, output offset, size) per field */
+    int fields;             /* number of triples in plan; 0: nothing to carry */
+} carry_plan;
+
 ROW_LOOPS static int records_chunk(const double *F, const double *e0, const double *e1,
                                    const double *P0, const double *P1, const double *facts,
                                    const double *restrict a, const double *restrict b, int m,
                                    double max_pixel, char *restrict out, Py_ssize_t itemsize,
-                                   double *restrict error)
+                                   double *restrict error, carry_plan carry)
 {
     double X[4 * CHUNK], pts[3 * CHUNK];
     uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
@@ -704,6 +713,14 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
                       (float)error[i]};
         memcpy(out + i * itemsize, r, sizeof r); /* records need not be aligned */
     }
+    for (int f = 0; f < carry.fields; ++f) { /* while the chunk's records are in the cache */
+        const int64_t *p = carry.plan + 3 * f;
+        const char *src = carry.src + p[0];
+        char *dst = out + p[1];
+        size_t size = (size_t)p[2];
+        for (int i = 0; i < m; ++i)
+            memcpy(dst + i * itemsize, src + i * carry.stride, size);
+    }
     return m;
 }
 
@@ -719,14 +736,16 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
 static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
                                const double *P0, const double *P1, const double *facts,
                                pixel_rows x0, pixel_rows x1, Py_ssize_t n, double max_pixel,
-                               char *out, Py_ssize_t itemsize, double *error)
+                               char *out, Py_ssize_t itemsize, double *error, carry_plan carry)
 {
     double g0[2 * CHUNK], g1[2 * CHUNK];
     for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
         int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
         const double *a = pixel_chunk(x0, lo, m, g0), *b = pixel_chunk(x1, lo, m, g1);
+        carry_plan here = carry;
+        here.src += lo * carry.stride;
         int done = records_chunk(F, e0, e1, P0, P1, facts, a, b, m, max_pixel,
-                                 out + lo * itemsize, itemsize, error + lo);
+                                 out + lo * itemsize, itemsize, error + lo, here);
         if (done < m)
             return lo + done;
     }
@@ -754,7 +773,24 @@ typedef struct {
     double *error;
     Py_ssize_t n, itemsize, first_bad;
     double max_pixel;
+    carry_plan carry;
+    /* With sample > 0 and every row done: the sample median of error into *median. */
+    Py_ssize_t sample;
+    double *median;
 } records_args;
+
+static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sample,
+                               int *no_memory);
+
+/* Once every row is done: the median of the errors, if asked for (0 if out of memory). */
+static int records_median(records_args *a)
+{
+    if (a->sample <= 0 || a->first_bad != a->n)
+        return 1;
+    int no_memory = 0;
+    *a->median = sample_median_of(a->error, a->n, a->sample, &no_memory);
+    return !no_memory;
+}
 
 static void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
@@ -762,24 +798,102 @@ static void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
     pixel_rows x0 = a->x0, x1 = a->x1;
     x0.p += lo * x0.stride;
     x1.p += lo * x1.stride;
+    carry_plan carry = a->carry;
+    carry.src += lo * carry.stride;
     Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts, x0, x1, hi - lo,
                                 a->max_pixel, a->out + lo * a->itemsize, a->itemsize,
-                                a->error + lo);
+                                a->error + lo, carry);
     if (r < hi - lo)
         store_min(&a->first_bad, lo + r);
 }
 
-/*
- * Parse the arguments of records() and records_start(): ten buffers, max_pixel and an optional
- * thread count. On success b[0..9] are held and `a` points into them; on failure none is held.
- */
-static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, int *threads)
+/* Buffers of records() and records_start(): ten, then src, plan and median (optional). */
+#define RECORDS_BUFFERS 13
+
+static void release_buffers(Py_buffer *b, int count)
 {
-    PyObject *o[10];
+    for (int i = 0; i < count; ++i)
+        PyBuffer_Release(&b[i]); /* a buffer never taken has obj NULL: nothing to do */
+}
+
+/*
+ * The optional carried fields and median of records(): src (N, S) uint8 input records, plan
+ * (K, 3) int64 (source offset, output offset, size) and median (one float64, written when
+ * sample > 0 and every row is done). Checks every offset against the record sizes.
+ */
+static int records_extras(PyObject *src, PyObject *plan, Py_ssize_t sample, PyObject *median,
+                          Py_buffer b[RECORDS_BUFFERS], records_args *a)
+{
+    if ((src == Py_None) != (plan == Py_None)) {
+        PyErr_SetString(PyExc_ValueError, "records: src and plan go together");
+        return 0;
+    }
+    if (src != Py_None) {
+        if (PyObject_GetBuffer(src, &b[10], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0 ||
+            PyObject_GetBuffer(plan, &b[11], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+            return 0;
+        Py_buffer *s = &b[10], *p = &b[11];
+        int plan_ok = p->itemsize == 8 && (!strcmp(p->format, "q") || !strcmp(p->format, "l")) &&
+                      p->ndim == 2 && p->shape[1] == 3;
+        if (s->itemsize != 1 || s->ndim != 2 || s->shape[0] != a->n || !plan_ok) {
+            PyErr_SetString(PyExc_ValueError,
+                            "records: src must be (N, S) uint8 records and plan (K, 3) int64");
+            return 0;
+        }
+        Py_ssize_t stride = s->shape[1];
+        const int64_t *t = p->buf;
+        for (Py_ssize_t k = 0; k < p->shape[0]; ++k) {
+            int64_t from = t[3 * k], to = t[3 * k + 1], size = t[3 * k + 2];
+            if (from < 0 || size <= 0 || from + size > stride || to < 16 ||
+                to + size > a->itemsize) {
+                PyErr_SetString(PyExc_ValueError,
+                                "records: a carried field lies outside its input or output "
+                                "record, or over x, y, z, reprojection_error");
+                return 0;
+            }
+        }
+        carry_plan c = {s->buf, stride, t, (int)p->shape[0]};
+        a->carry = c;
+    }
+    if (sample < 0) {
+        PyErr_SetString(PyExc_ValueError, "records: sample must be >= 0");
+        return 0;
+    }
+    if (sample > 0) {
+        if (median == Py_None ||
+            PyObject_GetBuffer(median, &b[12], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                                   PyBUF_WRITABLE) < 0)
+            goto no_median;
+        if (b[12].len != 8 || b[12].itemsize != 8 || strcmp(b[12].format, "d") != 0)
+            goto no_median;
+        a->sample = sample;
+        a->median = b[12].buf;
+    }
+    return 1;
+no_median:
+    if (!PyErr_Occurred())
+        PyErr_SetString(PyExc_ValueError,
+                        "records: a sample needs median, a writable float64 array of 1");
+    return 0;
+}
+
+/*
+ * Parse the arguments of records() and records_start(): ten buffers, max_pixel, then
+ * optionally a thread count and the carried fields and median (records_extras). On success
+ * the buffers in use are held and `a` points into them; on failure none is held.
+ */
+static int records_arguments(PyObject *args, Py_buffer b[RECORDS_BUFFERS], records_args *a,
+                             int *threads)
+{
+    PyObject *o[10], *src = Py_None, *plan = Py_None, *median = Py_None;
+    Py_ssize_t sample = 0;
     double max_pixel;
     *threads = 1;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd|i", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
-                          &o[6], &o[7], &o[8], &o[9], &max_pixel, threads))
+    for (int i = 0; i < RECORDS_BUFFERS; ++i)
+        b[i].obj = NULL;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd|iOOnO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &max_pixel, threads, &src, &plan,
+                          &sample, &median))
         return 0;
     int got = 0;
     for (; got < 10; ++got) {
@@ -798,12 +912,10 @@ static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, i
                 PyErr_SetString(PyExc_ValueError,
                                 "records: x0 and x1 must be (N, 2) float64 or float32 arrays "
                                 "with rows in order and each row's two values adjacent");
-                ++got;
                 goto fail;
             }
         } else if (got != 8 && (b[got].itemsize != 8 || strcmp(b[got].format, "d") != 0)) {
             PyErr_SetString(PyExc_ValueError, "records: expected float64 arrays");
-            ++got;
             goto fail;
         }
     }
@@ -818,28 +930,34 @@ static int records_arguments(PyObject *args, Py_buffer b[10], records_args *a, i
     pixel_rows x1 = {b[7].buf, b[7].strides[0], b[7].itemsize == 4};
     records_args r = {b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, x0, x1,
                       b[8].buf, b[9].buf, n, b[8].len / n, n, max_pixel};
-    *a = r;
+    *a = r; /* no carried fields, no median */
+    if (!records_extras(src, plan, sample, median, b, a))
+        goto fail;
     return 1;
 fail:
-    for (int i = 0; i < got; ++i)
-        PyBuffer_Release(&b[i]);
+    release_buffers(b, RECORDS_BUFFERS);
     return 0;
 }
 
-/* records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads]) -> rows done. */
+/*
+ * records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads, src, plan,
+ * sample, median]) -> rows done.
+ */
 static PyObject *py_records(PyObject *self, PyObject *args)
 {
     (void)self;
-    Py_buffer b[10];
+    Py_buffer b[RECORDS_BUFFERS];
     records_args a;
-    int threads;
+    int threads, median_ok;
     if (!records_arguments(args, b, &a, &threads))
         return NULL;
     Py_BEGIN_ALLOW_THREADS
     parallel_rows(records_range, &a, a.n, threads);
+    median_ok = records_median(&a);
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < 10; ++i)
-        PyBuffer_Release(&b[i]);
+    release_buffers(b, RECORDS_BUFFERS);
+    if (!median_ok)
+        return PyErr_NoMemory();
     return PyLong_FromSsize_t(a.first_bad);
 }
 
@@ -852,11 +970,13 @@ static PyObject *py_records(PyObject *self, PyObject *args)
  */
 typedef struct {
     PyObject_HEAD
-    Py_buffer b[10];
+    Py_buffer b[RECORDS_BUFFERS];
     records_args a;
     task t;
     int held, queued;
     Py_ssize_t next; /* first row no thread has taken yet (atomic) */
+    Py_ssize_t done; /* rows finished, over every thread (atomic) */
+    int median_ok;   /* 0 if the median could not get its memory */
 } RecordsJob;
 
 #define JOB_BLOCK (4 * CHUNK)
@@ -877,12 +997,23 @@ static void job_rows(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 #endif
         if (start >= n)
             return;
-        records_range(&job->a, start, start + JOB_BLOCK < n ? start + JOB_BLOCK : n);
+        Py_ssize_t end = start + JOB_BLOCK < n ? start + JOB_BLOCK : n;
+        records_range(&job->a, start, end);
 #if defined(__GNUC__)
         /* A row needs the general path: the caller drops these records. The blocks not taken
          * yet lie after it, so the first such row is already known. */
         if (__atomic_load_n(&job->a.first_bad, __ATOMIC_RELAXED) < n)
             return;
+        /* The thread that finishes the last block (all rows done) takes the median, so that
+         * the owner does not read the errors another core wrote. */
+        if (__atomic_add_fetch(&job->done, end - start, __ATOMIC_ACQ_REL) == n)
+            job->median_ok = records_median(&job->a);
+#else
+        if (job->a.first_bad < n)
+            return;
+        job->done += end - start;
+        if (job->done == n)
+            job->median_ok = records_median(&job->a);
 #endif
     }
 }
@@ -898,6 +1029,7 @@ static void job_settle(RecordsJob *job)
              * was doing is not done here. Do every row again (same values). */
             if (!job->t.done) {
                 job->next = 0;
+                job->done = 0;
                 job_rows(job, 0, 0);
             }
         } else {
@@ -906,8 +1038,7 @@ static void job_settle(RecordsJob *job)
         }
         Py_END_ALLOW_THREADS
     }
-    for (int i = 0; i < 10; ++i)
-        PyBuffer_Release(&job->b[i]);
+    release_buffers(job->b, RECORDS_BUFFERS);
     job->held = 0;
 }
 
@@ -916,6 +1047,8 @@ static PyObject *job_wait(PyObject *self, PyObject *unused)
     (void)unused;
     RecordsJob *job = (RecordsJob *)self;
     job_settle(job);
+    if (!job->median_ok)
+        return PyErr_NoMemory();
     return PyLong_FromSsize_t(job->a.first_bad);
 }
 
@@ -949,6 +1082,7 @@ static PyObject *py_records_start(PyObject *self, PyObject *args)
     if (job == NULL)
         return NULL;
     job->held = job->queued = 0;
+    job->median_ok = 1;
     int threads;
     if (!records_arguments(args, job->b, &job->a, &threads)) {
         Py_DECREF(job);
@@ -956,6 +1090,8 @@ static PyObject *py_records_start(PyObject *self, PyObject *args)
     }
     job->held = 1;
     job->next = 0;
+    job->done = 0;
+    job->median_ok = 1;
     job->t.fn = job_rows;
     job->t.ctx = job;
     job->t.spin_ns = JOB_SPIN_NS;
@@ -1054,6 +1190,28 @@ static double median(double *a, Py_ssize_t n)
  * NaN: tri_node.pipeline's median of a frame's reprojection errors (non-negative values, so
  * the sign of a zero never matters). values: contiguous float64.
  */
+static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sample,
+                               int *no_memory)
+{
+    if (n == 0)
+        return NAN;
+    Py_ssize_t step = n > max_sample ? (n + max_sample - 1) / max_sample : 1;
+    Py_ssize_t m = (n + step - 1) / step;
+    double *sample = malloc((size_t)m * sizeof(double)); /* no GIL needed (pool threads) */
+    if (sample == NULL) {
+        *no_memory = 1;
+        return NAN;
+    }
+    int nan = 0;
+    for (Py_ssize_t i = 0, j = 0; i < n; i += step, ++j) {
+        sample[j] = values[i];
+        nan |= values[i] != values[i];
+    }
+    double answer = nan ? NAN : median(sample, m);
+    free(sample);
+    return answer;
+}
+
 static PyObject *py_sample_median(PyObject *self, PyObject *args)
 {
     (void)self;
@@ -1066,27 +1224,9 @@ static PyObject *py_sample_median(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "sample_median: float64 values and max_sample >= 1");
         goto done;
     }
-    Py_ssize_t n = v.len / 8;
-    if (n == 0) {
-        result = PyFloat_FromDouble(NAN);
-        goto done;
-    }
-    Py_ssize_t step = n > max_sample ? (n + max_sample - 1) / max_sample : 1;
-    Py_ssize_t m = (n + step - 1) / step;
-    double *sample = PyMem_Malloc((size_t)m * sizeof(double));
-    if (sample == NULL) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    const double *values = v.buf;
-    int nan = 0;
-    for (Py_ssize_t i = 0, j = 0; i < n; i += step, ++j) {
-        sample[j] = values[i];
-        nan |= values[i] != values[i];
-    }
-    double answer = nan ? NAN : median(sample, m);
-    PyMem_Free(sample);
-    result = PyFloat_FromDouble(answer);
+    int no_memory = 0;
+    double answer = sample_median_of(v.buf, v.len / 8, max_sample, &no_memory);
+    result = no_memory ? PyErr_NoMemory() : PyFloat_FromDouble(answer);
 done:
     PyBuffer_Release(&v);
     return result;
@@ -1334,13 +1474,16 @@ static PyMethodDef methods[] = {
      "normalising(u, v, sample) -> (k, cu, cv): _polynomial._normalising of two float64\n"
      "vectors (any stride)."},
     {"records", py_records, METH_VARARGS,
-     "records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads]) -> int:\n"
-     "polynomial and finish in one pass, x, y, z, reprojection_error written as float32 at\n"
-     "offsets 0-12 of each record of out; returns n, or the first row that needs the general\n"
-     "path. threads (default 1) splits the rows over the worker pool."},
+     "records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads, src, plan,\n"
+     "sample, median]) -> int: polynomial and finish in one pass, x, y, z, reprojection_error\n"
+     "written as float32 at offsets 0-12 of each record of out; returns n, or the first row\n"
+     "that needs the general path. threads (default 1) splits the rows over the worker pool;\n"
+     "src ((N, S) uint8 input records) and plan ((K, 3) int64: source offset, output offset,\n"
+     "size) copy carried fields into each record; with sample > 0, median (one float64) gets\n"
+     "sample_median(error, sample) once every row is done."},
     {"records_start", py_records_start, METH_VARARGS,
      "records_start(<the arguments of records>) -> RecordsJob: the same work on a worker\n"
-     "thread; its wait() returns what records() would."},
+     "thread (threads is ignored); its wait() returns what records() would, median written."},
     {"sample_median", py_sample_median, METH_VARARGS,
      "sample_median(values, max_sample) -> float: np.median of an even sample of at most\n"
      "max_sample of the float64 values (NaN if empty or any NaN in the sample)."},

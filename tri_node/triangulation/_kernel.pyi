@@ -50,6 +50,10 @@ def records(
     error: WriteableBuffer,
     max_pixel: float,
     threads: int = 1,
+    src: ReadableBuffer | None = None,
+    plan: ReadableBuffer | None = None,
+    sample: int = 0,
+    median: WriteableBuffer | None = None,
     /,
 ) -> int: ...
 
@@ -68,6 +72,11 @@ def records_start(
     out: WriteableBuffer,
     error: WriteableBuffer,
     max_pixel: float,
+    threads: int = 1,
+    src: ReadableBuffer | None = None,
+    plan: ReadableBuffer | None = None,
+    sample: int = 0,
+    median: WriteableBuffer | None = None,
     /,
 ) -> RecordsJob: ...
 def sample_median(values: ReadableBuffer, max_sample: int, /) -> float: ...
