@@ -108,6 +108,26 @@ def _attr(obj: object, name: str, owner: str) -> Any:
         raise PointCloudError(f"{owner} ({type(obj).__name__}) has no attribute {name!r}") from err
 
 
+@dataclasses.dataclass(frozen=True, slots=True)
+class CloudField:
+    """One ``sensor_msgs/PointField`` as ``parse_cloud`` reads it (immutable)."""
+
+    name: str
+    offset: int
+    datatype: int
+    count: int
+
+    def __repr__(self) -> str:
+        return (
+            f"PointField(name={self.name!r}, offset={self.offset}, datatype={self.datatype}, "
+            f"count={self.count})"
+        )
+
+
+#: The layout of the last fields given as a tuple of CloudField (``parse_cloud`` hands out
+#: the same tuple for a repeated layout): ``(fields, is_bigendian, point_step, dtype)``.
+_last_parsed: tuple[tuple[CloudField, ...], bool, int, np.dtype[np.void]] | None = None
+
 #: Point layouts already built, by :func:`_layout_key`; a stream repeats one layout.
 _DTYPE_CACHE: dict[tuple[Any, ...], np.dtype[np.void]] = {}
 _DTYPE_CACHE_SIZE: Final = 64
@@ -135,6 +155,14 @@ _chain: Final = itertools.chain.from_iterable
 
 def _point_dtype(fields: object, *, is_bigendian: bool, point_step: int) -> np.dtype[np.void]:
     """Return the structured dtype of one point of the message, cached per layout."""
+    global _last_parsed
+    last = _last_parsed
+    if last is not None and fields is last[0] and (is_bigendian, point_step) == last[1:3]:
+        return last[3]  # the same immutable fields as the last time
+    if type(fields) is tuple and all(type(f) is CloudField for f in fields):
+        dtype = _point_dtype(list(fields), is_bigendian=is_bigendian, point_step=point_step)
+        _last_parsed = (fields, is_bigendian, point_step, dtype)
+        return dtype
     try:
         fields = list(fields)  # type: ignore[call-overload]  # once: it may be an iterator
     except TypeError:

@@ -20,7 +20,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from msg_adapters._point_cloud import _native_layout, has_nan
+from msg_adapters._point_cloud import CloudField, _native_layout, has_nan
 from msg_adapters.errors import PointCloudError
 
 __all__ = ["CloudField", "CloudView", "SerializedCloud", "parse_cloud"]
@@ -256,24 +256,6 @@ class _Header:
 
     def __repr__(self) -> str:
         return f"Header(stamp={self.stamp!r}, frame_id={self.frame_id!r})"
-
-
-class CloudField:
-    """One ``sensor_msgs/PointField`` of a :class:`CloudView` (read-only)."""
-
-    __slots__ = ("count", "datatype", "name", "offset")
-
-    def __init__(self, name: str, offset: int, datatype: int, count: int) -> None:
-        self.name = name
-        self.offset = offset
-        self.datatype = datatype
-        self.count = count
-
-    def __repr__(self) -> str:
-        return (
-            f"PointField(name={self.name!r}, offset={self.offset}, datatype={self.datatype}, "
-            f"count={self.count})"
-        )
 
 
 class CloudView:

@@ -174,3 +174,24 @@ def test_bad_bytes_say_what_is_wrong(data: bytes, needle: str) -> None:
 def test_up_to_three_bytes_of_padding_may_follow_the_message() -> None:
     for pad in range(4):
         assert parse_cloud(_small() + b"\0" * pad).width == 3
+
+
+def test_the_layout_of_parsed_fields_is_reused_only_for_the_same_layout() -> None:
+    import dataclasses
+
+    a = np.zeros(2, dtype=[("x", "<f4"), ("y", "<f4")])
+    b = np.zeros(2, dtype=[("x", "<f4"), ("y", "<f8")])
+    views = [parse_cloud(_serialise(p, stamp=0, frame_id="f", little=True)) for p in (a, a, b)]
+    assert views[0].fields is views[1].fields  # one layout, one tuple: its dtype is kept
+    assert read_points(views[1]).dtype == a.dtype
+    assert read_points(views[2]).dtype == b.dtype
+    assert read_points(views[0]).dtype == a.dtype
+    # The same fields tuple with another point_step or byte order is another layout.
+    v = views[0]
+    wider = CloudView(v.header, 1, 2, v.fields, False, 12, 24, memoryview(bytes(24)), True)
+    assert read_points(wider).dtype.itemsize == 12
+    big = CloudView(v.header, 1, 2, v.fields, True, 8, 16, memoryview(bytes(16)), True)
+    assert read_points(big).dtype["x"].byteorder == ">"
+    assert read_points(v).dtype == a.dtype
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        v.fields[0].offset = 4  # type: ignore[misc]
