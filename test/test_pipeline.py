@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import cv2
@@ -942,3 +943,36 @@ def test_process_stream_holds_back_at_most_stream_frames_and_stream_lag_items() 
         else:
             assert result == f"message {tag}"
     assert seen == list(range(200))
+
+
+def test_a_repeated_calibration_is_read_once_and_a_changed_one_again() -> None:
+    from tri_node import bagio
+
+    scene = demo_scene(np.random.default_rng(31), n=20, sigma=0.5)
+    decoder = bagio.StampedDecoder()
+    assembler: FrameAssembler[Any] = FrameAssembler(PipelineConfig())
+    P1_moved = scene.P1.copy()
+    P1_moved[0, 3] -= 0.05
+    frames = []
+    for k, right in enumerate([scene.P1, scene.P1, P1_moved, P1_moved]):
+        stamp = S0 + k
+        for camera, P, topic in ((LEFT, scene.P0, "/left"), (RIGHT, right, "/right")):
+            info = bagio.camera_info(P, stamp=stamp, frame_id="cam", width=640, height=480)
+            data = bagio.typestore().serialize_cdr(info, bagio.CAMERA_INFO)
+            message = bagio.BagMessage(topic, bagio.CAMERA_INFO, stamp, bytes(data))
+            assembler.add_camera_info(camera, stamp, decoder.decode(message))
+        (frame,) = assembler.add_matches(stamp, matches(scene.x0, scene.x1)).frames
+        frames.append(frame)
+    assert [f.P0 is frames[0].P0 for f in frames] == [True] * 4  # read once
+    assert [f.P1 is frames[0].P1 for f in frames] == [True, True, False, False]
+    assert frames[3].P1 is frames[2].P1
+    np.testing.assert_array_equal(frames[2].P1, P1_moved)
+    assert not frames[0].P0.flags.writeable  # shared by frames: read-only
+    # A message whose p is a writable array (rclpy's, a hand-made one) is read every time.
+    hand = SimpleNamespace(p=scene.P0.ravel().copy(), header=SimpleNamespace(frame_id="cam"))
+    assembler.add_camera_info(LEFT, S0 + 10, hand)
+    first = assembler._latest[LEFT]
+    hand.p[3] = 0.5
+    assembler.add_camera_info(LEFT, S0 + 11, hand)
+    assert first is not None and assembler._latest[LEFT] is not None
+    assert assembler._latest[LEFT].P[0, 3] == 0.5 != first.P[0, 3]  # type: ignore[union-attr]

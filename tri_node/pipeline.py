@@ -618,7 +618,10 @@ class FrameAssembler(Generic[M]):
         store = self._cameras[camera]
         reports: list[Report] = []
         try:
-            P: FloatArray | None = projection_from_camera_info(info)
+            P: FloatArray | None = self._same_projection(camera, info)
+            if P is None:
+                P = projection_from_camera_info(info)
+                P.flags.writeable = False  # frames may share it (see _same_projection)
             entry = _CameraEntry(stamp_ns, P, info)
             self._latest[camera] = entry
         except AdapterError as err:
@@ -644,6 +647,25 @@ class FrameAssembler(Generic[M]):
         if not self._pending and not reports:  # the usual camera_info: ahead of its matches
             return _NOTHING
         return self._resolve(reports)
+
+    def _same_projection(self, camera: Camera, info: Any) -> FloatArray | None:
+        """Return the last good P of ``camera`` if ``info`` holds the very same ``p`` array.
+
+        Only for an array that views an immutable ``bytes`` object (a deserialised message's):
+        it cannot have changed, so it need not be read and checked again.
+        ``bagio.StampedDecoder`` hands out a repeated calibration with the same arrays.
+        """
+        last = self._latest[camera]
+        if last is None or last.info is None:
+            return None
+        raw = getattr(info, "p", None)
+        if (
+            isinstance(raw, np.ndarray)
+            and isinstance(raw.base, bytes)
+            and raw is getattr(last.info, "p", None)
+        ):
+            return last.P
+        return None
 
     def add_matches(self, stamp_ns: int, matches: M, *, frame_id: str = "") -> Assembly[M]:
         """Add a matches message; it becomes a frame as soon as both cameras are known.
