@@ -14,13 +14,12 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from test_msg_adapters_wire import random_points, typestore
+from test_msg_adapters_wire import random_points, rosbags_bytes, typestore
 
 from msg_adapters import (
     CloudView,
     PointCloudError,
     SerializedCloud,
-    create_cloud,
     parse_cloud,
     read_matches,
     read_points,
@@ -30,21 +29,7 @@ from msg_adapters import (
 def _serialise(
     points: NDArray[np.void], *, stamp: int, frame_id: str, little: bool, dense: bool = True
 ) -> bytes:
-    types = typestore().types
-    sec, nanosec = divmod(stamp, 1_000_000_000)
-    header = types["std_msgs/msg/Header"](
-        stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
-    )
-    msg = create_cloud(
-        header,
-        points,
-        msg_class=types["sensor_msgs/msg/PointCloud2"],
-        field_class=types["sensor_msgs/msg/PointField"],
-        is_dense=dense,
-    )
-    return bytes(
-        typestore().serialize_cdr(msg, "sensor_msgs/msg/PointCloud2", little_endian=little)
-    )
+    return rosbags_bytes(stamp, frame_id, points, dense, little)
 
 
 def _assert_same(view: CloudView, reference: Any) -> None:

@@ -33,7 +33,10 @@ def typestore() -> Typestore:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-def rosbags_bytes(stamp: int, frame_id: str, points: NDArray[np.void], is_dense: bool) -> bytes:
+def rosbags_bytes(
+    stamp: int, frame_id: str, points: NDArray[np.void], is_dense: bool, little: bool = True
+) -> bytes:
+    """Serialise a cloud with rosbags (the reference), in either CDR byte order."""
     types = typestore().types
     sec, nanosec = divmod(stamp, 1_000_000_000)
     header = types["std_msgs/msg/Header"](
@@ -46,7 +49,9 @@ def rosbags_bytes(stamp: int, frame_id: str, points: NDArray[np.void], is_dense:
         field_class=types["sensor_msgs/msg/PointField"],
         is_dense=is_dense,
     )
-    return bytes(typestore().serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+    return bytes(
+        typestore().serialize_cdr(msg, "sensor_msgs/msg/PointCloud2", little_endian=little)
+    )
 
 
 def rclpy_message(stamp: int, frame_id: str, points: NDArray[np.void], is_dense: bool) -> Any:
