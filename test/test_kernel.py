@@ -461,9 +461,17 @@ def test_a_job_started_before_fork_finishes_in_the_child() -> None:
     reference_out, reference_error = np.zeros_like(out), np.zeros_like(error)
     _kernel.records(*arguments, reference_out, reference_error, 1e12)
     job = _kernel.records_start(*arguments, out, error, 1e12)
+    # And one that carries fields and takes the median, whose last block may be in flight.
+    source, carried, src, plan = _carry_case(50_000)
+    median, carried_error = np.full(1, -1.0), np.zeros_like(error)
+    extras = (1, src, plan, 1024, median)
+    job2 = _kernel.records_start(*arguments, carried, carried_error, 1e12, *extras)
+    expected_median = _kernel.sample_median(reference_error, 1024)
     pid = os.fork()
     if pid == 0:  # the child: the pool's workers did not come along
         ok = job.wait() == 50_000 and out.tobytes() == reference_out.tobytes()
+        ok = ok and job2.wait() == 50_000 and median[0] == expected_median
+        ok = ok and np.array_equal(carried["id"], source["id"])
         fresh = _kernel.records_start(*arguments, np.zeros_like(out), np.zeros_like(error), 1e12)
         ok = ok and fresh.wait() == 50_000
         with _accel.use_threads(2):
@@ -471,6 +479,8 @@ def test_a_job_started_before_fork_finishes_in_the_child() -> None:
         os._exit(0 if ok else 1)
     assert job.wait() == 50_000
     assert out.tobytes() == reference_out.tobytes()
+    assert job2.wait() == 50_000 and median[0] == expected_median
+    assert np.array_equal(carried["id"], source["id"])
     _, status = os.waitpid(pid, 0)
     assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
 
