@@ -1243,11 +1243,12 @@ def _start_frame(
     extra = matches.extra
     extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
     dtype, dropped, scanned = _output_layout(extra_dtype, config.publish_covariance)
-    # The fast path writes its records into the message (unless the kernel is off).
-    in_place = serialized and _accel.enabled() and _fast_applies(x0, config)
-    wire = _wire_for(frame, dtype, n) if in_place else None
-    carry = _carry(extra, extra_dtype, dtype, dropped)
-    median = np.empty(1)
+    # The fast path writes its records into the message (unless the kernel is off), with the
+    # carried fields and the median; the general path needs neither.
+    fast_kernel = _accel.enabled() and _fast_applies(x0, config)
+    wire = _wire_for(frame, dtype, n) if serialized and fast_kernel else None
+    carry = _carry(extra, extra_dtype, dtype, dropped) if fast_kernel else None
+    median = np.empty(1) if fast_kernel else None
     fast = _fast_frame(
         frame, x0, x1, dtype, config, background=background, wire=wire, carry=carry, median=median
     )
