@@ -303,6 +303,37 @@ def test_records_carry_fields_and_take_the_median_like_numpy(job: bool, bad: int
         assert median[0] == -1.0  # not every row done: no median
 
 
+@pytest.mark.parametrize("job", [False, True])
+@pytest.mark.parametrize("bad", [None, 700])
+def test_records_write_the_errors_packed_as_the_records_hold_them(
+    job: bool, bad: int | None
+) -> None:
+    from tri_node.triangulation import _kernel
+
+    n = 1500
+    arguments, out, error = _records_case(n, 4, bad)
+    packed = np.full(n, -1.0, dtype=np.float32)
+    call = _kernel.records_start if job else _kernel.records
+    answer = call(*arguments, out, error, 1e12, 1, None, None, 0, None, packed)
+    rows = answer.wait() if job else answer
+    assert rows == (n if bad is None else bad)
+    done = n if bad is None else bad - bad % 128  # whole chunks before the bad one are final
+    field = out.view(np.float32).reshape(n, -1)[:, 3]  # reprojection_error, offset 12
+    assert packed[:done].tobytes() == field[:done].tobytes()
+    assert np.array_equal(packed[:done], error[:done].astype(np.float32))
+    plain = np.zeros_like(out)
+    _kernel.records(*arguments, plain, np.empty(n), 1e12)
+    assert plain.tobytes()[: done * out.itemsize] == out.tobytes()[: done * out.itemsize]
+    strided = np.zeros(2 * n, np.float32)[::2]
+    for wrong in (np.zeros(n, np.float64), np.zeros(n - 1, np.float32), strided):
+        with pytest.raises((ValueError, BufferError)):
+            call(*arguments, out, error, 1e12, 1, None, None, 0, None, wrong)
+    read_only = np.zeros(n, np.float32)
+    read_only.flags.writeable = False
+    with pytest.raises((ValueError, BufferError)):
+        call(*arguments, out, error, 1e12, 1, None, None, 0, None, read_only)
+
+
 def test_carry_plan_refuses_fields_a_byte_copy_would_not_convert() -> None:
     source = np.dtype([("id", ">u4"), ("k", "<u2")])
     points = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("e", "f4")]
@@ -642,3 +673,71 @@ def test_sample_median_is_the_pipelines_numpy_median_bit_for_bit() -> None:
         got = _accel.sample_median(values, MEDIAN_SAMPLE)
         assert (math.isnan(got) and math.isnan(expected)) or got == expected, (n, got, expected)
         assert math.isnan(expected) or np.float64(got).tobytes() == np.float64(expected).tobytes()
+
+
+def _median_parts_cases() -> Iterator[tuple[str, list[NDArray[np.float32]]]]:
+    rng = np.random.default_rng(31)
+
+    def split(values: NDArray[np.float32], sizes: Iterator[int]) -> list[NDArray[np.float32]]:
+        parts, start = [], 0
+        for size in sizes:
+            parts.append(np.ascontiguousarray(values[start : start + size]))
+            start += size
+        parts.append(np.ascontiguousarray(values[start:]))
+        return parts
+
+    yield "empty", []
+    yield "empty parts", [np.zeros(0, np.float32)] * 3
+    yield "one value", [np.array([2.5], np.float32)]
+    one, none, four = (np.array(v, np.float32) for v in ([1.0], [], [4.0]))
+    yield "two values", [one, none, four]
+    for m in (3, 4, 17, 1000, 70_001, 300_000):
+        values = (rng.random(m) * 3).astype(np.float32)
+        yield f"uniform {m}", split(values, iter(rng.integers(0, 5000, 400)))
+    values = rng.lognormal(0, 2, 200_000).astype(np.float32)
+    values[::7] *= -1.0
+    values[::11] = np.inf
+    values[5::13] = -np.inf
+    yield "signs and infinities", split(values, iter([1] * 50 + [3000] * 200))
+    yield "all equal", split(np.full(150_001, 0.75, np.float32), iter([7000] * 30))
+    ties = rng.integers(0, 4, 250_000).astype(np.float32)  # a quarter of the values at the median
+    yield "many ties", split(ties, iter([999] * 300))
+    # The values the sample sees (every step-th of the concatenation) are all far from the
+    # middle: the bracket misses and everything is collected.
+    fooled = np.zeros(200_000, np.float32)
+    step = 200_000 // 65536
+    fooled[::step] = 1e30
+    fooled[: 200_000 // 2] -= 1.0
+    yield "sample fooled", split(fooled, iter([50_000] * 3))
+    with_nan = (rng.random(100_000)).astype(np.float32)
+    with_nan[77_777] = np.nan
+    yield "a NaN", split(with_nan, iter([10_000] * 9))
+    zeros = np.zeros(10_001, np.float32)
+    zeros[::2] = -0.0
+    yield "signed zeros", [zeros]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_median_of_parts_is_numpys_median_of_the_concatenation(threads: int) -> None:
+    from tri_node.pipeline import median_of
+    from tri_node.triangulation import _kernel
+
+    for name, parts in _median_parts_cases():
+        joined = np.concatenate(parts) if parts else np.zeros(0, np.float32)
+        expected = float(np.median(joined)) if joined.size else math.nan
+        got = _kernel.median_of_parts(parts, threads)
+        if math.isnan(expected):
+            assert math.isnan(got), name
+        else:
+            assert got == expected, (name, got, expected)
+            assert got == median_of(joined), name
+
+
+def test_median_of_parts_refuses_what_is_not_float32_vectors() -> None:
+    from tri_node.triangulation import _kernel
+
+    for bad in ([np.zeros(3)], [np.zeros((2, 2), np.float32)], [np.zeros(6, np.float32)[::2]], [3]):
+        with pytest.raises((ValueError, TypeError, BufferError)):
+            _kernel.median_of_parts(bad)
+    with pytest.raises(TypeError):
+        _kernel.median_of_parts(5)

@@ -718,14 +718,27 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
         calls.append(real(*args, **kwargs))
         return calls[-1]
 
+    usual: list[int] = []
+    real_usual = pipeline._finish_usual
+
+    def spy_usual(*args: Any) -> Any:
+        usual.append(1)
+        return real_usual(*args)
+
     monkeypatch.setattr(pipeline, "triangulate_records", spy)
+    monkeypatch.setattr(pipeline, "_finish_usual", spy_usual)
     fast = process_frame(f, config)
     monkeypatch.setattr(pipeline, "triangulate_records", lambda *args, **kwargs: False)
     general = process_frame(f, config)
-    # The fast path takes the frame exactly when every point is valid before the filters.
+    # The fast path takes the frame exactly when every point is valid before the filters;
+    # its short finish when, besides, no filter is on and nothing is left to numpy.
     from tri_node.triangulation import _accel
 
     assert calls == [bad_row is None and _accel.enabled()]
+    if calls[0] and not max_error and not with_extra:
+        assert usual == [1]
+    elif not calls[0]:
+        assert usual == []
     assert fast.points.dtype == general.points.dtype
     assert fast.points.tobytes() == general.points.tobytes()
     assert np.array_equal(fast.valid, general.valid)
@@ -791,6 +804,36 @@ def _outputs_equal(a: Any, b: Any) -> bool:
         and (a.stamp_ns, a.frame_id, a.is_dense, a.stats, a.reports)
         == (b.stamp_ns, b.frame_id, b.is_dense, b.stats, b.reports)
     )
+
+
+def test_process_stream_packs_the_errors_of_frames_the_kernel_did_whole() -> None:
+    from tri_node.pipeline import process_stream
+    from tri_node.triangulation import _accel
+
+    rng = np.random.default_rng(23)
+    items: list[tuple[int, Any]] = []
+    for k in range(6):
+        scene = demo_scene(rng, n=400 + 50 * k, sigma=0.5)
+        x0 = scene.x0.copy()
+        if k == 2:  # a NaN match: the general path, nothing packed
+            x0[7, 1] = np.nan
+        extra = np.zeros(x0.shape[0], dtype=[("id", "<u4")])
+        f = Frame(S0 + k, scene.P0, scene.P1, "cam", matches(x0, scene.x1, extra), (None, None))
+        items.append((k, f))
+    for config in (PipelineConfig(), PipelineConfig(max_reprojection_error=0.6)):
+        for packed in (False, True):
+            results = list(process_stream(iter(items), config, packed_errors=packed))
+            for (k, _), (_, out) in zip(items, results, strict=True):
+                whole = packed and _accel.enabled() and k != 2
+                if config.max_reprojection_error:  # points dropped: not the whole frame
+                    whole = whole and out.stats.n_valid == out.stats.n_matches
+                if not whole:
+                    assert out.valid_errors is None
+                    continue
+                assert out.valid_errors is not None
+                assert out.valid_errors.dtype == np.float32 and out.valid_errors.flags.c_contiguous
+                expected = out.points["reprojection_error"][out.valid]
+                assert out.valid_errors.tobytes() == expected.tobytes()
 
 
 def test_process_stream_keeps_the_order_and_gives_process_frames_answers(

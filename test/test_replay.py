@@ -220,6 +220,32 @@ def test_summary_counts_and_medians_match_a_direct_computation() -> None:
             assert np.isnan(summary.median_depth_error)
 
 
+def test_summary_keeps_only_the_latest_cloud_of_a_stamp_across_buffer_growth() -> None:
+    # The builder keeps every frame's valid errors in one growing buffer: a cloud that
+    # replaces an earlier one of its stamp must take the earlier errors out of the median,
+    # growth (past the first 1,024 slots) and a float64 cloud among float32 ones must keep
+    # every value, and a summary must not disturb the next one.
+    rng = np.random.default_rng(11)
+    layout = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("reprojection_error", "<f4")]
+    evaluation = replay.EvaluationBuilder(compare=False)
+    kept: dict[int, np.ndarray] = {}
+    for step, (stamp, size) in enumerate(((0, 900), (1, 700), (0, 5), (2, 3000), (1, 1))):
+        dtype = layout if step != 3 else [(n, "<f8") for n, _ in layout]
+        cloud = np.zeros(size, dtype=dtype)
+        cloud["reprojection_error"] = rng.random(size) + 10.0 * stamp + step
+        cloud["z"][::4] = np.nan
+        evaluation.add_output(stamp, cloud, n_matches=size)
+        valid = cloud[np.isfinite(cloud["z"])]["reprojection_error"]
+        kept[stamp] = valid.astype(np.float64)
+        summary, again = evaluation.summary(), evaluation.summary()  # a summary changes nothing
+        assert again.median_reprojection_error == summary.median_reprojection_error
+        assert (again.valid, again.points) == (summary.valid, summary.points)
+        expected = np.concatenate(list(kept.values()))
+        assert summary.median_reprojection_error == pytest.approx(float(np.median(expected)))
+        assert summary.valid == expected.shape[0]
+        assert summary.frames == len(kept)
+
+
 # --------------------------------------------------------------------------------------------
 # Broken bags and refusals
 # --------------------------------------------------------------------------------------------

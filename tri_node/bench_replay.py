@@ -228,17 +228,23 @@ def without_triangulation() -> Iterator[None]:
     first: list[FrameOutput] = []
 
     def start(
-        frame: Frame[Any], config: PipelineConfig, *, background: bool, serialized: bool = False
+        frame: Frame[Any],
+        config: PipelineConfig,
+        *,
+        background: bool,
+        serialized: bool = False,
+        packed_errors: bool = False,
     ) -> Any:
-        return frame, serialized  # no work: the frame stands for itself until it is collected
+        # No work: the frame stands for itself until it is collected.
+        return frame, serialized, packed_errors
 
     def collect(entry: tuple[Any, Any], config: PipelineConfig) -> tuple[Any, Any]:
         tag, item = entry
-        if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], Frame)):
+        if not (isinstance(item, tuple) and len(item) == 3 and isinstance(item[0], Frame)):
             return entry
-        frame, serialized = item
+        frame, serialized, packed_errors = item
         if not first:
-            started = real_start(frame, config, background=False)
+            started = real_start(frame, config, background=False, packed_errors=packed_errors)
             first.append(real_collect((tag, started), config)[1])
         output = first[0]
         if isinstance(output, FrameError):

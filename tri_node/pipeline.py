@@ -104,9 +104,10 @@ MEDIAN_SAMPLE = 1024
 #: :func:`process_stream` finishes a frame at the latest this many items after it.
 STREAM_LAG = 16
 #: :func:`process_stream` keeps at most this many frames in flight (started, not finished): a
-#: frame's kernel is queued behind the previous one's, so the worker thread is never idle
-#: when the caller comes to collect, and the caller rarely waits (or helps) for it.
-STREAM_FRAMES = 2
+#: frame's kernel is queued behind the previous ones', so the worker thread is never idle
+#: when the caller comes to collect, and the caller rarely waits (or helps) for it. Four, not
+#: two: a worker that is late now and then (a shared machine) still has frames in hand.
+STREAM_FRAMES = 4
 #: Covariance fields appended when ``publish_covariance`` is set (world units squared).
 COVARIANCE_FIELDS: tuple[str, ...] = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _COVARIANCE_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -986,7 +987,8 @@ class FrameOutput:
         Fields of :func:`output_dtype`: x, y, z (world units, the cameras' frame),
         reprojection_error (pixels), optional covariance, then the carried-through fields.
     valid : ndarray of bool, shape (M,)
-        Which published points are valid (all True unless ``keep_invalid``).
+        Which published points are valid (all True unless ``keep_invalid``). Read-only when
+        every point is valid (one array shared by such frames of a size).
     is_dense : bool
         True exactly when no floating-point field of ``points`` holds a NaN.
     stats : FrameStats
@@ -999,6 +1001,10 @@ class FrameOutput:
         as a serialised ``sensor_msgs/PointCloud2`` (header from ``stamp_ns`` and
         ``frame_id``, ``is_dense``), whose records ``points`` views when the fast path wrote
         them in place (then nothing was copied to pack the message); else None.
+    valid_errors : ndarray of float32, shape (n_valid,), or None
+        With ``packed_errors=True`` (:func:`process_stream`), for a frame the fast path did
+        with every point valid and published: ``points["reprojection_error"]`` packed (the
+        kernel wrote both), for a caller that keeps the errors; else None.
     """
 
     stamp_ns: int
@@ -1009,10 +1015,13 @@ class FrameOutput:
     stats: FrameStats
     reports: tuple[Report, ...]
     serialized: SerializedCloud | None = None
+    valid_errors: NDArray[np.float32] | None = None
 
 
 #: Output fields that hold finite values wherever a point is valid (never scanned for NaN).
 _FINITE_FIELDS = frozenset(("x", "y", "z"))
+#: The fields scanned for NaN when nothing floating-point is carried.
+_ERROR_ONLY = ("reprojection_error",)
 
 
 def output_dtype(
@@ -1113,7 +1122,11 @@ def process_frame(
 
 
 def process_stream(
-    items: Iterable[tuple[T, Any]], config: PipelineConfig, *, serialized: bool = False
+    items: Iterable[tuple[T, Any]],
+    config: PipelineConfig,
+    *,
+    serialized: bool = False,
+    packed_errors: bool = False,
 ) -> Iterator[tuple[T, Any]]:
     """Process the frames of a stream in order, each one's kernel overlapping the caller's work.
 
@@ -1135,6 +1148,9 @@ def process_stream(
         Method and filters.
     serialized : bool, optional
         As for :func:`process_frame`.
+    packed_errors : bool, optional
+        Have the fast path's kernel also write each frame's errors packed
+        (``FrameOutput.valid_errors``), off the caller's thread.
 
     Yields
     ------
@@ -1149,7 +1165,13 @@ def process_stream(
         if isinstance(item, Frame):
             started: _Started | FrameError
             try:
-                started = _start_frame(item, config, background=True, serialized=serialized)
+                started = _start_frame(
+                    item,
+                    config,
+                    background=True,
+                    serialized=serialized,
+                    packed_errors=packed_errors,
+                )
             except FrameError as err:
                 started = err
             waiting.append((tag, started, True))
@@ -1207,17 +1229,25 @@ class _Started:
     #: where it writes the errors' sample median (every row done), if it does.
     carried: bool = False
     median: FloatArray | None = None
+    #: The errors as float32, packed, if the kernel writes them too.
+    error32: NDArray[np.float32] | None = None
 
 
 def _start_frame(
-    frame: Frame[Any], config: PipelineConfig, *, background: bool, serialized: bool = False
+    frame: Frame[Any],
+    config: PipelineConfig,
+    *,
+    background: bool,
+    serialized: bool = False,
+    packed_errors: bool = False,
 ) -> _Started:
     """Run the first half of :func:`process_frame`: checks, layout, the fast path's kernel.
 
     With ``background`` the kernel runs on a worker thread and :func:`_finish_frame` waits for
     it; else it runs here. With ``serialized`` the fast path's records are allocated inside the
-    output message. Raises the FrameErrors of the checks (too many matches, undistortion, a
-    frame_id the message cannot carry).
+    output message; with ``packed_errors`` the kernel writes the errors packed as well. Raises
+    the FrameErrors of the checks (too many matches, undistortion, a frame_id the message
+    cannot carry).
     """
     stamp = frame.stamp_ns
     matches = cast(MatchesLike, frame.matches)
@@ -1249,8 +1279,18 @@ def _start_frame(
     wire = _wire_for(frame, dtype, n) if serialized and fast_kernel else None
     carry = _carry(extra, extra_dtype, dtype, dropped) if fast_kernel else None
     median = np.empty(1) if fast_kernel else None
+    error32 = np.empty(n, dtype=np.float32) if fast_kernel and packed_errors else None
     fast = _fast_frame(
-        frame, x0, x1, dtype, config, background=background, wire=wire, carry=carry, median=median
+        frame,
+        x0,
+        x1,
+        dtype,
+        config,
+        background=background,
+        wire=wire,
+        carry=carry,
+        median=median,
+        error32=error32,
     )
     return _Started(
         frame,
@@ -1266,6 +1306,7 @@ def _start_frame(
         wire,
         carry is not None,
         median,
+        error32,
     )
 
 
@@ -1299,6 +1340,52 @@ def _carry_plan(
 
 def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
     """Run the second half of :func:`process_frame` (the general path if the fast one failed)."""
+    fast_frame = started.fast
+    if (
+        fast_frame is not None
+        and config.max_reprojection_error <= 0
+        and started.median is not None
+        and started.scanned == _ERROR_ONLY  # the fast path's errors are finite
+        and not started.dropped
+        and (started.carried or started.extra_dtype is None)
+    ):
+        # The usual frame: no filter, nothing carried by numpy, no field to scan for NaN.
+        # Only the kernel's answer decides; the general code below gives the same output.
+        records, _, answer = fast_frame
+        if answer if isinstance(answer, bool) else answer.wait():
+            return _finish_usual(started, records)
+        started.fast = (records, fast_frame[1], False)  # the general path, which says why
+    return _finish_any(started, config)
+
+
+def _finish_usual(started: _Started, out: NDArray[np.void]) -> FrameOutput:
+    """:func:`_finish_frame` of a fast frame whose every point is valid and published."""
+    frame = started.frame
+    n = out.shape[0]
+    assert started.median is not None
+    median = float(started.median[0])
+    wire = None
+    if started.serialized:
+        wire = started.wire
+        if wire is not None and out is wire.points:
+            wire.is_dense = True
+        else:
+            wire = _wire_for(frame, started.dtype, out, is_dense=True)
+    return FrameOutput(
+        frame.stamp_ns,
+        frame.frame_id,
+        out,
+        _all_valid(n),
+        True,
+        FrameStats(n, n, n, 0, 0, 0, 0, median),
+        (),
+        wire,
+        started.error32,
+    )
+
+
+def _finish_any(started: _Started, config: PipelineConfig) -> FrameOutput:
+    """:func:`_finish_frame` in general."""
     frame, x0, x1 = started.frame, started.x0, started.x1
     extra, extra_dtype, dtype = started.extra, started.extra_dtype, started.dtype
     dropped, scanned = started.dropped, started.scanned
@@ -1311,7 +1398,7 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
             fast = records, errors
     if fast is not None:  # every point valid before the filters (the usual frame)
         out, error = fast
-        valid = np.ones(n, dtype=bool)
+        valid = _all_valid(n)
         n_finite, n_behind = n, 0
         n_high_error = 0
         if config.max_reprojection_error > 0:
@@ -1458,7 +1545,22 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
         stats=stats,
         reports=tuple(reports),
         serialized=wire,
+        valid_errors=started.error32 if fast is not None and n_valid == n else None,
     )
+
+
+def _all_valid(n: int) -> NDArray[np.bool_]:
+    """Return a read-only (n,) array of True: ``valid`` of a frame whose points all are."""
+    global _ALL_VALID
+    mask = _ALL_VALID
+    if mask.shape[0] != n:
+        mask = np.ones(n, dtype=bool)
+        mask.flags.writeable = False
+        _ALL_VALID = mask
+    return mask
+
+
+_ALL_VALID: NDArray[np.bool_] = np.ones(0, dtype=bool)
 
 
 def _wire_for(
@@ -1504,6 +1606,7 @@ def _fast_frame(
     wire: SerializedCloud | None = None,
     carry: _accel.Carry | None = None,
     median: FloatArray | None = None,
+    error32: NDArray[np.float32] | None = None,
 ) -> tuple[NDArray[np.void], NDArray[np.float64], bool | RecordsJob] | None:
     """Start the fast path of a frame: output records, float64 errors and the kernel's answer.
 
@@ -1514,7 +1617,7 @@ def _fast_frame(
     path handles the frame (and reports why). With ``wire`` the records are its points; with
     ``carry`` the kernel copies the carried fields into them too; with ``median`` it writes
     the errors' median (over ``MEDIAN_SAMPLE`` of them) into ``median[0]`` when every row is
-    done.
+    done; with ``error32`` it writes the errors there as float32 too.
     """
     if not _fast_applies(x0, config):
         return None
@@ -1523,10 +1626,12 @@ def _fast_frame(
     error = np.empty(n)
     wanted: _accel.Median | None = None if median is None else (MEDIAN_SAMPLE, median)
     if background:
-        job = start_records(frame.P0, frame.P1, x0, x1, out, error, carry=carry, median=wanted)
+        job = start_records(
+            frame.P0, frame.P1, x0, x1, out, error, carry=carry, median=wanted, error32=error32
+        )
         return None if job is None else (out, error, job)
     if not triangulate_records(
-        frame.P0, frame.P1, x0, x1, out, error, carry=carry, median=wanted
+        frame.P0, frame.P1, x0, x1, out, error, carry=carry, median=wanted, error32=error32
     ):
         return None
     return out, error, True
@@ -1570,17 +1675,23 @@ def _median_error(errors: NDArray[np.floating]) -> float:
     return median_of(errors)
 
 
-def median_of(values: NDArray[np.floating]) -> float:
+def median_of(values: NDArray[np.floating], *, overwrite: bool = False) -> float:
     """``np.median`` of a 1-D array (NaN if it is empty or holds a NaN), with one partition.
 
     numpy partitions once per requested index, and a second partition of a large array costs
     several times the first; the lower middle of an even count is the maximum of the lower half.
+    With ``overwrite`` a writable ``values`` is partitioned in place (its order is lost), which
+    spares the copy of a large array.
     """
     m = values.shape[0]
     if m == 0:
         return math.nan
     half = m // 2
-    part = np.partition(values, half)
+    if overwrite and values.flags.writeable:
+        values.partition(half)
+        part = values
+    else:
+        part = np.partition(values, half)
     if np.isnan(part[-1]):  # NaN sorts last
         return math.nan
     if m % 2:

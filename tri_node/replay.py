@@ -55,7 +55,7 @@ from tri_node.pipeline import (
     read_frame_matches,
     stamp_to_ns,
 )
-from tri_node.triangulation import METHODS
+from tri_node.triangulation import METHODS, _accel
 
 __all__ = [
     "CAMERA_TOPICS",
@@ -190,6 +190,7 @@ class EvaluationBuilder:
         *,
         n_matches: int,
         valid: NDArray[np.bool_] | None = None,
+        valid_errors: NDArray[np.floating] | None = None,
     ) -> None:
         """Add one output cloud.
 
@@ -205,13 +206,19 @@ class EvaluationBuilder:
         valid : ndarray of bool, shape (M,), optional
             Which points are valid, if known (``FrameOutput.valid``); else a point is valid
             where x, y and z are finite.
+        valid_errors : ndarray, shape (n_valid,), optional
+            ``points["reprojection_error"][valid]`` if the caller has it packed
+            (``FrameOutput.valid_errors``): kept as it is (do not change it), no copy.
         """
         names = points.dtype.names or ()
         if valid is None:
             valid = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
         n_valid = int(np.count_nonzero(valid))
         error = points["reprojection_error"]
-        valid_error = error.copy() if n_valid == valid.shape[0] else error[valid]
+        if valid_errors is not None and valid_errors.shape == (n_valid,):
+            valid_error = valid_errors
+        else:
+            valid_error = error.copy() if n_valid == valid.shape[0] else error[valid]
         kept = None
         if self._compare and "id" in names:
             kept = _columns(points, ("x", "y", "z", "id"))
@@ -272,20 +279,29 @@ class EvaluationBuilder:
             return np.zeros(0), np.zeros(0)
         return np.concatenate(e3), np.concatenate(ez)
 
+    def _median_reprojection_error(self) -> float:
+        """Return the median of every kept valid error (``np.median`` of their concatenation)."""
+        parts = [f.valid_error for f in self._outputs.values()]
+        if _accel.enabled() and all(
+            p.dtype == np.float32 and p.ndim == 1 and p.flags.c_contiguous for p in parts
+        ):
+            return _accel.median_of_parts(parts)  # the same number, without the copy
+        reproj = np.concatenate(parts) if parts else np.zeros(0)
+        return median_of(reproj, overwrite=True)  # a fresh array
+
     def summary(self) -> Summary:
         """Build the summary of everything added so far."""
         frames = self._outputs.values()
-        reproj = np.concatenate([f.valid_error for f in frames]) if frames else np.zeros(0)
         e3, ez = self.errors()
         return Summary(
             frames=len(self._outputs),
             matches=self._matches,
             points=sum(f.points for f in frames),
             valid=sum(f.valid for f in frames),
-            median_reprojection_error=median_of(reproj),
+            median_reprojection_error=self._median_reprojection_error(),
             compared=int(e3.size),
-            median_error_3d=median_of(e3),
-            median_depth_error=median_of(ez),
+            median_error_3d=median_of(e3, overwrite=True),
+            median_depth_error=median_of(ez, overwrite=True),
             problems=dict(self._problems),
         )
 
@@ -539,7 +555,9 @@ def replay(
 
             # Each frame's kernel runs on a worker thread while the next messages are read and
             # the previous frame is written (process_stream keeps the order).
-            for log_time, item in process_stream(stream(), cfg, serialized=True):
+            for log_time, item in process_stream(
+                stream(), cfg, serialized=True, packed_errors=True
+            ):
                 if isinstance(item, bagio.BagMessage):
                     out.write_raw(item.topic, item.log_time, item.data)
                 elif isinstance(item, Report):
@@ -558,6 +576,7 @@ def replay(
                         output.points,
                         n_matches=output.stats.n_matches,
                         valid=output.valid,
+                        valid_errors=output.valid_errors,
                     )
             bar.update(read, final=True)
         for _ in range(assembler.waiting):

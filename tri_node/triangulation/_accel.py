@@ -238,6 +238,7 @@ def records(
     *,
     carry: Carry | None = None,
     median: Median | None = None,
+    error32: NDArray[np.float32] | None = None,
 ) -> bool:
     """:func:`polynomial` and :func:`finish` in one pass, written into output records.
 
@@ -266,6 +267,9 @@ def records(
     median : (sample, into), optional
         With every row done, ``into[0] = sample_median(error, sample)`` (``into``: float64,
         shape (1,)); untouched otherwise.
+    error32 : ndarray, shape (N,), optional
+        C-contiguous float32: receives the errors as the records hold them (packed), so that
+        a caller that keeps them needs no gather from the records.
 
     Returns
     -------
@@ -280,15 +284,17 @@ def records(
     n = x0.shape[0]
     done = _module.records(
         F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, threads_for(n),
-        *_extras(carry, median),
+        *_extras(carry, median, error32),
     )
     return bool(done == n)
 
 
-def _extras(carry: Carry | None, median: Median | None) -> tuple[Any, Any, int, Any]:
+def _extras(
+    carry: Carry | None, median: Median | None, error32: NDArray[np.float32] | None
+) -> tuple[Any, Any, int, Any, Any]:
     src, plan = (None, None) if carry is None else carry
     sample, into = (0, None) if median is None else median
-    return src, plan, sample, into
+    return src, plan, sample, into, error32
 
 
 def carry_plan(
@@ -341,6 +347,7 @@ def records_start(
     *,
     carry: Carry | None = None,
     median: Median | None = None,
+    error32: NDArray[np.float32] | None = None,
 ) -> RecordsJob:
     """Start :func:`records` (same arguments) on a worker thread of the kernels' pool.
 
@@ -351,7 +358,7 @@ def records_start(
     (``TRI_NODE_THREADS=1``, :func:`use_threads`), the job runs at once, here.
     """
     assert _module is not None
-    extras = _extras(carry, median)
+    extras = _extras(carry, median, error32)
     if _threads <= 1:
         done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, 1, *extras)
         return RecordsJob(done, x0.shape[0])
@@ -370,6 +377,17 @@ def sample_median(values: Array, max_sample: int) -> float:
     """
     assert _module is not None
     return float(_module.sample_median(_c(values), int(max_sample)))
+
+
+def median_of_parts(parts: Sequence[NDArray[np.float32]]) -> float:
+    """``np.median(np.concatenate(parts))`` of 1-D C-contiguous float32 arrays, not concatenated.
+
+    The same number (the mean of the two middle values computed in float32, as numpy does; NaN
+    for no values or any NaN), from two threads when the kernels may use them. For the
+    replay's summary, whose errors come frame by frame.
+    """
+    assert _module is not None
+    return float(_module.median_of_parts(parts, 2 if _threads > 1 else 1))
 
 
 #: C-contiguous float64 view or copy of an array (a partial: no Python frame per call).

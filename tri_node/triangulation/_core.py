@@ -244,6 +244,7 @@ def triangulate_records(
     *,
     carry: _accel.Carry | None = None,
     median: _accel.Median | None = None,
+    error32: NDArray[np.float32] | None = None,
 ) -> bool:
     """Polynomial triangulation of a frame straight into output records, when it is the usual one.
 
@@ -266,9 +267,9 @@ def triangulate_records(
         and 12.
     error : ndarray, shape (N,)
         float64, C-contiguous.
-    carry, median : optional
-        Carried fields copied into the records, and the errors' sample median, as for
-        ``_accel.records``.
+    carry, median, error32 : optional
+        Carried fields copied into the records, the errors' sample median and the errors as
+        packed float32, as for ``_accel.records``.
 
     Returns
     -------
@@ -281,7 +282,9 @@ def triangulate_records(
     arguments = _records_arguments(P0, P1, x0, x1)
     if arguments is None:
         return False
-    return _accel.records(*arguments, out, error, MAX_PIXEL, carry=carry, median=median)
+    return _accel.records(
+        *arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
+    )
 
 
 def start_records(
@@ -294,6 +297,7 @@ def start_records(
     *,
     carry: _accel.Carry | None = None,
     median: _accel.Median | None = None,
+    error32: NDArray[np.float32] | None = None,
 ) -> _accel.RecordsJob | None:
     """:func:`triangulate_records` on a worker thread: the caller goes on meanwhile.
 
@@ -306,7 +310,9 @@ def start_records(
     arguments = _records_arguments(P0, P1, x0, x1)
     if arguments is None:
         return None
-    return _accel.records_start(*arguments, out, error, MAX_PIXEL, carry=carry, median=median)
+    return _accel.records_start(
+        *arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
+    )
 
 
 def _records_arguments(

@@ -680,7 +680,8 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
                                    const double *P0, const double *P1, const double *facts,
                                    const double *restrict a, const double *restrict b, int m,
                                    double max_pixel, char *restrict out, Py_ssize_t itemsize,
-                                   double *restrict error, carry_plan carry)
+                                   double *restrict error, float *restrict error32,
+                                   carry_plan carry)
 {
     double X[4 * CHUNK], pts[3 * CHUNK];
     uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
@@ -713,6 +714,9 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
                       (float)error[i]};
         memcpy(out + i * itemsize, r, sizeof r); /* records need not be aligned */
     }
+    if (error32 != NULL) /* the records' errors again, packed */
+        for (int i = 0; i < m; ++i)
+            error32[i] = (float)error[i];
     for (int f = 0; f < carry.fields; ++f) { /* while the chunk's records are in the cache */
         const int64_t *p = carry.plan + 3 * f;
         const char *src = carry.src + p[0];
@@ -736,7 +740,8 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
 static Py_ssize_t records_rows(const double *F, const double *e0, const double *e1,
                                const double *P0, const double *P1, const double *facts,
                                pixel_rows x0, pixel_rows x1, Py_ssize_t n, double max_pixel,
-                               char *out, Py_ssize_t itemsize, double *error, carry_plan carry)
+                               char *out, Py_ssize_t itemsize, double *error, float *error32,
+                               carry_plan carry)
 {
     double g0[2 * CHUNK], g1[2 * CHUNK];
     for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
@@ -745,7 +750,8 @@ static Py_ssize_t records_rows(const double *F, const double *e0, const double *
         carry_plan here = carry;
         here.src += lo * carry.stride;
         int done = records_chunk(F, e0, e1, P0, P1, facts, a, b, m, max_pixel,
-                                 out + lo * itemsize, itemsize, error + lo, here);
+                                 out + lo * itemsize, itemsize, error + lo,
+                                 error32 == NULL ? NULL : error32 + lo, here);
         if (done < m)
             return lo + done;
     }
@@ -777,6 +783,7 @@ typedef struct {
     /* With sample > 0 and every row done: the sample median of error into *median. */
     Py_ssize_t sample;
     double *median;
+    float *error32; /* optional: the errors as float32, packed */
 } records_args;
 
 static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sample,
@@ -802,13 +809,14 @@ static void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
     carry.src += lo * carry.stride;
     Py_ssize_t r = records_rows(a->F, a->e0, a->e1, a->P0, a->P1, a->facts, x0, x1, hi - lo,
                                 a->max_pixel, a->out + lo * a->itemsize, a->itemsize,
-                                a->error + lo, carry);
+                                a->error + lo, a->error32 == NULL ? NULL : a->error32 + lo,
+                                carry);
     if (r < hi - lo)
         store_min(&a->first_bad, lo + r);
 }
 
-/* Buffers of records() and records_start(): ten, then src, plan and median (optional). */
-#define RECORDS_BUFFERS 13
+/* Buffers of records() and records_start(): ten, then src, plan, median and error32 (optional). */
+#define RECORDS_BUFFERS 14
 
 static void release_buffers(Py_buffer *b, int count)
 {
@@ -822,8 +830,19 @@ static void release_buffers(Py_buffer *b, int count)
  * sample > 0 and every row is done). Checks every offset against the record sizes.
  */
 static int records_extras(PyObject *src, PyObject *plan, Py_ssize_t sample, PyObject *median,
-                          Py_buffer b[RECORDS_BUFFERS], records_args *a)
+                          PyObject *error32, Py_buffer b[RECORDS_BUFFERS], records_args *a)
 {
+    if (error32 != Py_None) {
+        if (PyObject_GetBuffer(error32, &b[13], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                                    PyBUF_WRITABLE) < 0)
+            return 0;
+        if (b[13].itemsize != 4 || strcmp(b[13].format, "f") != 0 || b[13].len != 4 * a->n) {
+            PyErr_SetString(PyExc_ValueError,
+                            "records: error32 must be a writable float32 array of N");
+            return 0;
+        }
+        a->error32 = b[13].buf;
+    }
     if ((src == Py_None) != (plan == Py_None)) {
         PyErr_SetString(PyExc_ValueError, "records: src and plan go together");
         return 0;
@@ -885,15 +904,15 @@ no_median:
 static int records_arguments(PyObject *args, Py_buffer b[RECORDS_BUFFERS], records_args *a,
                              int *threads)
 {
-    PyObject *o[10], *src = Py_None, *plan = Py_None, *median = Py_None;
+    PyObject *o[10], *src = Py_None, *plan = Py_None, *median = Py_None, *error32 = Py_None;
     Py_ssize_t sample = 0;
     double max_pixel;
     *threads = 1;
     for (int i = 0; i < RECORDS_BUFFERS; ++i)
         b[i].obj = NULL;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd|iOOnO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
-                          &o[6], &o[7], &o[8], &o[9], &max_pixel, threads, &src, &plan,
-                          &sample, &median))
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOd|iOOnOO", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &o[5], &o[6], &o[7], &o[8], &o[9], &max_pixel, threads, &src, &plan,
+                          &sample, &median, &error32))
         return 0;
     int got = 0;
     for (; got < 10; ++got) {
@@ -930,8 +949,8 @@ static int records_arguments(PyObject *args, Py_buffer b[RECORDS_BUFFERS], recor
     pixel_rows x1 = {b[7].buf, b[7].strides[0], b[7].itemsize == 4};
     records_args r = {b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf, b[5].buf, x0, x1,
                       b[8].buf, b[9].buf, n, b[8].len / n, n, max_pixel};
-    *a = r; /* no carried fields, no median */
-    if (!records_extras(src, plan, sample, median, b, a))
+    *a = r; /* no carried fields, no median, no float32 errors */
+    if (!records_extras(src, plan, sample, median, error32, b, a))
         goto fail;
     return 1;
 fail:
@@ -941,7 +960,7 @@ fail:
 
 /*
  * records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads, src, plan,
- * sample, median]) -> rows done.
+ * sample, median, error32]) -> rows done.
  */
 static PyObject *py_records(PyObject *self, PyObject *args)
 {
@@ -1116,71 +1135,70 @@ static double median3(double a, double b, double c)
 }
 
 /*
- * Move the values of a[lo..hi] that satisfy `x < p` (strict) or `x <= p` (!strict) to the
- * front of the range; return the index after them. Branch-free (the swap is unconditional), so
- * fresh data cost no mispredicted branches.
+ * The k-th smallest (0-based) of the n values at a (no NaN); a and tmp (room for n values) are
+ * overwritten. Quickselect with a median-of-three pivot and a three-way split: each level
+ * reads its range once and writes the values below the pivot to the other buffer and those
+ * above it to the front of its own (both unconditionally, so fresh data cost no mispredicted
+ * branches and no store waits for a load), counting the equal ones, so runs of equal values
+ * (all-zero errors) take linear time; small ranges are finished by insertion sort.
  */
-static Py_ssize_t partition_front(double *a, Py_ssize_t lo, Py_ssize_t hi, double p, int strict)
+static double select_kth(double *a, double *tmp, Py_ssize_t n, Py_ssize_t k)
 {
-    Py_ssize_t s = lo;
-    if (strict)
-        for (Py_ssize_t i = lo; i <= hi; ++i) {
-            double x = a[i];
-            a[i] = a[s];
-            a[s] = x;
-            s += x < p;
+    double *src = a, *other = tmp;
+    while (n > 16) {
+        double p = median3(src[0], src[n / 2], src[n - 1]);
+        Py_ssize_t below = 0, above = 0;
+        for (Py_ssize_t i = 0; i < n; ++i) {
+            double x = src[i];
+            other[below] = x;
+            src[above] = x; /* above <= i: src[i] is read before it can be overwritten */
+            below += x < p;
+            above += x > p;
         }
-    else
-        for (Py_ssize_t i = lo; i <= hi; ++i) {
-            double x = a[i];
-            a[i] = a[s];
-            a[s] = x;
-            s += x <= p;
+        if (k < below) { /* the values below the pivot are now in `other` */
+            double *t = src;
+            src = other;
+            other = t;
+            n = below;
+        } else if (k < n - above) {
+            return p; /* == p (a zero keeps the sign the pivot has) */
+        } else {
+            k -= n - above;
+            n = above;
         }
-    return s;
+    }
+    for (Py_ssize_t i = 1; i < n; ++i) {
+        double x = src[i];
+        Py_ssize_t j = i;
+        for (; j > 0 && src[j - 1] > x; --j)
+            src[j] = src[j - 1];
+        src[j] = x;
+    }
+    return src[k];
 }
 
 /*
- * The k-th smallest of a[0..n) (no NaN; the array is reordered so that a[0..k) <= a[k]).
- * Quickselect with a median-of-three pivot and a three-way split (values below, equal to and
- * above the pivot), so runs of equal values (all-zero errors) take linear time; small ranges
- * are finished by insertion sort.
+ * np.median of the n > 0 finite values at a (left as they are): the middle one, or the mean of
+ * the two. tmp: room for 2 n values (overwritten).
  */
-static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
+static double median(const double *a, Py_ssize_t n, double *tmp)
 {
-    Py_ssize_t lo = 0, hi = n - 1;
-    while (hi - lo > 16) {
-        double p = median3(a[lo], a[lo + (hi - lo) / 2], a[hi]);
-        Py_ssize_t below = partition_front(a, lo, hi, p, 1); /* [lo, below) < p */
-        if (k < below) {
-            hi = below - 1;
-            continue;
-        }
-        Py_ssize_t equal = partition_front(a, below, hi, p, 0); /* [below, equal) == p */
-        if (k < equal)
-            return a[k]; /* == p (a zero keeps the sign it has in a) */
-        lo = equal; /* p itself is in [below, equal): the range shrinks */
-    }
-    for (Py_ssize_t i = lo + 1; i <= hi; ++i) {
-        double x = a[i];
-        Py_ssize_t j = i;
-        for (; j > lo && a[j - 1] > x; --j)
-            a[j] = a[j - 1];
-        a[j] = x;
-    }
-    return a[k];
-}
-
-/* np.median of n > 0 finite values (reorders a): the middle one, or the mean of the two. */
-static double median(double *a, Py_ssize_t n)
-{
-    double upper = select_kth(a, n, n / 2);
+    memcpy(tmp, a, (size_t)n * sizeof(double));
+    double upper = select_kth(tmp, tmp + n, n, n / 2);
     if (n % 2)
         return upper;
-    /* The largest of the lower half is the other middle value. */
-    double lower = a[0];
-    for (Py_ssize_t i = 1; i < n / 2; ++i)
-        lower = a[i] > lower ? a[i] : lower;
+    /* The other middle value: the largest below `upper` if n / 2 values lie below it, else
+     * `upper` again (it is repeated). */
+    Py_ssize_t count = 0;
+    double lower = -INFINITY;
+    for (Py_ssize_t i = 0; i < n; ++i) { /* branch-free: about half the values are below */
+        double x = a[i];
+        double below = x < upper ? x : -INFINITY;
+        count += x < upper;
+        lower = below > lower ? below : lower;
+    }
+    if (count < n / 2)
+        lower = upper;
     return (lower + upper) / 2.0;
 }
 
@@ -1197,7 +1215,8 @@ static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t ma
         return NAN;
     Py_ssize_t step = n > max_sample ? (n + max_sample - 1) / max_sample : 1;
     Py_ssize_t m = (n + step - 1) / step;
-    double *sample = malloc((size_t)m * sizeof(double)); /* no GIL needed (pool threads) */
+    /* The sample, then the selection's room (no GIL needed: pool threads call this). */
+    double *sample = malloc((size_t)(3 * m) * sizeof(double));
     if (sample == NULL) {
         *no_memory = 1;
         return NAN;
@@ -1207,7 +1226,7 @@ static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t ma
         sample[j] = values[i];
         nan |= values[i] != values[i];
     }
-    double answer = nan ? NAN : median(sample, m);
+    double answer = nan ? NAN : median(sample, m, sample + m);
     free(sample);
     return answer;
 }
@@ -1229,6 +1248,262 @@ static PyObject *py_sample_median(PyObject *self, PyObject *args)
     result = no_memory ? PyErr_NoMemory() : PyFloat_FromDouble(answer);
 done:
     PyBuffer_Release(&v);
+    return result;
+}
+
+/* ---- The median of many float32 arrays (the replay's summary) ----------------------------- */
+
+typedef struct {
+    const float *const *data;
+    const Py_ssize_t *len;
+    float lo, hi;        /* the values in [lo, hi] are collected */
+    Py_ssize_t *below;   /* per CHUNK of vectors (a slot): values below lo ... */
+    Py_ssize_t *inside;  /* ... and in [lo, hi] */
+    uint8_t *flags;      /* per slot: 1 a NaN, 2 its share of out overflowed */
+    double *out;         /* slot s collects into out[at[s] .. at[s + 1]) */
+    const Py_ssize_t *at;
+    int exact;           /* each share has room for all it collects, and its spare place */
+} parts_args;
+
+/*
+ * Slots lo / CHUNK .. of the vectors [lo, hi): count the values below and in [lo, hi] and
+ * collect the latter, in one branch-free pass (a value is stored at the slot's next place
+ * whether it is kept or not, so each share keeps one place spare; a share that would
+ * overflow stops collecting and only counts).
+ */
+ROW_LOOPS static void parts_pass(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    parts_args *a = ctx;
+    const float low = a->lo, high = a->hi;
+    for (Py_ssize_t first = lo; first < hi; first += CHUNK) {
+        Py_ssize_t slot = first / CHUNK, last = first + CHUNK < hi ? first + CHUNK : hi;
+        double *out = a->out + a->at[slot];
+        Py_ssize_t room = a->at[slot + 1] - a->at[slot], k = 0, below = 0, inside = 0;
+        int nan = 0, overflow = 0;
+        for (Py_ssize_t p = first; p < last; ++p) {
+            const float *v = a->data[p];
+            Py_ssize_t n = a->len[p];
+            if (!a->exact && !overflow && k + n >= room)
+                overflow = 1; /* this vector might not fit: count only from here on */
+            if (overflow) {
+                for (Py_ssize_t i = 0; i < n; ++i) {
+                    float x = v[i];
+                    nan |= x != x;
+                    below += x < low;
+                    inside += (x >= low) & (x <= high);
+                }
+                continue;
+            }
+            Py_ssize_t start = k;
+            for (Py_ssize_t i = 0; i < n; ++i) {
+                float x = v[i];
+                nan |= x != x;
+                below += x < low;
+                out[k] = x;
+                k += (x >= low) & (x <= high);
+            }
+            inside += k - start;
+        }
+        a->below[slot] = below;
+        a->inside[slot] = inside;
+        a->flags[slot] = (uint8_t)(nan | (overflow << 1));
+    }
+}
+
+/* Value `index` of the concatenation (index < the total length), via a running cursor. */
+typedef struct {
+    Py_ssize_t part, start;
+} parts_cursor;
+
+static float parts_at(const float *const *data, const Py_ssize_t *len, parts_cursor *c,
+                      Py_ssize_t index)
+{
+    while (index >= c->start + len[c->part]) {
+        c->start += len[c->part];
+        ++c->part;
+    }
+    return data[c->part][index - c->start];
+}
+
+/*
+ * np.median of the concatenation of `count` float32 vectors (NaN if empty or any NaN), the
+ * middle one or the mean of the two computed in float32 as numpy does, without the
+ * concatenation. An even sample of the values gives two values that bracket the middle ranks
+ * with a wide margin (Floyd and Rivest); one pass over the vectors (split between `threads`)
+ * counts the values below the bracket and collects those inside, and the middle ranks are
+ * selected among the latter. Should the bracket miss them or a share overflow (very rarely),
+ * the pass is done again with room for everything it has to collect. Returns -1 (nothing
+ * set) if memory runs out.
+ */
+static int median_of_parts(const float *const *data, const Py_ssize_t *len, Py_ssize_t count,
+                           int threads, double *answer)
+{
+    Py_ssize_t m = 0;
+    for (Py_ssize_t p = 0; p < count; ++p)
+        m += len[p];
+    if (m == 0) {
+        *answer = NAN;
+        return 0;
+    }
+    Py_ssize_t rank_lo = (m - 1) / 2, rank_hi = m / 2;
+    Py_ssize_t slots = (count + CHUNK - 1) / CHUNK;
+    Py_ssize_t step = m > 65536 ? m / 65536 : 1, samples = (m + step - 1) / step;
+    Py_ssize_t *counts = calloc((size_t)(3 * slots + 1), sizeof *counts);
+    uint8_t *flags = calloc((size_t)slots, 1);
+    double *sample = malloc((size_t)(3 * samples) * sizeof *sample);
+    double *picked = NULL;
+    int status = -1;
+    if (counts == NULL || flags == NULL || sample == NULL)
+        goto done;
+    Py_ssize_t *below_of = counts, *inside_of = counts + slots, *at = counts + 2 * slots;
+    parts_cursor cursor = {0, 0};
+    int sample_nan = 0;
+    for (Py_ssize_t j = 0; j < samples; ++j) {
+        sample[j] = parts_at(data, len, &cursor, j * step);
+        sample_nan |= sample[j] != sample[j];
+    }
+    if (sample_nan) {
+        *answer = NAN;
+        status = 0;
+        goto done;
+    }
+    parts_args a = {data, len, -INFINITY, INFINITY, below_of, inside_of, flags, NULL, at, 0};
+    /* The sample's ranks of the middle, widened by about four standard deviations. */
+    Py_ssize_t margin = (Py_ssize_t)(4.0 * sqrt((double)samples)) + 8;
+    Py_ssize_t centre = (Py_ssize_t)((double)rank_lo / (double)m * (double)samples);
+    Py_ssize_t k_lo = centre - margin, k_hi = centre + margin;
+    if (k_lo > 0) {
+        memcpy(sample + samples, sample, (size_t)samples * sizeof *sample);
+        a.lo = (float)select_kth(sample + samples, sample + 2 * samples, samples, k_lo);
+    }
+    if (k_hi < samples - 1) {
+        memcpy(sample + samples, sample, (size_t)samples * sizeof *sample);
+        a.hi = (float)select_kth(sample + samples, sample + 2 * samples, samples, k_hi);
+    }
+    /* First attempt: room for twice the share of the sample in the bracket, and some. */
+    double share = (double)((k_hi < samples ? k_hi : samples) - (k_lo > 0 ? k_lo : 0) + 1) /
+                   (double)samples;
+    int everything = 0; /* the bracket missed: collect every value */
+    for (int attempt = 0; attempt < 3; ++attempt) {
+        Py_ssize_t total = 0;
+        for (Py_ssize_t s = 0; s < slots; ++s) {
+            Py_ssize_t values = 0, hi_part = (s + 1) * CHUNK < count ? (s + 1) * CHUNK : count;
+            for (Py_ssize_t p = s * CHUNK; p < hi_part; ++p)
+                values += len[p];
+            Py_ssize_t room = attempt == 0 ? (Py_ssize_t)(2.0 * share * (double)values) + 4096
+                                           : inside_of[s] + 1; /* exact, with the spare */
+            if (everything || room > values + 1)
+                room = values + 1;
+            at[s] = total;
+            total += room;
+        }
+        at[slots] = total;
+        a.exact = attempt > 0;
+        free(picked);
+        picked = malloc((size_t)(total + 1) * sizeof *picked);
+        if (picked == NULL)
+            goto done;
+        a.out = picked;
+        parallel_rows(parts_pass, &a, count, threads);
+        Py_ssize_t below = 0, inside = 0;
+        int overflow = 0;
+        for (Py_ssize_t s = 0; s < slots; ++s) {
+            if (flags[s] & 1) {
+                *answer = NAN;
+                status = 0;
+                goto done;
+            }
+            overflow |= flags[s] & 2;
+            below += below_of[s];
+            inside += inside_of[s];
+        }
+        if (below > rank_lo || below + inside <= rank_hi) { /* the bracket missed: take all */
+            a.lo = -INFINITY;
+            a.hi = INFINITY;
+            everything = 1;
+            continue;
+        }
+        if (overflow)
+            continue; /* again, with room for exactly what each slot has to collect */
+        /* Close the gaps between the shares, then select the middle ranks. */
+        Py_ssize_t packed = 0;
+        for (Py_ssize_t s = 0; s < slots; ++s) {
+            if (inside_of[s] > 0)
+                memmove(picked + packed, picked + at[s], (size_t)inside_of[s] * sizeof *picked);
+            packed += inside_of[s];
+        }
+        double *work = malloc((size_t)(2 * inside + 1) * sizeof *work);
+        if (work == NULL)
+            goto done;
+        double *tmp = work + inside;
+        memcpy(work, picked, (size_t)inside * sizeof *work);
+        float upper = (float)select_kth(work, tmp, inside, rank_hi - below);
+        float result = upper;
+        if (rank_lo != rank_hi) {
+            memcpy(work, picked, (size_t)inside * sizeof *work);
+            float lower = (float)select_kth(work, tmp, inside, rank_lo - below);
+            result = (lower + upper) / 2.0f;
+        }
+        free(work);
+        *answer = result;
+        status = 0;
+        break;
+    }
+done:
+    free(counts);
+    free(flags);
+    free(sample);
+    free(picked);
+    return status;
+}
+
+static PyObject *py_median_of_parts(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *seq;
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "O|i", &seq, &threads))
+        return NULL;
+    PyObject *fast = PySequence_Fast(seq, "median_of_parts: a sequence of float32 vectors");
+    if (fast == NULL)
+        return NULL;
+    Py_ssize_t count = PySequence_Fast_GET_SIZE(fast);
+    Py_buffer *bufs = PyMem_Calloc((size_t)(count > 0 ? count : 1), sizeof *bufs);
+    const float **data = PyMem_Malloc((size_t)(count > 0 ? count : 1) * sizeof *data);
+    Py_ssize_t *len = PyMem_Malloc((size_t)(count > 0 ? count : 1) * sizeof *len);
+    PyObject *result = NULL;
+    Py_ssize_t got = 0;
+    if (bufs == NULL || data == NULL || len == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (; got < count; ++got) {
+        PyObject *item = PySequence_Fast_GET_ITEM(fast, got);
+        if (PyObject_GetBuffer(item, &bufs[got], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+            goto done;
+        if (bufs[got].itemsize != 4 || bufs[got].ndim != 1 || !native_float(&bufs[got])) {
+            PyBuffer_Release(&bufs[got]);
+            PyErr_SetString(PyExc_ValueError,
+                            "median_of_parts: every part must be a 1-D C-contiguous native "
+                            "float32 array");
+            goto done;
+        }
+        data[got] = bufs[got].buf;
+        len[got] = bufs[got].shape[0];
+    }
+    double answer = NAN;
+    int status;
+    Py_BEGIN_ALLOW_THREADS
+    status = median_of_parts(data, len, count, threads, &answer);
+    Py_END_ALLOW_THREADS
+    result = status < 0 ? PyErr_NoMemory() : PyFloat_FromDouble(answer);
+done:
+    for (Py_ssize_t i = 0; i < got; ++i)
+        PyBuffer_Release(&bufs[i]);
+    PyMem_Free(bufs);
+    PyMem_Free(data);
+    PyMem_Free(len);
+    Py_DECREF(fast);
     return result;
 }
 
@@ -1261,13 +1536,14 @@ static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample
     Py_ssize_t n = ub->shape[0];
     Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
     Py_ssize_t m = (n + step - 1) / step;
-    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
+    /* us, vs and ds, then the selection's room. */
+    double *buf = PyMem_Malloc((size_t)(5 * (m > 0 ? m : 1)) * sizeof(double));
     if (!buf) {
         PyErr_NoMemory();
         return -1;
     }
     double k = 1.0, cu = 0.0, cv = 0.0;
-    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
+    double *us = buf, *vs = buf + m, *ds = buf + 2 * m, *tmp = buf + 3 * m;
     Py_ssize_t count = 0;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < n; i += step) {
@@ -1279,18 +1555,14 @@ static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample
         }
     }
     if (count > 0) {
-        /* Select in a copy: us and vs stay paired for the spread. */
-        double mu, mv;
-        memcpy(ds, us, (size_t)count * sizeof(double));
-        mu = median(ds, count);
-        memcpy(ds, vs, (size_t)count * sizeof(double));
-        mv = median(ds, count);
+        /* median() selects in a copy: us and vs stay paired for the spread. */
+        double mu = median(us, count, tmp), mv = median(vs, count, tmp);
         if (isfinite(mu) && isfinite(mv)) {
             for (Py_ssize_t i = 0; i < count; ++i) {
                 double du = us[i] - mu, dv = vs[i] - mv;
                 ds[i] = sqrt(du * du + dv * dv);
             }
-            double spread = median(ds, count);
+            double spread = median(ds, count, tmp);
             if (isfinite(spread)) {
                 k = 1.0 / (spread > 1.0 ? spread : 1.0);
                 cu = mu;
@@ -1475,18 +1747,23 @@ static PyMethodDef methods[] = {
      "vectors (any stride)."},
     {"records", py_records, METH_VARARGS,
      "records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel[, threads, src, plan,\n"
-     "sample, median]) -> int: polynomial and finish in one pass, x, y, z, reprojection_error\n"
+     "sample, median, error32]) -> int: polynomial and finish in one pass, x, y, z,\n"
+     "reprojection_error\n"
      "written as float32 at offsets 0-12 of each record of out; returns n, or the first row\n"
      "that needs the general path. threads (default 1) splits the rows over the worker pool;\n"
      "src ((N, S) uint8 input records) and plan ((K, 3) int64: source offset, output offset,\n"
      "size) copy carried fields into each record; with sample > 0, median (one float64) gets\n"
-     "sample_median(error, sample) once every row is done."},
+     "sample_median(error, sample) once every row is done; error32 (N float32) gets the\n"
+     "errors as float32 too (the records' values, packed)."},
     {"records_start", py_records_start, METH_VARARGS,
      "records_start(<the arguments of records>) -> RecordsJob: the same work on a worker\n"
      "thread (threads is ignored); its wait() returns what records() would, median written."},
     {"sample_median", py_sample_median, METH_VARARGS,
      "sample_median(values, max_sample) -> float: np.median of an even sample of at most\n"
      "max_sample of the float64 values (NaN if empty or any NaN in the sample)."},
+    {"median_of_parts", py_median_of_parts, METH_VARARGS,
+     "median_of_parts(parts[, threads]) -> float: np.median of the concatenation of 1-D\n"
+     "float32 arrays (NaN if empty or any NaN), without concatenating them."},
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},

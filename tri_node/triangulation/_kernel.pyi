@@ -1,5 +1,7 @@
 """Type stub of the compiled module built from ``_kernel.c`` (see ``_accel.py``)."""
 
+from collections.abc import Sequence
+
 from _typeshed import ReadableBuffer, WriteableBuffer
 
 def polynomial(
@@ -54,6 +56,7 @@ def records(
     plan: ReadableBuffer | None = None,
     sample: int = 0,
     median: WriteableBuffer | None = None,
+    error32: WriteableBuffer | None = None,
     /,
 ) -> int: ...
 
@@ -77,6 +80,9 @@ def records_start(
     plan: ReadableBuffer | None = None,
     sample: int = 0,
     median: WriteableBuffer | None = None,
+    error32: WriteableBuffer | None = None,
     /,
 ) -> RecordsJob: ...
 def sample_median(values: ReadableBuffer, max_sample: int, /) -> float: ...
+
+def median_of_parts(parts: Sequence[ReadableBuffer], threads: int = 1, /) -> float: ...
