@@ -105,9 +105,10 @@ MEDIAN_SAMPLE = 1024
 STREAM_LAG = 16
 #: :func:`process_stream` keeps at most this many frames in flight (started, not finished): a
 #: frame's kernel is queued behind the previous ones', so the worker thread is never idle
-#: when the caller comes to collect, and the caller rarely waits (or helps) for it. Four, not
-#: two: a worker that is late now and then (a shared machine) still has frames in hand.
-STREAM_FRAMES = 4
+#: when the caller comes to collect, and the caller rarely waits (or helps) for it. Eight, not
+#: two: a worker that is late now and then (a shared machine) still has frames in hand
+#: (measured with docs/scripts/replay_ab.py --knob stream-frames: 2 -> 4 -> 8 -> 16 frames).
+STREAM_FRAMES = 8
 #: Covariance fields appended when ``publish_covariance`` is set (world units squared).
 COVARIANCE_FIELDS: tuple[str, ...] = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _COVARIANCE_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
