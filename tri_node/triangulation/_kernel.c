@@ -1135,70 +1135,71 @@ static double median3(double a, double b, double c)
 }
 
 /*
- * The k-th smallest (0-based) of the n values at a (no NaN); a and tmp (room for n values) are
- * overwritten. Quickselect with a median-of-three pivot and a three-way split: each level
- * reads its range once and writes the values below the pivot to the other buffer and those
- * above it to the front of its own (both unconditionally, so fresh data cost no mispredicted
- * branches and no store waits for a load), counting the equal ones, so runs of equal values
- * (all-zero errors) take linear time; small ranges are finished by insertion sort.
+ * Move the values of a[lo..hi] that satisfy `x < p` (strict) or `x <= p` (!strict) to the
+ * front of the range; return the index after them. Branch-free (the swap is unconditional), so
+ * fresh data cost no mispredicted branches.
  */
-static double select_kth(double *a, double *tmp, Py_ssize_t n, Py_ssize_t k)
+static Py_ssize_t partition_front(double *a, Py_ssize_t lo, Py_ssize_t hi, double p, int strict)
 {
-    double *src = a, *other = tmp;
-    while (n > 16) {
-        double p = median3(src[0], src[n / 2], src[n - 1]);
-        Py_ssize_t below = 0, above = 0;
-        for (Py_ssize_t i = 0; i < n; ++i) {
-            double x = src[i];
-            other[below] = x;
-            src[above] = x; /* above <= i: src[i] is read before it can be overwritten */
-            below += x < p;
-            above += x > p;
+    Py_ssize_t s = lo;
+    if (strict)
+        for (Py_ssize_t i = lo; i <= hi; ++i) {
+            double x = a[i];
+            a[i] = a[s];
+            a[s] = x;
+            s += x < p;
         }
-        if (k < below) { /* the values below the pivot are now in `other` */
-            double *t = src;
-            src = other;
-            other = t;
-            n = below;
-        } else if (k < n - above) {
-            return p; /* == p (a zero keeps the sign the pivot has) */
-        } else {
-            k -= n - above;
-            n = above;
+    else
+        for (Py_ssize_t i = lo; i <= hi; ++i) {
+            double x = a[i];
+            a[i] = a[s];
+            a[s] = x;
+            s += x <= p;
         }
-    }
-    for (Py_ssize_t i = 1; i < n; ++i) {
-        double x = src[i];
-        Py_ssize_t j = i;
-        for (; j > 0 && src[j - 1] > x; --j)
-            src[j] = src[j - 1];
-        src[j] = x;
-    }
-    return src[k];
+    return s;
 }
 
 /*
- * np.median of the n > 0 finite values at a (left as they are): the middle one, or the mean of
- * the two. tmp: room for 2 n values (overwritten).
+ * The k-th smallest of a[0..n) (no NaN; the array is reordered so that a[0..k) <= a[k]).
+ * Quickselect with a median-of-three pivot and a three-way split (values below, equal to and
+ * above the pivot), so runs of equal values (all-zero errors) take linear time; small ranges
+ * are finished by insertion sort.
  */
-static double median(const double *a, Py_ssize_t n, double *tmp)
+static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
 {
-    memcpy(tmp, a, (size_t)n * sizeof(double));
-    double upper = select_kth(tmp, tmp + n, n, n / 2);
+    Py_ssize_t lo = 0, hi = n - 1;
+    while (hi - lo > 16) {
+        double p = median3(a[lo], a[lo + (hi - lo) / 2], a[hi]);
+        Py_ssize_t below = partition_front(a, lo, hi, p, 1); /* [lo, below) < p */
+        if (k < below) {
+            hi = below - 1;
+            continue;
+        }
+        Py_ssize_t equal = partition_front(a, below, hi, p, 0); /* [below, equal) == p */
+        if (k < equal)
+            return a[k]; /* == p (a zero keeps the sign it has in a) */
+        lo = equal; /* p itself is in [below, equal): the range shrinks */
+    }
+    for (Py_ssize_t i = lo + 1; i <= hi; ++i) {
+        double x = a[i];
+        Py_ssize_t j = i;
+        for (; j > lo && a[j - 1] > x; --j)
+            a[j] = a[j - 1];
+        a[j] = x;
+    }
+    return a[k];
+}
+
+/* np.median of n > 0 finite values (reorders a): the middle one, or the mean of the two. */
+static double median(double *a, Py_ssize_t n)
+{
+    double upper = select_kth(a, n, n / 2);
     if (n % 2)
         return upper;
-    /* The other middle value: the largest below `upper` if n / 2 values lie below it, else
-     * `upper` again (it is repeated). */
-    Py_ssize_t count = 0;
-    double lower = -INFINITY;
-    for (Py_ssize_t i = 0; i < n; ++i) { /* branch-free: about half the values are below */
-        double x = a[i];
-        double below = x < upper ? x : -INFINITY;
-        count += x < upper;
-        lower = below > lower ? below : lower;
-    }
-    if (count < n / 2)
-        lower = upper;
+    /* The largest of the lower half is the other middle value. */
+    double lower = a[0];
+    for (Py_ssize_t i = 1; i < n / 2; ++i)
+        lower = a[i] > lower ? a[i] : lower;
     return (lower + upper) / 2.0;
 }
 
@@ -1215,8 +1216,7 @@ static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t ma
         return NAN;
     Py_ssize_t step = n > max_sample ? (n + max_sample - 1) / max_sample : 1;
     Py_ssize_t m = (n + step - 1) / step;
-    /* The sample, then the selection's room (no GIL needed: pool threads call this). */
-    double *sample = malloc((size_t)(3 * m) * sizeof(double));
+    double *sample = malloc((size_t)m * sizeof(double)); /* no GIL needed (pool threads) */
     if (sample == NULL) {
         *no_memory = 1;
         return NAN;
@@ -1226,7 +1226,7 @@ static double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t ma
         sample[j] = values[i];
         nan |= values[i] != values[i];
     }
-    double answer = nan ? NAN : median(sample, m, sample + m);
+    double answer = nan ? NAN : median(sample, m);
     free(sample);
     return answer;
 }
@@ -1350,7 +1350,7 @@ static int median_of_parts(const float *const *data, const Py_ssize_t *len, Py_s
     Py_ssize_t step = m > 65536 ? m / 65536 : 1, samples = (m + step - 1) / step;
     Py_ssize_t *counts = calloc((size_t)(3 * slots + 1), sizeof *counts);
     uint8_t *flags = calloc((size_t)slots, 1);
-    double *sample = malloc((size_t)(3 * samples) * sizeof *sample);
+    double *sample = malloc((size_t)(2 * samples) * sizeof *sample);
     double *picked = NULL;
     int status = -1;
     if (counts == NULL || flags == NULL || sample == NULL)
@@ -1374,11 +1374,11 @@ static int median_of_parts(const float *const *data, const Py_ssize_t *len, Py_s
     Py_ssize_t k_lo = centre - margin, k_hi = centre + margin;
     if (k_lo > 0) {
         memcpy(sample + samples, sample, (size_t)samples * sizeof *sample);
-        a.lo = (float)select_kth(sample + samples, sample + 2 * samples, samples, k_lo);
+        a.lo = (float)select_kth(sample + samples, samples, k_lo);
     }
     if (k_hi < samples - 1) {
         memcpy(sample + samples, sample, (size_t)samples * sizeof *sample);
-        a.hi = (float)select_kth(sample + samples, sample + 2 * samples, samples, k_hi);
+        a.hi = (float)select_kth(sample + samples, samples, k_hi);
     }
     /* First attempt: room for twice the share of the sample in the bracket, and some. */
     double share = (double)((k_hi < samples ? k_hi : samples) - (k_lo > 0 ? k_lo : 0) + 1) /
@@ -1432,19 +1432,17 @@ static int median_of_parts(const float *const *data, const Py_ssize_t *len, Py_s
                 memmove(picked + packed, picked + at[s], (size_t)inside_of[s] * sizeof *picked);
             packed += inside_of[s];
         }
-        double *work = malloc((size_t)(2 * inside + 1) * sizeof *work);
-        if (work == NULL)
-            goto done;
-        double *tmp = work + inside;
-        memcpy(work, picked, (size_t)inside * sizeof *work);
-        float upper = (float)select_kth(work, tmp, inside, rank_hi - below);
+        /* select_kth leaves the values before the k-th no larger than it: the largest of
+         * them is the other middle value. */
+        Py_ssize_t k = rank_hi - below;
+        float upper = (float)select_kth(picked, inside, k);
         float result = upper;
         if (rank_lo != rank_hi) {
-            memcpy(work, picked, (size_t)inside * sizeof *work);
-            float lower = (float)select_kth(work, tmp, inside, rank_lo - below);
-            result = (lower + upper) / 2.0f;
+            double lower = picked[0];
+            for (Py_ssize_t i = 1; i < k; ++i)
+                lower = picked[i] > lower ? picked[i] : lower;
+            result = ((float)lower + upper) / 2.0f;
         }
-        free(work);
         *answer = result;
         status = 0;
         break;
@@ -1536,14 +1534,13 @@ static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample
     Py_ssize_t n = ub->shape[0];
     Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
     Py_ssize_t m = (n + step - 1) / step;
-    /* us, vs and ds, then the selection's room. */
-    double *buf = PyMem_Malloc((size_t)(5 * (m > 0 ? m : 1)) * sizeof(double));
+    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
     if (!buf) {
         PyErr_NoMemory();
         return -1;
     }
     double k = 1.0, cu = 0.0, cv = 0.0;
-    double *us = buf, *vs = buf + m, *ds = buf + 2 * m, *tmp = buf + 3 * m;
+    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
     Py_ssize_t count = 0;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < n; i += step) {
@@ -1555,14 +1552,18 @@ static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample
         }
     }
     if (count > 0) {
-        /* median() selects in a copy: us and vs stay paired for the spread. */
-        double mu = median(us, count, tmp), mv = median(vs, count, tmp);
+        /* Select in a copy: us and vs stay paired for the spread. */
+        double mu, mv;
+        memcpy(ds, us, (size_t)count * sizeof(double));
+        mu = median(ds, count);
+        memcpy(ds, vs, (size_t)count * sizeof(double));
+        mv = median(ds, count);
         if (isfinite(mu) && isfinite(mv)) {
             for (Py_ssize_t i = 0; i < count; ++i) {
                 double du = us[i] - mu, dv = vs[i] - mv;
                 ds[i] = sqrt(du * du + dv * dv);
             }
-            double spread = median(ds, count, tmp);
+            double spread = median(ds, count);
             if (isfinite(spread)) {
                 k = 1.0 / (spread > 1.0 ? spread : 1.0);
                 cu = mu;
