@@ -105,3 +105,36 @@ def test_a_corrupt_message_raises_as_decode_does() -> None:
     odd = bagio.BagMessage(good.topic, good.msgtype, 0, b"\x00\x03\x00\x00" + good.data[4:])
     with pytest.raises(bagio.BagError):
         decoder.decode(odd)
+
+
+@pytest.mark.parametrize("little", [True, False])
+def test_decode_stamped_gives_every_stamp_and_builds_nothing_for_a_repeat(little: bool) -> None:
+    P2 = P.copy()
+    P2[1, 3] = 7.0
+    infos = [
+        _info(10),
+        _info(11),
+        _info(12, 999_999_999),
+        _info(-3, 5),
+        _info(13, P=P2),  # a new calibration: decoded
+        _info(14, P=P2),
+        _info(15, P=P2, frame_id="left_optical"),  # decoded
+    ]
+    decoder = bagio.StampedDecoder()
+    answers = []
+    for info in infos:
+        message = _message(info, little=little)
+        stamp, answer = decoder.decode_stamped(message)
+        full = message.decode()
+        assert stamp == bagio.stamp_ns(full)
+        # Everything but the header is the message's own; the header is that of the first
+        # message of the run (the same object is handed out again).
+        head = type(full.header)(answer.header.stamp, answer.header.frame_id)
+        assert _same(bagio._with_header(full, head), _message(answer, little=little), little)
+        assert answer.header.frame_id == full.header.frame_id
+        answers.append(answer)
+    same = [a is b for a, b in itertools.pairwise(answers)]
+    assert same == [True, True, True, False, True, False]
+    # decode() after decode_stamped() still gives the message with its own stamp.
+    last = _message(_info(16, P=P2, frame_id="left_optical"), little=little)
+    assert _same(decoder.decode(last), last, little)

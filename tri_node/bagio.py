@@ -468,28 +468,55 @@ class StampedDecoder:
         """Return the message deserialised (see the class); raises as :meth:`BagMessage.decode`."""
         data = bytes(message.data)
         key = (message.topic, message.msgtype)
-        last = self._last.get(key)
-        if last is not None:
-            seen, msg = last
-            order = _CDR_BYTE_ORDER.get(data[:4])
-            if (
-                order is not None
-                and len(data) == len(seen)
-                and data[:4] == seen[:4]
-                and data[_AFTER_STAMP] == seen[_AFTER_STAMP]
-                and _starts_with_header(msg.__class__)
-            ):
-                if data[_STAMP] != seen[_STAMP]:
-                    sec, nanosec = struct.unpack_from(order + "iI", data, _STAMP.start)
-                    head = msg.header
-                    msg = _with_header(
-                        msg, type(head)(type(head.stamp)(sec, nanosec), head.frame_id)
-                    )
-                    self._last[key] = (data, msg)
-                return msg
-        msg = message.decode()
-        self._last[key] = (data, msg)
+        repeat = self._repeat(key, data)
+        if repeat is None:
+            msg = message.decode()
+            self._last[key] = (data, msg)
+            return msg
+        sec, nanosec, msg = repeat
+        if data[_STAMP] != self._last[key][0][_STAMP]:
+            head = msg.header
+            msg = _with_header(msg, type(head)(type(head.stamp)(sec, nanosec), head.frame_id))
+            self._last[key] = (data, msg)
         return msg
+
+    def decode_stamped(self, message: BagMessage) -> tuple[int, Any]:
+        """Return the message's ``header.stamp`` (nanoseconds) and the message deserialised.
+
+        As :meth:`decode`, except that a message that differs from the previous one of its
+        topic only in its stamp comes back as that previous message itself, header included
+        (its ``header.stamp`` is an earlier one): for a caller that takes the stamp from here
+        and reads the rest (a camera_info's calibration), which is the same. Nothing is built
+        for such a message. Raises as :meth:`BagMessage.decode`.
+        """
+        data = bytes(message.data)
+        key = (message.topic, message.msgtype)
+        repeat = self._repeat(key, data)
+        if repeat is None:
+            msg = message.decode()
+            self._last[key] = (data, msg)
+            stamp = msg.header.stamp
+            return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec), msg
+        sec, nanosec, msg = repeat
+        return sec * 1_000_000_000 + nanosec, msg
+
+    def _repeat(self, key: tuple[str, str], data: bytes) -> tuple[int, int, Any] | None:
+        """Return the stamp in ``data`` and the topic's last message if only the stamp moved."""
+        last = self._last.get(key)
+        if last is None:
+            return None
+        seen, msg = last
+        order = _CDR_BYTE_ORDER.get(data[:4])
+        if (
+            order is None
+            or len(data) != len(seen)
+            or data[:4] != seen[:4]
+            or data[_AFTER_STAMP] != seen[_AFTER_STAMP]
+            or not _starts_with_header(msg.__class__)
+        ):
+            return None
+        sec, nanosec = struct.unpack_from(order + "iI", data, _STAMP.start)
+        return sec, nanosec, msg
 
 
 def _with_header(msg: Any, head: Any) -> Any:

@@ -606,16 +606,18 @@ def _feed(
 ) -> list[Report | Frame[MatchesLike]]:
     """Hand one bag message to the assembler (or the evaluation): its reports, then its frames.
 
-    camera_infos are decoded by ``decoder`` (a repeated calibration is decoded once).
+    camera_infos are decoded by ``decoder``: a repeated calibration is decoded once and handed
+    on with each message's own stamp (the message object, and so the header the frames keep in
+    ``camera_infos``, is the first of the run).
     """
-    if name in CAMERA_TOPICS:
-        msg = decoder.decode(message)
-    elif name in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC):
-        msg = _read_cloud(message)
-    else:
-        return []
     try:
-        stamp = stamp_to_ns(msg.header.stamp)
+        if name in CAMERA_TOPICS:
+            stamp, msg = decoder.decode_stamped(message)
+        elif name in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC):
+            msg = _read_cloud(message)
+            stamp = stamp_to_ns(msg.header.stamp)
+        else:
+            return []
     except AttributeError as err:
         raise bagio.BagError(
             f"{message.topic} holds {message.msgtype}, which has no header.stamp"

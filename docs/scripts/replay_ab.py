@@ -13,6 +13,9 @@ Knobs (the first setting is the old way, the second the code's):
   ``EvaluationBuilder.add_output``, or written packed by the kernel (``packed_errors``);
 * ``parts-median``: the summary's median by concatenating and partitioning with numpy, or by
   ``_accel.median_of_parts``;
+* ``camera-stamps``: a repeated camera_info rebuilt with its own header
+  (``StampedDecoder.decode``) or handed on as the first of its run with the stamp beside it
+  (``StampedDecoder.decode_stamped``);
 * ``free-conditioning``: a bound, not a setting: every frame's conditioning (the epipoles of
   ``_core.conditioned_epipoles``) taken as it is, or replaced by the first frame's.
 
@@ -35,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from tri_node import pipeline
+from tri_node import bagio, pipeline
 from tri_node import replay as replay_module
 from tri_node.allocator import keep_freed_memory
 from tri_node.bench_replay import read_write
@@ -89,6 +92,17 @@ def _settings(knob: str) -> dict[str, Callable[[], Any]]:
             ),
             "median_of_parts": lambda: _patched(_accel, "median_of_parts", _accel.median_of_parts),
         }
+    if knob == "camera-stamps":
+        real_stamped = bagio.StampedDecoder.decode_stamped
+
+        def rebuilt(self: bagio.StampedDecoder, message: bagio.BagMessage) -> tuple[int, Any]:
+            msg = self.decode(message)
+            return bagio.stamp_ns(msg), msg
+
+        return {
+            "rebuilt": lambda: _patched(bagio.StampedDecoder, "decode_stamped", rebuilt),
+            "stamp beside": lambda: _patched(bagio.StampedDecoder, "decode_stamped", real_stamped),
+        }
     real_conditioning = _core.conditioned_epipoles
     first: list[Any] = []
 
@@ -109,7 +123,14 @@ def main() -> None:
     parser.add_argument("--bag", type=Path, required=True, help="bag of `tri_node bench replay`")
     parser.add_argument(
         "--knob",
-        choices=("stream-frames", "reader", "packed-errors", "parts-median", "free-conditioning"),
+        choices=(
+            "stream-frames",
+            "reader",
+            "packed-errors",
+            "parts-median",
+            "camera-stamps",
+            "free-conditioning",
+        ),
         required=True,
     )
     parser.add_argument("--rounds", type=int, default=30)
