@@ -127,10 +127,14 @@ def test_the_command_line_reports_a_corrupt_bag_without_a_traceback(tmp_path: Pa
 
 @pytest.fixture(scope="module")
 def big_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """300 frames of 2000 matches (28 MB): a replay that lasts long enough to interrupt."""
+    """1,200 frames of 2000 matches (~110 MB): a replay that lasts long enough to interrupt.
+
+    The replay draws its progress every 0.1 s; it must still be running at the second draw
+    (300 frames took under 0.2 s once the replay got faster, and showed only the final 100 %).
+    """
     bag = tmp_path_factory.mktemp("big") / "in"
     sim = simulate.Simulation(
-        "config1_near", seed=0, points=2000, noise_levels=(0.5,), frames_per_level=300
+        "config1_near", seed=0, points=2000, noise_levels=(0.5,), frames_per_level=1200
     )
     simulate.write_bag(sim, bag)
     return bag
@@ -156,7 +160,7 @@ def interrupted_replay(bag: Path, out: Path, signum: int, at_percent: float) -> 
             seen += char
             if char == b"%" and b"]" in seen:
                 percent = float(seen.rsplit(b"]", 1)[1].strip(b" %"))
-                if percent >= at_percent:
+                if at_percent <= percent < 100.0:  # still running: the final draw is 100 %
                     process.send_signal(signum)
                     sent = True
         rest = process.communicate(timeout=60)[1]
@@ -178,7 +182,7 @@ def test_sigint_during_a_replay_leaves_a_valid_bag_or_nothing(
     left = leftovers(tmp_path)
     assert left in ([], ["out"]), left
     if left:  # then complete: the bag is renamed into place only once it is finished
-        assert assert_readable(out) == 300
+        assert assert_readable(out) == 1200
 
 
 def test_regression_sigint_during_a_replay_prints_no_traceback(
