@@ -176,8 +176,13 @@ class Feeder:
         )
 
     def wait_connected(self, node: Node, timeout: float = TIMEOUT) -> None:
-        """Wait until ``node`` subscribes to our three topics and publishes ``points`` to us."""
-        publishers = (self.left, self.right, self.matches)
+        """Wait until ``node`` subscribes to our topics and publishes ``points`` to us.
+
+        Only the camera_info topics the node subscribes to (none for a camera given as a
+        parameter).
+        """
+        wanted = {sub.topic_name for sub in node.subscriptions}
+        publishers = [p for p in (self.left, self.right, self.matches) if p.topic_name in wanted]
 
         def connected() -> bool:
             return all(p.get_subscription_count() > 0 for p in publishers) and any(

@@ -323,6 +323,37 @@ def test_cameras_from_parameters_need_no_camera_info(start_node: StartNode, feed
     assert_equals_core(cloud_array(msg))
 
 
+def camera_info_topics(node: TriangulationNode) -> list[str]:
+    return sorted(s.topic_name for s in node.subscriptions if "camera_info" in s.topic_name)
+
+
+def test_a_camera_given_as_a_parameter_has_no_camera_info_subscription(
+    start_node: StartNode, feeder: Feeder, session: RosSession
+) -> None:
+    # Each subscription costs the executor's every turn: only those the cameras need.
+    node = start_node(left_p=SCENE.P0.ravel().tolist())
+    assert camera_info_topics(node) == ["/right/camera_info"]
+    (result,) = node.set_parameters([Parameter("right_p", value=SCENE.P1.ravel().tolist())])
+    assert result.successful
+    assert camera_info_topics(node) == []
+    results = node.set_parameters_atomically(
+        [Parameter("left_p", value=[]), Parameter("right_p", value=[])]
+    )
+    assert results.successful, results.reason
+    assert camera_info_topics(node) == ["/left/camera_info", "/right/camera_info"]
+    # The new subscriptions work: camera_infos pair with the matches again (sent until the
+    # new subscriptions have matched the feeder's publishers).
+    for _ in range(50):
+        stamp = next_stamp()
+        send_frame(feeder, stamp, frame_id="matches_frame")
+        msg = feeder.cloud_for(stamp, timeout=0.2)
+        if msg is not None:
+            break
+    assert msg is not None
+    assert msg.header.frame_id == "stereo_left"  # from the left camera_info
+    assert_equals_core(cloud_array(msg))
+
+
 def test_frame_debug_line_is_logged_only_at_debug_level(
     start_node: StartNode, feeder: Feeder, capfd: pytest.CaptureFixture[str]
 ) -> None:

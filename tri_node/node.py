@@ -1,7 +1,8 @@
 """The ``triangulation_node``: stereo matches and two camera_infos in, a PointCloud2 out.
 
 Subscriptions (sensor-data QoS): ``left/camera_info`` and ``right/camera_info``
-(sensor_msgs/CameraInfo), ``matches`` (sensor_msgs/PointCloud2 with fields u0, v0, u1, v1).
+(sensor_msgs/CameraInfo; none for a camera given as the ``left_p`` / ``right_p`` parameter),
+``matches`` (sensor_msgs/PointCloud2 with fields u0, v0, u1, v1).
 Publications (reliable, depth 10): ``points`` (sensor_msgs/PointCloud2 with x, y, z,
 reprojection_error, optional covariance, then the matches' other fields) and, once a period,
 ``/diagnostics`` (diagnostic_msgs/DiagnosticArray: frames in and out, drops by reason, sync waits,
@@ -54,6 +55,7 @@ from rclpy.qos import (
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from tri_node.allocator import keep_freed_memory
@@ -300,14 +302,10 @@ class TriangulationNode(Node):
         self._points_pub = self.create_publisher(
             PointCloud2, "points", points_qos(), qos_overriding_options=overrides
         )
-        for camera, topic in ((LEFT, "left/camera_info"), (RIGHT, "right/camera_info")):
-            self.create_subscription(
-                CameraInfo,
-                topic,
-                self._camera_info_callback(camera),
-                sensor_qos(),
-                qos_overriding_options=overrides,
-            )
+        # A camera given as a parameter needs no camera_info: no subscription for it (each
+        # costs the executor's every turn), made or dropped as the parameters change.
+        self._camera_subs: list[Subscription | None] = [None, None]
+        self._sync_camera_subscriptions()
         self.create_subscription(
             PointCloud2,
             "matches",
@@ -374,6 +372,23 @@ class TriangulationNode(Node):
             raise InvalidParameterValueException(name, values.get(field), str(err)) from err
 
     # -- subscriptions -------------------------------------------------------------------------
+
+    def _sync_camera_subscriptions(self) -> None:
+        """Subscribe to the camera_info of each camera not given as a parameter, and only those."""
+        for camera, topic in ((LEFT, "left/camera_info"), (RIGHT, "right/camera_info")):
+            needed = self._config.fixed_projections[camera] is None
+            sub = self._camera_subs[camera]
+            if needed and sub is None:
+                self._camera_subs[camera] = self.create_subscription(
+                    CameraInfo,
+                    topic,
+                    self._camera_info_callback(camera),
+                    sensor_qos(),
+                    qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+                )
+            elif not needed and sub is not None:
+                self.destroy_subscription(sub)
+                self._camera_subs[camera] = None
 
     def _camera_info_callback(self, camera: Camera) -> Callable[[CameraInfo], None]:
         def callback(msg: CameraInfo) -> None:
@@ -562,6 +577,7 @@ class TriangulationNode(Node):
         if not any(parameter.name in PARAMETER_NAMES for parameter in parameters):
             return
         self._config = PipelineConfig.from_mapping(self._parameter_values())
+        self._sync_camera_subscriptions()
         changed = ", ".join(f"{p.name}={p.value!r}" for p in parameters)
         self.get_logger().info(f"parameters changed: {changed}")
         before = self._assembler.waiting
