@@ -466,13 +466,9 @@ class StampedDecoder:
 
     def decode(self, message: BagMessage) -> Any:
         """Return the message deserialised (see the class); raises as :meth:`BagMessage.decode`."""
-        data = bytes(message.data)
-        key = (message.topic, message.msgtype)
-        repeat = self._repeat(key, data)
+        key, data, repeat = self._look_up(message)
         if repeat is None:
-            msg = message.decode()
-            self._last[key] = (data, msg)
-            return msg
+            return self._decode(key, data, message)
         sec, nanosec, msg = repeat
         if data[_STAMP] != self._last[key][0][_STAMP]:
             head = msg.header
@@ -489,16 +485,27 @@ class StampedDecoder:
         and reads the rest (a camera_info's calibration), which is the same. Nothing is built
         for such a message. Raises as :meth:`BagMessage.decode`.
         """
-        data = bytes(message.data)
-        key = (message.topic, message.msgtype)
-        repeat = self._repeat(key, data)
+        key, data, repeat = self._look_up(message)
         if repeat is None:
-            msg = message.decode()
-            self._last[key] = (data, msg)
+            msg = self._decode(key, data, message)
             stamp = msg.header.stamp
             return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec), msg
         sec, nanosec, msg = repeat
         return sec * 1_000_000_000 + nanosec, msg
+
+    def _look_up(
+        self, message: BagMessage
+    ) -> tuple[tuple[str, str], bytes, tuple[int, int, Any] | None]:
+        """Return the topic's key, the message's bytes and :meth:`_repeat` of them."""
+        data = bytes(message.data)
+        key = (message.topic, message.msgtype)
+        return key, data, self._repeat(key, data)
+
+    def _decode(self, key: tuple[str, str], data: bytes, message: BagMessage) -> Any:
+        """Decode ``message`` in full and keep it as the topic's last."""
+        msg = message.decode()
+        self._last[key] = (data, msg)
+        return msg
 
     def _repeat(self, key: tuple[str, str], data: bytes) -> tuple[int, int, Any] | None:
         """Return the stamp in ``data`` and the topic's last message if only the stamp moved."""
