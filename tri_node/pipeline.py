@@ -1351,11 +1351,11 @@ def _finish_frame(started: _Started, config: PipelineConfig) -> FrameOutput:
         and (started.carried or started.extra_dtype is None)
     ):
         # The usual frame: no filter, nothing carried by numpy, no field to scan for NaN.
-        # Only the kernel's answer decides; the general code below gives the same output.
+        # Only the kernel's answer decides; _finish_any would give the same output. (A job
+        # answers a second wait() at once, with the same answer.)
         records, _, answer = fast_frame
         if answer if isinstance(answer, bool) else answer.wait():
             return _finish_usual(started, records)
-        started.fast = (records, fast_frame[1], False)  # the general path, which says why
     return _finish_any(started, config)
 
 
