@@ -29,6 +29,7 @@ from rclpy.logging import LoggingSeverity
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from ros_helpers import (
     QUIET,
     Feeder,
@@ -40,6 +41,7 @@ from ros_helpers import (
 )
 from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 
+from msg_adapters import AdapterError, parse_cloud
 from tri_node.demo import DEMO_K, camera_info_message, demo_scene
 from tri_node.demo import main as demo_main
 from tri_node.diagnostics import DiagnosticsConfig
@@ -481,6 +483,34 @@ def test_malformed_clouds(start_node: StartNode, feeder: Feeder) -> None:
     good = next_stamp()
     send_frame(feeder, good)
     assert_equals_core(expect_cloud(feeder, good))
+
+
+def test_matches_are_read_in_place_else_deserialised_else_dropped(
+    start_node: StartNode, feeder: Feeder
+) -> None:
+    """The serialised matches: parse_cloud reads plain CDR; rclpy deserialises what it cannot."""
+    node = start_node(left_p=SCENE.P0.ravel().tolist(), right_p=SCENE.P1.ravel().tolist())
+    plain = serialize_message(matches_message(0, SCENE.x0, SCENE.x1))
+    # parse_cloud refuses more than 3 bytes after the message; rclpy's deserialiser reads it.
+    padded = plain + bytes(8)
+    with pytest.raises(AdapterError):
+        parse_cloud(padded)
+    assert type(node._parse_matches(plain)).__name__ == "CloudView"
+    assert isinstance(node._parse_matches(padded), PointCloud2)
+    garbage = b"\x00\x07\x00\x00" + bytes(3)  # neither plain CDR nor anything rclpy reads
+    assert node._parse_matches(garbage) is None
+    assert node.problem_counts == {Problem.MALFORMED_MATCHES: 1}
+    assert "cannot be deserialised as a sensor_msgs/PointCloud2" in warned(
+        feeder, "[malformed_matches]", "message of 7 bytes"
+    )
+    for data in (padded, plain):  # both give the frame, through the real subscription path
+        stamp = next_stamp()
+        msg = matches_message(stamp, SCENE.x0, SCENE.x1)
+        raw = serialize_message(msg) + (bytes(8) if data is padded else b"")
+        node._on_matches(raw)
+        feeder.session.spin_for(0.05)
+        assert_equals_core(expect_cloud(feeder, stamp))
+    assert node.problem_counts == {Problem.MALFORMED_MATCHES: 1}
 
 
 def test_nan_matches_are_flagged_with_a_warning(start_node: StartNode, feeder: Feeder) -> None:

@@ -3,8 +3,9 @@
 One driver (this process) publishes matches clouds and receives the clouds that come back; two
 processes under test, started by the driver, sit between:
 
-* **relay** (:class:`RelayNode`): subscribes to ``matches``, reads the cloud into numpy
-  (``msg_adapters.read_matches``, the node's own reader), packs a cloud of the node's output
+* **relay** (:class:`RelayNode`): subscribes to ``matches`` (serialised, as the node does),
+  reads the cloud into numpy (``msg_adapters.parse_cloud`` and ``read_matches``, the node's own
+  reader), packs a cloud of the node's output
   layout and size (``x, y, z, reprojection_error`` FLOAT32 plus the carried fields, one point
   per match) with ``msg_adapters.SerializedCloud`` (the records written into the serialised
   message) and publishes it as bytes on ``points``: everything the node does except
@@ -79,7 +80,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from msg_adapters import AdapterError, SerializedCloud, create_matches, read_matches
+from msg_adapters import AdapterError, SerializedCloud, create_matches, parse_cloud, read_matches
 from tri_node.allocator import keep_freed_memory
 from tri_node.node import points_qos, sensor_qos
 from tri_node.pipeline import FrameOutput, output_dtype, stamp_to_ns
@@ -177,7 +178,8 @@ def bench_qos(*, reliable: bool, depth: int) -> QoSProfile:
 class RelayNode(Node):
     """Subscribe to ``matches``, convert to numpy and back, publish a same-size cloud on ``points``.
 
-    The matches are read with the node's reader (``read_matches``: zero-copy views; the pixels
+    The matches are taken serialised and read with the node's reader (``parse_cloud`` then
+    ``read_matches``: zero-copy views of the received bytes; the pixels
     from ``Matches.pixels`` without a cast, as the node's kernel reads them, else the float64
     arrays) and packed into the node's output layout (``output_dtype``), ``x, y, z,
     reprojection_error`` being filled with ``u0, v0, u1, v1``, so that the bytes on the wire
@@ -198,12 +200,18 @@ class RelayNode(Node):
             PointCloud2, "points", points_qos(), qos_overriding_options=overrides
         )
         self.create_subscription(
-            PointCloud2, "matches", self._on_matches, sensor_qos(), qos_overriding_options=overrides
+            PointCloud2,
+            "matches",
+            self._on_matches,
+            sensor_qos(),
+            qos_overriding_options=overrides,
+            raw=True,
         )
         self.relayed = 0
 
-    def _on_matches(self, msg: PointCloud2) -> None:
+    def _on_matches(self, data: bytes) -> None:
         try:
+            msg = parse_cloud(data)
             matches = read_matches(msg)
         except AdapterError as err:
             self.get_logger().warning(f"dropped a malformed matches cloud: {err}")

@@ -54,10 +54,12 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
+from msg_adapters import AdapterError, CloudView, parse_cloud
 from tri_node.allocator import keep_freed_memory
 from tri_node.diagnostics import (
     DIAGNOSTICS_PARAMETERS,
@@ -306,12 +308,15 @@ class TriangulationNode(Node):
         # costs the executor's every turn), made or dropped as the parameters change.
         self._camera_subs: list[Subscription | None] = [None, None]
         self._sync_camera_subscriptions()
+        # Taken serialised and read in place (msg_adapters.parse_cloud): rclpy's conversion to
+        # a message object would copy the points and build every field's object first.
         self.create_subscription(
             PointCloud2,
             "matches",
             self._on_matches,
             sensor_qos(),
             qos_overriding_options=overrides,
+            raw=True,
         )
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos()
@@ -400,9 +405,12 @@ class TriangulationNode(Node):
 
         return callback
 
-    def _on_matches(self, msg: PointCloud2) -> None:
+    def _on_matches(self, data: bytes) -> None:
         with self._surviving("matches"):
             self._diagnostics.matches_received()
+            msg = self._parse_matches(data)
+            if msg is None:
+                return
             stamp = stamp_to_ns(msg.header.stamp)
             matches = self._read_matches(stamp, msg)
             if matches is None:
@@ -416,7 +424,30 @@ class TriangulationNode(Node):
                     self._diagnostics.sync_wait_started(stamp)
             self._handle(assembly, before)
 
-    def _read_matches(self, stamp: int, msg: PointCloud2) -> MatchesLike | None:
+    def _parse_matches(self, data: bytes) -> CloudView | PointCloud2 | None:
+        """Read the serialised matches in place (rclpy's deserialisation for other encodings).
+
+        None (counted, logged) if neither can read the bytes.
+        """
+        try:
+            return parse_cloud(data)
+        except AdapterError:
+            pass  # not plain CDR (another middleware's encoding?): rclpy knows more of them
+        try:
+            msg: PointCloud2 = deserialize_message(data, PointCloud2)
+        except Exception as err:
+            self._drop(
+                Report(
+                    Problem.MALFORMED_MATCHES,
+                    0,
+                    f"dropped a matches message of {len(data)} bytes that cannot be "
+                    f"deserialised as a sensor_msgs/PointCloud2: {err}",
+                )
+            )
+            return None
+        return msg
+
+    def _read_matches(self, stamp: int, msg: CloudView | PointCloud2) -> MatchesLike | None:
         """Check the size claim, then read the cloud; None (counted, logged) if dropped."""
         claimed = int(msg.width) * int(msg.height)
         limit = self._config.max_points
