@@ -20,6 +20,7 @@ claiming more than ``max_points`` points is dropped before any of it is read.
 from __future__ import annotations
 
 import copy
+import os
 import signal
 import sys
 import threading
@@ -106,8 +107,6 @@ __all__ = [
 NODE_NAME = "triangulation_node"
 #: Each kind of problem is logged at most once per this many seconds.
 WARN_THROTTLE_SEC = 5.0
-#: Longest the executor waits before ``main`` looks at the stop flag again (seconds).
-_SPIN_SLICE_SEC = 0.1
 #: QoS of the ``points`` publisher: reliable, keep last 10, volatile. Never hand this object to
 #: rclpy with QoS overrides enabled (they are written into the profile): use :func:`points_qos`.
 POINTS_QOS = QoSProfile(
@@ -618,11 +617,14 @@ class TriangulationNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT or SIGTERM.
 
-    The two signals only set a flag (and wake the executor): rclpy's own handlers are not
+    The two signals only set a flag and wake the executor: rclpy's own handlers are not
     installed, because a KeyboardInterrupt raised while rclpy converts an incoming message
-    surfaces as a RuntimeError from inside the executor (seen under load). The executor spins
-    in slices of at most ``_SPIN_SLICE_SEC`` so that the flag is seen promptly; the callback in
-    progress completes, then the node is destroyed and the process exits with status 0.
+    surfaces as a RuntimeError from inside the executor (seen under load). A Python signal
+    handler runs only once the main thread is back from the executor's wait, so the signal is
+    also written to a pipe (``signal.set_wakeup_fd``) that a small thread reads, triggering a
+    guard condition that ends the wait at once; the executor otherwise waits without a timeout
+    (a timeout would cost a timer created and destroyed every turn). The callback in progress
+    completes, then the node is destroyed and the process exits with status 0.
 
     Parameters
     ----------
@@ -637,31 +639,31 @@ def main(args: list[str] | None = None) -> int:
     """
     keep_freed_memory()  # frames reuse the heap instead of page-faulting fresh mmaps
     stop = threading.Event()
-    wake: list[GuardCondition] = []
 
     def request_stop(signum: int, frame: FrameType | None) -> None:
         stop.set()
-        for guard in wake:
-            guard.trigger()
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     node: TriangulationNode | None = None
     executor: SingleThreadedExecutor | None = None
+    waker: _SignalWaker | None = None
     status = 0
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         executor = SingleThreadedExecutor()
         node = TriangulationNode()
-        wake.append(node.create_guard_condition(lambda: None))
+        waker = _SignalWaker(node.create_guard_condition(lambda: None))
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=_SPIN_SLICE_SEC)
+            executor.spin_once()
     except ExternalShutdownException:
         pass
     except ParameterException as err:
         rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid parameter: {err}")
         status = 2
     finally:
+        if waker is not None:
+            waker.close()
         if executor is not None:
             executor.shutdown()
         if node is not None:
@@ -670,6 +672,34 @@ def main(args: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return status
+
+
+class _SignalWaker:
+    """Trigger ``guard`` whenever a signal with a Python handler arrives (see :func:`main`).
+
+    The interpreter's C-level handler writes the signal's number to a pipe at once
+    (``signal.set_wakeup_fd``); a daemon thread blocked on the pipe triggers the guard
+    condition, which ends the executor's wait so that the main thread runs the Python handler.
+    """
+
+    def __init__(self, guard: GuardCondition) -> None:
+        self._guard = guard
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)
+        self._previous = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+        self._thread = threading.Thread(target=self._run, name="tri_node-signal-waker", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while os.read(self._read, 64):  # b"" once the write end is closed
+            self._guard.trigger()
+
+    def close(self) -> None:
+        """Restore the previous wakeup fd and end the thread."""
+        signal.set_wakeup_fd(self._previous)
+        os.close(self._write)
+        self._thread.join(timeout=5.0)
+        os.close(self._read)
 
 
 if __name__ == "__main__":
