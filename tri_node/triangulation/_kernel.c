@@ -588,6 +588,71 @@ ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *rest
     }
 }
 
+/*
+ * finish_chunk for records_chunk: the same IEEE operations for what a record keeps (the point
+ * and its error), without the outputs it does not (unit vectors, validity flags) and without
+ * finish_chunk's per-row branch, every row with ok set. Writes x, y, z and the error as float32
+ * into rec (4 floats a row) and the float64 error into error. Returns m, or the first row that
+ * is not valid, not in front of both cameras or without a finite error (rec and error are then
+ * partly written).
+ */
+ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const double *restrict P1,
+                                          const double *restrict facts,
+                                          const double *restrict x0, const double *restrict x1,
+                                          const double *restrict X, int m, float *restrict rec,
+                                          double *restrict error)
+{
+    double h0[CHUNK], h1[CHUNK], h2[CHUNK], h3[CHUNK];
+    int okay[CHUNK];
+    const double sign0 = facts[0], sign1 = facts[1];
+    const double floor0 = 1e-12 * facts[2], floor1 = 1e-12 * facts[3];
+    const double inv_tol = 1.0 / 1e-12;
+    /* Stage 1: unit norm, deterministic sign (finish_chunk's stage 1). */
+    for (int i = 0; i < m; ++i) {
+        double x = X[4 * i], y = X[4 * i + 1], z = X[4 * i + 2], w = X[4 * i + 3];
+        double norm = sqrt(((x * x + y * y) + z * z) + w * w);
+        double scale = copysign(1.0 / norm, w);
+        int good = FINITE(scale) & (norm > 0);
+        okay[i] = good & (fabs(w) * inv_tol > norm);
+        h0[i] = x * scale;
+        h1[i] = y * scale;
+        h2[i] = z * scale;
+        h3[i] = w * scale;
+    }
+    /* Stage 2: reprojection error and cheirality (finish_chunk's stage 2). */
+    for (int i = 0; i < m; ++i) {
+        double X0 = h0[i], X1 = h1[i], X2 = h2[i], X3 = h3[i];
+        double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
+        double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
+        double a2 = ((P0[8] * X0 + P0[9] * X1) + P0[10] * X2) + P0[11] * X3;
+        double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
+        double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
+        double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
+        double du0 = a0 / a2 - x0[2 * i], dv0 = a1 / a2 - x0[2 * i + 1];
+        double du1 = b0 / b2 - x1[2 * i], dv1 = b1 / b2 - x1[2 * i + 1];
+        double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
+        double e = sqrt((sq0 + sq1) / 2.0);
+        int front = ((sign0 * a2) * X3 > floor0) & ((sign1 * b2) * X3 > floor1);
+        okay[i] &= front & FINITE(e);
+        error[i] = e;
+        rec[4 * i + 3] = (float)e;
+    }
+    /* Stage 3: the Euclidean point (finish_chunk's stage 3 for a valid row), as float32. */
+    for (int i = 0; i < m; ++i) {
+        rec[4 * i] = (float)(h0[i] / h3[i]);
+        rec[4 * i + 1] = (float)(h1[i] / h3[i]);
+        rec[4 * i + 2] = (float)(h2[i] / h3[i]);
+    }
+    int bad = 0;
+    for (int i = 0; i < m; ++i)
+        bad |= !okay[i];
+    if (bad)
+        for (int i = 0; i < m; ++i)
+            if (!okay[i])
+                return i;
+    return m;
+}
+
 static void finish_rows(const double *P0, const double *P1, const double *facts,
                         const double *x0, const double *x1, const double *X, const uint8_t *ok,
                         Py_ssize_t n, double *unit, uint8_t *valid, double *points,
@@ -683,8 +748,9 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
                                    double *restrict error, float *restrict error32,
                                    carry_plan carry)
 {
-    double X[4 * CHUNK], pts[3 * CHUNK];
-    uint8_t st[CHUNK], ok[CHUNK], valid[CHUNK], front[CHUNK];
+    double X[4 * CHUNK];
+    float rec[4 * CHUNK];
+    uint8_t st[CHUNK];
     int bad = 0;
     for (int i = 0; i < 2 * m; ++i)
         bad |= !(fabs(a[i]) <= max_pixel) | !(fabs(b[i]) <= max_pixel);
@@ -700,23 +766,14 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
         for (int i = 0; i < m; ++i)
             if (st[i] != ROW_DONE)
                 return i;
-    memset(ok, 1, sizeof ok);
-    finish_chunk(P0, P1, facts, a, b, X, ok, m, X, valid, pts, error, front);
-    bad = 0;
-    for (int i = 0; i < m; ++i) /* a done row has a finite error */
-        bad |= (front[i] == 0) | !FINITE(error[i]);
-    if (bad)
-        for (int i = 0; i < m; ++i)
-            if (!front[i] || !FINITE(error[i]))
-                return i;
-    for (int i = 0; i < m; ++i) {
-        float r[4] = {(float)pts[3 * i], (float)pts[3 * i + 1], (float)pts[3 * i + 2],
-                      (float)error[i]};
-        memcpy(out + i * itemsize, r, sizeof r); /* records need not be aligned */
-    }
+    int done = finish_records_chunk(P0, P1, facts, a, b, X, m, rec, error);
+    if (done < m)
+        return done;
+    for (int i = 0; i < m; ++i) /* records need not be aligned */
+        memcpy(out + i * itemsize, rec + 4 * i, 4 * sizeof(float));
     if (error32 != NULL) /* the records' errors again, packed */
         for (int i = 0; i < m; ++i)
-            error32[i] = (float)error[i];
+            error32[i] = rec[4 * i + 3];
     for (int f = 0; f < carry.fields; ++f) { /* while the chunk's records are in the cache */
         const int64_t *p = carry.plan + 3 * f;
         const char *src = carry.src + p[0];
