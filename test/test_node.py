@@ -356,6 +356,20 @@ def test_a_camera_given_as_a_parameter_has_no_camera_info_subscription(
     assert_equals_core(cloud_array(msg))
 
 
+def test_only_the_data_topics_have_qos_event_handlers(start_node: StartNode) -> None:
+    # Each QoS event handler costs the executor's every turn: /diagnostics has none (its
+    # subscribers report an incompatible QoS on their side); matches and points keep rclpy's
+    # default warnings about incompatible QoS and types.
+    node = start_node()
+    by_topic = {pub.topic_name: pub for pub in node.publishers}
+    by_topic.update({sub.topic_name: sub for sub in node.subscriptions})
+    assert by_topic["/diagnostics"].event_handlers == []
+    for topic in ("/points", "/matches"):
+        assert len(by_topic[topic].event_handlers) == 2, topic
+    handlers = {id(h) for entity in by_topic.values() for h in entity.event_handlers}
+    assert handlers <= {id(w) for w in node.waitables}
+
+
 def test_frame_debug_line_is_logged_only_at_debug_level(
     start_node: StartNode, feeder: Feeder, capfd: pytest.CaptureFixture[str]
 ) -> None:

@@ -41,6 +41,7 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
@@ -317,8 +318,14 @@ class TriangulationNode(Node):
             qos_overriding_options=overrides,
             raw=True,
         )
+        # Without rclpy's default QoS event handlers (incompatible QoS / type warnings): each is
+        # visited on every executor turn (~3.5 µs each), and a subscriber of /diagnostics
+        # with an incompatible QoS or type reports it on its own side.
         self._diagnostics_pub = self.create_publisher(
-            DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos()
+            DiagnosticArray,
+            DIAGNOSTICS_TOPIC,
+            diagnostics_qos(),
+            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False),
         )
         self._diagnostics_timer = self.create_timer(
             self._diagnostics.config.period_sec, self._publish_diagnostics
