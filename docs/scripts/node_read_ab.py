@@ -1,4 +1,4 @@
-r"""The ninth session's two node changes, each against what it replaced, in one process.
+r"""The ninth session's node changes, each against what it replaced, in one process.
 
 Used for item 12 of *What changed* in docs/BENCHMARKS.md::
 
@@ -10,6 +10,9 @@ Used for item 12 of *What changed* in docs/BENCHMARKS.md::
 * *turn*: a publish and one ``spin_once`` of a node with one subscription, with the 0.1 s
   timeout the node's loop used (rclpy creates and destroys a timer for every wait) and without
   one: thread CPU µs a turn, the median of ``--rounds`` paired differences (alternating order).
+* *handlers*: the same turn for a node that also has a second publisher (the node's
+  ``/diagnostics``) with rclpy's default QoS event handlers, with none, and without that
+  publisher: thread CPU µs a turn, medians of paired differences.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ import timeit
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -83,6 +88,57 @@ def turn_ab(rounds: int, turns: int) -> None:
         rclpy.try_shutdown()
 
 
+def handlers_ab(rounds: int, turns: int) -> None:
+    """Print the thread CPU of a turn: a second publisher's default handlers, none, none of it."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy.init(domain_id=int(os.environ.get("ROS_DOMAIN_ID", "97")))
+    executor = SingleThreadedExecutor()
+    kinds = ("default handlers", "no handlers", "no publisher")
+    nodes: dict[str, tuple[Node, object]] = {}
+    try:
+        for k, kind in enumerate(kinds):
+            node = Node(f"handlers_ab_{k}")
+            node.create_subscription(String, f"handlers_ab_{k}", lambda msg: None, 10)
+            publisher = node.create_publisher(String, f"handlers_ab_{k}", 10)
+            if kind != "no publisher":
+                callbacks = (
+                    None
+                    if kind == "default handlers"
+                    else PublisherEventCallbacks(use_default_callbacks=False)
+                )
+                node.create_publisher(
+                    DiagnosticArray, f"/handlers_ab_{k}/diagnostics", 10, event_callbacks=callbacks
+                )
+            nodes[kind] = (node, publisher)
+        time.sleep(1.0)
+        msg = String(data="x")
+        times: dict[str, list[float]] = {kind: [] for kind in kinds}
+        for r in range(rounds):
+            for kind in kinds if r % 2 else tuple(reversed(kinds)):
+                node, publisher = nodes[kind]
+                executor.add_node(node)
+                start = time.thread_time()
+                for _ in range(turns):
+                    publisher.publish(msg)  # type: ignore[attr-defined]
+                    executor.spin_once()
+                times[kind].append((time.thread_time() - start) / turns * 1e6)
+                executor.remove_node(node)
+        medians = {kind: round(statistics.median(v), 1) for kind, v in times.items()}
+
+        def paired(a: str, b: str) -> float:
+            return statistics.median(x - y for x, y in zip(times[a], times[b], strict=True))
+
+        print(
+            f"handlers: µs a turn {medians}; default - none {paired(*kinds[:2]):.1f}, "
+            f"none - no publisher {paired(*kinds[1:]):.1f} (medians of {rounds} pairs)"
+        )
+    finally:
+        executor.shutdown()
+        for node, _ in nodes.values():
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def main() -> None:
     """Run both comparisons."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -92,6 +148,7 @@ def main() -> None:
     args = parser.parse_args()
     read_ab(args.matches)
     turn_ab(args.rounds, args.turns)
+    handlers_ab(args.rounds, args.turns)
 
 
 if __name__ == "__main__":
