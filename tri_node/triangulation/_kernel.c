@@ -514,6 +514,54 @@ static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
     }
 }
 
+/* Inlined into each caller: its loops are compiled (and vectorised) in the caller's clone. */
+#if defined(__GNUC__)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE static inline
+#endif
+
+/*
+ * One row of the derived fields' first stage (build_result): the unit row h of X (unit norm,
+ * deterministic sign); returns good | valid << 1 (good: finite and non-zero).
+ */
+ALWAYS_INLINE int unit_row(const double *X, double h[4])
+{
+    const double inv_tol = 1.0 / 1e-12;
+    double x = X[0], y = X[1], z = X[2], w = X[3];
+    double norm = sqrt(((x * x + y * y) + z * z) + w * w);
+    double scale = copysign(1.0 / norm, w);
+    int good = FINITE(scale) & (norm > 0);
+    int is_valid = good & (fabs(w) * inv_tol > norm);
+    h[0] = x * scale;
+    h[1] = y * scale;
+    h[2] = z * scale;
+    h[3] = w * scale;
+    return good | (is_valid << 1);
+}
+
+/*
+ * One row of the second stage (Triangulation.reprojection_error, in_front) for the unit row
+ * X0..X3 and the pixels p0, p1: the reprojection error into *e; returns whether the point is
+ * in front of both cameras (facts as for finish()).
+ */
+ALWAYS_INLINE int reproject_row(const double *P0, const double *P1, const double *facts,
+                                double X0, double X1, double X2, double X3, const double *p0,
+                                const double *p1, double *e)
+{
+    double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
+    double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
+    double a2 = ((P0[8] * X0 + P0[9] * X1) + P0[10] * X2) + P0[11] * X3;
+    double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
+    double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
+    double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
+    double du0 = a0 / a2 - p0[0], dv0 = a1 / a2 - p0[1];
+    double du1 = b0 / b2 - p1[0], dv1 = b1 / b2 - p1[1];
+    double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
+    *e = sqrt((sq0 + sq1) / 2.0);
+    return ((facts[0] * a2) * X3 > 1e-12 * facts[2]) & ((facts[1] * b2) * X3 > 1e-12 * facts[3]);
+}
+
 /*
  * Derived fields of two-view results (build_result, Triangulation.points,
  * reprojection_error, in_front) for cameras P0, P1 and observations x0, x1.
@@ -530,38 +578,21 @@ ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *rest
      * stage 1 reads every row of X before stage 3 writes unit. */
     double h0[CHUNK], h1[CHUNK], h2[CHUNK], h3[CHUNK], e[CHUNK];
     int code[CHUNK];
-    const double sign0 = facts[0], sign1 = facts[1];
-    const double floor0 = 1e-12 * facts[2], floor1 = 1e-12 * facts[3];
-    const double inv_tol = 1.0 / 1e-12;
     /* Stage 1: unit norm, deterministic sign (build_result). */
     for (int i = 0; i < n; ++i) {
-        double x = X[4 * i], y = X[4 * i + 1], z = X[4 * i + 2], w = X[4 * i + 3];
-        double norm = sqrt(((x * x + y * y) + z * z) + w * w);
-        double scale = copysign(1.0 / norm, w);
-        int good = (ok[i] != 0) & FINITE(scale) & (norm > 0);
-        int is_valid = good & (fabs(w) * inv_tol > norm);
-        h0[i] = x * scale;
-        h1[i] = y * scale;
-        h2[i] = z * scale;
-        h3[i] = w * scale;
-        code[i] = good | (is_valid << 1);
+        double h[4];
+        int c = unit_row(X + 4 * i, h);
+        code[i] = (ok[i] != 0) ? c : 0;
+        h0[i] = h[0];
+        h1[i] = h[1];
+        h2[i] = h[2];
+        h3[i] = h[3];
     }
     /* Stage 2: reprojection error and cheirality (Triangulation.reprojection_error, in_front). */
-    for (int i = 0; i < n; ++i) {
-        double X0 = h0[i], X1 = h1[i], X2 = h2[i], X3 = h3[i];
-        double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
-        double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
-        double a2 = ((P0[8] * X0 + P0[9] * X1) + P0[10] * X2) + P0[11] * X3;
-        double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
-        double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
-        double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
-        double du0 = a0 / a2 - x0[2 * i], dv0 = a1 / a2 - x0[2 * i + 1];
-        double du1 = b0 / b2 - x1[2 * i], dv1 = b1 / b2 - x1[2 * i + 1];
-        double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
-        e[i] = sqrt((sq0 + sq1) / 2.0);
-        int front = ((sign0 * a2) * X3 > floor0) & ((sign1 * b2) * X3 > floor1);
-        code[i] |= front << 2;
-    }
+    for (int i = 0; i < n; ++i)
+        code[i] |= reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0 + 2 * i,
+                                 x1 + 2 * i, &e[i])
+                   << 2;
     /* Stage 3: the outputs, NaN where invalid (rows are rarely invalid: a branch is cheap). */
     for (int i = 0; i < n; ++i) {
         int c = code[i];
@@ -604,35 +635,20 @@ ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const doubl
 {
     double h0[CHUNK], h1[CHUNK], h2[CHUNK], h3[CHUNK];
     int okay[CHUNK];
-    const double sign0 = facts[0], sign1 = facts[1];
-    const double floor0 = 1e-12 * facts[2], floor1 = 1e-12 * facts[3];
-    const double inv_tol = 1.0 / 1e-12;
     /* Stage 1: unit norm, deterministic sign (finish_chunk's stage 1). */
     for (int i = 0; i < m; ++i) {
-        double x = X[4 * i], y = X[4 * i + 1], z = X[4 * i + 2], w = X[4 * i + 3];
-        double norm = sqrt(((x * x + y * y) + z * z) + w * w);
-        double scale = copysign(1.0 / norm, w);
-        int good = FINITE(scale) & (norm > 0);
-        okay[i] = good & (fabs(w) * inv_tol > norm);
-        h0[i] = x * scale;
-        h1[i] = y * scale;
-        h2[i] = z * scale;
-        h3[i] = w * scale;
+        double h[4];
+        okay[i] = unit_row(X + 4 * i, h) >> 1; /* valid */
+        h0[i] = h[0];
+        h1[i] = h[1];
+        h2[i] = h[2];
+        h3[i] = h[3];
     }
     /* Stage 2: reprojection error and cheirality (finish_chunk's stage 2). */
     for (int i = 0; i < m; ++i) {
-        double X0 = h0[i], X1 = h1[i], X2 = h2[i], X3 = h3[i];
-        double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
-        double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
-        double a2 = ((P0[8] * X0 + P0[9] * X1) + P0[10] * X2) + P0[11] * X3;
-        double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
-        double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
-        double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
-        double du0 = a0 / a2 - x0[2 * i], dv0 = a1 / a2 - x0[2 * i + 1];
-        double du1 = b0 / b2 - x1[2 * i], dv1 = b1 / b2 - x1[2 * i + 1];
-        double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
-        double e = sqrt((sq0 + sq1) / 2.0);
-        int front = ((sign0 * a2) * X3 > floor0) & ((sign1 * b2) * X3 > floor1);
+        double e;
+        int front = reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0 + 2 * i,
+                                  x1 + 2 * i, &e);
         okay[i] &= front & FINITE(e);
         error[i] = e;
         rec[4 * i + 3] = (float)e;
