@@ -82,7 +82,7 @@ from std_msgs.msg import Header
 
 from msg_adapters import AdapterError, SerializedCloud, create_matches, parse_cloud, read_matches
 from tri_node.allocator import keep_freed_memory
-from tri_node.node import points_qos, sensor_qos
+from tri_node.node import points_qos, sensor_qos, subscribe_matches
 from tri_node.pipeline import FrameOutput, output_dtype, stamp_to_ns
 from tri_node.triangulation import METHODS
 
@@ -199,14 +199,7 @@ class RelayNode(Node):
         self._pub = self.create_publisher(
             PointCloud2, "points", points_qos(), qos_overriding_options=overrides
         )
-        self.create_subscription(
-            PointCloud2,
-            "matches",
-            self._on_matches,
-            sensor_qos(),
-            qos_overriding_options=overrides,
-            raw=True,
-        )
+        subscribe_matches(self, self._on_matches)
         self.relayed = 0
 
     def _on_matches(self, data: bytes) -> None:

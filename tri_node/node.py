@@ -102,6 +102,7 @@ __all__ = [
     "main",
     "points_qos",
     "sensor_qos",
+    "subscribe_matches",
 ]
 
 #: Default name of the node (``ros2 run tri_node triangulation_node``).
@@ -142,6 +143,24 @@ def sensor_qos() -> QoSProfile:
 def diagnostics_qos() -> QoSProfile:
     """Return a fresh copy of :data:`DIAGNOSTICS_QOS`."""
     return copy.copy(DIAGNOSTICS_QOS)
+
+
+def subscribe_matches(node: Node, callback: Callable[[bytes], None]) -> Subscription:
+    """Create ``node``'s ``matches`` subscription as the node has it (the bench relay too).
+
+    Sensor-data QoS, overridable with the ``qos_overrides.*`` parameters, the messages taken
+    serialised: ``callback`` gets the CDR bytes, to read in place (``msg_adapters.parse_cloud``)
+    instead of through a message object, which would copy the points and build every field's
+    object first.
+    """
+    return node.create_subscription(
+        PointCloud2,
+        "matches",
+        callback,
+        sensor_qos(),
+        qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+        raw=True,
+    )
 
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -308,16 +327,7 @@ class TriangulationNode(Node):
         # costs the executor's every turn), made or dropped as the parameters change.
         self._camera_subs: list[Subscription | None] = [None, None]
         self._sync_camera_subscriptions()
-        # Taken serialised and read in place (msg_adapters.parse_cloud): rclpy's conversion to
-        # a message object would copy the points and build every field's object first.
-        self.create_subscription(
-            PointCloud2,
-            "matches",
-            self._on_matches,
-            sensor_qos(),
-            qos_overriding_options=overrides,
-            raw=True,
-        )
+        subscribe_matches(self, self._on_matches)
         # Without rclpy's default QoS event handlers (incompatible QoS / type warnings): each is
         # visited on every executor turn (~3.5 µs each), and a subscriber of /diagnostics
         # with an incompatible QoS or type reports it on its own side.
