@@ -352,9 +352,12 @@ def _align4(pos: int) -> int:
     return pos + (-pos % 4)  # the payload starts 4-aligned, so alignment is absolute
 
 
-#: The fields of the last layout parsed, with the bytes they were parsed from: a stream
-#: repeats one layout, so a message whose fields bytes equal these is not parsed again.
-_last_fields: tuple[bytes, tuple[CloudField, ...]] | None = None
+#: The fields of the last layout parsed, with the bytes they were parsed from (their length,
+#: a mask of the bytes that are not alignment padding, and those bytes under the mask, both
+#: as little-endian integers): a stream repeats one layout, so a message whose fields bytes
+#: equal these is not parsed again. The padding is left out because serialisers do not clear
+#: it (Fast CDR leaves whatever the buffer held): each message of one layout may differ there.
+_last_fields: tuple[int, int, int, tuple[CloudField, ...]] | None = None
 
 
 def parse_cloud(data: bytes | bytearray | memoryview | npt.NDArray[np.uint8]) -> CloudView:
@@ -416,26 +419,39 @@ def parse_cloud(data: bytes | bytearray | memoryview | npt.NDArray[np.uint8]) ->
     fields = None
     last = _last_fields  # one read: another thread may replace it meanwhile
     if last is not None:
-        seen, parsed = last
-        if len(parsed) == n_fields and view[pos : pos + len(seen)] == seen:
-            fields, pos = parsed, pos + len(seen)
+        length, mask, value, parsed = last
+        if (
+            len(parsed) == n_fields
+            and pos + length <= size
+            and int.from_bytes(view[pos : pos + length], "little") & mask == value
+        ):
+            fields, pos = parsed, pos + length
     if fields is None:
         start = pos
         if n_fields > size:
             raise PointCloudError(f"serialised PointCloud2 claims {n_fields} fields")
         parsed_fields = []
+        meaningful = []  # (start, end) of the bytes that are not padding
         for k in range(n_fields):
-            name, pos = _cdr_string(view, _align4(pos), u32, f"fields[{k}].name")
+            at = _align4(pos)
+            name, pos = _cdr_string(view, at, u32, f"fields[{k}].name")
+            meaningful.append((at, pos))
             pos = _align4(pos)
             try:
                 offset, datatype = offset_type.unpack_from(view, pos)
                 (count,) = u32.unpack_from(view, _align4(pos + 5))
             except struct.error:
                 raise _truncated(f"fields[{k}]", pos, size) from None
+            meaningful += [(pos, pos + 5), (_align4(pos + 5), _align4(pos + 5) + 4)]
             pos = _align4(pos + 5) + 4
             parsed_fields.append(CloudField(name, offset, datatype, count))
         fields = tuple(parsed_fields)
-        _last_fields = (bytes(view[start:pos]), fields)
+        mask_bytes = bytearray(pos - start)
+        for lo, hi in meaningful:
+            mask_bytes[lo - start : hi - start] = b"\xff" * (hi - lo)
+        mask = int.from_bytes(mask_bytes, "little")
+        value = int.from_bytes(view[start:pos], "little") & mask
+        _last_fields = (pos - start, mask, value, fields)
     if pos >= size:
         raise _truncated("is_bigendian", pos, size)
     is_bigendian = bool(view[pos])

@@ -161,6 +161,30 @@ def test_up_to_three_bytes_of_padding_may_follow_the_message() -> None:
         assert parse_cloud(_small() + b"\0" * pad).width == 3
 
 
+def test_the_layout_is_reused_whatever_the_alignment_padding_holds() -> None:
+    # Serialisers leave padding as the buffer held it (Fast CDR does not clear it): messages
+    # of one layout may differ there, and must still be read as that layout (from the cache).
+    data = bytearray(_small())
+    # Encapsulation 4, stamp 8, frame_id "cam" 8, height/width/count 12: fields from byte 32.
+    # Field "x": name 32-37, pad 38-39, offset 40-43, datatype 44, pad 45-47, count 48-51;
+    # field "n": name 52-57, pad 58-59, offset 60-63, datatype 64, pad 65-67, count 68-71.
+    padding = [38, 39, 45, 46, 47, 58, 59, 65, 66, 67]
+    assert all(data[i] == 0 for i in padding)
+    reference = parse_cloud(bytes(data))
+    for i in padding:
+        data[i] = 0xAB
+    garbled = parse_cloud(bytes(data))
+    assert garbled.fields is reference.fields
+    assert np.array_equal(read_points(garbled), _small_points())
+    # Parsed afresh (another layout in between), the garbled message gives the same fields.
+    parse_cloud(_serialise(np.zeros(1, dtype=[("q", "<f8")]), stamp=0, frame_id="f", little=True))
+    fresh = parse_cloud(bytes(data))
+    assert fresh.fields == reference.fields and fresh.fields is not reference.fields
+    # A byte that is not padding (the datatype of "n") is another layout.
+    data[64] = 7  # UINT16 -> FLOAT32
+    assert parse_cloud(bytes(data)).fields[1].datatype == 7
+
+
 def test_the_layout_of_parsed_fields_is_reused_only_for_the_same_layout() -> None:
     import dataclasses
 
