@@ -392,6 +392,8 @@ class DiagnosticsTracker:
 
     def set_waiting(self, waiting: int) -> None:
         """Set the number of matches waiting for their camera_info right now."""
+        if not waiting and not self._waiting:
+            return  # nothing to record (the usual frame, with nothing waiting)
         self._waiting = int(waiting)
         bucket = self._bucket(self._clock())
         bucket.waiting_max = max(bucket.waiting_max, self._waiting)

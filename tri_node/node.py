@@ -307,6 +307,7 @@ class TriangulationNode(Node):
 
     def _set_up(self) -> None:
         """Declare the parameters, create the publishers, subscriptions and timer."""
+        self._logger = self.get_logger()
         self._warners: dict[Problem, Any] = {}
         self._problem_counts: Counter[Problem] = Counter()
         self._frames_published = 0
@@ -422,7 +423,7 @@ class TriangulationNode(Node):
         return callback
 
     def _on_matches(self, data: bytes) -> None:
-        with self._surviving("matches"):
+        try:  # as _surviving, written out: this runs for every frame
             self._diagnostics.matches_received()
             msg = self._parse_matches(data)
             if msg is None:
@@ -439,6 +440,8 @@ class TriangulationNode(Node):
                 if all(r.stamp_ns != stamp for r in assembly.reports):
                     self._diagnostics.sync_wait_started(stamp)
             self._handle(assembly, before)
+        except Exception as err:
+            self._unexpected("matches", err)
 
     def _parse_matches(self, data: bytes) -> CloudView | PointCloud2 | None:
         """Read the serialised matches in place (rclpy's deserialisation for other encodings).
@@ -545,7 +548,7 @@ class TriangulationNode(Node):
             seconds=time.perf_counter() - started,
             median_reprojection_error=stats.median_reprojection_error,
         )
-        logger = self.get_logger()
+        logger = self._logger
         if logger.is_enabled_for(LoggingSeverity.DEBUG):  # no formatting when it is off
             logger.debug(
                 f"frame {output.stamp_ns} ns: {stats.n_valid}/{stats.n_matches} valid, "
@@ -577,11 +580,15 @@ class TriangulationNode(Node):
         try:
             yield
         except Exception as err:  # a bad message must never stop the node
-            self.get_logger().error(
-                f"unexpected {type(err).__name__} while handling {what}: {err}; the message was "
-                f"dropped (please report this as a bug)",
-                throttle_duration_sec=WARN_THROTTLE_SEC,
-            )
+            self._unexpected(what, err)
+
+    def _unexpected(self, what: str, err: Exception) -> None:
+        """Log an error that reached the last line of defence (:meth:`_surviving`)."""
+        self._logger.error(
+            f"unexpected {type(err).__name__} while handling {what}: {err}; the message was "
+            f"dropped (please report this as a bug)",
+            throttle_duration_sec=WARN_THROTTLE_SEC,
+        )
 
     def _warn(self, report: Report) -> None:
         """Log a report as a warning, throttled separately for each kind of problem."""

@@ -530,6 +530,15 @@ class _Pending(Generic[M]):
     frame_id: str
 
 
+def _fixed_entries(config: PipelineConfig) -> tuple[_CameraEntry | None, _CameraEntry | None]:
+    """Return the entries of the cameras given as parameters (None for one from camera_info)."""
+    left, right = config.fixed_projections
+    return (
+        None if left is None else _CameraEntry(0, left, None),
+        None if right is None else _CameraEntry(0, right, None),
+    )
+
+
 class FrameAssembler(Generic[M]):
     """Pair matches with camera_info messages by stamp, in bounded queues.
 
@@ -560,6 +569,7 @@ class FrameAssembler(Generic[M]):
         )
         self._latest: list[_CameraEntry | None] = [None, None]
         self._pending: deque[_Pending[M]] = deque()
+        self._fixed = _fixed_entries(config)
 
     @property
     def config(self) -> PipelineConfig:
@@ -586,6 +596,7 @@ class FrameAssembler(Generic[M]):
             because the queues shrank.
         """
         self._config = config
+        self._fixed = _fixed_entries(config)
         for store in self._cameras:
             while len(store) > config.queue_size:
                 store.popitem(last=False)
@@ -688,10 +699,19 @@ class FrameAssembler(Generic[M]):
             Frames completed (this one, if its cameras are known) and reports for matches
             dropped to keep the queue bounded.
         """
+        pending = _Pending(int(stamp_ns), matches, frame_id)
+        if not self._pending:  # the usual case: only this message can settle
+            outcome = self._settle(pending)
+            if isinstance(outcome, Frame):
+                return Assembly(frames=(outcome,))
+            if outcome is not None:
+                return Assembly(reports=(outcome,))
+            self._pending.append(pending)
+            return Assembly(waiting=1)
         reports: list[Report] = []
         if len(self._pending) >= self._config.queue_size:
             reports.append(self._unmatched_report(self._pending.popleft(), overflow=True))
-        self._pending.append(_Pending(int(stamp_ns), matches, frame_id))
+        self._pending.append(pending)
         return self._resolve(reports)
 
     # -- internals ---------------------------------------------------------------------------
@@ -723,42 +743,40 @@ class FrameAssembler(Generic[M]):
     def _resolve(self, reports: list[Report]) -> Assembly[M]:
         frames: list[Frame[M]] = []
         still: deque[_Pending[M]] = deque()
-        fixed = self._config.fixed_projections
         for pending in self._pending:
-            entries: list[_CameraEntry | None] = []
-            for camera, P_fixed in zip(_CAMERAS, fixed, strict=True):
-                if P_fixed is not None:
-                    entries.append(_CameraEntry(pending.stamp_ns, P_fixed, None))
-                else:
-                    entries.append(self._lookup(camera, pending.stamp_ns))
-            rejected = [
-                (camera, entry)
-                for camera, entry in zip(_CAMERAS, entries, strict=True)
-                if entry is not None and entry.P is None
-            ]
-            left, right = entries
-            if rejected:
-                camera, entry = rejected[0]
-                reports.append(
-                    Report(
-                        Problem.INVALID_CAMERA_INFO,
-                        pending.stamp_ns,
-                        f"dropped matches with stamp {pending.stamp_ns} ns: the "
-                        f"{_TOPICS[camera]} it pairs with (stamp {entry.stamp_ns} ns) was "
-                        f"rejected: {entry.rejected}",
-                    )
-                )
-            elif left is not None and right is not None:
-                frames.append(self._frame(pending, left, right))
-            elif any(
-                entry is None and self._window_passed(camera, pending.stamp_ns)
-                for camera, entry in zip(_CAMERAS, entries, strict=True)
-            ):
-                reports.append(self._unmatched_report(pending, overflow=False))
-            else:
+            outcome = self._settle(pending)
+            if outcome is None:
                 still.append(pending)
+            elif isinstance(outcome, Frame):
+                frames.append(outcome)
+            else:
+                reports.append(outcome)
         self._pending = still
         return Assembly(frames=tuple(frames), reports=tuple(reports), waiting=len(still))
+
+    def _settle(self, pending: _Pending[M]) -> Frame[M] | Report | None:
+        """Return the frame of a waiting matches message, the report dropping it, or None."""
+        stamp = pending.stamp_ns
+        fixed_left, fixed_right = self._fixed
+        left = self._lookup(LEFT, stamp) if fixed_left is None else fixed_left
+        right = self._lookup(RIGHT, stamp) if fixed_right is None else fixed_right
+        for camera, entry in ((LEFT, left), (RIGHT, right)):
+            if entry is not None and entry.P is None:
+                return Report(
+                    Problem.INVALID_CAMERA_INFO,
+                    stamp,
+                    f"dropped matches with stamp {stamp} ns: the "
+                    f"{_TOPICS[camera]} it pairs with (stamp {entry.stamp_ns} ns) was "
+                    f"rejected: {entry.rejected}",
+                )
+        if left is not None and right is not None:
+            return self._frame(pending, left, right)
+        if any(
+            entry is None and self._window_passed(camera, stamp)
+            for camera, entry in ((LEFT, left), (RIGHT, right))
+        ):
+            return self._unmatched_report(pending, overflow=False)
+        return None
 
     def _frame(self, pending: _Pending[M], left: _CameraEntry, right: _CameraEntry) -> Frame[M]:
         frame_id = self._config.frame_id
@@ -1281,17 +1299,20 @@ def _start_frame(
     carry = _carry(extra, extra_dtype, dtype, dropped) if fast_kernel else None
     median = np.empty(1) if fast_kernel else None
     error32 = np.empty(n, dtype=np.float32) if fast_kernel and packed_errors else None
-    fast = _fast_frame(
-        frame,
-        x0,
-        x1,
-        dtype,
-        config,
-        background=background,
-        wire=wire,
-        carry=carry,
-        median=median,
-        error32=error32,
+    fast = (
+        _fast_frame(
+            frame,
+            x0,
+            x1,
+            dtype,
+            background=background,
+            wire=wire,
+            carry=carry,
+            median=median,
+            error32=error32,
+        )
+        if fast_kernel
+        else None
     )
     return _Started(
         frame,
@@ -1601,7 +1622,6 @@ def _fast_frame(
     x0: NDArray[np.floating[Any]],
     x1: NDArray[np.floating[Any]],
     dtype: np.dtype[np.void],
-    config: PipelineConfig,
     *,
     background: bool,
     wire: SerializedCloud | None = None,
@@ -1618,10 +1638,9 @@ def _fast_frame(
     path handles the frame (and reports why). With ``wire`` the records are its points; with
     ``carry`` the kernel copies the carried fields into them too; with ``median`` it writes
     the errors' median (over ``MEDIAN_SAMPLE`` of them) into ``median[0]`` when every row is
-    done; with ``error32`` it writes the errors there as float32 too.
+    done; with ``error32`` it writes the errors there as float32 too. Only for a frame that
+    :func:`_fast_applies` to.
     """
-    if not _fast_applies(x0, config):
-        return None
     n = x0.shape[0]
     out = np.empty(n, dtype=dtype) if wire is None else wire.points
     error = np.empty(n)
