@@ -31,6 +31,7 @@ from tri_node.pipeline import (
     FrameError,
     PipelineConfig,
     Problem,
+    _Pending,
     median_of,
     ns_to_stamp,
     output_dtype,
@@ -210,6 +211,56 @@ def test_exact_sync_pairs_by_stamp_whatever_the_arrival_order() -> None:
     done = asm.add_camera_info(LEFT, later, left)
     assert [f.matches for f in done.frames] == ["m1"]
     assert done.reports == () and asm.waiting == 0
+
+
+class _AlwaysQueued(FrameAssembler[str]):
+    """The assembler without its shortcut: every matches message is queued, then resolved."""
+
+    def add_matches(self, stamp_ns: int, matches: str, *, frame_id: str = "") -> Any:
+        reports = []
+        if len(self._pending) >= self._config.queue_size:
+            reports.append(self._unmatched_report(self._pending.popleft(), overflow=True))
+        self._pending.append(_Pending(int(stamp_ns), matches, frame_id))
+        return self._resolve(reports)
+
+
+def _outcome(assembly: Any) -> tuple[Any, ...]:
+    frames = tuple(
+        (f.stamp_ns, f.matches, f.frame_id, f.P0.tobytes(), f.P1.tobytes(), f.camera_infos)
+        for f in assembly.frames
+    )
+    reports = tuple((r.problem, r.stamp_ns, r.message) for r in assembly.reports)
+    return frames, reports, assembly.waiting
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_a_lone_matches_settles_as_if_it_had_been_queued(seed: int) -> None:
+    # add_matches settles a message at once when nothing waits; the queue would give the same.
+    rng = np.random.default_rng(seed)
+    options: dict[str, Any] = {
+        "camera_sync": str(rng.choice(["exact", "approximate", "latest"])),
+        "sync_slop": 0.002,
+        "queue_size": int(rng.integers(1, 4)),
+    }
+    if rng.random() < 0.3:
+        options["left_p"] = tuple(SCENE.P0.ravel())
+    if rng.random() < 0.3:
+        options["right_p"] = tuple(SCENE.P1.ravel())
+    config = PipelineConfig(**options)
+    fast: FrameAssembler[str] = FrameAssembler(config)
+    queued = _AlwaysQueued(config)
+    infos = [info(SCENE.P0, "left"), info(SCENE.P1, "right")]
+    for k in range(60):
+        stamp = S0 + int(rng.integers(0, 8)) * MS
+        kind = rng.integers(0, 3)
+        if kind == 2:
+            results = [a.add_matches(stamp, f"m{k}", frame_id="own") for a in (fast, queued)]
+        else:
+            camera = LEFT if kind == 0 else RIGHT
+            message = infos[camera] if rng.random() < 0.9 else info(np.zeros((3, 4)))
+            results = [a.add_camera_info(camera, stamp, message) for a in (fast, queued)]
+        assert _outcome(results[0]) == _outcome(results[1])
+        assert fast.waiting == queued.waiting
 
 
 def test_exact_sync_does_not_pair_different_stamps() -> None:
