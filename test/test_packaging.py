@@ -319,6 +319,34 @@ def test_cli_help_lists_subcommands_without_importing_numpy_or_rclpy() -> None:
     assert done.stdout.strip().endswith("heavy: [] 0")
 
 
+@pytest.mark.parametrize(
+    ("command", "given", "expected"),
+    [("replay", None, "1"), ("replay", "3", "3"), ("simulate", None, None)],
+)
+def test_the_replay_runs_with_one_blas_thread_unless_told_otherwise(
+    command: str, given: str | None, expected: str | None
+) -> None:
+    # The subcommand's module is replaced by one that reports the thread counts numpy's BLAS
+    # would read: 1 for the replay unless the user set them, untouched for other commands.
+    probe = (
+        "import os, sys\n"
+        "from tri_node import cli\n"
+        "def report(argv):\n"
+        "    print([os.environ.get(v) for v in cli.BLAS_THREAD_VARS])\n"
+        "    return 0\n"
+        "cli._load = lambda command: report\n"
+        f"sys.exit(cli.main([{command!r}]))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in cli.BLAS_THREAD_VARS}
+    if given is not None:
+        env.update({var: given for var in cli.BLAS_THREAD_VARS})
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == str([expected] * len(cli.BLAS_THREAD_VARS))
+
+
 def _fake_subcommand(monkeypatch: pytest.MonkeyPatch, module: str) -> None:
     fake = cli.Subcommand("fake", module, "a subcommand for this test")
     monkeypatch.setattr(cli, "SUBCOMMANDS", (*cli.SUBCOMMANDS, fake))

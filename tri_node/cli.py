@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -31,11 +32,15 @@ class Subcommand:
         Name of the implementing module inside the ``tri_node`` package.
     summary : str
         One line for ``tri_node --help``.
+    single_threaded_blas : bool
+        Run with BLAS limited to one thread unless the user set its thread count (see
+        :func:`_limit_blas_threads`).
     """
 
     name: str
     module: str
     summary: str
+    single_threaded_blas: bool = False
 
     @property
     def qualified_module(self) -> str:
@@ -50,7 +55,12 @@ class Subcommand:
 SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "demo", "run the main job on the bundled data and print a summary"),
     Subcommand("bench", "bench", "benchmarks; `tri_node bench core`: every method vs OpenCV"),
-    Subcommand("replay", "replay", "triangulate the matches of a recorded bag offline"),
+    Subcommand(
+        "replay",
+        "replay",
+        "triangulate the matches of a recorded bag offline",
+        single_threaded_blas=True,
+    ),
     Subcommand("simulate", "simulate", "write a synthetic stereo bag with known ground truth"),
     Subcommand("experiments", "experiments", "reproduce the experiments of Hartley & Sturm"),
     Subcommand("play", "play", "play a bag into the live node"),
@@ -85,6 +95,24 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("args", nargs=argparse.REMAINDER, help="arguments of the subcommand")
     return parser
+
+
+#: The thread counts of the BLAS libraries numpy may load (read once, when it loads).
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _limit_blas_threads() -> None:
+    """Set each of :data:`BLAS_THREAD_VARS` to 1 unless it is set, if numpy is not loaded yet.
+
+    The replay's numpy work is small matrices (3 x 3 and 3 x 4 SVDs), where a BLAS thread pool
+    gains nothing and its threads spin after each call on the cores the kernels and the bag
+    I/O need: 0.82-0.89 s of CPU for a 1,000 x 5,000 replay with one thread against 0.97-1.10
+    s with OpenBLAS's default on two cores (``tri_node bench`` runs with one thread too).
+    """
+    if "numpy" in sys.modules:
+        return  # too late: the library has read them
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
 
 
 def _load(command: Subcommand) -> Callable[[list[str]], int] | None:
@@ -126,6 +154,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version and usage errors
         return exc.code if isinstance(exc.code, int) else EXIT_UNAVAILABLE
     command = _BY_NAME[namespace.command]
+    if command.single_threaded_blas:
+        _limit_blas_threads()
     entry = _load(command)
     if entry is None:
         print(
