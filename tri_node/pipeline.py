@@ -760,7 +760,8 @@ class FrameAssembler(Generic[M]):
         fixed_left, fixed_right = self._fixed
         left = self._lookup(LEFT, stamp) if fixed_left is None else fixed_left
         right = self._lookup(RIGHT, stamp) if fixed_right is None else fixed_right
-        for camera, entry in ((LEFT, left), (RIGHT, right)):
+        entries = ((LEFT, left), (RIGHT, right))
+        for camera, entry in entries:
             if entry is not None and entry.P is None:
                 return Report(
                     Problem.INVALID_CAMERA_INFO,
@@ -771,10 +772,7 @@ class FrameAssembler(Generic[M]):
                 )
         if left is not None and right is not None:
             return self._frame(pending, left, right)
-        if any(
-            entry is None and self._window_passed(camera, stamp)
-            for camera, entry in ((LEFT, left), (RIGHT, right))
-        ):
+        if any(entry is None and self._window_passed(camera, stamp) for camera, entry in entries):
             return self._unmatched_report(pending, overflow=False)
         return None
 
