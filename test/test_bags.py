@@ -10,7 +10,10 @@ triangulation_node and checks its clouds against triangulate() and the ground tr
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -244,6 +247,46 @@ def test_middlebury_bag_matches_the_ground_truth_depth() -> None:
 def messages(bag: Path) -> list[tuple[str, str, int, bytes]]:
     with bagio.BagReader(bag) as reader:
         return [(m.topic, m.msgtype, m.log_time, m.data) for m in reader.messages()]
+
+
+def _numpy_dispatch_targets() -> list[str]:
+    """Return the SIMD targets numpy picks from at run time (empty if this numpy does not say)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__
+    except ImportError:  # pragma: no cover - another numpy layout
+        return []
+    return [str(name) for name in __cpu_dispatch__]
+
+
+def test_the_simulated_bags_do_not_depend_on_the_cpu_s_kernels(tmp_path: Path) -> None:
+    """Regenerated with numpy's baseline loops and OpenBLAS's oldest x86-64 kernels: same bytes.
+
+    numpy runs some functions (``power``: SVML on AVX-512) and OpenBLAS its matrix kernels in
+    a variant picked per CPU, with other last bits; the scenes use neither, so a bundled bag
+    regenerates byte for byte on any machine. Before that, OPENBLAS_CORETYPE=Prescott alone
+    changed two of the four bags here, and an AVX-512 machine's bags did not regenerate on an
+    AVX2 one.
+    """
+    env = dict(os.environ)
+    env["NPY_DISABLE_CPU_FEATURES"] = " ".join(_numpy_dispatch_targets())
+    env["OPENBLAS_CORETYPE"] = "Prescott"
+    script = (
+        "import sys\n"
+        "from tri_node import simulate\n"
+        "for name in sys.argv[2:]:\n"
+        "    cmd = simulate.BUNDLED[name].command(name).split()[3:]\n"
+        "    assert simulate.main([sys.argv[1] + '/' + name, *cmd]) == 0\n"
+    )
+    subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path), *SIMULATED],
+        env=env,
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    for name in SIMULATED:
+        assert messages(tmp_path / name) == messages(BAGS_DIR / name), name
 
 
 @pytest.mark.parametrize("name", SIMULATED)

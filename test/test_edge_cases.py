@@ -6,6 +6,8 @@ the tolerance of ``test_optimality.py`` (1e-9 relative plus the float64 rounding
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import cv2
 import numpy as np
 import pytest
@@ -214,16 +216,36 @@ def test_points_near_one_or_both_epipoles_match_brute_force() -> None:
         assert np.all(epipolar_residual(F, x0_hat, x1_hat) <= 1e-10)
 
 
+def _exact_epipole(P: FloatArray, other: FloatArray) -> FloatArray:
+    """Pixel of ``P``'s epipole (the image of ``other``'s centre), to the nearest double, (2,).
+
+    In rational arithmetic on the float64 entries: the centre is the null vector of ``other``
+    (its 3 x 3 minors), projected by ``P``. An SVD of F in the test instead puts the "exact"
+    epipole hundreds of ulps away, by an amount that depends on the CPU's LAPACK kernels.
+    """
+    A = [[Fraction(float(v)) for v in row] for row in np.asarray(other)]
+    centre = [
+        (-1) ** k * _det3([[row[j] for j in range(4) if j != k] for row in A]) for k in range(4)
+    ]
+    x = [sum(Fraction(float(P[i, j])) * centre[j] for j in range(4)) for i in range(3)]
+    return np.array([float(x[0] / x[2]), float(x[1] / x[2])])
+
+
+def _det3(m: list[list[Fraction]]) -> Fraction:
+    return (
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    )
+
+
 def test_both_points_exactly_at_their_epipoles_are_invalid() -> None:
     """The point lies somewhere on the baseline: undetermined, so not valid."""
     rng = np.random.default_rng(18)
     sc = scenes.random_pose(rng, n=4, sigma=1.0)
-    F = reference_fundamental(sc.P0, sc.P1)
-    e0 = np.linalg.svd(F)[2][-1]
-    e1 = np.linalg.svd(F.T)[2][-1]
     x0 = sc.x0.copy()
     x1 = sc.x1.copy()
-    x0[1], x1[1] = e0[:2] / e0[2], e1[:2] / e1[2]
+    x0[1], x1[1] = _exact_epipole(sc.P0, sc.P1), _exact_epipole(sc.P1, sc.P0)
     res = triangulate(sc.P0, sc.P1, x0, x1)
     assert not res.valid[1]
     assert res.valid[[0, 2, 3]].all()

@@ -1931,8 +1931,11 @@ def write_report(
         f"{len(os.sched_getaffinity(0))} cores (Python {platform.python_version()}, numpy "
         f"{np.__version__}); 1-minute load average {load[0]:.2f} at the start and "
         f"{load[1]:.2f} before the timing (other work on the machine slows the timed cases). "
-        "The same seed gives the same synthetic and real-data CSVs; the timings differ from "
-        "run to run.\n"
+        "On one machine the same seed gives the same synthetic and real-data CSVs (the "
+        "timings differ from run to run); on a CPU of another kind the values at rounding "
+        "level (no noise, the invariance differences) and a few rows of the iterative "
+        "methods and Poly-Abs differ in their last digits, since the core runs LAPACK, "
+        "whose kernels are picked per CPU (the scenes are the same everywhere).\n"
     )
     md.append("## Claims\n")
     md.append(

@@ -205,7 +205,7 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
         P0, P1, X = np.array(scene.P0), np.array(scene.P1), np.array(scene.X)
         if H is not None:
             P0, P1 = scenes.transform_cameras(P0, P1, H)
-            Xh = np.hstack([X, np.ones((X.shape[0], 1))]) @ H.T
+            Xh = scenes._dot(np.hstack([X, np.ones((X.shape[0], 1))]), H.T)
             X = Xh[:, :3] / Xh[:, 3:]
         frames.append(
             SimulatedFrame(
