@@ -51,18 +51,25 @@ enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
  *
  * Image A is the one whose point carries the pencil parameter: image 0 unless `swap`
  * (correct_columns); then F is transposed and the roles of the epipoles exchange (_solve).
+ *
+ * Pixels and points are by columns: row i is (cu0[i], cv0[i]) and (cu1[i], cv1[i]), its point
+ * X[i], X[CHUNK + i], X[2 * CHUNK + i], X[3 * CHUNK + i]. Columns, 64-bit flags and the status
+ * bytes written after the last stage keep the vector loops free of shuffles and of mixed
+ * element widths: a quarter less time than pairs, rows of X, int flags and bytes stored inside
+ * stage 4, with the same bits (docs/BENCHMARKS.md, item 14 of *What changed*).
  */
 ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *restrict e0,
                                        const double *restrict e1, const double *restrict P0,
-                                       const double *restrict P1, const double *restrict x0,
-                                       const double *restrict x1, int n, double *restrict X,
+                                       const double *restrict P1, const double *restrict cu0,
+                                       const double *restrict cv0, const double *restrict cu1,
+                                       const double *restrict cv1, int n, double *restrict X,
                                        uint8_t *restrict status)
 {
     double cA[CHUNK], sA[CHUNK], fA[CHUNK], al0[CHUNK], al1[CHUNK], be0[CHUNK], be1[CHUNK];
     double cc[CHUNK], dd[CHUNK], a2[CHUNK], a1[CHUNK], a0[CHUNK], tt[CHUNK], st[CHUNK];
     double r[7][CHUNK];
     double uA[CHUNK], vA[CHUNK], uB[CHUNK], vB[CHUNK];
-    int swap[CHUNK], unusable[CHUNK];
+    int64_t swap[CHUNK], unusable[CHUNK];
     const double Ft[9] = {F[0], F[3], F[6], F[1], F[4], F[7], F[2], F[5], F[8]};
     const double q0x = e0[0] / e0[2], q0y = e0[1] / e0[2];
     const double q1x = e1[0] / e1[2], q1y = e1[1] / e1[2];
@@ -73,18 +80,18 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
 
     /* Stage 1: the canonical form of every row and the coefficients of r(t). */
     for (int i = 0; i < n; ++i) {
-        double u0 = x0[2 * i], v0 = x0[2 * i + 1], u1 = x1[2 * i], v1 = x1[2 * i + 1];
-        int finite = FINITE(u0) & FINITE(v0) & FINITE(u1) & FINITE(v1);
+        double u0 = cu0[i], v0 = cv0[i], u1 = cu1[i], v1 = cv1[i];
+        int64_t finite = FINITE(u0) & FINITE(v0) & FINITE(u1) & FINITE(v1);
         double ex0 = e0[0] - e0[2] * u0;
         double ey0 = e0[1] - e0[2] * v0;
         double ex1 = e1[0] - e1[2] * u1;
         double ey1 = e1[1] - e1[2] * v1;
         double rho0 = sqrt(ex0 * ex0 + ey0 * ey0);
         double rho1 = sqrt(ex1 * ex1 + ey1 * ey1);
-        int at0 = rho0 <= AT_EPIPOLE * (bound0 + az0 * (fabs(u0) + fabs(v0)));
-        int at1 = rho1 <= AT_EPIPOLE * (bound1 + az1 * (fabs(u1) + fabs(v1)));
+        int64_t at0 = rho0 <= AT_EPIPOLE * (bound0 + az0 * (fabs(u0) + fabs(v0)));
+        int64_t at1 = rho1 <= AT_EPIPOLE * (bound1 + az1 * (fabs(u1) + fabs(v1)));
         unusable[i] = (!finite) | (at0 & at1);
-        int sw = az0 * rho1 > az1 * rho0;
+        int64_t sw = az0 * rho1 > az1 * rho0;
         swap[i] = sw;
         /* Select image A and B. */
         double ua = sw ? u1 : u0, va = sw ? v1 : v0, ub = sw ? u0 : u1, vb = sw ? v0 : v1;
@@ -104,13 +111,13 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
         double l0 = F00 * sa + F01 * ca;
         double l1 = F10 * sa + F11 * ca;
         /* Near a finite epipole, F x = F (x - e) from the offsets (_near_epipole). */
-        int nearA = (sw ? near1 : near0) * ((fabs(ua) + fabs(va)) + 1.0) >= (sw ? bound1 : bound0);
+        int64_t nearA = (sw ? near1 : near0) * ((fabs(ua) + fabs(va)) + 1.0) >= (sw ? bound1 : bound0);
         double dAx = -exA / ezA;
         double dAy = -eyA / ezA;
         double b0 = nearA ? F00 * dAx + F01 * dAy : (F00 * ua + F01 * va) + F02;
         double b1 = nearA ? F10 * dAx + F11 * dAy : (F10 * ua + F11 * va) + F12;
         double b2 = nearA ? F20 * dAx + F21 * dAy : (F20 * ua + F21 * va) + F22;
-        int nearB = (sw ? near0 : near1) * ((fabs(ub) + fabs(vb)) + 1.0) >= (sw ? bound0 : bound1);
+        int64_t nearB = (sw ? near0 : near1) * ((fabs(ub) + fabs(vb)) + 1.0) >= (sw ? bound0 : bound1);
         double dBx = ub - (sw ? q0x : q1x);
         double dBy = vb - (sw ? q0y : q1y);
         double c = nearB ? l0 * dBx + l1 * dBy : ((F20 * sa + F21 * ca) + l0 * ub) + l1 * vb;
@@ -157,9 +164,9 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
             r[k][i] = 0.0;
         tt[i] = 0.0;
     }
-    for (int it = 0; it < NEWTON_STEPS; ++it) {
-        for (int i = 0; i < CHUNK; ++i) {
-            double t = tt[i];
+    for (int i = 0; i < CHUNK; ++i) {
+        double t = tt[i], step = 0.0;
+        for (int it = 0; it < NEWTON_STEPS; ++it) {
             double dp = r[0][i];
             double p = r[0][i] * t + r[1][i];
             dp = dp * t + p;
@@ -172,16 +179,17 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
             p = p * t + r[5][i];
             dp = dp * t + p;
             p = p * t + r[6][i];
-            double step = p / dp;
-            st[i] = step;
-            tt[i] = t - step;
+            step = p / dp;
+            t = t - step;
         }
+        st[i] = step;
+        tt[i] = t;
     }
 
     /* Stage 3: certificate, corrected points, intersection. */
     for (int i = 0; i < n; ++i) {
         double t = tt[i], c = cc[i], d = dd[i], f = fA[i];
-        int settled = fabs(st[i]) <= 1e-9 * (fabs(t) + 1e-3);
+        int64_t settled = fabs(st[i]) <= 1e-9 * (fabs(t) + 1e-3);
         /* s(t*) of eq. 5 (_cost_l2), NaN -> inf. */
         double k = c * t + d;
         double ft = f * t;
@@ -200,7 +208,7 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
         bound = bound + (5.0 * fabs(r[1][i])) * power;
         power = power * T;
         bound = bound + (6.0 * fabs(r[0][i])) * power;
-        int certified = (room > 1e-9) & FINITE(bound) &
+        int64_t certified = (room > 1e-9) & FINITE(bound) &
                         (fabs(r[5][i]) * (1.0 - 64.0 * EPS) > bound * (1.0 + 1e-6));
         /* Feet of the perpendiculars (_foot_a, then image B's). */
         double den = 1.0 / (1.0 + ft * ft);
@@ -215,7 +223,7 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
         double va = (vA[i] - sa * pA) + ca * qA;
         double ub = uB[i] + w * l0;
         double vb = vB[i] + w * l1;
-        int sw = swap[i];
+        int64_t sw = swap[i];
         uA[i] = sw ? ub : ua; /* from here on: image 0 and image 1 again */
         vA[i] = sw ? vb : va;
         uB[i] = sw ? ua : ub;
@@ -244,20 +252,20 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
         double m12 = p1 * q2 - p2 * q1;
         double m13 = p1 * q3 - p3 * q1;
         double m23 = p2 * q3 - p3 * q2;
-        int nondegenerate = lx * lx + ly * ly > 1e-24 * ((u0 * u0 + v0 * v0) + 1.0);
-        int bad = unusable[i];
-        double *Xi = X + 4 * i;
-        Xi[0] = (r1 * m23 - r2 * m13) + r3 * m12;
-        Xi[1] = (r2 * m03 - r0 * m23) - r3 * m02;
-        Xi[2] = (r0 * m13 - r1 * m03) + r3 * m01;
-        Xi[3] = (r1 * m02 - r0 * m12) - r2 * m01;
-        int done = swap[i] & nondegenerate;
-        /* ROW_UNUSABLE = 1, ROW_DONE = 0, ROW_FALLBACK = 2, without a branch. */
-        status[i] = (uint8_t)(bad | ((1 - bad) * (2 - 2 * done)));
+        int64_t nondegenerate = lx * lx + ly * ly > 1e-24 * ((u0 * u0 + v0 * v0) + 1.0);
+        X[i] = (r1 * m23 - r2 * m13) + r3 * m12;
+        X[CHUNK + i] = (r2 * m03 - r0 * m23) - r3 * m02;
+        X[2 * CHUNK + i] = (r0 * m13 - r1 * m03) + r3 * m01;
+        X[3 * CHUNK + i] = (r1 * m02 - r0 * m12) - r2 * m01;
+        swap[i] = swap[i] & nondegenerate; /* done */
     }
-    for (int i = 0; i < n; ++i)
-        if (unusable[i])
-            X[4 * i] = X[4 * i + 1] = X[4 * i + 2] = X[4 * i + 3] = NAN;
+    for (int i = 0; i < n; ++i) {
+        /* ROW_UNUSABLE = 1, ROW_DONE = 0, ROW_FALLBACK = 2. */
+        int64_t bad = unusable[i];
+        status[i] = (uint8_t)(bad | ((1 - bad) * (2 - 2 * swap[i])));
+        if (bad)
+            X[i] = X[CHUNK + i] = X[2 * CHUNK + i] = X[3 * CHUNK + i] = NAN;
+    }
 }
 
 /* ---- Splitting rows over threads -------------------------------------------------------- */
@@ -507,10 +515,22 @@ typedef struct {
 static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
     const polynomial_args *a = ctx;
+    double cols[4 * CHUNK], px[4][CHUNK];
     for (Py_ssize_t start = lo; start < hi; start += CHUNK) {
         int m = (int)(hi - start < CHUNK ? hi - start : CHUNK);
-        polynomial_chunk(a->F, a->e0, a->e1, a->P0, a->P1, a->x0 + 2 * start,
-                         a->x1 + 2 * start, m, a->X + 4 * start, a->status + start);
+        const double *x0 = a->x0 + 2 * start, *x1 = a->x1 + 2 * start;
+        for (int i = 0; i < m; ++i) {
+            px[0][i] = x0[2 * i];
+            px[1][i] = x0[2 * i + 1];
+            px[2][i] = x1[2 * i];
+            px[3][i] = x1[2 * i + 1];
+        }
+        polynomial_chunk(a->F, a->e0, a->e1, a->P0, a->P1, px[0], px[1], px[2], px[3], m, cols,
+                         a->status + start);
+        double *X = a->X + 4 * start;
+        for (int i = 0; i < m; ++i)
+            for (int k = 0; k < 4; ++k)
+                X[4 * i + k] = cols[k * CHUNK + i];
     }
 }
 
@@ -525,14 +545,13 @@ static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
  * One row of the derived fields' first stage (build_result): the unit row h of X (unit norm,
  * deterministic sign); returns good | valid << 1 (good: finite and non-zero).
  */
-ALWAYS_INLINE int unit_row(const double *X, double h[4])
+ALWAYS_INLINE int64_t unit_row(double x, double y, double z, double w, double h[4])
 {
     const double inv_tol = 1.0 / 1e-12;
-    double x = X[0], y = X[1], z = X[2], w = X[3];
     double norm = sqrt(((x * x + y * y) + z * z) + w * w);
     double scale = copysign(1.0 / norm, w);
-    int good = FINITE(scale) & (norm > 0);
-    int is_valid = good & (fabs(w) * inv_tol > norm);
+    int64_t good = FINITE(scale) & (norm > 0);
+    int64_t is_valid = good & (fabs(w) * inv_tol > norm);
     h[0] = x * scale;
     h[1] = y * scale;
     h[2] = z * scale;
@@ -545,9 +564,9 @@ ALWAYS_INLINE int unit_row(const double *X, double h[4])
  * X0..X3 and the pixels p0, p1: the reprojection error into *e; returns whether the point is
  * in front of both cameras (facts as for finish()).
  */
-ALWAYS_INLINE int reproject_row(const double *P0, const double *P1, const double *facts,
-                                double X0, double X1, double X2, double X3, const double *p0,
-                                const double *p1, double *e)
+ALWAYS_INLINE int64_t reproject_row(const double *P0, const double *P1, const double *facts,
+                                    double X0, double X1, double X2, double X3, double pu0,
+                                    double pv0, double pu1, double pv1, double *e)
 {
     double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
     double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
@@ -555,8 +574,8 @@ ALWAYS_INLINE int reproject_row(const double *P0, const double *P1, const double
     double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
     double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
     double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
-    double du0 = a0 / a2 - p0[0], dv0 = a1 / a2 - p0[1];
-    double du1 = b0 / b2 - p1[0], dv1 = b1 / b2 - p1[1];
+    double du0 = a0 / a2 - pu0, dv0 = a1 / a2 - pv0;
+    double du1 = b0 / b2 - pu1, dv1 = b1 / b2 - pv1;
     double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
     *e = sqrt((sq0 + sq1) / 2.0);
     return ((facts[0] * a2) * X3 > 1e-12 * facts[2]) & ((facts[1] * b2) * X3 > 1e-12 * facts[3]);
@@ -581,7 +600,8 @@ ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *rest
     /* Stage 1: unit norm, deterministic sign (build_result). */
     for (int i = 0; i < n; ++i) {
         double h[4];
-        int c = unit_row(X + 4 * i, h);
+        const double *Xi = X + 4 * i;
+        int c = unit_row(Xi[0], Xi[1], Xi[2], Xi[3], h);
         code[i] = (ok[i] != 0) ? c : 0;
         h0[i] = h[0];
         h1[i] = h[1];
@@ -590,8 +610,8 @@ ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *rest
     }
     /* Stage 2: reprojection error and cheirality (Triangulation.reprojection_error, in_front). */
     for (int i = 0; i < n; ++i)
-        code[i] |= reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0 + 2 * i,
-                                 x1 + 2 * i, &e[i])
+        code[i] |= reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0[2 * i],
+                                 x0[2 * i + 1], x1[2 * i], x1[2 * i + 1], &e[i])
                    << 2;
     /* Stage 3: the outputs, NaN where invalid (rows are rarely invalid: a branch is cheap). */
     for (int i = 0; i < n; ++i) {
@@ -625,20 +645,21 @@ ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *rest
  * finish_chunk's per-row branch, every row with ok set. Writes x, y, z and the error as float32
  * into rec (4 floats a row) and the float64 error into error. Returns m, or the first row that
  * is not valid, not in front of both cameras or without a finite error (rec and error are then
- * partly written).
+ * partly written). Pixels and X are by columns, as polynomial_chunk reads and writes them.
  */
 ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const double *restrict P1,
                                           const double *restrict facts,
-                                          const double *restrict x0, const double *restrict x1,
+                                          const double *restrict cu0, const double *restrict cv0,
+                                          const double *restrict cu1, const double *restrict cv1,
                                           const double *restrict X, int m, float *restrict rec,
                                           double *restrict error)
 {
     double h0[CHUNK], h1[CHUNK], h2[CHUNK], h3[CHUNK];
-    int okay[CHUNK];
+    int64_t okay[CHUNK];
     /* Stage 1: unit norm, deterministic sign (finish_chunk's stage 1). */
     for (int i = 0; i < m; ++i) {
         double h[4];
-        okay[i] = unit_row(X + 4 * i, h) >> 1; /* valid */
+        okay[i] = unit_row(X[i], X[CHUNK + i], X[2 * CHUNK + i], X[3 * CHUNK + i], h) >> 1;
         h0[i] = h[0];
         h1[i] = h[1];
         h2[i] = h[2];
@@ -647,8 +668,8 @@ ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const doubl
     /* Stage 2: reprojection error and cheirality (finish_chunk's stage 2). */
     for (int i = 0; i < m; ++i) {
         double e;
-        int front = reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0 + 2 * i,
-                                  x1 + 2 * i, &e);
+        int64_t front = reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], cu0[i],
+                                      cv0[i], cu1[i], cv1[i], &e);
         okay[i] &= front & FINITE(e);
         error[i] = e;
         rec[4 * i + 3] = (float)e;
@@ -659,7 +680,7 @@ ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const doubl
         rec[4 * i + 1] = (float)(h1[i] / h3[i]);
         rec[4 * i + 2] = (float)(h2[i] / h3[i]);
     }
-    int bad = 0;
+    int64_t bad = 0;
     for (int i = 0; i < m; ++i)
         bad |= !okay[i];
     if (bad)
@@ -721,31 +742,32 @@ typedef struct {
 } pixel_rows;
 
 /*
- * Rows lo .. lo + m of `r` as packed float64 pairs: in place when they are packed, aligned
- * float64, else gathered into g (float32 widened, which is exact: the same values as numpy's
- * cast, so the same bits downstream).
+ * Rows lo .. lo + m of `r` as float64 columns u and v (float32 widened, which is exact: the
+ * same values as numpy's cast, so the same bits downstream).
  */
-ROW_LOOPS static const double *pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *g)
+ROW_LOOPS static void pixel_chunk(pixel_rows r, Py_ssize_t lo, int m, double *restrict u,
+                                  double *restrict v)
 {
     const char *p = r.p + lo * r.stride;
     if (r.single) {
         for (int i = 0; i < m; ++i) {
             float f[2];
             memcpy(f, p + i * r.stride, sizeof f);
-            g[2 * i] = f[0];
-            g[2 * i + 1] = f[1];
+            u[i] = f[0];
+            v[i] = f[1];
         }
-    } else if (r.stride == 16 && (uintptr_t)p % 8 == 0) {
-        return (const double *)p;
     } else {
-        for (int i = 0; i < m; ++i)
-            memcpy(g + 2 * i, p + i * r.stride, 16);
+        for (int i = 0; i < m; ++i) {
+            double d[2];
+            memcpy(d, p + i * r.stride, sizeof d);
+            u[i] = d[0];
+            v[i] = d[1];
+        }
     }
-    return g;
 }
 
 /*
- * One chunk of records_rows: m rows of packed float64 pixels a, b. Returns m, or the first row
+ * One chunk of records_rows: m rows of float64 pixel columns u0, v0, u1, v1. Returns m, or the first row
  * that needs the general path (then out and error are partly written). The checks are
  * branch-free scans of the chunk; only a chunk that fails one looks for the row.
  */
@@ -759,7 +781,8 @@ typedef struct {
 
 ROW_LOOPS static int records_chunk(const double *F, const double *e0, const double *e1,
                                    const double *P0, const double *P1, const double *facts,
-                                   const double *restrict a, const double *restrict b, int m,
+                                   const double *restrict u0, const double *restrict v0,
+                                   const double *restrict u1, const double *restrict v1, int m,
                                    double max_pixel, char *restrict out, Py_ssize_t itemsize,
                                    double *restrict error, float *restrict error32,
                                    carry_plan carry)
@@ -768,13 +791,15 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
     float rec[4 * CHUNK];
     uint8_t st[CHUNK];
     int bad = 0;
-    for (int i = 0; i < 2 * m; ++i)
-        bad |= !(fabs(a[i]) <= max_pixel) | !(fabs(b[i]) <= max_pixel);
+    for (int i = 0; i < m; ++i)
+        bad |= !(fabs(u0[i]) <= max_pixel) | !(fabs(v0[i]) <= max_pixel) |
+               !(fabs(u1[i]) <= max_pixel) | !(fabs(v1[i]) <= max_pixel);
     if (bad)
-        for (int i = 0; i < 2 * m; ++i)
-            if (!(fabs(a[i]) <= max_pixel) || !(fabs(b[i]) <= max_pixel))
-                return i / 2;
-    polynomial_chunk(F, e0, e1, P0, P1, a, b, m, X, st);
+        for (int i = 0; i < m; ++i)
+            if (!(fabs(u0[i]) <= max_pixel) || !(fabs(v0[i]) <= max_pixel) ||
+                !(fabs(u1[i]) <= max_pixel) || !(fabs(v1[i]) <= max_pixel))
+                return i;
+    polynomial_chunk(F, e0, e1, P0, P1, u0, v0, u1, v1, m, X, st);
     int pending = 0;
     for (int i = 0; i < m; ++i)
         pending |= st[i];
@@ -782,7 +807,7 @@ ROW_LOOPS static int records_chunk(const double *F, const double *e0, const doub
         for (int i = 0; i < m; ++i)
             if (st[i] != ROW_DONE)
                 return i;
-    int done = finish_records_chunk(P0, P1, facts, a, b, X, m, rec, error);
+    int done = finish_records_chunk(P0, P1, facts, u0, v0, u1, v1, X, m, rec, error);
     if (done < m)
         return done;
     for (int i = 0; i < m; ++i) /* records need not be aligned */
@@ -816,13 +841,14 @@ static Py_ssize_t records_rows(const double *F, const double *e0, const double *
                                char *out, Py_ssize_t itemsize, double *error, float *error32,
                                carry_plan carry)
 {
-    double g0[2 * CHUNK], g1[2 * CHUNK];
+    double px[4][CHUNK];
     for (Py_ssize_t lo = 0; lo < n; lo += CHUNK) {
         int m = (int)(n - lo < CHUNK ? n - lo : CHUNK);
-        const double *a = pixel_chunk(x0, lo, m, g0), *b = pixel_chunk(x1, lo, m, g1);
+        pixel_chunk(x0, lo, m, px[0], px[1]);
+        pixel_chunk(x1, lo, m, px[2], px[3]);
         carry_plan here = carry;
         here.src += lo * carry.stride;
-        int done = records_chunk(F, e0, e1, P0, P1, facts, a, b, m, max_pixel,
+        int done = records_chunk(F, e0, e1, P0, P1, facts, px[0], px[1], px[2], px[3], m, max_pixel,
                                  out + lo * itemsize, itemsize, error + lo,
                                  error32 == NULL ? NULL : error32 + lo, here);
         if (done < m)
