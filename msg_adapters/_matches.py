@@ -152,8 +152,13 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
             f"a matches cloud must have height 1 (one point per match), got height {height}"
         )
     extra_dtype, block = _match_layout(cloud.dtype)
-    extra = cloud.view(extra_dtype)
     n = cloud.shape[0]
+    # The same view as cloud.view(extra_dtype) (extra_dtype keeps the itemsize), without
+    # numpy's Python-level check of a structured view (~1 µs a message).
+    if n and cloud.flags.c_contiguous:
+        extra = np.ndarray((n,), extra_dtype, buffer=cloud)
+    else:
+        extra = cloud.view(extra_dtype)
     if block is not None:
         # u0, v0, u1, v1 side by side in one native type: an (N, 4) view of them, cast later.
         offset, coordinate = block

@@ -156,12 +156,14 @@ class SerializedCloud:
         data = np.empty(start + size + 1, dtype=np.uint8)
         data[:start] = head
         _STAMP.pack_into(data, 4, sec, nanosec)  # type: ignore[arg-type]
-        records = data[start : start + size]
         if gaps:
-            records[...] = 0
-        points = records.view(native)
+            data[start : start + size] = 0
+        # np.ndarray on the buffer, not records.view(native): a view to a structured dtype runs
+        # numpy's Python-level safety check (~1 µs a message).
+        dims = (height, width) if organised else (width,)
+        points = np.ndarray(dims, native, data, start)
         self.data = data
-        self.points = points.reshape(height, width) if organised else points
+        self.points = points
         self._dense_at = start + size
         self.is_dense = True
 

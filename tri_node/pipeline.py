@@ -1344,7 +1344,9 @@ def _carry(
     plan = _carry_plan(extra_dtype, dtype, dropped)
     if plan is None:
         return None
-    return extra.view(np.uint8).reshape(extra.shape[0], extra.itemsize), plan
+    # Its bytes, (N, S) uint8: np.ndarray on the buffer, not extra.view(np.uint8), which runs
+    # numpy's Python-level check of a view of a structured array (~1 µs a frame).
+    return np.ndarray((extra.shape[0], extra.itemsize), np.uint8, buffer=extra), plan
 
 
 @lru_cache(maxsize=64)
