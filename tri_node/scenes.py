@@ -54,6 +54,7 @@ __all__ = [
     "rectified",
     "rotation_about_axis",
     "transform_cameras",
+    "transform_points",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -679,6 +680,30 @@ def random_projective_frame(
     shift[:3, 3] = t
     # Translating after the perspective part keeps det(H) = det(A) away from zero.
     return _dot(shift, perspective)
+
+
+def transform_points(H: NDArray[np.floating], X: NDArray[np.floating]) -> FloatArray:
+    """Move Euclidean points into the frame changed by ``H``: ``H X``, dehomogenised.
+
+    Parameters
+    ----------
+    H : ndarray, shape (4, 4)
+        Invertible transformation of homogeneous world points.
+    X : ndarray, shape (N, 3)
+        Points (world units), none on the plane ``H`` sends to infinity.
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+        The transformed points, computed as the scenes compute (the same bits on every
+        machine).
+    """
+    H = np.asarray(H, dtype=np.float64)
+    X = np.asarray(X, dtype=np.float64)
+    if H.shape != (4, 4) or X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"need H (4, 4) and X (N, 3), got {H.shape} and {X.shape}")
+    Xh = _dot(np.hstack([X, np.ones((X.shape[0], 1))]), H.T)
+    return np.asarray(Xh[:, :3] / Xh[:, 3:], dtype=np.float64)
 
 
 def transform_cameras(

@@ -205,8 +205,7 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
         P0, P1, X = np.array(scene.P0), np.array(scene.P1), np.array(scene.X)
         if H is not None:
             P0, P1 = scenes.transform_cameras(P0, P1, H)
-            Xh = scenes._dot(np.hstack([X, np.ones((X.shape[0], 1))]), H.T)
-            X = Xh[:, :3] / Xh[:, 3:]
+            X = scenes.transform_points(H, X)
         frames.append(
             SimulatedFrame(
                 stamp=START_NS + k * FRAME_PERIOD_NS,
