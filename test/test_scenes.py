@@ -136,6 +136,37 @@ def test_transform_cameras_keeps_the_images() -> None:
             assert np.linalg.norm(H[3, :3]) == pytest.approx(0.25)
 
 
+def test_transform_points_is_h_x_and_keeps_the_images() -> None:
+    rng = np.random.default_rng(6)
+    sc = scenes.random_pose(rng, n=50, sigma=0.0)
+    H = scenes.random_projective_frame(rng)
+    X = scenes.transform_points(H, sc.X)
+    Xh = sc.points_h @ H.T
+    np.testing.assert_allclose(X, Xh[:, :3] / Xh[:, 3:], rtol=1e-12, atol=1e-12)
+    P0, P1 = scenes.transform_cameras(sc.P0, sc.P1, H)
+    np.testing.assert_allclose(scenes.project(P0, X), sc.x0_true, atol=1e-8)
+    np.testing.assert_allclose(scenes.project(P1, X), sc.x1_true, atol=1e-8)
+    with pytest.raises(ValueError, match="need H"):
+        scenes.transform_points(H[:3], sc.X)
+
+
+def test_the_deterministic_helpers_match_numpy() -> None:
+    """_dot, _norm, _cube_root and _inverse: numpy's answers to rounding, on any CPU."""
+    rng = np.random.default_rng(7)
+    A, B = rng.standard_normal((40, 4)), rng.standard_normal((4, 3))
+    np.testing.assert_allclose(scenes._dot(A, B), A @ B, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(scenes._dot(A, B[:, 0]), A @ B[:, 0], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(scenes._norm(A), np.linalg.norm(A, axis=1), rtol=1e-15)
+    u = np.concatenate([[0.0, 2.0**-53, 0.5, 1.0 - 2.0**-53], rng.random(10_000)])
+    root = scenes._cube_root(u)
+    assert root[0] == 0.0
+    np.testing.assert_allclose(root, np.cbrt(u), rtol=4 * np.finfo(float).eps, atol=0)
+    H = scenes.random_projective_frame(rng)
+    np.testing.assert_allclose(scenes._inverse(H) @ H, np.eye(4), atol=1e-13)
+    with pytest.raises(np.linalg.LinAlgError):
+        scenes._inverse(np.zeros((4, 4)))
+
+
 def test_random_projective_frame_is_well_conditioned() -> None:
     rng = np.random.default_rng(5)
     conds = [np.linalg.cond(scenes.random_projective_frame(rng)) for _ in range(2000)]
