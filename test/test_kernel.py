@@ -11,10 +11,18 @@ kernel.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
+import platform
+import shutil
+import subprocess
+import sys
+import sysconfig
 import time
 from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -142,6 +150,88 @@ def test_bit_identical_on_the_hard_rows() -> None:
     for size in (n, 1, 2, 127, 128, 129, 257, 999):
         _assert_same(P0, P1, x0[:size], x1[:size])
     _assert_same(P0, P1, x0[:0], x1[:0])
+
+
+#: setup.py's compile flags for the kernel (checked against setup.py below).
+_KERNEL_FLAGS = ("-O3", "-std=c99", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math")
+_KERNEL_SOURCE = Path(__file__).resolve().parent.parent / "tri_node/triangulation/_kernel.c"
+
+
+def test_the_variant_builds_use_setup_py_s_flags() -> None:
+    setup = (_KERNEL_SOURCE.parent.parent.parent / "setup.py").read_text()
+    for flag in _KERNEL_FLAGS:
+        assert f'"{flag}"' in setup, flag
+
+
+@pytest.fixture(scope="module")
+def kernel_variants(tmp_path_factory: pytest.TempPathFactory) -> dict[str, ModuleType]:
+    """Build and load the kernel for one x86-64 level at a time (no target_clones)."""
+    if platform.machine() != "x86_64" or not sys.platform.startswith("linux"):
+        pytest.skip("the kernel's variants are x86-64 Linux builds")
+    compiler = shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no gcc to build the kernel's variants")
+    directory = tmp_path_factory.mktemp("kernel_variants")
+    suffix = sysconfig.get_config_var("EXT_SUFFIX")
+    include = sysconfig.get_paths()["include"]
+    variants = {}
+    for march in ("x86-64", "x86-64-v2"):
+        path = directory / f"{march}{suffix}"
+        subprocess.run(
+            [compiler, "-shared", "-fPIC", *_KERNEL_FLAGS, "-pthread", f"-march={march}",
+             "-DTRI_NODE_NO_CLONES", f"-I{include}", str(_KERNEL_SOURCE), "-o", str(path)],
+            check=True,
+            capture_output=True,
+            timeout=300,
+        )
+        spec = importlib.util.spec_from_file_location(f"variant_{march}._kernel", path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        variants[march] = module
+    return variants
+
+
+def test_every_compiled_variant_gives_the_same_bits(
+    kernel_variants: dict[str, ModuleType], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The baseline and SSE4.2 builds against the clone this CPU runs (AVX2 or AVX-512).
+
+    The clones differ only in vector width, so every output must be equal; a change that let
+    one clone fuse, reorder or shuffle differently would pass the other tests on one machine
+    and change the bits on another.
+    """
+    from tri_node.triangulation import _kernel
+
+    for n, bad in ((1, None), (3, None), (127, None), (129, 5), (2000, None), (5001, 4000)):
+        arguments, out, error = _records_case(n, 11, bad)
+        rows = _kernel.records(*arguments, out, error, 1e12, 1)
+        reference = (rows, out.tobytes(), error.tobytes())
+        for march, module in kernel_variants.items():
+            out[...], error[...] = 0, 0.0
+            rows = module.records(*arguments, out, error, 1e12, 1)
+            assert (rows, out.tobytes(), error.tobytes()) == reference, (march, n)
+    P0, P1 = _rig()
+    e0, e1 = _epipoles_px(P0, P1)
+    rng = np.random.default_rng(8)
+    x0 = rng.uniform(0, 640, (700, 2))
+    x1 = x0 + rng.normal(0, 5, (700, 2)) + [-40.0, 0.0]
+    x0[:100] = e0 + rng.normal(0, 1e-3, (100, 2)) * rng.choice([1e-6, 1e-2, 1, 1e2], (100, 1))
+    x1[100:200] = e1 + rng.normal(0, 1e-3, (100, 2)) * rng.choice([1e-6, 1e-2, 1, 1e2], (100, 1))
+    x0[200:205], x1[200:205] = e0, e1
+    x1[205:260] = rng.uniform(-5000, 5000, (55, 2))
+    x0[260, 0] = np.nan
+    cases = [(P0, P1, x0, x1)] + [(b.P0, b.P1, b.x0, b.x1) for b in case_blocks()[::7]]
+    fields = ("points_h", "valid", "converged", "in_front", "reprojection_error")
+    for P0, P1, x0, x1 in cases:
+        r = triangulate(P0, P1, x0, x1)
+        reference_fields = [getattr(r, f) for f in fields]
+        for march, module in kernel_variants.items():
+            monkeypatch.setattr(_accel, "_module", module)
+            r = triangulate(P0, P1, x0, x1)
+            monkeypatch.undo()
+            for name, want in zip(fields, reference_fields, strict=True):
+                np.testing.assert_array_equal(getattr(r, name), want, err_msg=f"{march} {name}")
 
 
 def test_the_three_row_outcomes_happen_and_fallback_rows_match_numpy() -> None:

@@ -32,8 +32,11 @@ enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
  * On x86-64 with GCC, the row loops are compiled for AVX-512 (x86-64-v4), AVX2 (v3) and SSE4.2
  * (v2) as well as the baseline, chosen at load time (ifunc). Only the vector width differs: no
  * FMA (-ffp-contract=off), the same IEEE operations, so every variant gives the same bits.
+ * TRI_NODE_NO_CLONES builds one variant only, for the -march given (test_kernel.py compiles
+ * the baseline and v2 that way and compares them with the variant the CPU picks).
  */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) &&   \
+    !defined(TRI_NODE_NO_CLONES)
 #define ROW_LOOPS                                                                          \
     __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "arch=x86-64-v2", "default")))
 #else
