@@ -132,6 +132,14 @@ def test_bit_identical_on_the_hard_rows() -> None:
     Epipole neighbourhoods (both orientations), points exactly on the epipoles, outliers, t at
     infinity, NaN, implausible pixels and sizes that are not multiples of the kernel's chunk.
     """
+    P0, P1, x0, x1 = _hard_rows()
+    for size in (x0.shape[0], 1, 2, 127, 128, 129, 257, 999):
+        _assert_same(P0, P1, x0[:size], x1[:size])
+    _assert_same(P0, P1, x0[:0], x1[:0])
+
+
+def _hard_rows() -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Return the rig and 1,000 matches, many where the fast path is most likely wrong."""
     P0, P1 = _rig()
     e0, e1 = _epipoles_px(P0, P1)
     rng = np.random.default_rng(7)
@@ -147,9 +155,7 @@ def test_bit_identical_on_the_hard_rows() -> None:
     x1[301, 1] = np.inf
     x0[302] = 1e13  # beyond MAX_PIXEL
     x1[303] = -1e200
-    for size in (n, 1, 2, 127, 128, 129, 257, 999):
-        _assert_same(P0, P1, x0[:size], x1[:size])
-    _assert_same(P0, P1, x0[:0], x1[:0])
+    return P0, P1, x0, x1
 
 
 #: setup.py's compile flags for the kernel (checked against setup.py below).
@@ -211,17 +217,7 @@ def test_every_compiled_variant_gives_the_same_bits(
             out[...], error[...] = 0, 0.0
             rows = module.records(*arguments, out, error, 1e12, 1)
             assert (rows, out.tobytes(), error.tobytes()) == reference, (march, n)
-    P0, P1 = _rig()
-    e0, e1 = _epipoles_px(P0, P1)
-    rng = np.random.default_rng(8)
-    x0 = rng.uniform(0, 640, (700, 2))
-    x1 = x0 + rng.normal(0, 5, (700, 2)) + [-40.0, 0.0]
-    x0[:100] = e0 + rng.normal(0, 1e-3, (100, 2)) * rng.choice([1e-6, 1e-2, 1, 1e2], (100, 1))
-    x1[100:200] = e1 + rng.normal(0, 1e-3, (100, 2)) * rng.choice([1e-6, 1e-2, 1, 1e2], (100, 1))
-    x0[200:205], x1[200:205] = e0, e1
-    x1[205:260] = rng.uniform(-5000, 5000, (55, 2))
-    x0[260, 0] = np.nan
-    cases = [(P0, P1, x0, x1)] + [(b.P0, b.P1, b.x0, b.x1) for b in case_blocks()[::7]]
+    cases = [_hard_rows()] + [(b.P0, b.P1, b.x0, b.x1) for b in case_blocks()[::7]]
     fields = ("points_h", "valid", "converged", "in_front", "reprojection_error")
     for P0, P1, x0, x1 in cases:
         r = triangulate(P0, P1, x0, x1)
