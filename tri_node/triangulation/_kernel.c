@@ -61,12 +61,12 @@ enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
  * element widths: a quarter less time than pairs, rows of X, int flags and bytes stored inside
  * stage 4, with the same bits (docs/BENCHMARKS.md, item 14 of *What changed*).
  */
-ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *restrict e0,
-                                       const double *restrict e1, const double *restrict P0,
-                                       const double *restrict P1, const double *restrict cu0,
-                                       const double *restrict cv0, const double *restrict cu1,
-                                       const double *restrict cv1, int n, double *restrict X,
-                                       uint8_t *restrict status)
+static inline __attribute__((always_inline)) void
+polynomial_rows(const double *restrict F, const double *restrict e0, const double *restrict e1,
+                const double *restrict P0, const double *restrict P1, const double *restrict cu0,
+                const double *restrict cv0, const double *restrict cu1,
+                const double *restrict cv1, int n, double *restrict X, uint8_t *restrict status,
+                const int near_any)
 {
     double cA[CHUNK], sA[CHUNK], fA[CHUNK], al0[CHUNK], al1[CHUNK], be0[CHUNK], be1[CHUNK];
     double cc[CHUNK], dd[CHUNK], a2[CHUNK], a1[CHUNK], a0[CHUNK], tt[CHUNK], st[CHUNK];
@@ -113,18 +113,30 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
         double f = ezA * inv;
         double l0 = F00 * sa + F01 * ca;
         double l1 = F10 * sa + F11 * ca;
-        /* Near a finite epipole, F x = F (x - e) from the offsets (_near_epipole). */
-        int64_t nearA = (sw ? near1 : near0) * ((fabs(ua) + fabs(va)) + 1.0) >= (sw ? bound1 : bound0);
-        double dAx = -exA / ezA;
-        double dAy = -eyA / ezA;
-        double b0 = nearA ? F00 * dAx + F01 * dAy : (F00 * ua + F01 * va) + F02;
-        double b1 = nearA ? F10 * dAx + F11 * dAy : (F10 * ua + F11 * va) + F12;
-        double b2 = nearA ? F20 * dAx + F21 * dAy : (F20 * ua + F21 * va) + F22;
-        int64_t nearB = (sw ? near0 : near1) * ((fabs(ub) + fabs(vb)) + 1.0) >= (sw ? bound0 : bound1);
-        double dBx = ub - (sw ? q0x : q1x);
-        double dBy = vb - (sw ? q0y : q1y);
-        double c = nearB ? l0 * dBx + l1 * dBy : ((F20 * sa + F21 * ca) + l0 * ub) + l1 * vb;
-        double d = nearB ? b0 * dBx + b1 * dBy : (b2 + b0 * ub) + b1 * vb;
+        double b0 = (F00 * ua + F01 * va) + F02;
+        double b1 = (F10 * ua + F11 * va) + F12;
+        double b2 = (F20 * ua + F21 * va) + F22;
+        /* Near a finite epipole, F x = F (x - e) from the offsets (_near_epipole). near_any is
+         * a constant (polynomial_chunk): a chunk with no row near skips this (two divisions). */
+        if (near_any) {
+            int64_t nearA =
+                (sw ? near1 : near0) * ((fabs(ua) + fabs(va)) + 1.0) >= (sw ? bound1 : bound0);
+            double dAx = -exA / ezA;
+            double dAy = -eyA / ezA;
+            b0 = nearA ? F00 * dAx + F01 * dAy : b0;
+            b1 = nearA ? F10 * dAx + F11 * dAy : b1;
+            b2 = nearA ? F20 * dAx + F21 * dAy : b2;
+        }
+        double c = ((F20 * sa + F21 * ca) + l0 * ub) + l1 * vb;
+        double d = (b2 + b0 * ub) + b1 * vb;
+        if (near_any) { /* likewise */
+            int64_t nearB =
+                (sw ? near0 : near1) * ((fabs(ub) + fabs(vb)) + 1.0) >= (sw ? bound0 : bound1);
+            double dBx = ub - (sw ? q0x : q1x);
+            double dBy = vb - (sw ? q0y : q1y);
+            c = nearB ? l0 * dBx + l1 * dBy : c;
+            d = nearB ? b0 * dBx + b1 * dBy : d;
+        }
         double A2 = l0 * l0 + l1 * l1;
         double A1 = 2.0 * (l0 * b0 + l1 * b1);
         double A0 = b0 * b0 + b1 * b1;
@@ -269,6 +281,32 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
         if (bad)
             X[i] = X[CHUNK + i] = X[2 * CHUNK + i] = X[3 * CHUNK + i] = NAN;
     }
+}
+
+/*
+ * polynomial_rows for a chunk, compiled twice: image A's near-epipole offsets (two divisions a
+ * row) only where some row of the chunk may be near an epipole. A row is near (nearA) only if
+ * its pixel in image 0 or in image 1 passes that image's test, so a chunk where no pixel does
+ * has no such row and both versions give the same bits; the far-epipole rig (the usual stereo
+ * pair) never needs them.
+ */
+ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *restrict e0,
+                                       const double *restrict e1, const double *restrict P0,
+                                       const double *restrict P1, const double *restrict cu0,
+                                       const double *restrict cv0, const double *restrict cu1,
+                                       const double *restrict cv1, int n, double *restrict X,
+                                       uint8_t *restrict status)
+{
+    const double bound0 = fabs(e0[0]) + fabs(e0[1]), bound1 = fabs(e1[0]) + fabs(e1[1]);
+    const double near0 = 4.0 * fabs(e0[2]), near1 = 4.0 * fabs(e1[2]);
+    int64_t near_any = 0;
+    for (int i = 0; i < n; ++i)
+        near_any |= (near0 * ((fabs(cu0[i]) + fabs(cv0[i])) + 1.0) >= bound0) |
+                    (near1 * ((fabs(cu1[i]) + fabs(cv1[i])) + 1.0) >= bound1);
+    if (near_any)
+        polynomial_rows(F, e0, e1, P0, P1, cu0, cv0, cu1, cv1, n, X, status, 1);
+    else
+        polynomial_rows(F, e0, e1, P0, P1, cu0, cv0, cu1, cv1, n, X, status, 0);
 }
 
 /* ---- Splitting rows over threads -------------------------------------------------------- */
