@@ -5,10 +5,13 @@ Used for the twelfth session's figures in docs/BENCHMARKS.md::
     cd /tmp && PYTHONPATH=<repo> <repo>/.venv/bin/python \\
         <repo>/docs/scripts/bench_callback_timing.py --sizes 2000 --rounds 5
 
-Runs ``tri_node bench node`` (relay and node, alternated as usual) with a ``sitecustomize``
-that, in the two processes under test only, wraps the callback of every subscription to a
-``matches`` topic, ``Publisher.publish`` and the kernel call ``_accel.records`` with the
-thread's CPU clock (Linux, for ``/proc/self/cmdline``). Prints the benchmark's table, then the
+Runs ``tri_node bench node`` (relay and node, alternated as usual, or one with ``--only``)
+with a ``sitecustomize`` that, in the processes under test only, wraps the callback of every
+subscription to a ``matches`` topic, ``Publisher.publish``, the kernel call
+``_accel.records`` and (in the node) ``process_frame`` with the thread's CPU clock (Linux, for
+``/proc/self/cmdline``). It replaces ``node_frame_timing.py`` (the node's ``process_frame``
+and kernel only), with which the seventh to eleventh sessions' figures were taken: ``--only
+node`` times the same calls. Prints the benchmark's table, then the
 median of each timer per process over every frame but the first 500 of each process, and
 the node's callback minus the relay's. On a shared machine the fps ratio of one run moves by
 ±0.05 with the load; the callbacks' thread CPU, measured side by side in the same run, is
@@ -37,7 +40,7 @@ if b"tri_node.node" in argv:
 elif b"tri_node.bench_node" in argv:
     which = "relay"
 if os.environ.get("CALLBACK_TIMING_OUT") and which:
-    times = {"callback": [], "kernel": [], "publish": []}
+    times = {"callback": [], "process_frame": [], "kernel": [], "publish": []}
     def timed(real, key):
         def call(*args, **kwargs):
             start = time.thread_time_ns()
@@ -48,6 +51,7 @@ if os.environ.get("CALLBACK_TIMING_OUT") and which:
         return call
     import rclpy.node
     import rclpy.publisher
+    from tri_node import pipeline  # before the node's module imports process_frame from it
     from tri_node.triangulation import _accel
     create = rclpy.node.Node.create_subscription
     def create_subscription(self, msg_type, topic, callback, *args, **kwargs):
@@ -57,6 +61,8 @@ if os.environ.get("CALLBACK_TIMING_OUT") and which:
     rclpy.node.Node.create_subscription = create_subscription
     rclpy.publisher.Publisher.publish = timed(rclpy.publisher.Publisher.publish, "publish")
     _accel.records = timed(_accel.records, "kernel")
+    if which == "node":
+        pipeline.process_frame = timed(pipeline.process_frame, "process_frame")
     def dump():
         path = os.path.join(os.environ["CALLBACK_TIMING_OUT"], f"{which}.{os.getpid()}.json")
         with open(path, "w") as f:
@@ -73,15 +79,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=["2000"])
     parser.add_argument("--rounds", default="5")
+    parser.add_argument("--only", choices=("relay", "node"), help="as for bench node")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         Path(tmp, "sitecustomize.py").write_text(SITECUSTOMIZE)
         env = dict(os.environ, CALLBACK_TIMING_OUT=tmp)
         env["PYTHONPATH"] = os.pathsep.join([tmp, env.get("PYTHONPATH", "")])
         command = [sys.executable, "-m", "tri_node", "bench", "node", "--rounds", args.rounds]
+        if args.only:
+            command += ["--only", args.only]
         subprocess.run([*command, "--sizes", *args.sizes], env=env, check=True)
         deadline = time.monotonic() + 10.0  # the children write their timers as they exit
-        while len(list(Path(tmp).glob("*.json"))) < 2 and time.monotonic() < deadline:
+        wanted = 1 if args.only else 2
+        while len(list(Path(tmp).glob("*.json"))) < wanted and time.monotonic() < deadline:
             time.sleep(0.1)
         time.sleep(0.5)
         medians: dict[str, dict[str, float]] = {}
