@@ -179,26 +179,42 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
             r[k][i] = 0.0;
         tt[i] = 0.0;
     }
-    for (int i = 0; i < CHUNK; ++i) {
-        double t = tt[i], step = 0.0;
-        for (int it = 0; it < NEWTON_STEPS; ++it) {
-            double dp = r[0][i];
-            double p = r[0][i] * t + r[1][i];
-            dp = dp * t + p;
-            p = p * t + r[2][i];
-            dp = dp * t + p;
-            p = p * t + r[3][i];
-            dp = dp * t + p;
-            p = p * t + r[4][i];
-            dp = dp * t + p;
-            p = p * t + r[5][i];
-            dp = dp * t + p;
-            p = p * t + r[6][i];
-            step = p / dp;
-            t = t - step;
+    /* NEWTON_WAYS rows side by side (i, i + CHUNK / NEWTON_WAYS, ...): each Newton step is a
+     * chain of dependent multiplications, additions and a division, so independent chains in
+     * one iteration keep more of the vector units busy (the same operations on each row). */
+    enum { NEWTON_WAYS = 4, WAY = CHUNK / NEWTON_WAYS };
+    for (int i = 0; i < WAY; ++i) {
+        double t[NEWTON_WAYS], step[NEWTON_WAYS];
+#pragma GCC unroll 4
+        for (int w = 0; w < NEWTON_WAYS; ++w) {
+            t[w] = tt[i + w * WAY];
+            step[w] = 0.0;
         }
-        st[i] = step;
-        tt[i] = t;
+        for (int it = 0; it < NEWTON_STEPS; ++it) {
+#pragma GCC unroll 4
+            for (int w = 0; w < NEWTON_WAYS; ++w) {
+                const int k = i + w * WAY;
+                double dp = r[0][k];
+                double p = r[0][k] * t[w] + r[1][k];
+                dp = dp * t[w] + p;
+                p = p * t[w] + r[2][k];
+                dp = dp * t[w] + p;
+                p = p * t[w] + r[3][k];
+                dp = dp * t[w] + p;
+                p = p * t[w] + r[4][k];
+                dp = dp * t[w] + p;
+                p = p * t[w] + r[5][k];
+                dp = dp * t[w] + p;
+                p = p * t[w] + r[6][k];
+                step[w] = p / dp;
+                t[w] = t[w] - step[w];
+            }
+        }
+#pragma GCC unroll 4
+        for (int w = 0; w < NEWTON_WAYS; ++w) {
+            st[i + w * WAY] = step[w];
+            tt[i + w * WAY] = t[w];
+        }
     }
 
     /* Stage 3: certificate, corrected points, intersection. */
