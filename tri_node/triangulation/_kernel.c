@@ -60,6 +60,11 @@ enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
  * bytes written after the last stage keep the vector loops free of shuffles and of mixed
  * element widths: a quarter less time than pairs, rows of X, int flags and bytes stored inside
  * stage 4, with the same bits (docs/BENCHMARKS.md, item 14 of *What changed*).
+ *
+ * The square roots and divisions of a row form long dependent chains (stage 1a's distances,
+ * the Newton steps, stage 3a's certificate): those stages are loops of their own, and the
+ * Newton steps run four rows side by side, so that the core has independent work while a
+ * chain waits (item 16; each the same operations on each row, so the same bits).
  */
 static inline __attribute__((always_inline)) void
 polynomial_rows(const double *restrict F, const double *restrict e0, const double *restrict e1,
@@ -72,7 +77,7 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
     double cc[CHUNK], dd[CHUNK], a2[CHUNK], a1[CHUNK], a0[CHUNK], tt[CHUNK], st[CHUNK];
     double r[7][CHUNK];
     double uA[CHUNK], vA[CHUNK], uB[CHUNK], vB[CHUNK];
-    int64_t swap[CHUNK], unusable[CHUNK];
+    int64_t swap[CHUNK], unusable[CHUNK], fast[CHUNK];
     const double Ft[9] = {F[0], F[3], F[6], F[1], F[4], F[7], F[2], F[5], F[8]};
     const double q0x = e0[0] / e0[2], q0y = e0[1] / e0[2];
     const double q1x = e1[0] / e1[2], q1y = e1[1] / e1[2];
@@ -81,7 +86,8 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
     const double az0 = fabs(e0[2]), az1 = fabs(e1[2]);
     const double near0 = 4.0 * az0, near1 = 4.0 * az1;
 
-    /* Stage 1: the canonical form of every row and the coefficients of r(t). */
+    /* Stage 1a: the distances to the epipoles, which image is A, 1 / rho of image A (square
+     * roots and a division: a loop of their own, so that the core overlaps more rows). */
     for (int i = 0; i < n; ++i) {
         double u0 = cu0[i], v0 = cv0[i], u1 = cu1[i], v1 = cv1[i];
         int64_t finite = FINITE(u0) & FINITE(v0) & FINITE(u1) & FINITE(v1);
@@ -96,9 +102,20 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         unusable[i] = (!finite) | (at0 & at1);
         int64_t sw = az0 * rho1 > az1 * rho0;
         swap[i] = sw;
+        tt[i] = 1.0 / (sw ? rho1 : rho0); /* tt: free until stage 1b's end */
+    }
+
+    /* Stage 1b: the canonical form of every row and the coefficients of r(t). */
+    for (int i = 0; i < n; ++i) {
+        double u0 = cu0[i], v0 = cv0[i], u1 = cu1[i], v1 = cv1[i];
+        double ex0 = e0[0] - e0[2] * u0;
+        double ey0 = e0[1] - e0[2] * v0;
+        double ex1 = e1[0] - e1[2] * u1;
+        double ey1 = e1[1] - e1[2] * v1;
+        int64_t sw = swap[i];
         /* Select image A and B. */
         double ua = sw ? u1 : u0, va = sw ? v1 : v0, ub = sw ? u0 : u1, vb = sw ? v0 : v1;
-        double exA = sw ? ex1 : ex0, eyA = sw ? ey1 : ey0, rhoA = sw ? rho1 : rho0;
+        double exA = sw ? ex1 : ex0, eyA = sw ? ey1 : ey0;
         double ezA = sw ? e1[2] : e0[2];
         double F00 = sw ? Ft[0] : F[0], F01 = sw ? Ft[1] : F[1], F02 = sw ? Ft[2] : F[2];
         double F10 = sw ? Ft[3] : F[3], F11 = sw ? Ft[4] : F[4], F12 = sw ? Ft[5] : F[5];
@@ -107,7 +124,7 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         vA[i] = va;
         uB[i] = ub;
         vB[i] = vb;
-        double inv = 1.0 / rhoA;
+        double inv = tt[i];
         double ca = exA * inv;
         double sa = -eyA * inv;
         double f = ezA * inv;
@@ -217,7 +234,8 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         }
     }
 
-    /* Stage 3: certificate, corrected points, intersection. */
+    /* Stage 3a: the certificate, in a loop of its own (a long dependent chain a row: short
+     * iterations let the core overlap more rows). */
     for (int i = 0; i < n; ++i) {
         double t = tt[i], c = cc[i], d = dd[i], f = fA[i];
         int64_t settled = fabs(st[i]) <= 1e-9 * (fabs(t) + 1e-3);
@@ -241,7 +259,14 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         bound = bound + (6.0 * fabs(r[0][i])) * power;
         int64_t certified = (room > 1e-9) & FINITE(bound) &
                         (fabs(r[5][i]) * (1.0 - 64.0 * EPS) > bound * (1.0 + 1e-6));
-        /* Feet of the perpendiculars (_foot_a, then image B's). */
+        fast[i] = certified & settled;
+    }
+
+    /* Stage 3b: corrected points (feet of the perpendiculars, _foot_a, then image B's). */
+    for (int i = 0; i < n; ++i) {
+        double t = tt[i], c = cc[i], d = dd[i], f = fA[i];
+        double k = c * t + d;
+        double ft = f * t;
         double den = 1.0 / (1.0 + ft * ft);
         double qA = t * den;
         double pA = ft * qA;
@@ -259,7 +284,7 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         vA[i] = sw ? vb : va;
         uB[i] = sw ? ua : ub;
         vB[i] = sw ? va : vb;
-        swap[i] = certified & settled;
+        swap[i] = fast[i];
     }
 
     /* Stage 4: ray intersection (intersect_corrected). */
