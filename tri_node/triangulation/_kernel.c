@@ -1342,9 +1342,9 @@ static Py_ssize_t partition_front(double *a, Py_ssize_t lo, Py_ssize_t hi, doubl
 
 /*
  * The k-th smallest of a[0..n) (no NaN; the array is reordered so that a[0..k) <= a[k]).
- * Quickselect with a median-of-three pivot and a three-way split (values below, equal to and
- * above the pivot), so runs of equal values (all-zero errors) take linear time; small ranges
- * are finished by insertion sort.
+ * Quickselect with a median-of-three pivot; when the pivot is the range's least value, a
+ * three-way split (values below, equal to and above it), so runs of equal values (all-zero
+ * errors) take linear time; small ranges are finished by insertion sort.
  */
 static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
 {
@@ -1356,6 +1356,11 @@ static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
             hi = below - 1;
             continue;
         }
+        if (below > lo) { /* the range shrinks without setting the values equal to p apart */
+            lo = below;
+            continue;
+        }
+        /* p is the range's least value: set its copies apart so that the range shrinks. */
         Py_ssize_t equal = partition_front(a, below, hi, p, 0); /* [below, equal) == p */
         if (k < equal)
             return a[k]; /* == p (a zero keeps the sign it has in a) */
