@@ -46,6 +46,22 @@ enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
 /* Finite test that vectorises (NaN compares false). */
 #define FINITE(x) (fabs(x) <= DBL_MAX)
 
+/* Inlined into each caller: its loops are compiled (and vectorised) in the caller's clone. */
+#if defined(__GNUC__)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE static inline
+#endif
+
+/*
+ * Whether pixel (u, v) is near the finite epipole of its image, where near = 4 |e_z| and
+ * bound = |e_x| + |e_y| (_near_epipole): then F x is formed from the offsets x - e.
+ */
+ALWAYS_INLINE int64_t near_epipole(double near, double bound, double u, double v)
+{
+    return near * ((fabs(u) + fabs(v)) + 1.0) >= bound;
+}
+
 /*
  * The Polynomial method's certified fast path and the ray intersection, CHUNK rows at a time.
  * Each stage is a branch-free loop over the rows of the chunk (both sides of every numpy
@@ -66,7 +82,7 @@ enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
  * Newton steps run four rows side by side, so that the core has independent work while a
  * chain waits (item 16; each the same operations on each row, so the same bits).
  */
-static inline __attribute__((always_inline)) void
+ALWAYS_INLINE void
 polynomial_rows(const double *restrict F, const double *restrict e0, const double *restrict e1,
                 const double *restrict P0, const double *restrict P1, const double *restrict cu0,
                 const double *restrict cv0, const double *restrict cu1,
@@ -105,7 +121,8 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         tt[i] = 1.0 / (sw ? rho1 : rho0); /* tt: free until stage 1b's end */
     }
 
-    /* Stage 1b: the canonical form of every row and the coefficients of r(t). */
+    /* Stage 1b: the canonical form of every row and the coefficients of r(t) (the offsets
+     * from the epipoles computed again, as in stage 1a: cheaper than storing them). */
     for (int i = 0; i < n; ++i) {
         double u0 = cu0[i], v0 = cv0[i], u1 = cu1[i], v1 = cv1[i];
         double ex0 = e0[0] - e0[2] * u0;
@@ -136,8 +153,7 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         /* Near a finite epipole, F x = F (x - e) from the offsets (_near_epipole). near_any is
          * a constant (polynomial_chunk): a chunk with no row near skips this (two divisions). */
         if (near_any) {
-            int64_t nearA =
-                (sw ? near1 : near0) * ((fabs(ua) + fabs(va)) + 1.0) >= (sw ? bound1 : bound0);
+            int64_t nearA = near_epipole(sw ? near1 : near0, sw ? bound1 : bound0, ua, va);
             double dAx = -exA / ezA;
             double dAy = -eyA / ezA;
             b0 = nearA ? F00 * dAx + F01 * dAy : b0;
@@ -147,8 +163,7 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         double c = ((F20 * sa + F21 * ca) + l0 * ub) + l1 * vb;
         double d = (b2 + b0 * ub) + b1 * vb;
         if (near_any) { /* likewise */
-            int64_t nearB =
-                (sw ? near0 : near1) * ((fabs(ub) + fabs(vb)) + 1.0) >= (sw ? bound0 : bound1);
+            int64_t nearB = near_epipole(sw ? near0 : near1, sw ? bound0 : bound1, ub, vb);
             double dBx = ub - (sw ? q0x : q1x);
             double dBy = vb - (sw ? q0y : q1y);
             c = nearB ? l0 * dBx + l1 * dBy : c;
@@ -342,8 +357,8 @@ ROW_LOOPS static void polynomial_chunk(const double *restrict F, const double *r
     const double near0 = 4.0 * fabs(e0[2]), near1 = 4.0 * fabs(e1[2]);
     int64_t near_any = 0;
     for (int i = 0; i < n; ++i)
-        near_any |= (near0 * ((fabs(cu0[i]) + fabs(cv0[i])) + 1.0) >= bound0) |
-                    (near1 * ((fabs(cu1[i]) + fabs(cv1[i])) + 1.0) >= bound1);
+        near_any |= near_epipole(near0, bound0, cu0[i], cv0[i]) |
+                    near_epipole(near1, bound1, cu1[i], cv1[i]);
     if (near_any)
         polynomial_rows(F, e0, e1, P0, P1, cu0, cv0, cu1, cv1, n, X, status, 1);
     else
@@ -615,13 +630,6 @@ static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
                 X[4 * i + k] = cols[k * CHUNK + i];
     }
 }
-
-/* Inlined into each caller: its loops are compiled (and vectorised) in the caller's clone. */
-#if defined(__GNUC__)
-#define ALWAYS_INLINE static inline __attribute__((always_inline))
-#else
-#define ALWAYS_INLINE static inline
-#endif
 
 /*
  * One row of the derived fields' first stage (build_result): the unit row h of X (unit norm,
