@@ -72,15 +72,16 @@ def test_quick_run_has_a_row_per_size_and_process_with_positive_numbers(
     node_run: tuple[str, dict[str, object]],
 ) -> None:
     stdout, _ = node_run
-    rows = _rows(stdout, 9)
+    rows = _rows(stdout, 10)
     seen = {(int(_number(r[0])), r[1]) for r in rows}
     targets = (*bench_node.TARGETS, bench_node.GLUE)  # --bound adds the node without triangulation
     assert seen == {(n, t) for n in bench_node.QUICK_SIZES for t in targets}, stdout
     for row in rows:
-        fps, p50, p99, cpu, driver_cpu, frames, lost = map(_number, row[2:])
+        fps, p50, p99, cpu, driver_cpu, frames, lost, late = map(_number, row[2:])
         assert fps > 0 and p50 > 0 and p99 >= p50 and cpu > 0 and driver_cpu > 0
         assert frames >= 2 * bench_node.MIN_FRAMES  # a throughput and a latency loop
         assert lost == 0, f"reliable QoS lost frames:\n{stdout}"
+        assert 0 <= late <= frames
 
 
 def test_quick_run_reports_the_ratio_of_node_to_relay(
@@ -157,6 +158,7 @@ def test_quick_run_json_holds_every_latency_and_the_settings(
         assert thr["window"] == bench_node.DEFAULT_WINDOW and lat["window"] == 1
         assert len(lat["latencies_s"]) == lat["received"] >= bench_node.MIN_FRAMES
         assert thr["sent"] == thr["received"] + thr["lost"]
+        assert 0 <= thr["late"] <= thr["received"]
         assert r["latency_p50_ms"] == pytest.approx(1e3 * np.median(lat["latencies_s"]))
 
 
@@ -175,6 +177,21 @@ def test_stamp_patch_round_trips_through_the_serialised_message() -> None:
     stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
     assert stamp == bench_node.START_NS + 7 * 1_000_000
     assert msg.width == 2 and [f.name for f in msg.fields] == ["u0", "v0", "u1", "v1", "id"]
+
+
+def test_a_frame_back_after_the_stall_timeout_is_late_and_one_never_back_is_lost() -> None:
+    template = bench_node.matches_template(np.zeros((1, 2)), np.ones((1, 2)))
+    published: list[int] = []
+    loop = bench_node._Loop(published.append, window=2, first_seq=10)
+    loop.fill()
+    assert published == [10, 11] and loop.lost == 0
+    loop.give_up()  # 10 and 11 outstanding past the stall timeout
+    loop.fill()
+    assert published == [10, 11, 12, 13] and loop.lost == 2
+    for seq in (12, 10, 13, 10, 9):  # 10 late, then a duplicate; 9 is of an earlier loop
+        loop.receive(bench_node.stamp_message(template, seq))
+    assert loop.late == 1 and loop.lost == 1 and len(loop.latencies) == 3
+    assert sorted(loop.given_up) == [11] and sorted(loop.sent_at) == [14, 15]
 
 
 def test_params_file_overrides_the_qos_of_both_topics_of_the_node(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ same inputs (after float32 rounding). Its warnings are read back from ``/rosout`
 from __future__ import annotations
 
 import ast
+import math
 import os
 import signal
 import subprocess
@@ -25,19 +26,24 @@ import pytest
 import yaml
 from numpy.typing import NDArray
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.exceptions import InvalidHandle
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.logging import LoggingSeverity
+from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from ros_helpers import (
     QUIET,
+    TIMEOUT,
     Feeder,
     RosSession,
     cloud_array,
     iter_fields,
     matches_message,
     next_stamp,
+    ns_of,
 )
 from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 
@@ -45,7 +51,13 @@ from msg_adapters import AdapterError, parse_cloud
 from tri_node.demo import DEMO_K, camera_info_message, demo_scene
 from tri_node.demo import main as demo_main
 from tri_node.diagnostics import DiagnosticsConfig
-from tri_node.node import NODE_NAME, PARAMETER_NAMES, TriangulationNode
+from tri_node.node import (
+    NODE_NAME,
+    PARAMETER_NAMES,
+    QUEUED_PER_TURN,
+    TriangulationNode,
+    take_queued,
+)
 from tri_node.pipeline import PipelineConfig, Problem
 from tri_node.triangulation import triangulate
 
@@ -525,6 +537,145 @@ def test_matches_are_read_in_place_else_deserialised_else_dropped(
         feeder.session.spin_for(0.05)
         assert_equals_core(expect_cloud(feeder, stamp))
     assert node.problem_counts == {Problem.MALFORMED_MATCHES: 1}
+
+
+# --------------------------------------------------------------------------------------------
+# Messages queued behind the one the executor took
+# --------------------------------------------------------------------------------------------
+
+
+class _FakeHandle:
+    """A subscription handle with a queue, as rclpy's executor sees it (``take_message``)."""
+
+    def __init__(self, queue: list[bytes], *, destroyed: bool = False) -> None:
+        self.queue = queue
+        self.destroyed = destroyed
+        self.entered = 0
+
+    def __enter__(self) -> _FakeHandle:
+        if self.destroyed:
+            raise InvalidHandle("destroyed")
+        self.entered += 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.entered -= 1
+
+    def take_message(self, msg_type: type, raw: bool) -> tuple[bytes, dict[str, int]] | None:
+        assert self.entered == 1  # only inside the handle's context, as the executor takes
+        assert msg_type is PointCloud2 and raw
+        return (self.queue.pop(0), {}) if self.queue else None
+
+
+class _FakeSubscription:
+    msg_type = PointCloud2
+
+    def __init__(self, handle: _FakeHandle) -> None:
+        self.handle = handle
+
+
+def test_take_queued_takes_the_queue_in_order_up_to_its_limits() -> None:
+    seen: list[bytes] = []
+
+    def callback(data: bytes) -> bool:
+        seen.append(data)
+        return True
+
+    queue = [bytes([k]) for k in range(40)]
+    sub = _FakeSubscription(_FakeHandle(queue))
+    assert take_queued(sub, callback, deadline=math.inf) == QUEUED_PER_TURN  # type: ignore[arg-type]
+    assert seen == [bytes([k]) for k in range(QUEUED_PER_TURN)]
+    assert queue[0] == bytes([QUEUED_PER_TURN])  # the rest stays queued, in order
+    assert take_queued(sub, callback, deadline=math.inf, limit=100) == 40 - QUEUED_PER_TURN  # type: ignore[arg-type]
+    assert seen == [bytes([k]) for k in range(40)] and queue == []
+    assert take_queued(sub, callback, deadline=math.inf) == 0  # type: ignore[arg-type]
+    # The deadline: the clock is read before each take.
+    queue.extend(bytes([k]) for k in range(5))
+    ticks = iter([0.0, 1.0, 2.0, 3.0])
+    taken = take_queued(sub, callback, deadline=2.0, clock=lambda: next(ticks))  # type: ignore[arg-type]
+    assert taken == 2 and len(queue) == 3
+
+
+def test_take_queued_stops_when_the_callback_says_so_or_the_handle_is_gone() -> None:
+    seen: list[bytes] = []
+    queue = [b"a", b"b", b"c"]
+    sub = _FakeSubscription(_FakeHandle(queue))
+    # The message the callback stops at was handed over; the next stays queued.
+    assert take_queued(sub, lambda d: bool(seen.append(d)), deadline=math.inf) == 1  # type: ignore[arg-type]
+    assert seen == [b"a"] and queue == [b"b", b"c"]
+    gone = _FakeSubscription(_FakeHandle([b"x"], destroyed=True))
+    assert take_queued(gone, lambda d: True, deadline=math.inf) == 0  # type: ignore[arg-type]
+
+
+def _queue_matches(session: RosSession, feeder: Feeder, stamps: list[int]) -> None:
+    """Publish matches at ``stamps`` (no camera_info) while nothing spins the node.
+
+    Returns once a probe subscription of this process, spun by an executor of its own, has
+    them all, and a little later: by then they wait in the node's queue too.
+    """
+    probe = Node("queue_probe", context=session.context)
+    executor = SingleThreadedExecutor(context=session.context)
+    got: list[bytes] = []
+    try:
+        probe.create_subscription(PointCloud2, "matches", got.append, 10, raw=True)
+        executor.add_node(probe)
+        deadline = time.monotonic() + TIMEOUT
+        while feeder.matches.get_subscription_count() < 2 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        for stamp in stamps:
+            feeder.matches.publish(matches_message(stamp, SCENE.x0, SCENE.x1))
+        while len(got) < len(stamps) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert len(got) == len(stamps), "the probe did not receive the matches"
+        time.sleep(QUIET)
+    finally:
+        executor.shutdown()
+        probe.destroy_node()
+
+
+def _count_turns(node: TriangulationNode) -> list[int]:
+    """Count the executor's calls of the node's matches subscription (one a turn)."""
+    (sub,) = [s for s in node.subscriptions if s.topic_name.endswith("/matches")]
+    turns = [0]
+    callback = sub.callback
+
+    def counted(data: bytes) -> None:
+        turns[0] += 1
+        callback(data)
+
+    sub.callback = counted
+    return turns
+
+
+def test_queued_matches_are_taken_in_one_turn_none_lost_or_reordered(
+    start_node: StartNode, feeder: Feeder, session: RosSession
+) -> None:
+    node = start_node(left_p=SCENE.P0.ravel().tolist(), right_p=SCENE.P1.ravel().tolist())
+    turns = _count_turns(node)
+    stamps = [next_stamp() for _ in range(4)]  # within the sensor-data depth of 5
+    _queue_matches(session, feeder, stamps)
+    first = len(feeder.clouds)
+    assert session.spin_until(lambda: len(feeder.clouds) >= first + len(stamps))
+    assert [ns_of(msg) for msg in feeder.clouds[first:]] == stamps
+    for msg in feeder.clouds[first:]:
+        assert_equals_core(cloud_array(msg))
+    assert 1 <= turns[0] < len(stamps)  # the executor took one; the node the others
+
+
+def test_queued_matches_wait_their_turn_while_a_frame_waits_for_its_camera_info(
+    start_node: StartNode, feeder: Feeder, session: RosSession
+) -> None:
+    node = start_node()  # camera_sync exact: each matches waits for its camera_infos
+    turns = _count_turns(node)
+    stamps = [next_stamp() for _ in range(3)]
+    _queue_matches(session, feeder, stamps)
+    assert session.spin_until(lambda: node.messages_received[0] >= len(stamps))
+    # Each turn stopped after its matches, which waited: the camera_info callbacks came next.
+    assert turns[0] == len(stamps)
+    for stamp in stamps:
+        feeder.send_cameras(stamp, *infos())
+    for stamp in stamps:
+        assert_equals_core(expect_cloud(feeder, stamp))
 
 
 def test_nan_matches_are_flagged_with_a_warning(start_node: StartNode, feeder: Feeder) -> None:

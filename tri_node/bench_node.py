@@ -125,7 +125,11 @@ RELAY_NODE_NAME = "bench_relay"
 _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 #: How long the children may take to start and connect (seconds).
 CONNECT_TIMEOUT = 60.0
-#: Time without any returned frame after which the outstanding ones count as lost (seconds).
+#: Time without any returned frame after which the outstanding ones are given up on: the loop
+#: sends new ones, and those given up on count as lost unless they come back before the loop
+#: ends (late: Fast DDS repairs a lost fragment of a large message at its next heartbeat,
+#: seconds later, on each way). A loop whose frames are all back or given up on waits this long
+#: for the given-up ones before it ends (seconds).
 STALL_TIMEOUT = 5.0
 #: First stamp of the benchmark frames; frame ``k`` is stamped ``START_NS + k`` ms.
 START_NS = 1_800_000_000 * 1_000_000_000
@@ -185,7 +189,8 @@ class RelayNode(Node):
     reprojection_error`` being filled with ``u0, v0, u1, v1``, so that the bytes on the wire
     and the conversions are the node's; the cloud is built serialised and published as bytes,
     as the node publishes its own. QoS defaults and overrides are the node's
-    (``qos_overrides.*`` parameters).
+    (``qos_overrides.*`` parameters), and so is the subscription: the messages queued behind
+    the one the executor took are taken in the same turn (``tri_node.node.take_queued``).
 
     Parameters
     ----------
@@ -202,13 +207,13 @@ class RelayNode(Node):
         subscribe_matches(self, self._on_matches)
         self.relayed = 0
 
-    def _on_matches(self, data: bytes) -> None:
+    def _on_matches(self, data: bytes) -> bool:
         try:
             msg = parse_cloud(data)
             matches = read_matches(msg)
         except AdapterError as err:
             self.get_logger().warning(f"dropped a malformed matches cloud: {err}")
-            return
+            return True
         extra = matches.extra
         dtype, _ = output_dtype(extra.dtype if extra.dtype.names else None)
         # The pixels as the node's kernel reads them: the view of the message when there is
@@ -228,6 +233,7 @@ class RelayNode(Node):
         cloud.is_dense = True
         self._pub.publish(cloud.data.tobytes())
         self.relayed += 1
+        return True  # the node's take_queued goes on likewise while no frame waits
 
 
 def relay_main(args: list[str] | None = None) -> int:
@@ -573,7 +579,11 @@ class Phase:
     window : int
         Frames outstanding (published, not yet returned) at most; 0 for an open loop.
     sent, received, lost : int
-        Frames published, returned, and given up on (no return within the stall timeout).
+        Frames published, returned, and never returned (given up on after the stall timeout,
+        and not back before the loop ended).
+    late : int
+        Frames returned after they had been given up on (counted in ``received``; their
+        latencies are in ``latencies_s``).
     span_s : float
         Time from the first to the last receipt (seconds).
     latencies_s : tuple of float
@@ -590,6 +600,7 @@ class Phase:
     sent: int
     received: int
     lost: int
+    late: int
     span_s: float
     latencies_s: tuple[float, ...] = field(repr=False)
     cpu_s: float
@@ -625,9 +636,10 @@ class _Loop:
         self.window = window
         self.next_seq = first_seq
         self.sent_at: dict[int, float] = {}
+        self.given_up: dict[int, float] = {}
+        self.late = 0
         self.latencies: list[float] = []
         self.receipts: list[float] = []
-        self.lost = 0
         self.open = True
         self.last_event = time.perf_counter()
 
@@ -637,15 +649,24 @@ class _Loop:
         self.sent_at[seq] = time.perf_counter()
         self.publish(seq)
 
+    @property
+    def lost(self) -> int:
+        """Frames given up on and not back (yet)."""
+        return len(self.given_up)
+
     def fill(self) -> None:
         while self.open and len(self.sent_at) < self.window:
             self.send()
 
     def receive(self, data: bytes) -> None:
         now = time.perf_counter()
-        sent = self.sent_at.pop(frame_of(data), None)
+        seq = frame_of(data)
+        sent = self.sent_at.pop(seq, None)
         if sent is None:
-            return  # a frame of an earlier loop, or given up on already
+            sent = self.given_up.pop(seq, None)
+            if sent is None:
+                return  # a frame of an earlier loop
+            self.late += 1
         self.latencies.append(now - sent)
         self.receipts.append(now)
         self.last_event = now
@@ -653,8 +674,8 @@ class _Loop:
             self.fill()
 
     def give_up(self) -> None:
-        """Count the outstanding frames as lost."""
-        self.lost += len(self.sent_at)
+        """Stop waiting for the outstanding frames (lost unless they come back later)."""
+        self.given_up.update(self.sent_at)
         self.sent_at.clear()
         self.last_event = time.perf_counter()
 
@@ -828,7 +849,8 @@ class Driver:
                         loop.send()
                         next_open += 1.0 / rate_hz
                 if not loop.open and not loop.sent_at:
-                    break
+                    if not loop.given_up or now - loop.last_event > STALL_TIMEOUT:
+                        break
                 if loop.sent_at and now - loop.last_event > STALL_TIMEOUT:
                     loop.give_up()
                     loop.fill()
@@ -845,6 +867,7 @@ class Driver:
             sent=loop.next_seq - first,
             received=len(loop.latencies),
             lost=loop.lost,
+            late=loop.late,
             span_s=receipts[-1] - receipts[0] if len(receipts) > 1 else 0.0,
             latencies_s=tuple(loop.latencies),
             cpu_s=(cpu() - cpu0) if cpu is not None else math.nan,
@@ -926,6 +949,11 @@ class SizeResult:
     def lost(self) -> int:
         """Frames that never came back, over every loop."""
         return sum(p.lost for p in (*self.throughput, *self.latency))
+
+    @property
+    def late(self) -> int:
+        """Frames that came back after the stall timeout, over every loop."""
+        return sum(p.late for p in (*self.throughput, *self.latency))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -1029,7 +1057,7 @@ def run_benchmark(
                                     f"N={n:>7,} {target:<5} {thr.fps:9.1f} fps, "
                                     f"p50 {_percentile_ms(lat.latencies_s, 50):8.2f} ms, "
                                     f"CPU {thr.cpu_ms_per_frame:7.2f} ms/frame, "
-                                    f"lost {thr.lost + lat.lost}"
+                                    f"lost {thr.lost + lat.lost}, late {thr.late + lat.late}"
                                 )
                     for target in targets:
                         thr_list, lat_list = phases[target]
@@ -1147,7 +1175,10 @@ def run_loss_test(
         finally:
             child.stop()
     if progress is not None:
-        progress(f"loss test: sent {phase.sent}, received {phase.received}, lost {phase.lost}")
+        progress(
+            f"loss test: sent {phase.sent}, received {phase.received}, lost {phase.lost}, "
+            f"late {phase.late}"
+        )
     return LossResult(phase, rate_hz, duration)
 
 
@@ -1202,14 +1233,14 @@ def format_results(results: Sequence[SizeResult], settings: Settings) -> str:
         "### Per process",
         "",
         "| matches/frame | process | fps | latency p50 [ms] | latency p99 [ms] "
-        "| CPU [ms/frame] | driver CPU [ms/frame] | frames | lost |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| CPU [ms/frame] | driver CPU [ms/frame] | frames | lost | late |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         lines.append(
             f"| {r.n:,} | {r.target} | {_fmt(r.fps, 1)} | {_fmt(r.p50_ms)} | {_fmt(r.p99_ms)} "
             f"| {_fmt(r.cpu_ms_per_frame)} | {_fmt(r.driver_cpu_ms_per_frame)} | {r.frames} "
-            f"| {r.lost} |"
+            f"| {r.lost} | {r.late} |"
         )
     by_key = {(r.target, r.n): r for r in results}
     sizes = sorted({r.n for r in results})
@@ -1263,11 +1294,12 @@ def format_loss(result: LossResult) -> str:
         [
             "### Loss test (open loop, reliable QoS)",
             "",
-            "| matches/frame | rate [Hz] | duration [s] | sent | received | lost | achieved [Hz] "
-            "| latency p50 [ms] | p99 [ms] | max [ms] | node CPU [ms/frame] | node load |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "| matches/frame | rate [Hz] | duration [s] | sent | received | lost | late "
+            "| achieved [Hz] | latency p50 [ms] | p99 [ms] | max [ms] | node CPU [ms/frame] "
+            "| node load |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
             f"| {p.n:,} | {result.rate_hz:g} | {result.duration_s:g} | {p.sent} | {p.received} "
-            f"| {p.lost} | {_fmt(result.achieved_hz, 1)} "
+            f"| {p.lost} | {p.late} | {_fmt(result.achieved_hz, 1)} "
             f"| {_fmt(_percentile_ms(p.latencies_s, 50))} "
             f"| {_fmt(_percentile_ms(p.latencies_s, 99))} "
             f"| {_fmt(_percentile_ms(p.latencies_s, 100))} | {_fmt(p.cpu_ms_per_frame)} "
@@ -1492,6 +1524,7 @@ def main(argv: Sequence[str]) -> int:
                     "driver_cpu_ms_per_frame": r.driver_cpu_ms_per_frame,
                     "frames": r.frames,
                     "lost": r.lost,
+                    "late": r.late,
                     "throughput": [_json_phase(p) for p in r.throughput],
                     "latency": [_json_phase(p) for p in r.latency],
                 }

@@ -42,7 +42,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.event_handler import PublisherEventCallbacks
-from rclpy.exceptions import InvalidParameterValueException, ParameterException
+from rclpy.exceptions import InvalidHandle, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
 from rclpy.logging import LoggingSeverity
@@ -96,6 +96,8 @@ __all__ = [
     "NODE_NAME",
     "PARAMETER_NAMES",
     "POINTS_QOS",
+    "QUEUED_PER_TURN",
+    "TURN_BUDGET_S",
     "WARN_THROTTLE_SEC",
     "TriangulationNode",
     "diagnostics_qos",
@@ -103,6 +105,7 @@ __all__ = [
     "points_qos",
     "sensor_qos",
     "subscribe_matches",
+    "take_queued",
 ]
 
 #: Default name of the node (``ros2 run tri_node triangulation_node``).
@@ -118,6 +121,13 @@ POINTS_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
+
+#: One executor turn of the ``matches`` subscription takes, after the message the executor
+#: took, at most this many more already queued behind it (:func:`take_queued`) ...
+QUEUED_PER_TURN = 15
+#: ... and none once the turn has lasted this long (seconds), so that a node behind its input
+#: still serves its timers, services and camera_info subscriptions several times a second.
+TURN_BUDGET_S = 0.02
 
 #: Topic of the diagnostics, absolute by ROS convention (diagnostic_aggregator listens there).
 DIAGNOSTICS_TOPIC = "/diagnostics"
@@ -145,22 +155,85 @@ def diagnostics_qos() -> QoSProfile:
     return copy.copy(DIAGNOSTICS_QOS)
 
 
-def subscribe_matches(node: Node, callback: Callable[[bytes], None]) -> Subscription:
+def subscribe_matches(node: Node, callback: Callable[[bytes], bool]) -> Subscription:
     """Create ``node``'s ``matches`` subscription as the node has it (the bench relay too).
 
     Sensor-data QoS, overridable with the ``qos_overrides.*`` parameters, the messages taken
     serialised: ``callback`` gets the CDR bytes, to read in place (``msg_adapters.parse_cloud``)
     instead of through a message object, which would copy the points and build every field's
-    object first.
+    object first. ``callback`` returns whether the executor's turn may go on with the next
+    message already queued: after the message the executor took, :func:`take_queued` takes
+    those behind it in the same turn.
     """
-    return node.create_subscription(
+    subscription: Subscription | None = None
+
+    def on_message(data: bytes) -> None:
+        deadline = time.monotonic() + TURN_BUDGET_S
+        if callback(data) and subscription is not None:
+            take_queued(subscription, callback, deadline=deadline)
+
+    subscription = node.create_subscription(
         PointCloud2,
         "matches",
-        callback,
+        on_message,
         sensor_qos(),
         qos_overriding_options=QoSOverridingOptions.with_default_policies(),
         raw=True,
     )
+    return subscription
+
+
+def take_queued(
+    subscription: Subscription,
+    callback: Callable[[bytes], bool],
+    *,
+    deadline: float,
+    limit: int = QUEUED_PER_TURN,
+    clock: Callable[[], float] = time.monotonic,
+) -> int:
+    """Run ``callback`` on the serialised messages already queued in ``subscription``.
+
+    rclpy's executor takes one message a turn, and a turn (its wait set built again, the
+    callback scheduled as a task) costs about as much CPU as the node's whole reading and
+    packing of a 2,000-match frame (docs/BENCHMARKS.md, item 17). A node that falls behind
+    its input therefore takes what is queued in the turn it is in. It stops when the queue is
+    empty, after ``limit`` messages, once ``clock()`` has reached ``deadline`` (seconds, the
+    clock's), when ``callback`` returns False (a frame waits for its camera_info: that
+    callback's turn comes first), or when the subscription has been destroyed. Each message is
+    taken as the executor takes it, so none is lost or reordered, and the QoS is unchanged.
+
+    Parameters
+    ----------
+    subscription : rclpy.subscription.Subscription
+        A subscription created with ``raw=True``.
+    callback : callable
+        Takes the CDR bytes of one message; returns whether to go on.
+    deadline : float
+        ``clock()`` value after which no further message is taken.
+    limit : int, optional
+        Most messages taken.
+    clock : callable, optional
+        Monotonic clock in seconds.
+
+    Returns
+    -------
+    int
+        Number of messages taken (each handed to ``callback``).
+    """
+    handle = subscription.handle
+    taken = 0
+    while taken < limit and clock() < deadline:
+        try:
+            with handle:
+                message = handle.take_message(subscription.msg_type, True)
+        except InvalidHandle:  # destroyed meanwhile (the node is shutting down)
+            break
+        if message is None:
+            break
+        taken += 1
+        if not callback(message[0]):
+            break
+    return taken
 
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -422,16 +495,21 @@ class TriangulationNode(Node):
 
         return callback
 
-    def _on_matches(self, data: bytes) -> None:
+    def _on_matches(self, data: bytes) -> bool:
+        """Handle one serialised matches message; return whether no matches wait for cameras.
+
+        The return value lets :func:`take_queued` go on with the next queued message only
+        while no frame waits for its camera_info (whose callback then runs first).
+        """
         try:  # as _surviving, written out: this runs for every frame
             self._diagnostics.matches_received()
             msg = self._parse_matches(data)
             if msg is None:
-                return
+                return not self._assembler.waiting
             stamp = stamp_to_ns(msg.header.stamp)
             matches = self._read_matches(stamp, msg)
             if matches is None:
-                return
+                return not self._assembler.waiting
             before = self._assembler.waiting + 1
             assembly = self._assembler.add_matches(
                 stamp, matches, frame_id=str(msg.header.frame_id)
@@ -440,8 +518,10 @@ class TriangulationNode(Node):
                 if all(r.stamp_ns != stamp for r in assembly.reports):
                     self._diagnostics.sync_wait_started(stamp)
             self._handle(assembly, before)
+            return not assembly.waiting
         except Exception as err:
             self._unexpected("matches", err)
+            return False
 
     def _parse_matches(self, data: bytes) -> CloudView | PointCloud2 | None:
         """Read the serialised matches in place (rclpy's deserialisation for other encodings).

@@ -13,9 +13,10 @@ subscription to a ``matches`` topic, ``Publisher.publish``, the kernel call
 and kernel only), with which the seventh to eleventh sessions' figures were taken: ``--only
 node`` times the same calls. Prints the benchmark's table, then the
 median of each timer per process over every frame but the first 500 of each process, and
-the node's callback minus the relay's. On a shared machine the fps ratio of one run moves by
-±0.05 with the load; the callbacks' thread CPU, measured side by side in the same run, is
-the steadier figure of what the node's code costs.
+the node's callback minus the relay's, and how many frames an executor turn handled (since
+item 17, ``tri_node.node.take_queued``, one callback may take several). On a shared machine
+the fps ratio of one run moves by ±0.05 with the load; the callbacks' thread CPU, measured
+side by side in the same run, is the steadier figure of what the node's code costs.
 """
 
 from __future__ import annotations
@@ -109,6 +110,14 @@ def main() -> None:
                         f"{which} {key}: median {medians[which][key]:.1f} µs of thread CPU "
                         f"over {len(kept)} calls"
                     )
+            calls = merged.get("callback", [])
+            frames = len(merged.get("publish", []))  # the node's 1 Hz diagnostics too
+            if calls and frames:  # since item 17 a callback may handle several frames
+                print(
+                    f"{which}: {frames} publishes in {len(calls)} executor turns "
+                    f"({frames / len(calls):.2f} a turn); callbacks {sum(calls) / frames / 1e3:.1f}"
+                    " µs of thread CPU a publish"
+                )
         if "callback" in medians.get("relay", {}) and "callback" in medians.get("node", {}):
             difference = medians["node"]["callback"] - medians["relay"]["callback"]
             print(f"node callback - relay callback: {difference:.1f} µs")
