@@ -62,8 +62,8 @@ setup(
     zip_safe=False,
     entry_points={
         "console_scripts": [
-            "triangulation_node = tri_node.node:main",
-            "feature_matcher_node = tri_node.matcher_node:main",
+            "triangulation_node = tri_node.ros.node:main",
+            "feature_matcher_node = tri_node.matching.node:main",
             "tri_node = tri_node.cli:main",
         ],
     },

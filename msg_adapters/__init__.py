@@ -1,6 +1,6 @@
 """ROS-agnostic converters between ROS 2 messages and numpy arrays.
 
-The functions accept rclpy messages (``sensor_msgs.msg.PointCloud2``, ``CameraInfo``) and
+The functions accept rclpy messages (``sensor_msgs.msg.PointCloud2``, ``CameraInfo``, ``Image``) and
 rosbags' message dataclasses alike, duck-typed against the protocols in
 `msg_adapters._protocols`; neither rclpy nor rosbags is imported here. Malformed input raises a
 subclass of `AdapterError` (itself a `ValueError`).
@@ -9,6 +9,7 @@ subclass of `AdapterError` (itself a `ValueError`).
 from __future__ import annotations
 
 from msg_adapters._camera_info import projection_from_camera_info
+from msg_adapters._image import ENCODINGS, image_array
 from msg_adapters._matches import MATCH_FIELDS, Matches, create_matches, read_matches
 from msg_adapters._point_cloud import (
     DEFAULT_MAX_BYTES,
@@ -18,10 +19,17 @@ from msg_adapters._point_cloud import (
 )
 from msg_adapters._protocols import CameraInfoLike, PointCloud2Like, PointFieldLike
 from msg_adapters._wire import CloudField, CloudView, SerializedCloud, parse_cloud
-from msg_adapters.errors import AdapterError, CameraInfoError, MatchesError, PointCloudError
+from msg_adapters.errors import (
+    AdapterError,
+    CameraInfoError,
+    ImageError,
+    MatchesError,
+    PointCloudError,
+)
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
+    "ENCODINGS",
     "MATCH_FIELDS",
     "POINTFIELD_DTYPES",
     "AdapterError",
@@ -29,6 +37,7 @@ __all__ = [
     "CameraInfoLike",
     "CloudField",
     "CloudView",
+    "ImageError",
     "Matches",
     "MatchesError",
     "PointCloud2Like",
@@ -37,6 +46,7 @@ __all__ = [
     "SerializedCloud",
     "create_cloud",
     "create_matches",
+    "image_array",
     "parse_cloud",
     "projection_from_camera_info",
     "read_matches",

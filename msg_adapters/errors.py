@@ -6,7 +6,7 @@ Every malformed input raises exactly one of these. All derive from `AdapterError
 
 from __future__ import annotations
 
-__all__ = ["AdapterError", "CameraInfoError", "MatchesError", "PointCloudError"]
+__all__ = ["AdapterError", "CameraInfoError", "ImageError", "MatchesError", "PointCloudError"]
 
 
 class AdapterError(ValueError):
@@ -23,3 +23,7 @@ class CameraInfoError(AdapterError):
 
 class MatchesError(PointCloudError):
     """A cloud does not follow the matches schema (fields ``u0, v0, u1, v1``, height 1)."""
+
+
+class ImageError(AdapterError):
+    """A ``sensor_msgs/Image`` has an unknown encoding or a ``data`` size that does not fit it."""

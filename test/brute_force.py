@@ -635,7 +635,7 @@ class Block:
 def _scene_for(
     family: str, rng: np.random.Generator, n: int, sigma: float
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    from tri_node import scenes
+    from tri_node.data import scenes
 
     H = np.eye(4)
     if family.startswith("c1_near"):

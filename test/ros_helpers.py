@@ -31,8 +31,8 @@ from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from msg_adapters import create_matches, read_points
-from tri_node.node import points_qos
 from tri_node.pipeline import ns_to_stamp
+from tri_node.ros.node import points_qos
 
 #: Default time to wait for a message (seconds); generous, tests normally take milliseconds.
 TIMEOUT = 5.0

@@ -1,4 +1,4 @@
-"""Tests of the bundled bags in bags/ and of the bag helpers (tri_node.bagio, simulate).
+"""Tests of the bundled bags in bags/ and of the bag helpers (tri_node.bag, simulate).
 
 Sections: the bags as files (size, metadata.yaml as Jazzy writes it, readable with rosbags and
 with mcap + mcap-ros2-support); their content (topics, ground truth aligned by id, noise
@@ -26,7 +26,18 @@ from numpy.typing import NDArray
 from ruamel.yaml import YAML
 
 from msg_adapters import projection_from_camera_info, read_matches, read_points
-from tri_node import bagio, middlebury, simulate
+from tri_node.bag import (
+    CAMERA_INFO,
+    IMAGE,
+    POINT_CLOUD2,
+    BagError,
+    BagReader,
+    BagWriter,
+    messages,
+    normalize_topic,
+    typestore,
+)
+from tri_node.data import middlebury, simulate
 from tri_node.triangulation import triangulate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,7 +81,7 @@ def check_jazzy_metadata(bag: Path) -> dict[str, Any]:
         assert topic["serialization_format"] == "cdr"
         assert re.fullmatch(r"[a-z_]+/msg/[A-Za-z0-9]+", topic["type"])
         assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", topic["type_description_hash"])
-        assert topic["type_description_hash"] == bagio.typestore().hash_rihs01(topic["type"])
+        assert topic["type_description_hash"] == typestore().hash_rihs01(topic["type"])
         profiles = topic["offered_qos_profiles"]
         assert isinstance(profiles, list) and profiles, "v9 records the QoS as a YAML list"
         for profile in profiles:
@@ -98,16 +109,16 @@ def read_with_mcap(bag: Path) -> list[tuple[str, str, int, Any]]:
 def frames_of(bag: Path) -> Iterator[dict[str, Any]]:
     """Group the decoded messages of a bag by stamp (topic without slash -> message)."""
     groups: dict[int, dict[str, Any]] = {}
-    with bagio.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         for message in reader.messages():
             msg = message.decode()
-            groups.setdefault(bagio.stamp_ns(msg), {})[bagio.normalize_topic(message.topic)] = msg
+            groups.setdefault(messages.stamp_ns(msg), {})[normalize_topic(message.topic)] = msg
     for stamp in sorted(groups):
         yield {"stamp": stamp, **groups[stamp]}
 
 
 def noise_of(bag: Path) -> list[float] | None:
-    with bagio.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         text = reader.custom_data.get("tri_node.noise_px")
     return None if text is None else [float(v) for v in json.loads(text)]
 
@@ -143,7 +154,7 @@ def test_metadata_is_what_jazzy_writes(bag: Path) -> None:
 @pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
 def test_mcap_reader_decodes_the_same_messages_as_rosbags(bag: Path) -> None:
     via_mcap = read_with_mcap(bag)
-    with bagio.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         via_rosbags = [(m.topic, m.msgtype, m.log_time, m.decode()) for m in reader.messages()]
         assert len(via_rosbags) == reader.message_count
     assert [(t, s, lt) for t, s, lt, _ in via_mcap] == [(t, s, lt) for t, s, lt, _ in via_rosbags]
@@ -184,7 +195,7 @@ def test_every_frame_has_cameras_matches_and_aligned_ground_truth(bag: Path) -> 
 @pytest.mark.parametrize("name", SIMULATED)
 def test_simulated_bag_records_its_noise_and_how_to_remake_it(name: str) -> None:
     sim = simulate.BUNDLED[name]
-    with bagio.BagReader(BAGS_DIR / name) as reader:
+    with BagReader(BAGS_DIR / name) as reader:
         custom = reader.custom_data
     assert json.loads(custom["tri_node.noise_px"]) == sim.frame_noise
     assert custom["tri_node.scene"] == sim.scene
@@ -244,8 +255,8 @@ def test_middlebury_bag_matches_the_ground_truth_depth() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def messages(bag: Path) -> list[tuple[str, str, int, bytes]]:
-    with bagio.BagReader(bag) as reader:
+def bag_messages(bag: Path) -> list[tuple[str, str, int, bytes]]:
+    with BagReader(bag) as reader:
         return [(m.topic, m.msgtype, m.log_time, m.data) for m in reader.messages()]
 
 
@@ -272,7 +283,7 @@ def test_the_simulated_bags_do_not_depend_on_the_cpu_s_kernels(tmp_path: Path) -
     env["OPENBLAS_CORETYPE"] = "Prescott"
     script = (
         "import sys\n"
-        "from tri_node import simulate\n"
+        "from tri_node.data import simulate\n"
         "for name in sys.argv[2:]:\n"
         "    cmd = simulate.BUNDLED[name].command(name).split()[3:]\n"
         "    assert simulate.main([sys.argv[1] + '/' + name, *cmd]) == 0\n"
@@ -286,15 +297,15 @@ def test_the_simulated_bags_do_not_depend_on_the_cpu_s_kernels(tmp_path: Path) -
         timeout=300,
     )
     for name in SIMULATED:
-        assert messages(tmp_path / name) == messages(BAGS_DIR / name), name
+        assert bag_messages(tmp_path / name) == bag_messages(BAGS_DIR / name), name
 
 
 @pytest.mark.parametrize("name", SIMULATED)
 def test_regenerating_a_simulated_bag_gives_the_same_messages(name: str, tmp_path: Path) -> None:
     out = tmp_path / name
     assert simulate.main([str(out), *simulate.BUNDLED[name].command(name).split()[3:]]) == 0
-    assert messages(out) == messages(BAGS_DIR / name)
-    with bagio.BagReader(out) as a, bagio.BagReader(BAGS_DIR / name) as b:
+    assert bag_messages(out) == bag_messages(BAGS_DIR / name)
+    with BagReader(out) as a, BagReader(BAGS_DIR / name) as b:
         assert a.custom_data == b.custom_data
         assert {k: (v.msgtype, v.count, v.qos) for k, v in a.topics.items()} == {
             k: (v.msgtype, v.count, v.qos) for k, v in b.topics.items()
@@ -346,38 +357,38 @@ def test_simulate_refuses_to_overwrite_and_rejects_bad_options(
 
 def test_writer_is_atomic_and_leaves_nothing_on_error(tmp_path: Path) -> None:
     out = tmp_path / "bag"
-    with pytest.raises(RuntimeError, match="boom"), bagio.BagWriter(out) as bag:
-        bag.add_topic("/x", bagio.POINT_CLOUD2)
+    with pytest.raises(RuntimeError, match="boom"), BagWriter(out) as bag:
+        bag.add_topic("/x", POINT_CLOUD2)
         raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_writer_force_replaces_only_when_complete(tmp_path: Path) -> None:
     out = tmp_path / "bag"
-    with bagio.BagWriter(out) as bag:
-        bag.add_topic("/a", bagio.CAMERA_INFO)
-    with pytest.raises(bagio.BagError, match="refusing to overwrite"):
-        bagio.BagWriter(out).open()
-    with pytest.raises(RuntimeError), bagio.BagWriter(out, force=True) as bag:
-        bag.add_topic("/b", bagio.CAMERA_INFO)
+    with BagWriter(out) as bag:
+        bag.add_topic("/a", CAMERA_INFO)
+    with pytest.raises(BagError, match="refusing to overwrite"):
+        BagWriter(out).open()
+    with pytest.raises(RuntimeError), BagWriter(out, force=True) as bag:
+        bag.add_topic("/b", CAMERA_INFO)
         raise RuntimeError
-    with bagio.BagReader(out) as reader:
+    with BagReader(out) as reader:
         assert list(reader.topics) == ["a"]  # the old bag survived the failed replacement
-    with bagio.BagWriter(out, force=True) as bag:
-        bag.add_topic("/b", bagio.CAMERA_INFO)
-    with bagio.BagReader(out) as reader:
+    with BagWriter(out, force=True) as bag:
+        bag.add_topic("/b", CAMERA_INFO)
+    with BagReader(out) as reader:
         assert list(reader.topics) == ["b"]
     assert [p.name for p in tmp_path.iterdir()] == ["bag"]
 
 
 def test_writer_rejects_unknown_topics_and_types(tmp_path: Path) -> None:
-    with bagio.BagWriter(tmp_path / "bag") as bag:
-        with pytest.raises(bagio.BagError, match="unknown message type"):
+    with BagWriter(tmp_path / "bag") as bag:
+        with pytest.raises(BagError, match="unknown message type"):
             bag.add_topic("/a", "nope_msgs/msg/Nothing")
-        bag.add_topic("/a", bagio.CAMERA_INFO)
-        with pytest.raises(bagio.BagError, match="twice"):
-            bag.add_topic("/a", bagio.CAMERA_INFO)
-        with pytest.raises(bagio.BagError, match="was not added"):
+        bag.add_topic("/a", CAMERA_INFO)
+        with pytest.raises(BagError, match="twice"):
+            bag.add_topic("/a", CAMERA_INFO)
+        with pytest.raises(BagError, match="was not added"):
             bag.write_raw("/b", 0, b"")
 
 
@@ -391,13 +402,13 @@ def test_writer_rejects_unknown_topics_and_types(tmp_path: Path) -> None:
     ],
 )
 def test_image_messages_round_trip(encoding: str, array: NDArray[Any], tmp_path: Path) -> None:
-    from tri_node.matcher import image_array
+    from msg_adapters import image_array
 
-    msg = bagio.image(array, stamp=5, frame_id="cam", encoding=encoding)
-    with bagio.BagWriter(tmp_path / "bag") as bag:
-        bag.add_topic("/img", bagio.IMAGE)
+    msg = messages.image(array, stamp=5, frame_id="cam", encoding=encoding)
+    with BagWriter(tmp_path / "bag") as bag:
+        bag.add_topic("/img", IMAGE)
         bag.write("/img", 1, msg)
-    with bagio.BagReader(tmp_path / "bag") as reader:
+    with BagReader(tmp_path / "bag") as reader:
         (message,) = reader.messages()
     back = image_array(message.decode())
     np.testing.assert_array_equal(back, array)
@@ -406,16 +417,16 @@ def test_image_messages_round_trip(encoding: str, array: NDArray[Any], tmp_path:
 
 def test_image_rejects_a_wrong_array() -> None:
     with pytest.raises(ValueError, match="must have shape"):
-        bagio.image(np.zeros((2, 2), np.uint8), stamp=0, frame_id="", encoding="rgb8")
+        messages.image(np.zeros((2, 2), np.uint8), stamp=0, frame_id="", encoding="rgb8")
     with pytest.raises(ValueError, match="must have dtype"):
-        bagio.image(np.zeros((2, 2), np.float64), stamp=0, frame_id="", encoding="mono8")
+        messages.image(np.zeros((2, 2), np.float64), stamp=0, frame_id="", encoding="mono8")
     with pytest.raises(ValueError, match="encoding must be one of"):
-        bagio.image(np.zeros((2, 2), np.uint8), stamp=0, frame_id="", encoding="yuv422")
+        messages.image(np.zeros((2, 2), np.uint8), stamp=0, frame_id="", encoding="yuv422")
 
 
 def test_reader_messages_filter_topics_and_empty_selection() -> None:
     bag = BAGS_DIR / "sim_config2"
-    with bagio.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         only = [m.topic for m in reader.messages(["/matches"])]
         assert set(only) == {"/matches"}
         assert len(only) == reader.topics["matches"].count
@@ -435,8 +446,8 @@ def live_node() -> Iterator[tuple[Any, Any, Any]]:
     from rclpy.parameter import Parameter
     from ros_helpers import RosSession
 
-    from tri_node.node import TriangulationNode, points_qos
-    from tri_node.play import message_class
+    from tri_node.bag.play import message_class
+    from tri_node.ros.node import TriangulationNode, points_qos
 
     session = RosSession()
     try:
@@ -450,9 +461,9 @@ def live_node() -> Iterator[tuple[Any, Any, Any]]:
         publishers = {
             topic: feeder.create_publisher(
                 message_class(
-                    bagio.POINT_CLOUD2
+                    POINT_CLOUD2
                     if topic in ("matches", "ground_truth/points")
-                    else bagio.CAMERA_INFO
+                    else CAMERA_INFO
                 ),
                 topic,
                 10,
@@ -461,7 +472,7 @@ def live_node() -> Iterator[tuple[Any, Any, Any]]:
         }
         clouds: list[Any] = []
         feeder.create_subscription(
-            message_class(bagio.POINT_CLOUD2), "points", clouds.append, points_qos(), raw=True
+            message_class(POINT_CLOUD2), "points", clouds.append, points_qos(), raw=True
         )
         assert session.spin_until(
             lambda: (
@@ -478,9 +489,9 @@ def feed_bag(live: tuple[Any, Any, Any], bag: Path) -> list[bytes]:
     """Publish every message of the bag in log-time order; return one raw cloud per frame."""
     session, publishers, clouds = live
     out: list[bytes] = []
-    with bagio.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         for message in reader.messages():
-            topic = bagio.normalize_topic(message.topic)
+            topic = normalize_topic(message.topic)
             before = len(clouds)
             publishers[topic].publish(message.data)
             if topic == "matches":
@@ -493,7 +504,7 @@ def feed_bag(live: tuple[Any, Any, Any], bag: Path) -> list[bytes]:
 
 
 def decode_cloud(raw: bytes) -> Any:
-    return bagio.typestore().deserialize_cdr(raw, bagio.POINT_CLOUD2)
+    return typestore().deserialize_cdr(raw, POINT_CLOUD2)
 
 
 @pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
@@ -506,7 +517,7 @@ def test_bag_through_dds_into_the_node(bag: Path, live_node: tuple[Any, Any, Any
     depth_errors: list[NDArray[np.float64]] = []
     for k, (raw, frame) in enumerate(zip(first, frames, strict=True)):
         cloud = decode_cloud(raw)
-        assert bagio.stamp_ns(cloud) == frame["stamp"]
+        assert messages.stamp_ns(cloud) == frame["stamp"]
         assert cloud.header.frame_id == frame["left/camera_info"].header.frame_id
         P0 = projection_from_camera_info(frame["left/camera_info"])
         P1 = projection_from_camera_info(frame["right/camera_info"])

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tri_node import bench
+from tri_node.bench import core as bench
 from tri_node.triangulation import METHODS, fundamental_from_projections
 
 ROOT = Path(__file__).resolve().parents[1]

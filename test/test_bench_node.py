@@ -25,7 +25,9 @@ import yaml
 from numpy.typing import NDArray
 
 from msg_adapters import Matches, PointCloudError, read_points
-from tri_node import bagio, bench_node, bench_replay
+from tri_node.bag import BagReader
+from tri_node.bench import node as bench_node
+from tri_node.bench import replay as bench_replay
 from tri_node.pipeline import Frame, PipelineConfig, process_frame
 from tri_node.triangulation import triangulate
 
@@ -114,7 +116,7 @@ def test_bound_table_compares_the_glue_with_the_relay_and_the_node(
 
 
 def test_glue_stand_in_triangulates_the_first_frame_of_each_size_only() -> None:
-    from tri_node.bench import make_scene
+    from tri_node.bench.core import make_scene
 
     calls: list[int] = []
 
@@ -253,7 +255,7 @@ def test_replay_quick_run_reports_every_job_and_the_ratio(tmp_path: Path) -> Non
 
 def test_replay_bound_job_replays_every_frame_without_triangulating(tmp_path: Path) -> None:
     from tri_node import pipeline
-    from tri_node.replay import replay
+    from tri_node.bag.replay import replay
 
     bag = tmp_path / "in"
     bench_replay.generate_bag(bag, frames=5, matches=40, seed=2)
@@ -274,7 +276,7 @@ def test_replay_bound_job_replays_every_frame_without_triangulating(tmp_path: Pa
     finally:
         pipeline._start_frame = spied
     # One cloud per frame, each with its frame's stamp, all holding the first frame's points.
-    with bagio.BagReader(tmp_path / "real") as a, bagio.BagReader(tmp_path / "stub") as b:
+    with BagReader(tmp_path / "real") as a, BagReader(tmp_path / "stub") as b:
         real_clouds = [m.decode() for m in a.messages(["points"])]
         stub_clouds = [m.decode() for m in b.messages(["points"])]
     assert len(stub_clouds) == len(real_clouds) == 5
@@ -303,7 +305,7 @@ def test_read_write_baseline_writes_every_matches_message_unchanged(tmp_path: Pa
     for decode in (False, True):
         out = tmp_path / f"out_{decode}"
         assert bench_replay.read_write(bag, out, decode=decode) == 4 * 3
-        with bagio.BagReader(bag) as src, bagio.BagReader(out) as dst:
+        with BagReader(bag) as src, BagReader(out) as dst:
             originals = [m.data for m in src.messages(["matches"])]
             copies = [m.data for m in dst.messages(["points"])]
         assert copies == originals
@@ -314,7 +316,7 @@ def test_read_write_baseline_writes_every_matches_message_unchanged(tmp_path: Pa
 
 def _mixed_frame(n: int = 60) -> tuple[Frame[Matches], NDArray[np.bool_]]:
     """Build a frame where some matches are non-finite and some points lie behind a camera."""
-    from tri_node.bench import make_scene
+    from tri_node.bench.core import make_scene
 
     scene = make_scene(n, rng=np.random.default_rng(5))
     x0, x1 = scene.x0.copy(), scene.x1.copy()

@@ -23,7 +23,20 @@ from rosbags.interfaces import QosHistory
 from test_bags import BAGS_DIR, check_jazzy_metadata, read_with_mcap
 
 from msg_adapters import read_matches, read_points
-from tri_node import bagio, demo, middlebury, play, record
+from tri_node import demo
+from tri_node.bag import (
+    INFINITE_TIME,
+    POINT_CLOUD2,
+    RELIABLE_QOS,
+    SENSOR_DATA_QOS,
+    BagError,
+    BagReader,
+    messages,
+    normalize_topic,
+    play,
+    record,
+)
+from tri_node.data import middlebury
 from tri_node.triangulation import triangulate
 
 SIM = BAGS_DIR / "sim_config2"
@@ -49,7 +62,7 @@ def spinning() -> Iterator[RosSession]:
 
 def raw_messages(bag: Path) -> dict[str, list[bytes]]:
     out: dict[str, list[bytes]] = {}
-    with bagio.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         for m in reader.messages():
             out.setdefault(m.topic, []).append(m.data)
     return out
@@ -67,7 +80,7 @@ def assert_same_payloads(recorded: list[bytes], original: list[bytes]) -> None:
 
 
 def test_image_bag_holds_the_pair_calibration_and_disparity(image_bag: Path) -> None:
-    from tri_node.matcher import image_array
+    from msg_adapters import image_array
 
     info = check_jazzy_metadata(image_bag)
     assert {e["topic_metadata"]["name"] for e in info["topics_with_message_count"]} == {
@@ -77,8 +90,8 @@ def test_image_bag_holds_the_pair_calibration_and_disparity(image_bag: Path) -> 
         "/right/camera_info",
         "/ground_truth/disparity",
     }
-    with bagio.BagReader(image_bag) as reader:
-        msgs = {bagio.normalize_topic(m.topic): m.decode() for m in reader.messages()}
+    with BagReader(image_bag) as reader:
+        msgs = {normalize_topic(m.topic): m.decode() for m in reader.messages()}
     pair = middlebury.load_motorcycle()
     np.testing.assert_array_equal(image_array(msgs["left/image_rect"]), pair.left)
     np.testing.assert_array_equal(image_array(msgs["right/image_rect"]), pair.right)
@@ -117,7 +130,7 @@ def test_play_and_record_round_trip_messages_and_qos(spinning: RosSession, tmp_p
     for topic, payloads in original.items():
         assert_same_payloads(recorded[topic], payloads)
     info = check_jazzy_metadata(tmp_path / "rec")
-    with bagio.BagReader(SIM) as source, bagio.BagReader(tmp_path / "rec") as copy:
+    with BagReader(SIM) as source, BagReader(tmp_path / "rec") as copy:
         for name, info_in in source.topics.items():
             (offered,) = copy.topics[name].qos
             assert offered.reliability == info_in.qos[0].reliability
@@ -130,7 +143,7 @@ def test_play_and_record_round_trip_messages_and_qos(spinning: RosSession, tmp_p
 
 def test_player_rejects_a_missing_topic_and_a_bad_rate(spinning: RosSession) -> None:
     node = spinning.add(Node("test_player_errors", context=spinning.context))
-    with pytest.raises(bagio.BagError, match="lacks the topic"):
+    with pytest.raises(BagError, match="lacks the topic"):
         play.BagPlayer(node, SIM, topics=["nope"])
     with pytest.raises(ValueError, match="rate must be >= 0"):
         play.BagPlayer(node, SIM, rate=-1.0)
@@ -138,10 +151,10 @@ def test_player_rejects_a_missing_topic_and_a_bad_rate(spinning: RosSession) -> 
 
 def test_recorder_needs_a_publisher_or_a_type(spinning: RosSession, tmp_path: Path) -> None:
     node = spinning.add(Node("test_recorder_errors", context=spinning.context))
-    with pytest.raises(bagio.BagError, match="no publisher on /nothing_here"):
+    with pytest.raises(BagError, match="no publisher on /nothing_here"):
         record.BagRecorder(node, tmp_path / "a", ["nothing_here"], wait=0.1)
     rec = record.BagRecorder(
-        node, tmp_path / "b", ["nothing_here"], types={"nothing_here": bagio.POINT_CLOUD2}
+        node, tmp_path / "b", ["nothing_here"], types={"nothing_here": POINT_CLOUD2}
     )
     assert rec.close() == {"/nothing_here": 0}
     assert check_jazzy_metadata(tmp_path / "b")["message_count"] == 0
@@ -151,21 +164,21 @@ def test_recorder_needs_a_publisher_or_a_type(spinning: RosSession, tmp_path: Pa
 def test_qos_profile_follows_the_recorded_profile() -> None:
     from rclpy.qos import HistoryPolicy, ReliabilityPolicy
 
-    sensor = play.qos_profile([bagio.SENSOR_DATA_QOS])
+    sensor = play.qos_profile([SENSOR_DATA_QOS])
     assert sensor.reliability == ReliabilityPolicy.BEST_EFFORT and sensor.depth == 5
     # As the graph reports a remote publisher: history unknown, depth 0.
-    unknown = bagio.SENSOR_DATA_QOS._replace(history=QosHistory.UNKNOWN, depth=0)
+    unknown = SENSOR_DATA_QOS._replace(history=QosHistory.UNKNOWN, depth=0)
     profile = play.qos_profile([unknown])
     assert profile.history == HistoryPolicy.KEEP_LAST and profile.depth == 10
     assert play.qos_profile([]).reliability == ReliabilityPolicy.RELIABLE
-    back = record.bag_qos(play.qos_profile([bagio.RELIABLE_QOS]))
+    back = record.bag_qos(play.qos_profile([RELIABLE_QOS]))
     assert (back.reliability, back.durability, back.history, back.depth) == (
-        bagio.RELIABLE_QOS.reliability,
-        bagio.RELIABLE_QOS.durability,
-        bagio.RELIABLE_QOS.history,
-        bagio.RELIABLE_QOS.depth,
+        RELIABLE_QOS.reliability,
+        RELIABLE_QOS.durability,
+        RELIABLE_QOS.history,
+        RELIABLE_QOS.depth,
     )
-    assert back.deadline == back.lifespan == bagio.INFINITE_TIME
+    assert back.deadline == back.lifespan == INFINITE_TIME
 
 
 def test_play_and_record_commands_work_together(tmp_path: Path) -> None:
@@ -239,13 +252,13 @@ def test_demo_runs_the_live_chain_on_the_middlebury_pair(
     names = {e["topic_metadata"]["name"] for e in info["topics_with_message_count"]}
     assert names == {"/matches", "/points"}
     decoded = {topic: msg for topic, _, _, msg in read_with_mcap(bag)}
-    with bagio.BagReader(bag) as reader:
-        msgs = {bagio.normalize_topic(m.topic): m.decode() for m in reader.messages()}
+    with BagReader(bag) as reader:
+        msgs = {normalize_topic(m.topic): m.decode() for m in reader.messages()}
     matches = read_matches(msgs["matches"])
     points = read_points(msgs["points"])
     assert bytes(decoded["/points"].data) == bytes(msgs["points"].data)
     assert msgs["points"].header.frame_id == middlebury.LEFT_FRAME
-    assert bagio.stamp_ns(msgs["points"]) == middlebury.STAMP_NS
+    assert messages.stamp_ns(msgs["points"]) == middlebury.STAMP_NS
     # The cloud is triangulate() on the live matches.
     P0, P1 = middlebury.projections()
     res = triangulate(P0, P1, matches.x0, matches.x1)
@@ -253,7 +266,7 @@ def test_demo_runs_the_live_chain_on_the_middlebury_pair(
         points["z"], np.where(res.valid, res.points[:, 2], np.nan).astype(np.float32)
     )
     # The same matches as the committed bag made offline with the same matcher options.
-    with bagio.BagReader(BAGS_DIR / "middlebury_motorcycle") as reader:
+    with BagReader(BAGS_DIR / "middlebury_motorcycle") as reader:
         (committed,) = [read_matches(m.decode()) for m in reader.messages(["matches"])]
     np.testing.assert_array_equal(matches.x0, committed.x0)
     png = out / "cloud.png"

@@ -21,15 +21,15 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import Feeder, RosSession, matches_message, next_stamp
 
 from tri_node.demo import camera_info_message, demo_scene
-from tri_node.diagnostics import (
+from tri_node.pipeline import Problem
+from tri_node.ros.diagnostics import (
     DIAGNOSTICS_PARAMETERS,
     FLAG_PROBLEMS,
     DiagnosticsConfig,
     DiagnosticsTracker,
     Level,
 )
-from tri_node.node import DIAGNOSTICS_TOPIC, TriangulationNode
-from tri_node.pipeline import Problem
+from tri_node.ros.node import DIAGNOSTICS_TOPIC, TriangulationNode
 from tri_node.triangulation import triangulate
 
 SCENE = demo_scene(np.random.default_rng(5), n=40, sigma=0.5)
@@ -545,7 +545,7 @@ def test_an_unexpected_error_is_counted_and_spares_the_other_frames(
     The error is injected here (the core had a real one, pinned in test_fuzz_core.py). The other
     frame completed by the same camera_info is published, and the loss is logged as an error.
     """
-    import tri_node.node as node_module
+    import tri_node.ros.node as node_module
 
     first, second = next_stamp(), next_stamp()
     real = node_module.process_frame

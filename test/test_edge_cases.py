@@ -22,7 +22,7 @@ from brute_force import (
 )
 from numpy.typing import NDArray
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import METHODS, correct_matches, triangulate
 
 FloatArray = NDArray[np.float64]

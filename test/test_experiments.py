@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from msg_adapters import create_cloud, create_matches
-from tri_node import experiments as ex
-from tri_node import scenes
+from tri_node.data import scenes
+from tri_node.paper import experiments as ex
 from tri_node.triangulation import METHODS, fundamental_from_projections, triangulate
 
 # Middlebury 2014 Motorcycle, quarter size (skimage.data.stereo_motorcycle): calibration.

@@ -1,6 +1,6 @@
-"""Tests of tri_node.matcher (ROS-free OpenCV matching) on rendered textured stereo pairs.
+"""Tests of tri_node.matching.matcher (ROS-free OpenCV matching) on rendered textured stereo pairs.
 
-The pairs come from tri_node.simulate.textured_stereo_pair: a textured wall with a textured
+The pairs come from tri_node.data.simulate.textured_stereo_pair: a textured wall with a textured
 board in front, rendered exactly, so every pixel's true disparity is known.
 """
 
@@ -14,17 +14,16 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from tri_node.matcher import (
-    ENCODINGS,
+from msg_adapters import ENCODINGS, ImageError, image_array
+from tri_node.data.simulate import TexturedPair, textured_stereo_pair
+from tri_node.matching.matcher import (
     MatcherConfig,
     MatchResult,
     epipolar_distance,
-    image_array,
     match_extra,
     match_stereo,
     to_gray,
 )
-from tri_node.simulate import TexturedPair, textured_stereo_pair
 from tri_node.triangulation import fundamental_from_projections
 
 
@@ -222,7 +221,7 @@ def test_image_array_reads_padded_rows_and_big_endian() -> None:
 
 
 def test_image_array_rejects_bad_messages() -> None:
-    with pytest.raises(ValueError, match="image encoding must be one of"):
+    with pytest.raises(ImageError, match="image encoding must be one of"):
         image_array(FakeImage(1, 1, "yuv422", 0, 2, b"\x00\x00"))
     with pytest.raises(ValueError, match="expected step \\* height"):
         image_array(FakeImage(2, 2, "mono8", 0, 2, b"\x00\x00\x00"))

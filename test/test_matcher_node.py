@@ -1,7 +1,8 @@
 """Tests of the feature_matcher_node through DDS (in-process, launch-free).
 
 A feeder publishes a rendered textured pair as sensor_msgs/Image (and camera_info) and
-receives the matches cloud; the cloud must be what tri_node.matcher.match_stereo returns for
+receives the matches cloud; the cloud must be what tri_node.matching.matcher.match_stereo returns
+for
 the same images, in the matches schema, with the left image's header.
 """
 
@@ -20,9 +21,9 @@ from ros_helpers import RosSession, header, next_stamp
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from msg_adapters import read_matches
-from tri_node.matcher import MatcherConfig, match_stereo
-from tri_node.matcher_node import FeatureMatcherNode
-from tri_node.simulate import TexturedPair, textured_stereo_pair
+from tri_node.data.simulate import TexturedPair, textured_stereo_pair
+from tri_node.matching.matcher import MatcherConfig, match_stereo
+from tri_node.matching.node import FeatureMatcherNode
 from tri_node.triangulation import fundamental_from_projections
 
 PAIR = textured_stereo_pair(np.random.default_rng(1), size=(320, 240), focal_px=300.0)

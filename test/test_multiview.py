@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import _linear, _multiview, triangulate, triangulate_views
 
 Array = NDArray[np.float64]

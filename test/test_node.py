@@ -50,15 +50,15 @@ from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from msg_adapters import AdapterError, parse_cloud
 from tri_node.demo import DEMO_K, camera_info_message, demo_scene
 from tri_node.demo import main as demo_main
-from tri_node.diagnostics import DiagnosticsConfig
-from tri_node.node import (
+from tri_node.pipeline import PipelineConfig, Problem
+from tri_node.ros.diagnostics import DiagnosticsConfig
+from tri_node.ros.node import (
     NODE_NAME,
     PARAMETER_NAMES,
     QUEUED_PER_TURN,
     TriangulationNode,
     take_queued,
 )
-from tri_node.pipeline import PipelineConfig, Problem
 from tri_node.triangulation import triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -925,7 +925,7 @@ def test_invalid_startup_parameter_raises(session: RosSession) -> None:
 def run_node(*ros_args: str) -> subprocess.Popen[str]:
     env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
     return subprocess.Popen(
-        [sys.executable, "-m", "tri_node.node", "--ros-args", *ros_args],
+        [sys.executable, "-m", "tri_node.ros.node", "--ros-args", *ros_args],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,

@@ -15,7 +15,7 @@ import pytest
 from brute_force import case_blocks, cost_of, rounding_allowance, stacked_cases
 from numpy.typing import NDArray
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import correct_matches, triangulate
 
 FloatArray = NDArray[np.float64]

@@ -99,9 +99,9 @@ def test_console_scripts_are_declared() -> None:
         for ep in importlib.metadata.distribution(PACKAGE).entry_points
         if ep.group == "console_scripts"
     }
-    assert scripts["triangulation_node"] == "tri_node.node:main"
+    assert scripts["triangulation_node"] == "tri_node.ros.node:main"
     assert scripts["tri_node"] == "tri_node.cli:main"
-    assert scripts["feature_matcher_node"] == "tri_node.matcher_node:main"
+    assert scripts["feature_matcher_node"] == "tri_node.matching.node:main"
 
 
 def test_environment_has_the_console_scripts() -> None:
@@ -266,7 +266,7 @@ def _wait_for_node(name: str, process: subprocess.Popen[str], timeout_s: float) 
 
 def test_colcon_installed_node_starts_and_stops(colcon_install: Path) -> None:
     if not (ROOT / "tri_node" / "node.py").is_file():
-        pytest.skip("tri_node/node.py does not exist yet (written by another part of the team)")
+        pytest.skip("tri_node/ros/node.py does not exist yet (written by another part of the team)")
     executable = colcon_install / PACKAGE / "lib" / PACKAGE / "triangulation_node"
     env = _installed_env(colcon_install)
     env["ROS_LOG_DIR"] = str(colcon_install.parent / "ros_log")

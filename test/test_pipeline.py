@@ -756,9 +756,13 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     m = matches(x0, x1, _carried(300, rng) if with_extra else None)
     if from_message:  # FLOAT32 pixels that the kernel reads in the message (Matches.pixels)
         from msg_adapters import read_matches
-        from tri_node import bagio
+        from tri_node.bag import (
+            POINT_CLOUD2,
+            messages,
+            typestore,
+        )
 
-        m = read_matches(bagio.matches(S0, "cam", x0, x1, m.extra))
+        m = read_matches(messages.matches(S0, "cam", x0, x1, m.extra))
         assert m.pixels is not None and m.pixels.dtype == np.float32
     config = PipelineConfig(keep_invalid=keep_invalid, max_reprojection_error=max_error)
     f = frame(m, P0=scene.P0, P1=scene.P1)
@@ -800,14 +804,18 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
         assert 0 < fast.stats.n_high_error < 300  # the filter had work to do
     # Serialised output: the bytes rosbags gives for the same cloud, on both paths; the fast
     # path writes its records straight into the message unless rows were dropped.
-    from tri_node import bagio
+    from tri_node.bag import (
+        POINT_CLOUD2,
+        messages,
+        typestore,
+    )
 
     monkeypatch.setattr(pipeline, "triangulate_records", spy)
     fast_wire = process_frame(f, config, serialized=True)
     monkeypatch.setattr(pipeline, "triangulate_records", lambda *args, **kwargs: False)
     general_wire = process_frame(f, config, serialized=True)
-    cloud = bagio.cloud(f.stamp_ns, f.frame_id, general.points, is_dense=general.is_dense)
-    expected = bytes(bagio.typestore().serialize_cdr(cloud, bagio.POINT_CLOUD2))
+    cloud = messages.cloud(f.stamp_ns, f.frame_id, general.points, is_dense=general.is_dense)
+    expected = bytes(typestore().serialize_cdr(cloud, POINT_CLOUD2))
     assert fast_wire.serialized is not None and general_wire.serialized is not None
     assert bytes(fast_wire.serialized.data) == expected
     assert bytes(general_wire.serialized.data) == expected
@@ -1040,10 +1048,16 @@ def test_process_stream_holds_back_at_most_stream_frames_and_stream_lag_items() 
 
 
 def test_a_repeated_calibration_is_read_once_and_a_changed_one_again() -> None:
-    from tri_node import bagio
+    from tri_node.bag import (
+        CAMERA_INFO,
+        BagMessage,
+        StampedDecoder,
+        messages,
+        typestore,
+    )
 
     scene = demo_scene(np.random.default_rng(31), n=20, sigma=0.5)
-    decoder = bagio.StampedDecoder()
+    decoder = StampedDecoder()
     assembler: FrameAssembler[Any] = FrameAssembler(PipelineConfig())
     P1_moved = scene.P1.copy()
     P1_moved[0, 3] -= 0.05
@@ -1051,9 +1065,9 @@ def test_a_repeated_calibration_is_read_once_and_a_changed_one_again() -> None:
     for k, right in enumerate([scene.P1, scene.P1, P1_moved, P1_moved]):
         stamp = S0 + k
         for camera, P, topic in ((LEFT, scene.P0, "/left"), (RIGHT, right, "/right")):
-            info = bagio.camera_info(P, stamp=stamp, frame_id="cam", width=640, height=480)
-            data = bagio.typestore().serialize_cdr(info, bagio.CAMERA_INFO)
-            message = bagio.BagMessage(topic, bagio.CAMERA_INFO, stamp, bytes(data))
+            info = messages.camera_info(P, stamp=stamp, frame_id="cam", width=640, height=480)
+            data = typestore().serialize_cdr(info, CAMERA_INFO)
+            message = BagMessage(topic, CAMERA_INFO, stamp, bytes(data))
             assembler.add_camera_info(camera, stamp, decoder.decode(message))
         (frame,) = assembler.add_matches(stamp, matches(scene.x0, scene.x1)).frames
         frames.append(frame)

@@ -36,8 +36,8 @@ from ros_helpers import RosSession, cloud_array, matches_message, next_stamp, ns
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from tri_node.demo import camera_info_message, demo_scene
-from tri_node.node import WARN_THROTTLE_SEC, TriangulationNode
 from tri_node.pipeline import Problem
+from tri_node.ros.node import WARN_THROTTLE_SEC, TriangulationNode
 from tri_node.triangulation import triangulate
 
 SCENE = demo_scene(np.random.default_rng(23), n=8, sigma=0.5)

@@ -32,7 +32,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import RosSession, matches_message, next_stamp
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
-from tri_node import bagio, replay, simulate
+from tri_node.bag import BagReader, replay
+from tri_node.data import simulate
 from tri_node.demo import camera_info_message, demo_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,7 +63,7 @@ def leftovers(directory: Path, *keep: str) -> list[str]:
 
 def assert_readable(bag: Path) -> int:
     """Open a bag and decode every cloud in it (BagError if it is corrupt); count them."""
-    with bagio.BagReader(bag, require=["points"]) as reader:
+    with BagReader(bag, require=["points"]) as reader:
         return sum(1 for m in reader.messages(["points"]) if m.decode() is not None)
 
 
@@ -221,7 +222,7 @@ def test_the_node_exits_cleanly_on_signals_under_load(session: RosSession, signu
     """
     namespace = f"busy_{os.getpid()}_{int(signum)}"
     process = subprocess.Popen(
-        [sys.executable, "-m", "tri_node.node", "--ros-args", "-r", f"__ns:=/{namespace}"],
+        [sys.executable, "-m", "tri_node.ros.node", "--ros-args", "-r", f"__ns:=/{namespace}"],
         cwd=ROOT,
         env=ENV,
         stdout=subprocess.DEVNULL,

@@ -36,11 +36,11 @@ from msg_adapters import (
     read_matches,
     read_points,
 )
-from tri_node import bagio
+from tri_node.bag import messages, typestore
 from tri_node.pipeline import FrameError, Problem, read_frame_matches
 
 UINT32 = 2**32 - 1
-TYPES = bagio.typestore().types
+TYPES = typestore().types
 #: Memory allowed beyond a small multiple of the payload (dtype objects, views, the Matches).
 SLACK = 256 * 1024
 
@@ -129,7 +129,7 @@ def rclpy_cloud(parts: dict[str, Any]) -> PointCloud2:
 def rosbags_cloud(parts: dict[str, Any]) -> Any:
     field = TYPES["sensor_msgs/msg/PointField"]
     return TYPES["sensor_msgs/msg/PointCloud2"](
-        header=bagio.header(0, "fuzz"),
+        header=messages.header(0, "fuzz"),
         height=parts["height"],
         width=parts["width"],
         fields=[field(name=n, offset=o, datatype=d, count=c) for n, o, d, c in parts["specs"]],

@@ -20,7 +20,6 @@ from ros_helpers import Feeder, RosSession, matches_message, next_stamp
 
 from msg_adapters import read_matches
 from tri_node.demo import camera_info_message, demo_scene
-from tri_node.node import TriangulationNode
 from tri_node.pipeline import (
     LEFT,
     RIGHT,
@@ -30,6 +29,7 @@ from tri_node.pipeline import (
     Problem,
     process_frame,
 )
+from tri_node.ros.node import TriangulationNode
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = demo_scene(np.random.default_rng(3), n=20, sigma=0.5)
@@ -132,9 +132,9 @@ FORBIDDEN_MODULES = {"pickle", "cPickle", "dill", "marshal", "shelve", "jsonpick
 UNSAFE_YAML = {"load", "load_all", "unsafe_load", "full_load", "unsafe_load_all"}
 #: Modules allowed to import a module by name, and why.
 IMPORT_BY_NAME = {
-    "cli.py": "subcommand modules, from the constant SUBCOMMANDS table",
-    "bench.py": "benchmark suites, from the constant EXTERNAL_SUITES table",
-    "play.py": "the message package named by a bag's type (see the xfail below)",
+    "tri_node/cli.py": "subcommand modules, from the constant SUBCOMMANDS table",
+    "tri_node/bench/core.py": "benchmark suites, from the constant EXTERNAL_SUITES table",
+    "tri_node/bag/play.py": "the message package named by a bag's type (see the xfail below)",
 }
 
 
@@ -168,7 +168,7 @@ def offences(path: Path, root: Path = ROOT) -> list[str]:
             owner = func.value.id if isinstance(func.value, ast.Name) else ""
             if owner == "yaml" and func.attr in UNSAFE_YAML:
                 found.append(f"{where}: yaml.{func.attr} (use yaml.safe_load)")
-            if func.attr == "import_module" and path.name not in IMPORT_BY_NAME:
+            if func.attr == "import_module" and _posix(path, root) not in IMPORT_BY_NAME:
                 found.append(f"{where}: importlib.import_module")
             for keyword in node.keywords:
                 if keyword.arg == "allow_pickle" and not (
@@ -217,7 +217,7 @@ def test_a_field_named_like_code_goes_through_the_pipeline_as_a_name(tmp_path: P
 def test_regression_a_bag_type_name_does_not_import_arbitrary_packages(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from tri_node.play import message_class
+    from tri_node.bag.play import message_class
 
     marker = tmp_path / "imported"
     package = tmp_path / "tri_node_import_probe"
@@ -228,3 +228,11 @@ def test_regression_a_bag_type_name_does_not_import_arbitrary_packages(
     with pytest.raises(ValueError):
         message_class("tri_node_import_probe/msg/Anything")
     assert not marker.exists()
+
+
+def _posix(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` with forward slashes (the keys of IMPORT_BY_NAME)."""
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return path.name

@@ -1,6 +1,6 @@
 """Tests of ``tri_node replay``: good bags, the node's options, and broken bags.
 
-The output bags are read back both with rosbags (tri_node.bagio) and with mcap plus
+The output bags are read back both with rosbags (tri_node.bag) and with mcap plus
 mcap-ros2-support, and their metadata.yaml is checked for what Jazzy's ``ros2 bag info`` needs.
 """
 
@@ -15,7 +15,16 @@ import pytest
 from test_bags import BAGS_DIR, BUNDLED, check_jazzy_metadata, frames_of, read_with_mcap
 
 from msg_adapters import projection_from_camera_info, read_matches, read_points
-from tri_node import bagio, cli, replay
+from tri_node import cli
+from tri_node.bag import (
+    CAMERA_INFO,
+    POINT_CLOUD2,
+    BagReader,
+    BagWriter,
+    messages,
+    normalize_topic,
+    replay,
+)
 from tri_node.pipeline import PipelineConfig
 from tri_node.triangulation import triangulate
 
@@ -29,7 +38,7 @@ def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, 
 
 
 def output_clouds(bag: Path) -> list[Any]:
-    with bagio.BagReader(bag, require=["points"]) as reader:
+    with BagReader(bag, require=["points"]) as reader:
         return [m.decode() for m in reader.messages(["points"])]
 
 
@@ -49,7 +58,7 @@ def test_replay_triangulates_every_frame_like_triangulate(
     clouds = output_clouds(out)
     assert len(clouds) == len(frames)
     for cloud, frame in zip(clouds, frames, strict=True):
-        assert bagio.stamp_ns(cloud) == frame["stamp"]
+        assert messages.stamp_ns(cloud) == frame["stamp"]
         assert cloud.header.frame_id == frame["left/camera_info"].header.frame_id
         matches = read_matches(frame["matches"])
         res = triangulate(
@@ -93,8 +102,8 @@ def test_replay_writes_clouds_in_log_time_order_after_their_inputs(
 ) -> None:
     out = tmp_path / "out"
     assert run([str(SIM), "-o", str(out), "--copy-inputs"], capsys)[0] == 0
-    with bagio.BagReader(out) as reader:
-        order = [(m.log_time, bagio.normalize_topic(m.topic)) for m in reader.messages()]
+    with BagReader(out) as reader:
+        order = [(m.log_time, normalize_topic(m.topic)) for m in reader.messages()]
     assert [t for t, _ in order] == sorted(t for t, _ in order)
     matches_times = [t for t, name in order if name == "matches"]
     points_times = [t for t, name in order if name == "points"]
@@ -106,7 +115,7 @@ def test_copy_inputs_copies_every_message_with_topic_and_qos(
 ) -> None:
     out = tmp_path / "out"
     assert run([str(SIM), "-o", str(out), "--copy-inputs"], capsys)[0] == 0
-    with bagio.BagReader(SIM) as a, bagio.BagReader(out) as b:
+    with BagReader(SIM) as a, BagReader(out) as b:
         original = [(m.topic, m.log_time, m.data) for m in a.messages()]
         copied = [(m.topic, m.log_time, m.data) for m in b.messages() if m.topic != "/points"]
         assert copied == original
@@ -144,11 +153,11 @@ def test_replay_with_cameras_as_parameters_needs_no_camera_info(
 ) -> None:
     source = BAGS_DIR / "middlebury_motorcycle"
     stripped = tmp_path / "only_matches"
-    with bagio.BagReader(source) as reader, bagio.BagWriter(stripped) as writer:
-        writer.add_topic("/matches", bagio.POINT_CLOUD2)
+    with BagReader(source) as reader, BagWriter(stripped) as writer:
+        writer.add_topic("/matches", POINT_CLOUD2)
         for m in reader.messages(["matches"]):
             writer.write_raw("/matches", m.log_time, m.data)
-    from tri_node.middlebury import projections
+    from tri_node.data.middlebury import projections
 
     P0, P1 = projections()
     left = ",".join(f"{v:.17g}" for v in P0.ravel())
@@ -344,9 +353,9 @@ def test_missing_bag_fails(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
 
 def test_missing_topic_fails_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bag = tmp_path / "in"
-    with bagio.BagReader(SIM) as reader, bagio.BagWriter(bag) as writer:
-        writer.add_topic("/left/camera_info", bagio.CAMERA_INFO)
-        writer.add_topic("/matches", bagio.POINT_CLOUD2)
+    with BagReader(SIM) as reader, BagWriter(bag) as writer:
+        writer.add_topic("/left/camera_info", CAMERA_INFO)
+        writer.add_topic("/matches", POINT_CLOUD2)
         for m in reader.messages(["left/camera_info", "matches"]):
             writer.write_raw(m.topic, m.log_time, m.data)
     assert_failed_cleanly(

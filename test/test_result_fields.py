@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import triangulate
 
 FloatArray = NDArray[np.float64]

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from tri_node import scenes
+from tri_node.data import scenes
 
 GENERATORS: dict[str, Callable[..., scenes.Scene]] = {
     "configuration_1": scenes.configuration_1,

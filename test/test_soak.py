@@ -20,8 +20,9 @@ from typing import Any, cast
 
 import pytest
 
-from tri_node import cli, soak
-from tri_node.soak import RssSample, SoakOptions, read_rss
+from tri_node import cli
+from tri_node.bench import soak
+from tri_node.bench.soak import RssSample, SoakOptions, read_rss
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,6 +15,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import cast
 
 from tri_node import __version__
@@ -44,28 +45,40 @@ class Subcommand:
 
     @property
     def qualified_module(self) -> str:
-        """Fully qualified name of the implementing module, e.g. ``tri_node.bench``."""
+        """Fully qualified name of the implementing module, e.g. ``tri_node.bench.core``."""
         return f"tri_node.{self.module}"
 
     def is_available(self) -> bool:
-        """Whether the implementing module exists (checked without importing it)."""
-        return importlib.util.find_spec(self.qualified_module) is not None
+        """Whether the implementing module exists (checked without importing it or its package).
+
+        ``importlib.util.find_spec`` would import the parent packages (``tri_node.bag`` loads
+        numpy), which ``tri_node --help`` and the replay's BLAS settings must not do.
+        """
+        root = importlib.util.find_spec("tri_node")
+        if root is None or not root.submodule_search_locations:
+            return False
+        relative = Path(*self.module.split("."))
+        return any(
+            (Path(base) / relative).with_suffix(".py").is_file()
+            or (Path(base) / relative / "__init__.py").is_file()
+            for base in root.submodule_search_locations
+        )
 
 
 SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "demo", "run the main job on the bundled data and print a summary"),
-    Subcommand("bench", "bench", "benchmarks; `tri_node bench core`: every method vs OpenCV"),
+    Subcommand("bench", "bench.core", "benchmarks; `tri_node bench core`: every method vs OpenCV"),
     Subcommand(
         "replay",
-        "replay",
+        "bag.replay",
         "triangulate the matches of a recorded bag offline",
         single_threaded_blas=True,
     ),
-    Subcommand("simulate", "simulate", "write a synthetic stereo bag with known ground truth"),
-    Subcommand("experiments", "experiments", "reproduce the experiments of Hartley & Sturm"),
-    Subcommand("play", "play", "play a bag into the live node"),
-    Subcommand("record", "record", "record the node's output to a bag"),
-    Subcommand("soak", "soak", "run the live node under sustained load and check it stays up"),
+    Subcommand("simulate", "data.simulate", "write a synthetic stereo bag with known ground truth"),
+    Subcommand("experiments", "paper.experiments", "reproduce the experiments of Hartley & Sturm"),
+    Subcommand("play", "bag.play", "play a bag into the live node"),
+    Subcommand("record", "bag.record", "record the node's output to a bag"),
+    Subcommand("soak", "bench.soak", "run the live node under sustained load; check it stays up"),
 )
 
 _BY_NAME = {command.name: command for command in SUBCOMMANDS}

@@ -2,13 +2,13 @@
 
 The main job of the project. A bag player publishes the Middlebury 2014 Motorcycle image pair
 and its camera_info (the image bag, generated from the pinned scikit-image wheel on first use:
-see :mod:`tri_node.middlebury`); the ``feature_matcher_node`` matches the images (SIFT, ratio
+see :mod:`tri_node.data.middlebury`); the ``feature_matcher_node`` matches the images (SIFT, ratio
 test, epipolar gate); the ``triangulation_node`` triangulates the matches; a recorder writes
 ``/matches`` and ``/points`` to ``out/demo/clouds/`` (rosbag2, MCAP). All of them run in this
 process, each as its own node, and talk through real DDS (rclpy has no intra-process shortcut).
 The player and the recorder are tri_node's stand-ins for ``ros2 bag``, which the project's
-Python-only environment does not have (:class:`tri_node.play.BagPlayer`,
-:class:`tri_node.record.BagRecorder`, the code behind ``tri_node play`` and ``tri_node
+Python-only environment does not have (:class:`tri_node.bag.play.BagPlayer`,
+:class:`tri_node.bag.record.BagRecorder`, the code behind ``tri_node play`` and ``tri_node
 record``); the player publishes every topic with the QoS recorded in the bag.
 
 It then prints a summary (frames, points, valid fraction, median reprojection error, median 3D
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import METHODS
 
 __all__ = [
@@ -200,7 +200,7 @@ class DemoResult:
 
     Attributes
     ----------
-    summary : tri_node.replay.Summary
+    summary : tri_node.bag.replay.Summary
         Frames, points, errors against the ground truth.
     bag : Path
         The recorded bag (``/matches`` and ``/points``).
@@ -268,7 +268,7 @@ def run_live(
     ------
     RuntimeError
         If the graph does not connect or no cloud arrives within ``timeout``.
-    tri_node.bagio.BagError
+    tri_node.bag.BagError
         If a bag cannot be read or written.
     """
     import rclpy
@@ -277,18 +277,19 @@ def run_live(
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from tri_node import bagio, middlebury
-    from tri_node.matcher_node import FeatureMatcherNode
-    from tri_node.node import TriangulationNode
-    from tri_node.play import BagPlayer
-    from tri_node.record import BagRecorder
+    from tri_node.bag import BagReader
+    from tri_node.bag.play import BagPlayer
+    from tri_node.bag.record import BagRecorder
+    from tri_node.data import middlebury
+    from tri_node.matching.node import FeatureMatcherNode
+    from tri_node.ros.node import TriangulationNode
 
     if not (image_bag / "metadata.yaml").is_file():
         log(f"generating the image bag {image_bag} from scikit-image's Middlebury data")
     middlebury.ensure_image_bag(image_bag)
     out.mkdir(parents=True, exist_ok=True)
     bag_path = out / "clouds"
-    with bagio.BagReader(image_bag, require=("left/image_rect", "right/image_rect")) as bag:
+    with BagReader(image_bag, require=("left/image_rect", "right/image_rect")) as bag:
         pairs = bag.topics["left/image_rect"].count
 
     started = time.monotonic()
@@ -416,24 +417,24 @@ _GT_DTYPE = np.dtype([("x", np.float64), ("y", np.float64), ("z", np.float64), (
 
 def _evaluate(bag_path: Path, image_bag: Path) -> _Evaluation:
     """Compare the recorded clouds with the ground truth of the image bag."""
-    from msg_adapters import read_matches, read_points
-    from tri_node import bagio, middlebury
-    from tri_node.matcher import image_array
-    from tri_node.replay import EvaluationBuilder
+    from msg_adapters import image_array, read_matches, read_points
+    from tri_node.bag import BagReader, messages, normalize_topic
+    from tri_node.bag.replay import EvaluationBuilder
+    from tri_node.data import middlebury
 
     inputs = ("ground_truth/disparity", "left/image_rect")
-    with bagio.BagReader(image_bag, require=inputs) as bag:
-        decoded = {bagio.normalize_topic(m.topic): m.decode() for m in bag.messages(inputs)}
+    with BagReader(image_bag, require=inputs) as bag:
+        decoded = {normalize_topic(m.topic): m.decode() for m in bag.messages(inputs)}
     disparity = image_array(decoded["ground_truth/disparity"])
     matches_by_stamp: dict[int, Any] = {}
     clouds: list[tuple[int, NDArray[np.void]]] = []
-    with bagio.BagReader(bag_path, require=("matches", "points")) as bag:
+    with BagReader(bag_path, require=("matches", "points")) as bag:
         for message in bag.messages():
             msg = message.decode()
-            if bagio.normalize_topic(message.topic) == "matches":
-                matches_by_stamp[bagio.stamp_ns(msg)] = read_matches(msg)
+            if normalize_topic(message.topic) == "matches":
+                matches_by_stamp[messages.stamp_ns(msg)] = read_matches(msg)
             else:
-                clouds.append((bagio.stamp_ns(msg), np.array(read_points(msg))))
+                clouds.append((messages.stamp_ns(msg), np.array(read_points(msg))))
     evaluation = EvaluationBuilder()
     uv, xyz, truth = [], [], []
     for stamp, matches in matches_by_stamp.items():
@@ -529,8 +530,8 @@ def run_synthetic(args: argparse.Namespace) -> int:
     from std_msgs.msg import Header
 
     from msg_adapters import create_matches, read_points
-    from tri_node.node import TriangulationNode, points_qos
     from tri_node.pipeline import ns_to_stamp
+    from tri_node.ros.node import TriangulationNode, points_qos
 
     scene = demo_scene(np.random.default_rng(args.seed), n=args.points, sigma=args.noise)
     stamp_ns = time.time_ns()
@@ -675,8 +676,8 @@ def main(argv: Sequence[str]) -> int:
     if synthetic:
         return run_synthetic(args)
 
-    from tri_node import middlebury
-    from tri_node.bagio import BagError
+    from tri_node.bag import BagError
+    from tri_node.data import middlebury
 
     image_bag = args.image_bag or middlebury.IMAGE_BAG_DEFAULT
     try:

@@ -14,7 +14,7 @@ and kernel only), with which the seventh to eleventh sessions' figures were take
 node`` times the same calls. Prints the benchmark's table, then the
 median of each timer per process over every frame but the first 500 of each process, and
 the node's callback minus the relay's, and how many frames an executor turn handled (since
-item 17, ``tri_node.node.take_queued``, one callback may take several). On a shared machine
+item 17, ``tri_node.ros.node.take_queued``, one callback may take several). On a shared machine
 the fps ratio of one run moves by ±0.05 with the load; the callbacks' thread CPU, measured
 side by side in the same run, is the steadier figure of what the node's code costs.
 """
@@ -36,9 +36,9 @@ import atexit, json, os, time
 with open("/proc/self/cmdline", "rb") as f:
     argv = f.read().split(b"\0")
 which = None
-if b"tri_node.node" in argv:
+if b"tri_node.ros.node" in argv:
     which = "node"
-elif b"tri_node.bench_node" in argv:
+elif b"tri_node.bench.node" in argv:
     which = "relay"
 if os.environ.get("CALLBACK_TIMING_OUT") and which:
     times = {"callback": [], "process_frame": [], "kernel": [], "publish": []}

@@ -23,7 +23,7 @@ from types import ModuleType
 import numpy as np
 
 from tri_node.allocator import keep_freed_memory
-from tri_node.bench import make_scene
+from tri_node.bench.core import make_scene
 from tri_node.pipeline import output_dtype
 from tri_node.triangulation import _core
 

@@ -25,10 +25,10 @@ from rclpy.parameter import Parameter
 
 from msg_adapters import parse_cloud
 from tri_node.allocator import keep_freed_memory
-from tri_node.bench import make_scene
-from tri_node.bench_node import RelayNode, matches_template, stamp_message
-from tri_node.node import TriangulationNode
+from tri_node.bench.core import make_scene
+from tri_node.bench.node import RelayNode, matches_template, stamp_message
 from tri_node.pipeline import process_frame, read_frame_matches
+from tri_node.ros.node import TriangulationNode
 
 
 def best(call: object, data: list[bytes], calls: int) -> float:

@@ -34,7 +34,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from msg_adapters import parse_cloud, read_matches
-from tri_node.bench_node import matches_template
+from tri_node.bench.node import matches_template
 
 
 def read_ab(n: int) -> None:

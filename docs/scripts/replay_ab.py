@@ -38,10 +38,11 @@ from typing import Any
 
 import numpy as np
 
-from tri_node import bagio, pipeline
-from tri_node import replay as replay_module
+from tri_node import pipeline
 from tri_node.allocator import keep_freed_memory
-from tri_node.bench_replay import read_write
+from tri_node.bag import BagMessage, StampedDecoder, messages
+from tri_node.bag import replay as replay_module
+from tri_node.bench.replay import read_write
 from tri_node.triangulation import _accel, _core
 
 Setting = Callable[[], Any]
@@ -93,15 +94,15 @@ def _settings(knob: str) -> dict[str, Callable[[], Any]]:
             "median_of_parts": lambda: _patched(_accel, "median_of_parts", _accel.median_of_parts),
         }
     if knob == "camera-stamps":
-        real_stamped = bagio.StampedDecoder.decode_stamped
+        real_stamped = StampedDecoder.decode_stamped
 
-        def rebuilt(self: bagio.StampedDecoder, message: bagio.BagMessage) -> tuple[int, Any]:
+        def rebuilt(self: StampedDecoder, message: BagMessage) -> tuple[int, Any]:
             msg = self.decode(message)
-            return bagio.stamp_ns(msg), msg
+            return messages.stamp_ns(msg), msg
 
         return {
-            "rebuilt": lambda: _patched(bagio.StampedDecoder, "decode_stamped", rebuilt),
-            "stamp beside": lambda: _patched(bagio.StampedDecoder, "decode_stamped", real_stamped),
+            "rebuilt": lambda: _patched(StampedDecoder, "decode_stamped", rebuilt),
+            "stamp beside": lambda: _patched(StampedDecoder, "decode_stamped", real_stamped),
         }
     real_conditioning = _core.conditioned_epipoles
     first: list[Any] = []

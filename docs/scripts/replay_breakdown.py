@@ -20,9 +20,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tri_node import bagio, pipeline
-from tri_node import replay as replay_module
+from tri_node import pipeline
 from tri_node.allocator import keep_freed_memory
+from tri_node.bag import BagReader, BagWriter, StampedDecoder
+from tri_node.bag import replay as replay_module
 from tri_node.triangulation import _accel
 
 TIMES: collections.Counter[str] = collections.Counter()
@@ -54,17 +55,17 @@ def main() -> None:
     for owner, name, label in (
         (replay_module, "_read_cloud", "parse_cloud (matches)"),
         (replay_module, "read_frame_matches", "read_frame_matches"),
-        (bagio.StampedDecoder, "decode", "camera_info decode"),
+        (StampedDecoder, "decode", "camera_info decode"),
         (pipeline.FrameAssembler, "add_camera_info", "add_camera_info"),
         (pipeline.FrameAssembler, "add_matches", "add_matches"),
         (pipeline, "_start_frame", "start the frame"),
         (pipeline, "_finish_frame", "finish the frame"),
         (_accel.RecordsJob, "wait", "  of it: the job's wait"),
-        (bagio.BagWriter, "write_raw", "write the message"),
+        (BagWriter, "write_raw", "write the message"),
         (replay_module.EvaluationBuilder, "add_output", "evaluation"),
         (replay_module.EvaluationBuilder, "summary", "summary"),
-        (bagio.BagReader, "open", "open the input"),
-        (bagio.BagWriter, "close", "close the output"),
+        (BagReader, "open", "open the input"),
+        (BagWriter, "close", "close the output"),
     ):
         _wrap(owner, name, label)
     out = Path(tempfile.mkdtemp()) / "out"

@@ -36,8 +36,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, PointCloudError, parse_cloud, read_points
-from tri_node import bagio
 from tri_node.allocator import keep_freed_memory
+from tri_node.bag import (
+    POINT_CLOUD2,
+    RELIABLE_QOS,
+    BagError,
+    BagMessage,
+    BagReader,
+    BagWriter,
+    StampedDecoder,
+    normalize_topic,
+)
 from tri_node.pipeline import (
     LEFT,
     RIGHT,
@@ -503,22 +512,22 @@ def replay(
 
     Raises
     ------
-    tri_node.bagio.BagError
+    tri_node.bag.BagError
         If the input is missing, truncated, corrupt or lacks a topic, or the output exists
         (without ``force``), is the input, or cannot be written. No output is left behind.
     """
     cfg = PipelineConfig() if config is None else config
     in_path, out_path = Path(in_bag), Path(out_bag)
     if out_path.exists() and not force:
-        raise bagio.BagError(f"{out_path} exists; refusing to overwrite it (use --force)")
+        raise BagError(f"{out_path} exists; refusing to overwrite it (use --force)")
     if out_path.resolve() == in_path.resolve():
-        raise bagio.BagError(f"the output {out_path} is the input bag; choose another path")
+        raise BagError(f"the output {out_path} is the input bag; choose another path")
     fixed = cfg.fixed_projections
     required = [MATCHES_TOPIC] + [t for t, P in zip(CAMERA_TOPICS, fixed, strict=True) if P is None]
     assembler: FrameAssembler[MatchesLike] = FrameAssembler(cfg)
     reports: list[Report] = []
     read = 0
-    with bagio.BagReader(in_path, require=required) as bag:
+    with BagReader(in_path, require=required) as bag:
         topics = bag.topics
         evaluation = EvaluationBuilder(compare=GROUND_TRUTH_TOPIC in topics)
         world_units = bag.custom_data.get("tri_node.world_units", "")
@@ -526,20 +535,20 @@ def replay(
         wanted = list(topics) if copy_inputs else [t for t in topics if t in needed]
         total = sum(topics[t].count for t in wanted)
         bar = _Progress(total, progress or sys.stderr, enabled=progress is not None)
-        with bagio.BagWriter(out_path, force=force, custom_data=_custom(in_path, cfg)) as out:
-            out.add_topic(POINTS_TOPIC, bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+        with BagWriter(out_path, force=force, custom_data=_custom(in_path, cfg)) as out:
+            out.add_topic(POINTS_TOPIC, POINT_CLOUD2, qos=[RELIABLE_QOS])
             if copy_inputs:
                 for name in wanted:
                     info = topics[name]
                     if info.name == POINTS_TOPIC or name == POINTS_TOPIC.lstrip("/"):
-                        raise bagio.BagError(
+                        raise BagError(
                             f"{in_path} already has a {info.name} topic; replay it without "
                             "--copy-inputs"
                         )
-                    out.add_topic(info.name, info.msgtype, qos=info.qos or (bagio.RELIABLE_QOS,))
+                    out.add_topic(info.name, info.msgtype, qos=info.qos or (RELIABLE_QOS,))
 
             # The camera_infos of a fixed rig differ only in their stamps: decoded once.
-            decoder = bagio.StampedDecoder()
+            decoder = StampedDecoder()
 
             def stream() -> Iterator[tuple[int, Any]]:
                 """Yield the bag's messages as frames, reports and raw copies, in log-time order."""
@@ -549,7 +558,7 @@ def replay(
                     bar.update(read)
                     if copy_inputs:
                         yield message.log_time, message
-                    name = bagio.normalize_topic(message.topic)
+                    name = normalize_topic(message.topic)
                     for item in _feed(name, message, assembler, evaluation, decoder):
                         yield message.log_time, item
 
@@ -558,7 +567,7 @@ def replay(
             for log_time, item in process_stream(
                 stream(), cfg, serialized=True, packed_errors=True
             ):
-                if isinstance(item, bagio.BagMessage):
+                if isinstance(item, BagMessage):
                     out.write_raw(item.topic, item.log_time, item.data)
                 elif isinstance(item, Report):
                     _record(item, reports, evaluation)
@@ -599,10 +608,10 @@ def replay(
 
 def _feed(
     name: str,
-    message: bagio.BagMessage,
+    message: BagMessage,
     assembler: FrameAssembler[MatchesLike],
     evaluation: EvaluationBuilder,
-    decoder: bagio.StampedDecoder,
+    decoder: StampedDecoder,
 ) -> list[Report | Frame[MatchesLike]]:
     """Hand one bag message to the assembler (or the evaluation): its reports, then its frames.
 
@@ -619,14 +628,14 @@ def _feed(
         else:
             return []
     except AttributeError as err:
-        raise bagio.BagError(
+        raise BagError(
             f"{message.topic} holds {message.msgtype}, which has no header.stamp"
         ) from err
     if name == GROUND_TRUTH_TOPIC:
         try:
             evaluation.add_ground_truth(stamp, read_points(msg))
         except AdapterError as err:
-            raise bagio.BagError(f"malformed ground truth at stamp {stamp} ns: {err}") from err
+            raise BagError(f"malformed ground truth at stamp {stamp} ns: {err}") from err
         return []
     if name == MATCHES_TOPIC:
         try:
@@ -640,13 +649,13 @@ def _feed(
     return [*assembly.reports, *assembly.frames]
 
 
-def _read_cloud(message: bagio.BagMessage) -> Any:
+def _read_cloud(message: BagMessage) -> Any:
     """Return a PointCloud2 of the bag read in place (``msg_adapters.parse_cloud``).
 
     No copy and no deserialisation of the points; any other type, or bytes that
     ``parse_cloud`` cannot read, go through ``BagMessage.decode``.
     """
-    if message.msgtype == bagio.POINT_CLOUD2:
+    if message.msgtype == POINT_CLOUD2:
         try:
             return parse_cloud(message.data)
         except PointCloudError:
@@ -742,7 +751,7 @@ def main(argv: Sequence[str]) -> int:
             force=args.force,
             progress=sys.stderr if show else None,
         )
-    except bagio.BagError as err:
+    except BagError as err:
         print(f"tri_node replay: error: {err}", file=sys.stderr)
         return EXIT_BAG
     except KeyboardInterrupt:

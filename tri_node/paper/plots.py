@@ -1,6 +1,7 @@
 """Line plots for ``tri_node experiments``: one PNG per graph, curves labelled by method.
 
-Kept apart from :mod:`tri_node.experiments` so that the protocol and the claims do not depend on
+Kept apart from :mod:`tri_node.paper.experiments` so that the protocol and the claims do not
+depend on
 matplotlib; this module only turns numbers into pictures. The Agg backend is selected on first
 use, so no display is needed.
 """

@@ -10,7 +10,7 @@ processes under test, started by the driver, sit between:
   per match) with ``msg_adapters.SerializedCloud`` (the records written into the serialised
   message) and publishes it as bytes on ``points``: everything the node does except
   triangulating;
-* **node**: ``triangulation_node`` itself (``python -m tri_node.node``), cameras given as the
+* **node**: ``triangulation_node`` itself (``python -m tri_node.ros.node``), cameras given as the
   ``left_p`` / ``right_p`` parameters so that only the matches travel;
 * with ``--bound``, **glue** (:func:`glue_main`): ``triangulation_node`` with every frame's
   triangulation replaced by a copy of the first output of its size (the points packed into
@@ -82,8 +82,8 @@ from std_msgs.msg import Header
 
 from msg_adapters import AdapterError, SerializedCloud, create_matches, parse_cloud, read_matches
 from tri_node.allocator import keep_freed_memory
-from tri_node.node import points_qos, sensor_qos, subscribe_matches
 from tri_node.pipeline import FrameOutput, output_dtype, stamp_to_ns
+from tri_node.ros.node import points_qos, sensor_qos, subscribe_matches
 from tri_node.triangulation import METHODS
 
 __all__ = [
@@ -190,7 +190,7 @@ class RelayNode(Node):
     and the conversions are the node's; the cloud is built serialised and published as bytes,
     as the node publishes its own. QoS defaults and overrides are the node's
     (``qos_overrides.*`` parameters), and so is the subscription: the messages queued behind
-    the one the executor took are taken in the same turn (``tri_node.node.take_queued``).
+    the one the executor took are taken in the same turn (``tri_node.ros.node.take_queued``).
 
     Parameters
     ----------
@@ -267,7 +267,7 @@ def relay_main(args: list[str] | None = None) -> int:
     return 0
 
 
-#: First argument of ``python -m tri_node.bench_node`` that runs :func:`glue_main`.
+#: First argument of ``python -m tri_node.bench.node`` that runs :func:`glue_main`.
 GLUE_FLAG = "--glue"
 
 
@@ -324,7 +324,7 @@ def glue_main(args: list[str] | None = None) -> int:
     int
         What ``triangulation_node`` returns.
     """
-    from tri_node import node
+    from tri_node.ros import node
 
     node.process_frame = glue_process_frame(node.process_frame)
     return node.main(args)
@@ -432,9 +432,9 @@ def child_command(target: Target, params: Path, *, profile: Path | None = None) 
     Returns
     -------
     list of str
-        ``python -m tri_node.node`` or ``python -m tri_node.bench_node`` with ROS arguments.
+        ``python -m tri_node.ros.node`` or ``python -m tri_node.bench.node`` with ROS arguments.
     """
-    module = "tri_node.node" if target == "node" else "tri_node.bench_node"
+    module = "tri_node.ros.node" if target == "node" else "tri_node.bench.node"
     prefix = [sys.executable]
     if profile is not None:
         prefix += ["-m", "pyinstrument", "-r", "text", "--no-color", "-o", str(profile)]
@@ -972,7 +972,7 @@ class Settings:
 
 def _scene(n: int, seed: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Cameras and noisy matches of the core benchmark's stereo scene (see ``bench core``)."""
-    from tri_node.bench import make_scene
+    from tri_node.bench.core import make_scene
 
     scene = make_scene(n, rng=np.random.default_rng(seed))
     return scene.P0, scene.P1, scene.x0, scene.x1
@@ -1193,7 +1193,7 @@ def _fmt(value: float, digits: int = 2) -> str:
 
 def header_lines(settings: Settings | None = None) -> list[str]:
     """Describe the machine, the transport and the settings (Markdown lines)."""
-    from tri_node.bench import MachineInfo
+    from tri_node.bench.core import MachineInfo
 
     machine = MachineInfo.collect()
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())

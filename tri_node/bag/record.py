@@ -28,8 +28,8 @@ from rosbags.interfaces import (
     QosTime,
 )
 
-from tri_node import bagio
-from tri_node.play import message_class
+from tri_node.bag import INFINITE_TIME, RELIABLE_QOS, BagError, BagWriter
+from tri_node.bag.play import message_class
 
 __all__ = ["BagRecorder", "bag_qos", "main", "subscription_qos"]
 
@@ -39,7 +39,7 @@ _NS = 1_000_000_000
 def _qos_time(duration: Any) -> QosTime:
     nanoseconds = int(duration.nanoseconds)
     if nanoseconds <= 0 or nanoseconds >= 2**63 - 1:
-        return bagio.INFINITE_TIME
+        return INFINITE_TIME
     return QosTime(sec=nanoseconds // _NS, nsec=nanoseconds % _NS)
 
 
@@ -124,7 +124,7 @@ class BagRecorder:
 
     Raises
     ------
-    tri_node.bagio.BagError
+    tri_node.bag.BagError
         If ``out`` exists (without ``force``) or a topic has no publisher and no given type.
     """
 
@@ -145,7 +145,7 @@ class BagRecorder:
         given = {node.resolve_topic_name(k): v for k, v in (types or {}).items()}
         names = [node.resolve_topic_name(t) for t in topics]
         if not names:
-            raise bagio.BagError("give at least one topic to record")
+            raise BagError("give at least one topic to record")
         deadline = time.monotonic() + wait
         publishers: dict[str, list[Any]] = {}
         for name in names:
@@ -155,20 +155,20 @@ class BagRecorder:
                     break
                 time.sleep(0.02)
             if not publishers[name] and name not in given:
-                raise bagio.BagError(
+                raise BagError(
                     f"no publisher on {name} after {wait:g} s, so its type is unknown; start "
                     "the publisher first or give the type (--type TOPIC=pkg/msg/Type)"
                 )
-        writer = bagio.BagWriter(out, force=force)
+        writer = BagWriter(out, force=force)
         writer.open()
-        self._writer: bagio.BagWriter | None = writer
+        self._writer: BagWriter | None = writer
         try:
             for name in names:
                 infos = publishers[name]
                 msgtype = given.get(name) or str(infos[0].topic_type)
                 offered = [info.qos_profile for info in infos]
                 writer.add_topic(
-                    name, msgtype, qos=[bag_qos(p) for p in offered] or [bagio.RELIABLE_QOS]
+                    name, msgtype, qos=[bag_qos(p) for p in offered] or [RELIABLE_QOS]
                 )
                 self._counts[name] = 0
                 self._subscriptions.append(
@@ -312,7 +312,7 @@ def main(argv: Sequence[str]) -> int:
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (bagio.BagError, ValueError) as err:
+    except (BagError, ValueError) as err:
         print(f"tri_node record: error: {err}", file=sys.stderr)
         status = 1
     finally:
@@ -321,7 +321,7 @@ def main(argv: Sequence[str]) -> int:
                 counts = recorder.close()
                 total = sum(counts.values())
                 print(f"tri_node record: wrote {args.output}: {total} messages {counts}")
-            except bagio.BagError as err:
+            except BagError as err:
                 print(f"tri_node record: error: {err}", file=sys.stderr)
                 status = 1
         executor.shutdown()

@@ -1,6 +1,6 @@
 """``tri_node soak``: run the live node under sustained load and check that it holds up.
 
-The node runs as its own process (``python -m tri_node.node``, exactly what
+The node runs as its own process (``python -m tri_node.ros.node``, exactly what
 ``ros2 run tri_node triangulation_node`` starts) in a private namespace; this process plays the
 stereo front end: it publishes both camera_infos and a matches cloud of ``--points`` matches
 ``--rate`` times a second, each frame with a fresh stamp, and subscribes to the node's
@@ -362,7 +362,7 @@ def read_rss(pid: int) -> int:
 
 
 def _node_command(options: SoakOptions, namespace: str) -> list[str]:
-    cmd = [sys.executable, "-m", "tri_node.node", "--ros-args", "-r", f"__ns:=/{namespace}"]
+    cmd = [sys.executable, "-m", "tri_node.ros.node", "--ros-args", "-r", f"__ns:=/{namespace}"]
     cmd += ["-p", f"method:={options.method}", "-p", f"queue_size:={options.queue_size}"]
     if options.qos == "reliable":
         for topic in ("matches", "left/camera_info", "right/camera_info"):
@@ -387,8 +387,8 @@ class _Driver:
 
         from msg_adapters import create_matches
         from tri_node.demo import camera_info_message, demo_scene
-        from tri_node.node import DIAGNOSTICS_TOPIC, sensor_qos
         from tri_node.pipeline import ns_to_stamp
+        from tri_node.ros.node import DIAGNOSTICS_TOPIC, sensor_qos
 
         self._ns_to_stamp = ns_to_stamp
         self.options = options

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import fundamental_from_projections, triangulate
 from tri_node.triangulation._polynomial import correct, prepare_fundamental
 

@@ -16,12 +16,13 @@ Two bags are made from it:
   live demo. It is too big to commit, so it is generated from the pinned scikit-image wheel
   when needed (:func:`ensure_image_bag`);
 * the **matches bag** (``bags/middlebury_motorcycle``, committed): both camera_infos, the
-  ``/matches`` that :func:`tri_node.matcher.match_stereo` finds with the matcher node's default
+  ``/matches`` that :func:`tri_node.matching.matcher.match_stereo` finds with the matcher node's
+  default
   options (SIFT, ratio 0.75, epipolar gate 2 px) and ``/ground_truth/points``: for every match
   whose left pixel has a ground-truth disparity, the point at that depth on the left pixel's
   ray (fields ``x, y, z`` FLOAT64 and the match's ``id``).
 
-Run ``python -m tri_node.middlebury --matches bags/middlebury_motorcycle --force`` to rebuild
+Run ``python -m tri_node.data.middlebury --matches bags/middlebury_motorcycle --force`` to rebuild
 the committed bag, ``--images DIR`` for the image bag.
 """
 
@@ -37,8 +38,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tri_node import bagio
-from tri_node.matcher import MatcherConfig, match_extra, match_stereo
+from tri_node.bag import (
+    CAMERA_INFO,
+    IMAGE,
+    POINT_CLOUD2,
+    RELIABLE_QOS,
+    SENSOR_DATA_QOS,
+    BagError,
+    BagWriter,
+    messages,
+)
+from tri_node.matching.matcher import MatcherConfig, match_extra, match_stereo
 from tri_node.triangulation import fundamental_from_projections
 
 __all__ = [
@@ -82,7 +92,7 @@ RIGHT_FRAME = "motorcycle_right"
 STAMP_NS = 1_704_067_200 * 1_000_000_000
 
 #: The committed matches bag, in a source checkout.
-MATCHES_BAG = Path(__file__).resolve().parent.parent / "bags" / "middlebury_motorcycle"
+MATCHES_BAG = Path(__file__).resolve().parents[2] / "bags" / "middlebury_motorcycle"
 #: Where the generated image bag is cached (not committed), relative to the working directory.
 IMAGE_BAG_DEFAULT = Path("out") / "bags" / "middlebury_motorcycle_images"
 
@@ -213,8 +223,8 @@ def ground_truth_points(
 def _camera_infos(stamp: int) -> tuple[Any, Any]:
     P0, P1 = projections()
     width, height = IMAGE_SIZE
-    left = bagio.camera_info(P0, stamp=stamp, frame_id=LEFT_FRAME, width=width, height=height)
-    right = bagio.camera_info(P1, stamp=stamp, frame_id=RIGHT_FRAME, width=width, height=height)
+    left = messages.camera_info(P0, stamp=stamp, frame_id=LEFT_FRAME, width=width, height=height)
+    right = messages.camera_info(P1, stamp=stamp, frame_id=RIGHT_FRAME, width=width, height=height)
     return left, right
 
 
@@ -251,34 +261,34 @@ def write_image_bag(out: str | Path, *, force: bool = False) -> Path:
     left_info, right_info = _camera_infos(t)
     custom = {
         "tri_node.source": "skimage.data.stereo_motorcycle(): Middlebury 2014 Motorcycle, 1/4",
-        "tri_node.command": f"python -m tri_node.middlebury --images {out.name}",
+        "tri_node.command": f"python -m tri_node.data.middlebury --images {out.name}",
         "tri_node.world_units": "m",
         **_versions(),
     }
-    with bagio.BagWriter(out, force=force, custom_data=custom) as bag:
+    with BagWriter(out, force=force, custom_data=custom) as bag:
         # Reliable, as camera drivers publish images and camera_info by default: a single
         # 1.1 MB image must not be lost.
-        bag.add_topic("/left/camera_info", bagio.CAMERA_INFO, qos=[bagio.RELIABLE_QOS])
-        bag.add_topic("/right/camera_info", bagio.CAMERA_INFO, qos=[bagio.RELIABLE_QOS])
-        bag.add_topic("/left/image_rect", bagio.IMAGE, qos=[bagio.RELIABLE_QOS])
-        bag.add_topic("/right/image_rect", bagio.IMAGE, qos=[bagio.RELIABLE_QOS])
-        bag.add_topic("/ground_truth/disparity", bagio.IMAGE, qos=[bagio.RELIABLE_QOS])
+        bag.add_topic("/left/camera_info", CAMERA_INFO, qos=[RELIABLE_QOS])
+        bag.add_topic("/right/camera_info", CAMERA_INFO, qos=[RELIABLE_QOS])
+        bag.add_topic("/left/image_rect", IMAGE, qos=[RELIABLE_QOS])
+        bag.add_topic("/right/image_rect", IMAGE, qos=[RELIABLE_QOS])
+        bag.add_topic("/ground_truth/disparity", IMAGE, qos=[RELIABLE_QOS])
         bag.write("/left/camera_info", t + 1_000_000, left_info)
         bag.write("/right/camera_info", t + 2_000_000, right_info)
         bag.write(
             "/left/image_rect",
             t + 10_000_000,
-            bagio.image(pair.left, stamp=t, frame_id=LEFT_FRAME, encoding="rgb8"),
+            messages.image(pair.left, stamp=t, frame_id=LEFT_FRAME, encoding="rgb8"),
         )
         bag.write(
             "/right/image_rect",
             t + 11_000_000,
-            bagio.image(pair.right, stamp=t, frame_id=RIGHT_FRAME, encoding="rgb8"),
+            messages.image(pair.right, stamp=t, frame_id=RIGHT_FRAME, encoding="rgb8"),
         )
         bag.write(
             "/ground_truth/disparity",
             t + 12_000_000,
-            bagio.image(pair.disparity, stamp=t, frame_id=LEFT_FRAME, encoding="32FC1"),
+            messages.image(pair.disparity, stamp=t, frame_id=LEFT_FRAME, encoding="32FC1"),
         )
     return out
 
@@ -337,30 +347,32 @@ def write_matches_bag(
     left_info, right_info = _camera_infos(t)
     custom = {
         "tri_node.source": "skimage.data.stereo_motorcycle(): Middlebury 2014 Motorcycle, 1/4",
-        "tri_node.matcher": (
+        "tri_node.matching.matcher": (
             f"{cfg.detector}, ratio {cfg.ratio:g}, epipolar gate {cfg.epipolar_threshold:g} px, "
             f"max_features {cfg.max_features}"
         ),
-        "tri_node.command": f"python -m tri_node.middlebury --matches {out.name}",
+        "tri_node.command": f"python -m tri_node.data.middlebury --matches {out.name}",
         "tri_node.world_units": "m",
         **_versions(),
     }
-    with bagio.BagWriter(out, force=force, custom_data=custom) as bag:
-        bag.add_topic("/left/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
-        bag.add_topic("/right/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
-        bag.add_topic("/matches", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
-        bag.add_topic("/ground_truth/points", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+    with BagWriter(out, force=force, custom_data=custom) as bag:
+        bag.add_topic("/left/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        bag.add_topic("/right/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        bag.add_topic("/matches", POINT_CLOUD2, qos=[RELIABLE_QOS])
+        bag.add_topic("/ground_truth/points", POINT_CLOUD2, qos=[RELIABLE_QOS])
         bag.write("/left/camera_info", t + 1_000_000, left_info)
         bag.write("/right/camera_info", t + 2_000_000, right_info)
         bag.write(
-            "/matches", t + 300_000_000, bagio.matches(t, LEFT_FRAME, result.x0, result.x1, extra)
+            "/matches",
+            t + 300_000_000,
+            messages.matches(t, LEFT_FRAME, result.x0, result.x1, extra),
         )
-        bag.write("/ground_truth/points", t + 301_000_000, bagio.cloud(t, LEFT_FRAME, truth))
+        bag.write("/ground_truth/points", t + 301_000_000, messages.cloud(t, LEFT_FRAME, truth))
     return len(result)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Build the Middlebury bags (``python -m tri_node.middlebury --help``).
+    """Build the Middlebury bags (``python -m tri_node.data.middlebury --help``).
 
     Parameters
     ----------
@@ -373,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         0 on success, 1 if a bag cannot be written, 2 for bad arguments.
     """
     parser = argparse.ArgumentParser(
-        prog="python -m tri_node.middlebury",
+        prog="python -m tri_node.data.middlebury",
         description="Write the Middlebury Motorcycle bags from scikit-image's bundled data.",
     )
     parser.add_argument("--images", metavar="DIR", help="write the image bag to DIR")
@@ -392,8 +404,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.matches is not None:
             n = write_matches_bag(args.matches, force=args.force)
             print(f"wrote {args.matches}: {n} matches")
-    except bagio.BagError as err:
-        print(f"tri_node.middlebury: {err}", file=sys.stderr)
+    except BagError as err:
+        print(f"tri_node.data.middlebury: {err}", file=sys.stderr)
         return 1
     return 0
 

@@ -5,14 +5,14 @@ generated (or reused with ``--bag``): per frame ``/left/camera_info``, ``/right/
 and ``/matches`` (``u0, v0, u1, v1`` FLOAT32 and ``id`` UINT32) of the core benchmark's stereo
 scene (``tri_node bench core``), with fresh 1 px noise per frame, at 30 Hz. Then three jobs are
 run on it in alternation, ``--repeats`` times each, in this process, all through
-:mod:`tri_node.bagio` (rosbags, MCAP), each writing a new bag next to the input:
+:mod:`tri_node.bag` (rosbags, MCAP), each writing a new bag next to the input:
 
 * ``raw copy``: read every message of the replay's topics and write the serialised bytes of
   every matches message to ``/points`` (no decoding): the storage limit;
 * ``read + write``: the same, but every message is deserialised (``BagMessage.decode``) and
   every matches message serialised again (``BagWriter.write``): the replay minus the pipeline,
   i.e. the pure read-and-write of the same messages with the same library;
-* ``replay``: :func:`tri_node.replay.replay` with the node's defaults (``--method``): decode,
+* ``replay``: :func:`tri_node.bag.replay.replay` with the node's defaults (``--method``): decode,
   read the matches, pair them with their camera_infos, triangulate, pack and write ``/points``;
 * with ``--bound``, ``replay, no triangulation``: the replay :func:`without_triangulation`, a
   lower bound of what its per-frame glue costs (the ratio the replay could reach with a free
@@ -42,10 +42,20 @@ from typing import Any
 import numpy as np
 
 from msg_adapters import SerializedCloud
-from tri_node import bagio
 from tri_node.allocator import keep_freed_memory
+from tri_node.bag import (
+    CAMERA_INFO,
+    POINT_CLOUD2,
+    RELIABLE_QOS,
+    SENSOR_DATA_QOS,
+    BagError,
+    BagReader,
+    BagWriter,
+    messages,
+    normalize_topic,
+)
+from tri_node.bag.replay import CAMERA_TOPICS, MATCHES_TOPIC, POINTS_TOPIC, replay
 from tri_node.pipeline import Frame, FrameError, FrameOutput, PipelineConfig
-from tri_node.replay import CAMERA_TOPICS, MATCHES_TOPIC, POINTS_TOPIC, replay
 from tri_node.triangulation import METHODS, _accel
 
 __all__ = [
@@ -100,36 +110,36 @@ def generate_bag(path: Path, *, frames: int, matches: int, seed: int = 0) -> Non
 
     Raises
     ------
-    tri_node.bagio.BagError
+    tri_node.bag.BagError
         If the bag cannot be written.
     """
-    from tri_node.bench import make_scene
+    from tri_node.bench.core import make_scene
 
     rng = np.random.default_rng(seed)
     scene = make_scene(matches, rng=rng, sigma_px=0.0)
     extra = np.zeros(matches, dtype=[("id", np.uint32)])
     extra["id"] = np.arange(matches, dtype=np.uint32)
     custom = {
-        "tri_node.bench": "replay",
+        "tri_node.bench.core": "replay",
         "tri_node.frames": str(frames),
         "tri_node.points": str(matches),
         "tri_node.seed": str(seed),
     }
-    with bagio.BagWriter(path, force=True, custom_data=custom) as bag:
-        bag.add_topic("/left/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
-        bag.add_topic("/right/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
-        bag.add_topic("/matches", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+    with BagWriter(path, force=True, custom_data=custom) as bag:
+        bag.add_topic("/left/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        bag.add_topic("/right/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        bag.add_topic("/matches", POINT_CLOUD2, qos=[RELIABLE_QOS])
         for k in range(frames):
             t = START_NS + k * FRAME_PERIOD_NS
             for topic, P, frame_id in (
                 ("/left/camera_info", scene.P0, "left"),
                 ("/right/camera_info", scene.P1, "right"),
             ):
-                info = bagio.camera_info(P, stamp=t, frame_id=frame_id, width=640, height=480)
+                info = messages.camera_info(P, stamp=t, frame_id=frame_id, width=640, height=480)
                 bag.write(topic, t + LOG_DELAY_NS[topic], info)
             x0 = scene.x0 + rng.normal(0.0, 1.0, scene.x0.shape)
             x1 = scene.x1 + rng.normal(0.0, 1.0, scene.x1.shape)
-            msg = bagio.matches(t, "left", x0, x1, extra)
+            msg = messages.matches(t, "left", x0, x1, extra)
             bag.write("/matches", t + LOG_DELAY_NS["/matches"], msg)
 
 
@@ -154,13 +164,13 @@ def read_write(in_bag: Path, out_bag: Path, *, decode: bool) -> int:
     read = 0
     wanted = [MATCHES_TOPIC, *CAMERA_TOPICS]
     with (
-        bagio.BagReader(in_bag, require=wanted) as bag,
-        bagio.BagWriter(out_bag, force=True) as out,
+        BagReader(in_bag, require=wanted) as bag,
+        BagWriter(out_bag, force=True) as out,
     ):
-        out.add_topic(POINTS_TOPIC, bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+        out.add_topic(POINTS_TOPIC, POINT_CLOUD2, qos=[RELIABLE_QOS])
         for message in bag.messages(wanted):
             read += 1
-            is_matches = bagio.normalize_topic(message.topic) == MATCHES_TOPIC
+            is_matches = normalize_topic(message.topic) == MATCHES_TOPIC
             if decode:
                 msg = message.decode()
                 if is_matches:
@@ -461,11 +471,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _bag_matches(path: Path, frames: int, matches: int, seed: int) -> bool:
     """Whether ``path`` is a bag this benchmark generated with these settings."""
     try:
-        with bagio.BagReader(path) as bag:
+        with BagReader(path) as bag:
             custom = bag.custom_data
-    except bagio.BagError:
+    except BagError:
         return False
-    return custom.get("tri_node.bench") == "replay" and (
+    return custom.get("tri_node.bench.core") == "replay" and (
         custom.get("tri_node.frames"),
         custom.get("tri_node.points"),
         custom.get("tri_node.seed"),
@@ -500,7 +510,7 @@ def main(argv: Sequence[str]) -> int:
     def progress(line: str) -> None:
         print(f"[bench replay] {line}", file=sys.stderr, flush=True)
 
-    from tri_node.bench import THREADS_LIMITED, MachineInfo
+    from tri_node.bench.core import THREADS_LIMITED, MachineInfo
 
     machine = MachineInfo.collect()
     with tempfile.TemporaryDirectory(prefix="tri_bench_bag_") as tmp:
@@ -525,7 +535,7 @@ def main(argv: Sequence[str]) -> int:
                 if args.profile is not None:
                     args.profile.parent.mkdir(parents=True, exist_ok=True)
                     profile_replay(bag, args.profile, config=config)
-        except bagio.BagError as err:
+        except BagError as err:
             print(f"tri_node bench replay: {err}", file=sys.stderr)
             return 1
     print("# tri_node bench replay\n")

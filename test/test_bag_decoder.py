@@ -1,4 +1,4 @@
-"""``bagio.StampedDecoder``: a camera_info that only changed its stamp is not decoded again.
+"""``StampedDecoder``: a camera_info that only changed its stamp is not decoded again.
 
 Every answer must equal ``BagMessage.decode`` (compared through the CDR bytes it serialises to,
 padding included), whatever changed between two messages: nothing, the stamp (positive,
@@ -14,30 +14,38 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tri_node import bagio
+from tri_node.bag import (
+    CAMERA_INFO,
+    POINT_CLOUD2,
+    BagError,
+    BagMessage,
+    StampedDecoder,
+    messages,
+    typestore,
+)
 
 P = np.array([[500.0, 0.0, 320.0, 0.0], [0.0, 500.0, 240.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
 
 def _message(
     msg: Any, *, topic: str = "/left/camera_info", little: bool = True
-) -> bagio.BagMessage:
-    msgtype = bagio.CAMERA_INFO if hasattr(msg, "p") else bagio.POINT_CLOUD2
+) -> BagMessage:
+    msgtype = CAMERA_INFO if hasattr(msg, "p") else POINT_CLOUD2
     if not hasattr(msg, "header"):
         msgtype = "std_msgs/msg/String"
-    data = bagio.typestore().serialize_cdr(msg, msgtype, little_endian=little)
-    return bagio.BagMessage(topic, msgtype, 0, bytes(data))
+    data = typestore().serialize_cdr(msg, msgtype, little_endian=little)
+    return BagMessage(topic, msgtype, 0, bytes(data))
 
 
 def _info(stamp_sec: int, nanosec: int = 0, *, P: np.ndarray = P, frame_id: str = "left") -> Any:
-    info = bagio.camera_info(P, stamp=0, frame_id=frame_id, width=640, height=480)
+    info = messages.camera_info(P, stamp=0, frame_id=frame_id, width=640, height=480)
     head = info.header
     stamp = type(head.stamp)(sec=stamp_sec, nanosec=nanosec)
-    return bagio._with_header(info, type(head)(stamp=stamp, frame_id=head.frame_id))
+    return messages.with_header(info, type(head)(stamp=stamp, frame_id=head.frame_id))
 
 
-def _same(decoded: Any, message: bagio.BagMessage, little: bool = True) -> bool:
-    again = bagio.typestore().serialize_cdr(decoded, message.msgtype, little_endian=little)
+def _same(decoded: Any, message: BagMessage, little: bool = True) -> bool:
+    again = typestore().serialize_cdr(decoded, message.msgtype, little_endian=little)
     return bytes(again) == message.data
 
 
@@ -56,13 +64,13 @@ def test_every_answer_equals_a_full_decode(little: bool) -> None:
         _info(15, P=P2, frame_id="left_optical"),  # longer frame_id: decoded
         _info(16, P=P2, frame_id="left_optical"),
     ]
-    decoder = bagio.StampedDecoder()
+    decoder = StampedDecoder()
     answers = []
     for info in infos:
         message = _message(info, little=little)
         answer = decoder.decode(message)
         assert _same(answer, message, little)
-        assert bagio.stamp_ns(answer) == bagio.stamp_ns(message.decode())
+        assert messages.stamp_ns(answer) == messages.stamp_ns(message.decode())
         answers.append(answer)
     # The reuse did happen: unchanged calibrations share the decoded arrays.
     shared = [a.p is b.p for a, b in itertools.pairwise(answers)]
@@ -72,7 +80,7 @@ def test_every_answer_equals_a_full_decode(little: bool) -> None:
 
 
 def test_topics_types_and_byte_orders_are_kept_apart() -> None:
-    decoder = bagio.StampedDecoder()
+    decoder = StampedDecoder()
     left = _message(_info(1), topic="/left/camera_info")
     right = _message(_info(1, P=2 * P), topic="/right/camera_info")
     for message in (left, right, left, right):
@@ -84,8 +92,8 @@ def test_topics_types_and_byte_orders_are_kept_apart() -> None:
 
 
 def test_messages_without_a_header_are_always_decoded() -> None:
-    text = bagio.typestore().types["std_msgs/msg/String"]
-    decoder = bagio.StampedDecoder()
+    text = typestore().types["std_msgs/msg/String"]
+    decoder = StampedDecoder()
     # Two strings whose bytes differ only where a stamp would be: never taken as one.
     first = _message(text(data="abcd_same_tail"))
     second = _message(text(data="wxyz_same_tail"))
@@ -95,15 +103,15 @@ def test_messages_without_a_header_are_always_decoded() -> None:
 
 
 def test_a_corrupt_message_raises_as_decode_does() -> None:
-    decoder = bagio.StampedDecoder()
+    decoder = StampedDecoder()
     good = _message(_info(1))
     assert _same(decoder.decode(good), good)
-    truncated = bagio.BagMessage(good.topic, good.msgtype, 0, good.data[:40])
-    with pytest.raises(bagio.BagError, match="cannot decode"):
+    truncated = BagMessage(good.topic, good.msgtype, 0, good.data[:40])
+    with pytest.raises(BagError, match="cannot decode"):
         decoder.decode(truncated)
     # An unknown encapsulation with the old tail is decoded, not reused.
-    odd = bagio.BagMessage(good.topic, good.msgtype, 0, b"\x00\x03\x00\x00" + good.data[4:])
-    with pytest.raises(bagio.BagError):
+    odd = BagMessage(good.topic, good.msgtype, 0, b"\x00\x03\x00\x00" + good.data[4:])
+    with pytest.raises(BagError):
         decoder.decode(odd)
 
 
@@ -120,17 +128,17 @@ def test_decode_stamped_gives_every_stamp_and_builds_nothing_for_a_repeat(little
         _info(14, P=P2),
         _info(15, P=P2, frame_id="left_optical"),  # decoded
     ]
-    decoder = bagio.StampedDecoder()
+    decoder = StampedDecoder()
     answers = []
     for info in infos:
         message = _message(info, little=little)
         stamp, answer = decoder.decode_stamped(message)
         full = message.decode()
-        assert stamp == bagio.stamp_ns(full)
+        assert stamp == messages.stamp_ns(full)
         # Everything but the header is the message's own; the header is that of the first
         # message of the run (the same object is handed out again).
         head = type(full.header)(answer.header.stamp, answer.header.frame_id)
-        assert _same(bagio._with_header(full, head), _message(answer, little=little), little)
+        assert _same(messages.with_header(full, head), _message(answer, little=little), little)
         assert answer.header.frame_id == full.header.frame_id
         answers.append(answer)
     same = [a is b for a, b in itertools.pairwise(answers)]

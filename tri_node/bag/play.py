@@ -26,7 +26,7 @@ from typing import Any
 
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 
-from tri_node import bagio
+from tri_node.bag import BagError, BagReader, normalize_topic
 
 __all__ = ["BagPlayer", "main", "message_class", "qos_profile"]
 
@@ -143,7 +143,7 @@ class BagPlayer:
 
     Raises
     ------
-    tri_node.bagio.BagError
+    tri_node.bag.BagError
         If the bag cannot be read or lacks a requested topic.
     ValueError
         For a negative rate or a message type that is not installed.
@@ -162,8 +162,8 @@ class BagPlayer:
         self._node = node
         self._bag = Path(bag)
         self._rate = float(rate)
-        wanted = None if topics is None else [bagio.normalize_topic(t) for t in topics]
-        with bagio.BagReader(self._bag, require=wanted or ()) as reader:
+        wanted = None if topics is None else [normalize_topic(t) for t in topics]
+        with BagReader(self._bag, require=wanted or ()) as reader:
             infos = reader.topics
         self._topics = list(infos) if wanted is None else wanted
         self._publishers: dict[str, Any] = {}
@@ -194,7 +194,7 @@ class BagPlayer:
         bool
             True if they all have one, False after the timeout.
         """
-        names = self._topics if topics is None else [bagio.normalize_topic(t) for t in topics]
+        names = self._topics if topics is None else [normalize_topic(t) for t in topics]
         deadline = time.monotonic() + timeout
         while True:
             if all(self._publishers[n].get_subscription_count() > 0 for n in names):
@@ -218,11 +218,11 @@ class BagPlayer:
 
         Raises
         ------
-        tri_node.bagio.BagError
+        tri_node.bag.BagError
             If the bag turns out to be truncated or corrupt.
         """
         count = 0
-        with bagio.BagReader(self._bag) as reader:
+        with BagReader(self._bag) as reader:
             start_wall = time.monotonic()
             first: int | None = None
             for message in reader.messages(self._topics):
@@ -239,7 +239,7 @@ class BagPlayer:
                                 break
                         else:
                             time.sleep(delay)
-                self._publishers[bagio.normalize_topic(message.topic)].publish(message.data)
+                self._publishers[normalize_topic(message.topic)].publish(message.data)
                 count += 1
         self.published += count
         return count
@@ -330,7 +330,7 @@ def main(argv: Sequence[str]) -> int:
             if not args.loop:
                 break
         player.wait_for_acks(2.0)
-    except (bagio.BagError, ValueError) as err:
+    except (BagError, ValueError) as err:
         print(f"tri_node play: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

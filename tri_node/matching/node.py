@@ -18,8 +18,9 @@ Parameters (validated; changes apply to the next pair):
   is one, ``on`` holds image pairs until both camera_infos have arrived, ``off`` never gates;
 * ``queue_size`` (5): images kept per side while waiting for their partner.
 
-The callbacks only unpack, call :func:`tri_node.matcher.match_stereo` and pack: the matching
-itself lives in :mod:`tri_node.matcher`, free of ROS.
+The callbacks only unpack, call :func:`tri_node.matching.matcher.match_stereo` and pack: the
+matching
+itself lives in :mod:`tri_node.matching.matcher`, free of ROS.
 """
 
 from __future__ import annotations
@@ -39,8 +40,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 
-from msg_adapters import AdapterError, create_matches, projection_from_camera_info
-from tri_node.matcher import DETECTORS, MatcherConfig, image_array, match_extra, match_stereo
+from msg_adapters import AdapterError, create_matches, image_array, projection_from_camera_info
+from tri_node.matching.matcher import (
+    DETECTORS,
+    MatcherConfig,
+    match_extra,
+    match_stereo,
+)
 from tri_node.triangulation import fundamental_from_projections
 
 __all__ = ["GATING_MODES", "NODE_NAME", "FeatureMatcherNode", "main"]

@@ -547,15 +547,15 @@ def _sizes_text(sizes: Sequence[int]) -> str:
 #: Suites implemented (and parsed) in their own modules: name -> (module, summary).
 EXTERNAL_SUITES: dict[str, tuple[str, str]] = {
     "node": (
-        "tri_node.bench_node",
+        "tri_node.bench.node",
         "triangulation_node vs a relay over the same DDS transport (see --help)",
     ),
     "replay": (
-        "tri_node.bench_replay",
+        "tri_node.bench.replay",
         "offline replay vs a pure read-and-write of the same bag (see --help)",
     ),
     "frame": (
-        "tri_node.bench_frame",
+        "tri_node.bench.frame",
         "one frame of the node's pipeline, with warm and with evicted caches (see --help)",
     ),
 }
@@ -658,7 +658,7 @@ def main(argv: Sequence[str]) -> int:
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
     if args.suite == "fallback":
-        from tri_node.bench_fallback import fallback_table
+        from tri_node.bench.fallback import fallback_table
 
         print(fallback_table(n=args.points, seed=args.seed))
         return 0

@@ -7,16 +7,14 @@ within ``epipolar_threshold`` pixels of each other's epipolar line. The result i
 matches schema carries: ``x0``, ``x1`` (pixels in the left and right image), an ``id`` per match
 and a ``score`` in [0, 1] (``1 - d1 / d2`` of the ratio test: higher is more distinctive).
 
-:func:`image_array` reads a ``sensor_msgs/Image`` (rclpy or rosbags, duck-typed; no cv_bridge)
-into a numpy array. The ``feature_matcher_node`` (:mod:`tri_node.matcher_node`) and the
-Middlebury bag maker (:mod:`tri_node.middlebury`) call this module; neither repeats any of it.
+Images come as numpy arrays (``msg_adapters.image_array`` reads a ``sensor_msgs/Image``). The
+``feature_matcher_node`` (:mod:`tri_node.matching.node`) and the
+Middlebury bag maker (:mod:`tri_node.data.middlebury`) call this module; neither repeats any of it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
 from typing import Any, Literal, get_args
 
 import cv2
@@ -25,12 +23,10 @@ from numpy.typing import NDArray
 
 __all__ = [
     "DETECTORS",
-    "ENCODINGS",
     "Detector",
     "MatchResult",
     "MatcherConfig",
     "epipolar_distance",
-    "image_array",
     "match_extra",
     "match_stereo",
     "to_gray",
@@ -128,54 +124,6 @@ class MatchResult:
     def __len__(self) -> int:
         """Return the number of matches N."""
         return int(self.x0.shape[0])
-
-
-#: Image encodings :func:`image_array` reads: ROS name -> (dtype, channels).
-ENCODINGS: Mapping[str, tuple[np.dtype[Any], int]] = MappingProxyType(
-    {
-        "mono8": (np.dtype(np.uint8), 1),
-        "rgb8": (np.dtype(np.uint8), 3),
-        "bgr8": (np.dtype(np.uint8), 3),
-        "mono16": (np.dtype(np.uint16), 1),
-        "32FC1": (np.dtype(np.float32), 1),
-    }
-)
-
-
-def image_array(msg: Any) -> NDArray[Any]:
-    """View a ``sensor_msgs/Image`` (rosbags or rclpy) as a numpy array.
-
-    Parameters
-    ----------
-    msg : sensor_msgs/Image
-        An image in one of :data:`ENCODINGS`; rows may be padded (``step``).
-
-    Returns
-    -------
-    ndarray, shape (H, W) or (H, W, 3)
-        A fresh array in native byte order (the message is not modified).
-
-    Raises
-    ------
-    ValueError
-        For an unknown encoding or a ``data`` size that does not match ``step * height``.
-    """
-    encoding = str(msg.encoding)
-    if encoding not in ENCODINGS:
-        raise ValueError(f"image encoding must be one of {sorted(ENCODINGS)}, got {encoding!r}")
-    dtype, channels = ENCODINGS[encoding]
-    height, width, step = int(msg.height), int(msg.width), int(msg.step)
-    raw = np.frombuffer(memoryview(msg.data).cast("B"), dtype=np.uint8)
-    row_bytes = width * channels * dtype.itemsize
-    if step < row_bytes or raw.size != step * height:
-        raise ValueError(
-            f"image data holds {raw.size} bytes; expected step * height = {step} * {height} "
-            f"with step >= {row_bytes} for a {width}-pixel-wide {encoding} image"
-        )
-    rows = raw.reshape(height, step)[:, :row_bytes]
-    pixels = np.ascontiguousarray(rows).view(dtype.newbyteorder(">" if msg.is_bigendian else "<"))
-    shape = (height, width) if channels == 1 else (height, width, channels)
-    return np.asarray(pixels.reshape(shape), dtype=dtype).copy()
 
 
 def to_gray(image: NDArray[Any], *, bgr: bool = False) -> NDArray[np.uint8]:

@@ -5,7 +5,7 @@ The paper's protocol on the core library (:func:`tri_node.triangulation.triangul
 * Scenes (section 6): Configuration 1 -- the corridor, cameras one unit apart looking along the
   baseline, 50 points in a ball of radius 0.05 centred on the baseline 0.15 ("near") or 0.55
   ("far") units in front of the front camera, ``K = diag(700, 700, 1)`` -- and Configuration 2
-  (nearly parallel aerial cameras), from :mod:`tri_node.scenes`. The 50 points and the cameras
+  (nearly parallel aerial cameras), from :mod:`tri_node.data.scenes`. The 50 points and the cameras
   are drawn once per scene; each noise level then has ``trials`` independent noise draws.
 * Every method of :data:`~tri_node.triangulation.METHODS` in three frames: Euclidean (no
   change), affine and projective, the transformation ``H`` chosen so that camera 0 becomes
@@ -50,7 +50,7 @@ from typing import TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from tri_node import scenes
+from tri_node.data import scenes
 from tri_node.triangulation import METHODS, fundamental_from_projections, triangulate
 
 __all__ = [
@@ -331,8 +331,8 @@ def frame_transforms(P0: Array, P1: Array, X: Array, rng: np.random.Generator) -
     """Return the section 6 frame changes ``H`` (4, 4) by name, each with ``P0 H^-1 = (I | 0)``.
 
     ``euclidean`` is the identity; ``affine`` is the unique affine ``H`` with that property
-    (:func:`tri_node.scenes.affine_normalizing_frame`); ``projective`` also sends the plane of
-    :func:`projective_plane` to infinity (:func:`tri_node.scenes.normalizing_frame`).
+    (:func:`tri_node.data.scenes.affine_normalizing_frame`); ``projective`` also sends the plane of
+    :func:`projective_plane` to infinity (:func:`tri_node.data.scenes.normalizing_frame`).
     """
     return {
         "euclidean": np.eye(4),
@@ -761,7 +761,7 @@ def run_timing(settings: Settings, *, progress: Progress | None = None) -> tuple
     """
     import cv2
 
-    from tri_node.bench import opencv_linear, opencv_optimal
+    from tri_node.bench.core import opencv_linear, opencv_optimal
 
     rng = _rngs(settings.seed)["timing"]
     scene = scenes.configuration_1(rng, n=settings.timing_points, distance=0.15, sigma=1.0)
@@ -891,7 +891,7 @@ def find_real_bag(bags_dir: Path) -> Path | None:
 
 def default_bags_dir() -> Path:
     """Return the repository's ``bags/`` directory (next to the ``tri_node`` package)."""
-    return Path(__file__).resolve().parent.parent / "bags"
+    return Path(__file__).resolve().parents[2] / "bags"
 
 
 def load_real_matches(bag: Path) -> RealData:
@@ -1623,7 +1623,7 @@ def make_graphs(
     list of (str, str)
         ``(file name, caption)`` of every figure written, in report order.
     """
-    from tri_node.experiments_plots import LineSpec, PlotSpec, save_bar_plot, save_line_plot
+    from tri_node.paper.plots import LineSpec, PlotSpec, save_bar_plot, save_line_plot
 
     x = syn.sigmas
     noise = "noise σ (pixels per axis)"
@@ -1957,7 +1957,8 @@ def write_report(
     )
     md.append("## Protocol\n")
     md.append(
-        "- Scenes (section 6, `tri_node.scenes`): Configuration 1, cameras 1 unit apart on the "
+        "- Scenes (section 6, `tri_node.data.scenes`): Configuration 1, cameras 1 unit apart on "
+        "the "
         "optical axis, 50 points uniform in a ball of radius 0.05 centred on the baseline at "
         "0.15 (near) or 0.55 (far) units in front of the front camera, K = diag(700, 700, 1); "
         "Configuration 2, camera 1 translated 1 unit sideways and rotated 3 degrees, 50 points "

@@ -2,7 +2,7 @@
 
 Nothing here imports rclpy: messages come in as objects with the fields of
 ``sensor_msgs/CameraInfo`` (rclpy messages and rosbags dataclasses alike) and stamps as integer
-nanoseconds, so the live node (:mod:`tri_node.node`) and a bag replay feed the same code and get
+nanoseconds, so the live node (:mod:`tri_node.ros.node`) and a bag replay feed the same code and get
 the same clouds.
 
 The flow per message is::
@@ -666,7 +666,7 @@ class FrameAssembler(Generic[M]):
 
         Only for an array that views an immutable ``bytes`` object (a deserialised message's):
         it cannot have changed, so it need not be read and checked again.
-        ``bagio.StampedDecoder`` hands out a repeated calibration with the same arrays.
+        ``StampedDecoder`` hands out a repeated calibration with the same arrays.
         """
         last = self._latest[camera]
         if last is None or last.info is None:

@@ -6,7 +6,8 @@ Subscriptions (sensor-data QoS): ``left/camera_info`` and ``right/camera_info``
 Publications (reliable, depth 10): ``points`` (sensor_msgs/PointCloud2 with x, y, z,
 reprojection_error, optional covariance, then the matches' other fields) and, once a period,
 ``/diagnostics`` (diagnostic_msgs/DiagnosticArray: frames in and out, drops by reason, sync waits,
-reprojection error, processing time, and an OK/WARN/ERROR level; see :mod:`tri_node.diagnostics`).
+reprojection error, processing time, and an OK/WARN/ERROR level; see
+:mod:`tri_node.ros.diagnostics`).
 All names but ``/diagnostics`` (absolute by ROS convention) are relative and remappable; QoS can be
 overridden with the ``qos_overrides.*`` parameters.
 
@@ -63,14 +64,6 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from msg_adapters import AdapterError, CloudView, parse_cloud
 from tri_node.allocator import keep_freed_memory
-from tri_node.diagnostics import (
-    DIAGNOSTICS_PARAMETERS,
-    FLAG_PROBLEMS,
-    INTERNAL_ERROR,
-    DiagnosticsConfig,
-    DiagnosticsSnapshot,
-    DiagnosticsTracker,
-)
 from tri_node.pipeline import (
     LEFT,
     RIGHT,
@@ -87,6 +80,14 @@ from tri_node.pipeline import (
     process_frame,
     read_frame_matches,
     stamp_to_ns,
+)
+from tri_node.ros.diagnostics import (
+    DIAGNOSTICS_PARAMETERS,
+    FLAG_PROBLEMS,
+    INTERNAL_ERROR,
+    DiagnosticsConfig,
+    DiagnosticsSnapshot,
+    DiagnosticsTracker,
 )
 from tri_node.triangulation import METHODS
 

@@ -1,6 +1,6 @@
 """``tri_node simulate``: write a synthetic stereo bag with known ground truth.
 
-The scenes are those of Hartley & Sturm's section 6 (:mod:`tri_node.scenes`): configuration 1
+The scenes are those of Hartley & Sturm's section 6 (:mod:`tri_node.data.scenes`): configuration 1
 (forward motion, points around the baseline) with near (0.15) or far (0.55) points,
 configuration 2 (nearly parallel aerial cameras), and configuration 1 with both cameras moved
 into a random projective frame. Each bag holds, per frame, ``/left/camera_info`` and
@@ -33,7 +33,16 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from tri_node import bagio, scenes
+from tri_node.bag import (
+    CAMERA_INFO,
+    POINT_CLOUD2,
+    RELIABLE_QOS,
+    SENSOR_DATA_QOS,
+    BagError,
+    BagWriter,
+    messages,
+)
+from tri_node.data import scenes
 
 __all__ = [
     "BUNDLED",
@@ -242,7 +251,7 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
 
     Raises
     ------
-    tri_node.bagio.BagError
+    tri_node.bag.BagError
         If ``out`` exists (and not ``force``) or cannot be written.
     """
     out = Path(out)
@@ -257,11 +266,11 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
     }
     width, height = PAPER_IMAGE_SIZE
     projective = sim.scene.endswith("_projective")
-    with bagio.BagWriter(out, force=force, custom_data=custom) as bag:
-        bag.add_topic("/left/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
-        bag.add_topic("/right/camera_info", bagio.CAMERA_INFO, qos=[bagio.SENSOR_DATA_QOS])
-        bag.add_topic("/matches", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
-        bag.add_topic("/ground_truth/points", bagio.POINT_CLOUD2, qos=[bagio.RELIABLE_QOS])
+    with BagWriter(out, force=force, custom_data=custom) as bag:
+        bag.add_topic("/left/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        bag.add_topic("/right/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        bag.add_topic("/matches", POINT_CLOUD2, qos=[RELIABLE_QOS])
+        bag.add_topic("/ground_truth/points", POINT_CLOUD2, qos=[RELIABLE_QOS])
         for frame in frames:
             t = frame.stamp
             # In a projective frame the cameras have no meaningful K: leave it zero.
@@ -270,7 +279,7 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
                 ("/left/camera_info", frame.P0, frame.left_frame),
                 ("/right/camera_info", frame.P1, frame.right_frame),
             ):
-                info = bagio.camera_info(
+                info = messages.camera_info(
                     P, stamp=t, frame_id=frame_id, width=width, height=height, K=zero
                 )
                 bag.write(topic, t + LOG_DELAY_NS[topic], info)
@@ -279,7 +288,7 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
             bag.write(
                 "/matches",
                 t + LOG_DELAY_NS["/matches"],
-                bagio.matches(t, frame.left_frame, frame.x0, frame.x1, extra),
+                messages.matches(t, frame.left_frame, frame.x0, frame.x1, extra),
             )
             truth = np.zeros(frame.ids.shape[0], dtype=_GT_DTYPE)
             truth["x"], truth["y"], truth["z"] = frame.X.T
@@ -287,7 +296,7 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
             bag.write(
                 "/ground_truth/points",
                 t + LOG_DELAY_NS["/ground_truth/points"],
-                bagio.cloud(t, frame.left_frame, truth),
+                messages.cloud(t, frame.left_frame, truth),
             )
     return len(frames)
 
@@ -498,7 +507,7 @@ def main(argv: Sequence[str]) -> int:
     for sim, out in jobs:
         try:
             frames = write_bag(sim, out, force=args.force)
-        except bagio.BagError as err:
+        except BagError as err:
             print(f"tri_node simulate: {err}", file=sys.stderr)
             return 1
         print(f"wrote {out}: {sim.scene}, {frames} frames x {sim.points} points")

@@ -105,8 +105,8 @@ def _time_size(
     n: int, frames: int, calls: int, junk: NDArray[np.float64], method: str, seed: int
 ) -> FrameTiming:
     """Build ``frames`` frames of ``n`` matches and time the three variants on them."""
-    from tri_node import bagio
-    from tri_node.bench import make_scene
+    from tri_node.bag import messages
+    from tri_node.bench.core import make_scene
     from tri_node.pipeline import (
         Frame,
         FrameAssembler,
@@ -132,7 +132,7 @@ def _time_size(
         x0 = scene.x0 + rng.normal(0.0, 1.0, scene.x0.shape)
         x1 = scene.x1 + rng.normal(0.0, 1.0, scene.x1.shape)
         stamp = 1_000_000_000 + k
-        matches = read_frame_matches(stamp, bagio.matches(stamp, "left", x0, x1, extra))
+        matches = read_frame_matches(stamp, messages.matches(stamp, "left", x0, x1, extra))
         batch.extend(assembler.add_matches(stamp, matches, frame_id="left").frames)
 
     def frame_call(i: int) -> None:
@@ -187,7 +187,7 @@ def format_results(results: Sequence[FrameTiming], *, evict_mb: float, method: s
 
 def main(argv: Sequence[str]) -> int:
     """Run ``tri_node bench frame``; returns 0, or 2 for a usage error."""
-    from tri_node.bench import _positive, _size  # the argument types of ``bench core``
+    from tri_node.bench.core import _positive, _size  # the argument types of ``bench core``
 
     parser = argparse.ArgumentParser(
         prog="tri_node bench frame",

@@ -1,0 +1,1 @@
+"""Stereo feature matching: the OpenCV matcher and the ``feature_matcher_node``."""
