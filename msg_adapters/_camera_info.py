@@ -33,6 +33,20 @@ def projection_from_camera_info(msg: CameraInfoLike) -> npt.NDArray[np.float64]:
     CameraInfoError
         If ``p`` is missing or not numeric, does not hold 12 numbers, holds NaN or inf, is all
         zeros (an uncalibrated camera), or has rank < 3 (no camera has such a projection).
+
+    Examples
+    --------
+    The right camera of a rectified pair with focal length 500 px, principal point (320, 240) px
+    and a baseline of 1 m (``Tx = -fx * baseline``); any object with a field ``p`` will do:
+
+    >>> from types import SimpleNamespace
+    >>> from msg_adapters import projection_from_camera_info
+    >>> info = SimpleNamespace(p=[500.0, 0.0, 320.0, -500.0,
+    ...                           0.0, 500.0, 240.0, 0.0,
+    ...                           0.0, 0.0, 1.0, 0.0])
+    >>> P = projection_from_camera_info(info)
+    >>> P.shape, P[0].tolist()
+    ((3, 4), [500.0, 0.0, 320.0, -500.0])
     """
     try:
         raw = msg.p

@@ -42,6 +42,25 @@ def image_array(msg: Any) -> NDArray[Any]:
     ------
     ImageError
         For an unknown encoding or a ``data`` size that does not match ``step * height``.
+
+    Examples
+    --------
+    Two rows of three mono8 pixels, each row padded to ``step = 4`` bytes:
+
+    >>> from types import SimpleNamespace
+    >>> from msg_adapters import image_array
+    >>> msg = SimpleNamespace(encoding="mono8", height=2, width=3, step=4,
+    ...                       is_bigendian=False, data=bytes(range(8)))
+    >>> image = image_array(msg)
+    >>> image.shape, image.tolist()
+    ((2, 3), [[0, 1, 2], [4, 5, 6]])
+
+    A big-endian mono16 image comes back in native byte order:
+
+    >>> msg = SimpleNamespace(encoding="mono16", height=1, width=2, step=4,
+    ...                       is_bigendian=True, data=bytes([1, 0, 0, 2]))
+    >>> image_array(msg).tolist()
+    [[256, 2]]
     """
     encoding = str(msg.encoding)
     if encoding not in ENCODINGS:

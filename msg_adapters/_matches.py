@@ -51,6 +51,28 @@ class Matches:
         ``u0, v0, u1, v1`` as a read-only view on the message buffer (rows ``point_step``
         bytes apart) when the cloud stores them side by side in one native-order type, the
         usual layout; else None. ``x0`` and ``x1`` hold the same values as float64.
+
+    Examples
+    --------
+    Two matches with an ``id`` field, packed and read back:
+
+    >>> import numpy as np
+    >>> from rosbags.typesys import Stores, get_typestore
+    >>> from msg_adapters import create_matches, read_matches
+    >>> types = get_typestore(Stores.ROS2_JAZZY).types
+    >>> header = types["std_msgs/msg/Header"](
+    ...     stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="left")
+    >>> ids = np.array([(7,), (9,)], dtype=[("id", "u4")])
+    >>> msg = create_matches(header, [[320, 240], [445, 302.5]], [[220, 240], [320, 302.5]],
+    ...                      ids, msg_class=types["sensor_msgs/msg/PointCloud2"],
+    ...                      field_class=types["sensor_msgs/msg/PointField"])
+    >>> matches = read_matches(msg)
+    >>> matches
+    Matches(N=2, extra fields ['id'])
+    >>> matches.x1.tolist(), matches.extra["id"].tolist()
+    ([[220.0, 240.0], [320.0, 302.5]], [7, 9])
+    >>> matches.pixels.shape, str(matches.pixels.dtype)  # u0, v0, u1, v1 in the message
+    ((2, 4), 'float32')
     """
 
     __slots__ = ("_extra", "_pixels", "_x0", "_x1")
@@ -141,6 +163,23 @@ def read_matches(msg: PointCloud2Like, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
     MatchesError
         If the cloud is malformed (any `read_points` failure), its height is not 1, a
         coordinate field is missing, or one is not FLOAT32/FLOAT64 with count 1.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from rosbags.typesys import Stores, get_typestore
+    >>> from msg_adapters import create_matches, read_matches
+    >>> types = get_typestore(Stores.ROS2_JAZZY).types
+    >>> header = types["std_msgs/msg/Header"](
+    ...     stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="left")
+    >>> msg = create_matches(header, [[320, 240], [445, 302.5]], [[220, 240], [320, 302.5]],
+    ...                      msg_class=types["sensor_msgs/msg/PointCloud2"],
+    ...                      field_class=types["sensor_msgs/msg/PointField"])
+    >>> matches = read_matches(msg)
+    >>> matches.x0.shape, str(matches.x0.dtype)
+    ((2, 2), 'float64')
+    >>> matches.x0.tolist()
+    [[320.0, 240.0], [445.0, 302.5]]
     """
     try:
         cloud = read_points(msg, max_bytes=max_bytes)
@@ -274,6 +313,24 @@ def create_matches(
         If ``x0``/``x1`` are not real (N, 2) arrays of equal N, ``dtype`` is not float32 or
         float64, ``extra`` is not a structured (N,) array, reuses a coordinate name, or has a
         field dtype PointField cannot carry.
+
+    Examples
+    --------
+    Two matches, pixel ``(u, v)`` in the left image and in the right one:
+
+    >>> import numpy as np
+    >>> from rosbags.typesys import Stores, get_typestore
+    >>> from msg_adapters import create_matches
+    >>> types = get_typestore(Stores.ROS2_JAZZY).types
+    >>> header = types["std_msgs/msg/Header"](
+    ...     stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="left")
+    >>> msg = create_matches(header, [[320, 240], [445, 302.5]], [[220, 240], [320, 302.5]],
+    ...                      msg_class=types["sensor_msgs/msg/PointCloud2"],
+    ...                      field_class=types["sensor_msgs/msg/PointField"])
+    >>> msg.height, msg.width, [field.name for field in msg.fields]
+    (1, 2, ['u0', 'v0', 'u1', 'v1'])
+    >>> msg.point_step  # four float32 coordinates
+    16
     """
     try:
         coord_dtype = np.dtype(dtype)

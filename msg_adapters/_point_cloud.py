@@ -110,7 +110,19 @@ def _attr(obj: object, name: str, owner: str) -> Any:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class CloudField:
-    """One ``sensor_msgs/PointField`` as ``parse_cloud`` reads it (immutable)."""
+    """One ``sensor_msgs/PointField`` as ``parse_cloud`` reads it (immutable).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msg_adapters import CloudField, SerializedCloud, parse_cloud
+    >>> points = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    >>> view = parse_cloud(SerializedCloud.from_points(0, "left", points).data)
+    >>> view.fields[2]
+    PointField(name='z', offset=8, datatype=7, count=1)
+    >>> view.fields[2] == CloudField(name="z", offset=8, datatype=7, count=1)
+    True
+    """
 
     name: str
     offset: int
@@ -282,6 +294,29 @@ def read_points(
         ``row_step < width * point_step``, a ``data`` length other than ``row_step * height``,
         ``height == 0`` with ``width > 0`` (or ``width == 0`` with ``height > 1``), or a cloud
         larger than ``max_bytes``.
+
+    Examples
+    --------
+    A two-point cloud packed with rosbags' message classes, read back:
+
+    >>> import numpy as np
+    >>> from rosbags.typesys import Stores, get_typestore
+    >>> from msg_adapters import create_cloud, read_points
+    >>> types = get_typestore(Stores.ROS2_JAZZY).types
+    >>> header = types["std_msgs/msg/Header"](
+    ...     stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="left")
+    >>> xyz = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    >>> xyz["z"] = [5.0, 4.0]
+    >>> msg = create_cloud(header, xyz, msg_class=types["sensor_msgs/msg/PointCloud2"],
+    ...                    field_class=types["sensor_msgs/msg/PointField"])
+    >>> points = read_points(msg)
+    >>> points.shape, points.dtype.names, points["z"].tolist()
+    ((2,), ('x', 'y', 'z'), [5.0, 4.0])
+
+    The records are a read-only view on ``msg.data``; copy them to modify them:
+
+    >>> points.flags.writeable, points.copy().flags.writeable
+    (False, True)
     """
     if isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes <= 0:
         raise PointCloudError(f"max_bytes must be a positive integer, got {max_bytes!r}")
@@ -354,7 +389,7 @@ _is_rosbags_type: Final = functools.lru_cache(maxsize=64)(_rosbags_like)
 
 
 @functools.lru_cache(maxsize=64)
-def _native_layout(
+def native_layout(
     dtype: np.dtype[np.void],
 ) -> tuple[np.dtype[np.void], tuple[tuple[str, int, int, int], ...]]:
     """Return the native-order twin of ``dtype`` and its (name, offset, code, count) fields.
@@ -393,7 +428,7 @@ def has_nan(
 ) -> bool:
     """Tell whether a float field (FLOAT32, FLOAT64) of ``points`` holds a NaN.
 
-    ``layout`` is the (name, offset, code, count) of each field, as :func:`_native_layout`
+    ``layout`` is the (name, offset, code, count) of each field, as :func:`native_layout`
     gives it.
     """
     return any(np.isnan(points[name]).any() for name, _, code, _ in layout if code in (7, 8))
@@ -437,7 +472,7 @@ def pack_cloud(
             f"match msg_class {getattr(msg_class, '__name__', msg_class)!r} (rosbags and rclpy "
             "messages cannot be mixed)"
         )
-    native_dtype, layout = _native_layout(points.dtype)
+    native_dtype, layout = native_layout(points.dtype)
     if points.dtype == native_dtype and points.flags.c_contiguous:
         packed = points
     else:
@@ -531,6 +566,33 @@ def create_cloud(
         If ``points`` is not a 1-D or non-empty 2-D structured array, a field has a dtype PointField
         cannot carry, the two classes come from different libraries, or the message
         constructor rejects a value (e.g. a header of the other flavour).
+
+    Examples
+    --------
+    Two points with rosbags' message classes (rclpy's ``sensor_msgs.msg.PointCloud2`` and
+    ``PointField`` are used the same way):
+
+    >>> import numpy as np
+    >>> from rosbags.typesys import Stores, get_typestore
+    >>> from msg_adapters import create_cloud
+    >>> types = get_typestore(Stores.ROS2_JAZZY).types
+    >>> header = types["std_msgs/msg/Header"](
+    ...     stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="left")
+    >>> points = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    >>> points["z"] = [5.0, 4.0]
+    >>> msg = create_cloud(header, points, msg_class=types["sensor_msgs/msg/PointCloud2"],
+    ...                    field_class=types["sensor_msgs/msg/PointField"])
+    >>> msg.height, msg.width, msg.point_step, msg.row_step, msg.is_dense
+    (1, 2, 12, 24, True)
+    >>> [(field.name, field.offset, field.datatype) for field in msg.fields]
+    [('x', 0, 7), ('y', 4, 7), ('z', 8, 7)]
+
+    A NaN in a float field makes the cloud not dense:
+
+    >>> points["x"][0] = np.nan
+    >>> create_cloud(header, points, msg_class=types["sensor_msgs/msg/PointCloud2"],
+    ...              field_class=types["sensor_msgs/msg/PointField"]).is_dense
+    False
     """
     return pack_cloud(
         header,

@@ -15,7 +15,24 @@ __all__ = ["CameraInfoLike", "PointCloud2Like", "PointFieldLike"]
 
 
 class PointFieldLike(Protocol):
-    """A ``sensor_msgs/PointField``: one named channel of a point."""
+    """A ``sensor_msgs/PointField``: one named channel of a point.
+
+    Examples
+    --------
+    Any object with these four attributes describes a field; here three FLOAT32 (code 7)
+    coordinates in one field:
+
+    >>> from types import SimpleNamespace
+    >>> import numpy as np
+    >>> from msg_adapters import read_points
+    >>> xyz = SimpleNamespace(name="xyz", offset=0, datatype=7, count=3)
+    >>> cloud = SimpleNamespace(header=None, height=1, width=1, fields=[xyz],
+    ...                         is_bigendian=False, point_step=12, row_step=12,
+    ...                         data=np.array([0.0, 0.0, 5.0], dtype="<f4").tobytes(),
+    ...                         is_dense=True)
+    >>> read_points(cloud)["xyz"].tolist()
+    [[0.0, 0.0, 5.0]]
+    """
 
     @property
     def name(self) -> str:
@@ -39,6 +56,21 @@ class PointCloud2Like(Protocol):
 
     ``data`` is whatever the flavour stores: ``array.array('B')`` for rclpy, a ``np.uint8``
     array for rosbags, or any other object exposing the buffer protocol.
+
+    Examples
+    --------
+    Besides the rclpy and rosbags messages, any object with these attributes will do, such as
+    a hand-made cloud of two little-endian FLOAT32 values:
+
+    >>> from types import SimpleNamespace
+    >>> import numpy as np
+    >>> from msg_adapters import read_points
+    >>> x = SimpleNamespace(name="x", offset=0, datatype=7, count=1)
+    >>> cloud = SimpleNamespace(header=None, height=1, width=2, fields=[x], is_bigendian=False,
+    ...                         point_step=4, row_step=8,
+    ...                         data=np.array([1.5, 2.5], dtype="<f4").tobytes(), is_dense=True)
+    >>> read_points(cloud)["x"].tolist()
+    [1.5, 2.5]
     """
 
     @property
@@ -79,7 +111,18 @@ class PointCloud2Like(Protocol):
 
 
 class CameraInfoLike(Protocol):
-    """A ``sensor_msgs/CameraInfo``; only the projection matrix ``p`` is read."""
+    """A ``sensor_msgs/CameraInfo``; only the projection matrix ``p`` is read.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace
+    >>> from msg_adapters import projection_from_camera_info
+    >>> info = SimpleNamespace(p=[1.0, 0.0, 0.0, 0.0,
+    ...                           0.0, 1.0, 0.0, 0.0,
+    ...                           0.0, 0.0, 1.0, 0.0])
+    >>> projection_from_camera_info(info).shape
+    (3, 4)
+    """
 
     @property
     def p(self) -> object:

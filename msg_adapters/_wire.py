@@ -20,7 +20,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from msg_adapters._point_cloud import CloudField, _native_layout, has_nan
+from msg_adapters._point_cloud import CloudField, has_nan, native_layout
 from msg_adapters.errors import PointCloudError
 
 __all__ = ["CloudField", "CloudView", "SerializedCloud", "parse_cloud"]
@@ -56,7 +56,7 @@ def _layout(
     The sequence starts at a 4-aligned position (after ``width``), so its bytes do not depend
     on where it lies. Gaps are bytes of a record that no field covers (they are zeroed).
     """
-    native, fields = _native_layout(dtype)
+    native, fields = native_layout(dtype)
     parts = [_U32.pack(len(fields))]
     size = 4
     covered = np.zeros(native.itemsize, dtype=bool)
@@ -123,6 +123,23 @@ class SerializedCloud:
     PointCloudError
         If the dtype has a field PointField cannot carry, the shape is not (N,) or a non-empty
         (H, W), ``frame_id`` or a field name holds a NUL, or the message would exceed 4 GiB.
+
+    Examples
+    --------
+    Two points written straight into the message, then read back from its bytes:
+
+    >>> import numpy as np
+    >>> from msg_adapters import SerializedCloud, parse_cloud, read_points
+    >>> dtype = np.dtype([("x", "f4"), ("y", "f4"), ("z", "f4")])
+    >>> cloud = SerializedCloud(1_500_000_000, "left", dtype, 2)  # stamp 1.5 s, 2 points
+    >>> cloud.points["x"] = cloud.points["y"] = 0.0
+    >>> cloud.points["z"] = [5.0, 4.0]
+    >>> payload = bytes(cloud.data)  # what Publisher.publish or a bag writer takes
+    >>> view = parse_cloud(payload)
+    >>> view.header.stamp.sec, view.header.stamp.nanosec, view.width
+    (1, 500000000, 2)
+    >>> read_points(view)["z"].tolist()
+    [5.0, 4.0]
     """
 
     __slots__ = ("_dense_at", "data", "points")
@@ -206,6 +223,27 @@ class SerializedCloud:
         PointCloudError
             As for the constructor, or if ``points`` is not a structured array of 1 or 2
             dimensions.
+
+        Examples
+        --------
+        The bytes are those rosbags serialises for the same message:
+
+        >>> import numpy as np
+        >>> from rosbags.typesys import Stores, get_typestore
+        >>> from msg_adapters import SerializedCloud, create_cloud
+        >>> points = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+        >>> points["z"] = [5.0, 4.0]
+        >>> cloud = SerializedCloud.from_points(1_000_000_000, "left", points)
+        >>> cloud.is_dense, cloud.points["z"].tolist()
+        (True, [5.0, 4.0])
+        >>> store = get_typestore(Stores.ROS2_JAZZY)
+        >>> header = store.types["std_msgs/msg/Header"](
+        ...     stamp=store.types["builtin_interfaces/msg/Time"](sec=1, nanosec=0),
+        ...     frame_id="left")
+        >>> msg = create_cloud(header, points, msg_class=store.types["sensor_msgs/msg/PointCloud2"],
+        ...                    field_class=store.types["sensor_msgs/msg/PointField"])
+        >>> bytes(cloud.data) == bytes(store.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+        True
         """
         if not isinstance(points, np.ndarray) or points.dtype.names is None:
             raise PointCloudError(
@@ -221,7 +259,7 @@ class SerializedCloud:
         else:
             cloud.points[...] = points
         if is_dense is None:
-            is_dense = not has_nan(cloud.points, _native_layout(points.dtype)[1])
+            is_dense = not has_nan(cloud.points, native_layout(points.dtype)[1])
         cloud.is_dense = is_dense
         return cloud
 
@@ -268,6 +306,18 @@ class CloudView:
     ``row_step``, ``data``, ``is_dense``), so ``read_points`` and ``read_matches`` take it as
     they take an rclpy message; ``data`` is a read-only ``memoryview`` of the serialised bytes
     (no copy), which stay alive as long as the view does.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msg_adapters import SerializedCloud, parse_cloud
+    >>> points = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    >>> view = parse_cloud(SerializedCloud.from_points(1_000_000_000, "left", points).data)
+    >>> view
+    CloudView(header=Header(stamp=Time(sec=1, nanosec=0), frame_id='left'), height=1, width=2,
+              fields=[x, y, z], point_step=12, 24 bytes of points)
+    >>> view.header.frame_id, view.row_step, view.data.readonly
+    ('left', 24, True)
     """
 
     __slots__ = (
@@ -284,6 +334,7 @@ class CloudView:
 
     def __init__(
         self,
+        *,
         header: _Header,
         height: int,
         width: int,
@@ -387,6 +438,26 @@ def parse_cloud(data: bytes | bytearray | memoryview | npt.NDArray[np.uint8]) ->
         hold a malformed string, or go on for more than 3 bytes (padding) after the message.
         The layout itself (field types, sizes) is checked by ``read_points``, as for any
         message.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from msg_adapters import SerializedCloud, parse_cloud, read_points
+    >>> points = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    >>> points["z"] = [5.0, 4.0]
+    >>> payload = bytes(SerializedCloud.from_points(1_000_000_000, "left", points).data)
+    >>> view = parse_cloud(payload)
+    >>> view.header.frame_id, view.width, [field.name for field in view.fields]
+    ('left', 2, ['x', 'y', 'z'])
+    >>> read_points(view)["z"].tolist()  # a view on ``payload``, not a copy
+    [5.0, 4.0]
+
+    Anything but plain CDR is refused:
+
+    >>> parse_cloud(bytes([0, 7]) + payload[2:])
+    Traceback (most recent call last):
+        ...
+    msg_adapters.errors.PointCloudError: not a plain CDR message (encapsulation 00 07 00 00; ...
     """
     try:
         view = memoryview(data)  # type: ignore[arg-type]  # an ndarray is a buffer
@@ -478,5 +549,13 @@ def parse_cloud(data: bytes | bytearray | memoryview | npt.NDArray[np.uint8]) ->
         )
     header = _Header(_Stamp(sec, nanosec), frame_id)
     return CloudView(
-        header, height, width, fields, is_bigendian, point_step, row_step, points, is_dense
+        header=header,
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=is_bigendian,
+        point_step=point_step,
+        row_step=row_step,
+        data=points,
+        is_dense=is_dense,
     )

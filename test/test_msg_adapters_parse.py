@@ -197,9 +197,15 @@ def test_the_layout_of_parsed_fields_is_reused_only_for_the_same_layout() -> Non
     assert read_points(views[0]).dtype == a.dtype
     # The same fields tuple with another point_step or byte order is another layout.
     v = views[0]
-    wider = CloudView(v.header, 1, 2, v.fields, False, 12, 24, memoryview(bytes(24)), True)
+    wider = CloudView(
+        header=v.header, height=1, width=2, fields=v.fields, is_bigendian=False,
+        point_step=12, row_step=24, data=memoryview(bytes(24)), is_dense=True,
+    )
     assert read_points(wider).dtype.itemsize == 12
-    big = CloudView(v.header, 1, 2, v.fields, True, 8, 16, memoryview(bytes(16)), True)
+    big = CloudView(
+        header=v.header, height=1, width=2, fields=v.fields, is_bigendian=True,
+        point_step=8, row_step=16, data=memoryview(bytes(16)), is_dense=True,
+    )
     assert read_points(big).dtype["x"].byteorder == ">"
     assert read_points(v).dtype == a.dtype
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -9,10 +9,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _accel, _linear
-from ._fundamental import BASELINE_TOL, _fundamental_raw
+from ._fundamental import BASELINE_TOL, fundamental_raw
 from ._lindstrom import lindstrom_columns
 from ._polynomial import Cost, conditioned_epipoles, correct_columns, prepare_fundamental
-from ._result import Triangulation, _camera_facts, build_result, build_two_view
+from ._result import Triangulation, build_result, build_two_view, camera_facts
 from ._validate import as_camera, as_point_pair
 
 Array = NDArray[np.float64]
@@ -226,7 +226,7 @@ def _pair(P0: bytes, P1: bytes) -> tuple[Array | None, Array]:
     Cached, so that a node triangulating frame after frame of a fixed rig does this once.
     """
     cameras = np.frombuffer(P0 + P1).reshape(2, 3, 4)
-    F_raw = _fundamental_raw(cameras[0], cameras[1])
+    F_raw = fundamental_raw(cameras[0], cameras[1])
     if not np.linalg.norm(F_raw) > BASELINE_TOL:
         return None, cameras
     F = prepare_fundamental(F_raw)
@@ -336,7 +336,7 @@ def _records_arguments(
     if u.shape != v.shape or u.ndim != 2 or u.shape[1] != 2:
         return None
     e0, e1 = conditioned_epipoles(F, u[:, 0], u[:, 1], v[:, 0], v[:, 1])
-    facts = _camera_facts(cameras.tobytes(), 2)
+    facts = camera_facts(cameras.tobytes(), 2)
     return F, e0, e1, cameras[0], cameras[1], facts.packed, u, v
 
 
@@ -402,6 +402,33 @@ def triangulate(
     -----
     Cameras that share their centre (zero baseline, pure rotation) give no depth: every row is
     returned invalid.
+
+    Examples
+    --------
+    Two cameras 1 m apart (focal length 500 px) see the points (0, 0, 5) and (1, 0.5, 4) m:
+
+    >>> import numpy as np
+    >>> from tri_node.triangulation import triangulate
+    >>> K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    >>> P0 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])  # camera 0 at the origin
+    >>> P1 = K @ np.hstack([np.eye(3), [[-1.0], [0.0], [0.0]]])  # camera 1 at x = 1 m
+    >>> x0 = [[320.0, 240.0], [445.0, 302.5]]
+    >>> x1 = [[220.0, 240.0], [320.0, 302.5]]
+    >>> result = triangulate(P0, P1, x0, x1)
+    >>> result.points.shape, result.valid.tolist(), result.in_front.tolist()
+    ((2, 3), [True, True], [True, True])
+    >>> bool(np.allclose(result.points, [[0.0, 0.0, 5.0], [1.0, 0.5, 4.0]]))
+    True
+
+    With noise the optimal point reprojects as close as the epipolar geometry allows: a match
+    one pixel off its epipolar line leaves half a pixel in each image.
+
+    >>> noisy = triangulate(P0, P1, [[320.0, 240.0]], [[220.0, 241.0]])
+    >>> print(f"{noisy.reprojection_error[0]:.3f} px, depth {noisy.points[0, 2]:.3f} m")
+    0.500 px, depth 5.000 m
+    >>> linear = triangulate(P0, P1, [[320.0, 240.0]], [[220.0, 241.0]], method="linear_ls")
+    >>> bool(linear.reprojection_error[0] >= noisy.reprojection_error[0])
+    True
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")

@@ -33,7 +33,7 @@ def camera_centre(P: NDArray[np.float64]) -> NDArray[np.float64]:
     return centre
 
 
-def _fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray[np.float64]:
+def fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray[np.float64]:
     """F with ``x1^T F x0 = 0`` from 4x4 determinants of the unit-norm cameras; not normalised."""
     A = P0 / np.abs(P0).max()  # max-abs first: norms of tiny or huge entries under/overflow
     B = P1 / np.abs(P1).max()
@@ -85,10 +85,33 @@ def fundamental_from_projections(P0: ArrayLike, P1: ArrayLike) -> NDArray[np.flo
     -----
     Each entry is a 4x4 determinant of two rows of each camera (Hartley & Zisserman, eq. 17.3),
     which needs neither a pseudo-inverse nor a finite camera centre.
+
+    Examples
+    --------
+    Two cameras one unit apart along x (normalised image coordinates): the epipolar lines are
+    the rows ``v = const``.
+
+    >>> import numpy as np
+    >>> from tri_node.triangulation import fundamental_from_projections
+    >>> P0 = np.hstack([np.eye(3), np.zeros((3, 1))])  # camera 0 at the origin
+    >>> P1 = np.hstack([np.eye(3), [[-1.0], [0.0], [0.0]]])  # camera 1 at x = 1
+    >>> F = fundamental_from_projections(P0, P1)
+    >>> F.shape, bool(np.allclose(F * np.sqrt(2), [[0, 0, 0], [0, 0, 1], [0, -1, 0]]))
+    ((3, 3), True)
+    >>> X = np.array([0.2, -0.1, 5.0, 1.0])  # a point 5 units in front of the cameras
+    >>> bool(abs((P1 @ X) @ F @ (P0 @ X)) < 1e-12)
+    True
+
+    Cameras with one centre have no fundamental matrix:
+
+    >>> fundamental_from_projections(P0, P0)
+    Traceback (most recent call last):
+        ...
+    ValueError: P0 and P1 share their camera centre (zero baseline or pure rotation): ...
     """
     A = as_camera(P0, "P0")
     B = as_camera(P1, "P1")
-    F = _fundamental_raw(A, B)
+    F = fundamental_raw(A, B)
     if np.linalg.norm(F) <= BASELINE_TOL:
         raise ValueError(
             "P0 and P1 share their camera centre (zero baseline or pure rotation): "

@@ -98,6 +98,27 @@ def triangulate_views(
     ValueError
         If ``Ps`` is not (V, 3, 4) with V >= 2, a camera is not finite or has rank < 3, ``xs``
         is not (V, N, 2) for the same V, or ``method`` is unknown.
+
+    Examples
+    --------
+    Three cameras 1 m apart along x see the points (0, 0, 5) and (1, 0.5, 4) m; the third
+    camera missed the second point, and the third point was seen by one camera only:
+
+    >>> import numpy as np
+    >>> from tri_node.triangulation import triangulate_views
+    >>> K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    >>> Ps = [K @ np.hstack([np.eye(3), [[-x], [0.0], [0.0]]]) for x in (0.0, 1.0, 2.0)]
+    >>> nan = np.nan
+    >>> xs = [[[320.0, 240.0], [445.0, 302.5], [300.0, 200.0]],
+    ...       [[220.0, 240.0], [320.0, 302.5], [nan, nan]],
+    ...       [[120.0, 240.0], [nan, nan], [nan, nan]]]
+    >>> result = triangulate_views(Ps, xs)
+    >>> result.valid.tolist()
+    [True, True, False]
+    >>> bool(np.allclose(result.points[:2], [[0.0, 0.0, 5.0], [1.0, 0.5, 4.0]]))
+    True
+    >>> result.reprojection_error[:2].round(6).tolist()
+    [0.0, 0.0]
     """
     if method not in VIEW_METHODS:
         raise ValueError(f"method must be one of {VIEW_METHODS}, got {method!r}")

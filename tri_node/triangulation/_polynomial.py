@@ -124,6 +124,21 @@ def correct_matches(
     ------
     ValueError
         On wrong shapes, non-finite F, F not of rank 2, or an unknown ``cost``.
+
+    Examples
+    --------
+    In a rectified pair corresponding points share their row ``v``; a match one pixel off is
+    split evenly between the two images:
+
+    >>> import numpy as np
+    >>> from tri_node.triangulation import correct_matches, fundamental_from_projections
+    >>> K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    >>> P0 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    >>> P1 = K @ np.hstack([np.eye(3), [[-1.0], [0.0], [0.0]]])  # 1 m to the right
+    >>> F = fundamental_from_projections(P0, P1)
+    >>> x0_hat, x1_hat = correct_matches(F, [[321.0, 240.0]], [[220.0, 241.0]])
+    >>> x0_hat.round(6).tolist(), x1_hat.round(6).tolist()
+    ([[321.0, 240.5]], [[220.0, 240.5]])
     """
     if cost not in ("l2", "l1"):
         raise ValueError(f"cost must be 'l2' or 'l1', got {cost!r}")
@@ -293,7 +308,9 @@ def correct_columns(
     # Both points on their epipoles: the point is anywhere on the baseline, no optimum to take.
     usable = finite & ~(at0 & at1)
     if usable.all() and not swap.any():
-        out = _solve(F, e0, e1, u0, v0, u1, v1, ex0, ey0, rho0, cost)
+        out = _solve(
+            F, e0, e1, uA=u0, vA=v0, uB=u1, vB=v1, exA=ex0, eyA=ey0, rhoA=rho0, cost=cost
+        )
         return out[0], out[1], out[2], out[3], usable, out[4]
     n = u0.shape[0]
     cols = [np.full(n, np.nan) for _ in range(4)]
@@ -304,12 +321,32 @@ def correct_columns(
         idx = np.flatnonzero(rows)
         if flip:
             ua, va, ub, vb, cert = _solve(
-                F.T, e1, e0, u1[idx], v1[idx], u0[idx], v0[idx], ex1[idx], ey1[idx], rho1[idx], cost
+                F.T,
+                e1,
+                e0,
+                uA=u1[idx],
+                vA=v1[idx],
+                uB=u0[idx],
+                vB=v0[idx],
+                exA=ex1[idx],
+                eyA=ey1[idx],
+                rhoA=rho1[idx],
+                cost=cost,
             )
             parts = (ub, vb, ua, va)
         else:
             ua, va, ub, vb, cert = _solve(
-                F, e0, e1, u0[idx], v0[idx], u1[idx], v1[idx], ex0[idx], ey0[idx], rho0[idx], cost
+                F,
+                e0,
+                e1,
+                uA=u0[idx],
+                vA=v0[idx],
+                uB=u1[idx],
+                vB=v1[idx],
+                exA=ex0[idx],
+                eyA=ey0[idx],
+                rhoA=rho0[idx],
+                cost=cost,
             )
             parts = (ua, va, ub, vb)
         for col, part in zip(cols, parts, strict=True):
@@ -322,6 +359,7 @@ def _solve(
     F: Array,
     eA: Array,
     eB: Array,
+    *,
     uA: Array,
     vA: Array,
     uB: Array,

@@ -40,6 +40,26 @@ class Triangulation:
         pair of cameras).
     observations : ndarray, shape (V, N, 2)
         The measured pixels (NaN where a view did not observe the point).
+
+    Examples
+    --------
+    The result of :func:`~tri_node.triangulation.triangulate` for a point at (0, 0, 5) m seen
+    by two cameras 1 m apart, with 0.5 px image noise:
+
+    >>> import numpy as np
+    >>> from tri_node.triangulation import triangulate
+    >>> K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    >>> P0 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    >>> P1 = K @ np.hstack([np.eye(3), [[-1.0], [0.0], [0.0]]])
+    >>> result = triangulate(P0, P1, [[320.0, 240.0]], [[220.0, 240.0]], sigma_px=0.5)
+    >>> len(result), result.points_h.shape, result.points.shape, result.covariance.shape
+    (1, (1, 4), (1, 3), (1, 3, 3))
+    >>> result.valid.tolist(), result.in_front.tolist(), result.converged.tolist()
+    ([True], [True], [True])
+    >>> print(f"depth {result.points[0, 2]:.3f} m, parallax {result.parallax_deg[0]:.2f} deg")
+    depth 5.000 m, parallax 11.31 deg
+    >>> print(f"depth standard deviation {np.sqrt(result.covariance[0, 2, 2]):.4f} m")
+    depth standard deviation 0.0354 m
     """
 
     points_h: NDArray[np.float64]
@@ -100,7 +120,7 @@ class Triangulation:
         cameras in any frame; there it tells on which side of each camera's principal plane the
         point lies relative to the frame's plane at infinity.
         """
-        facts = _camera_facts(self.cameras.tobytes(), self.cameras.shape[0])
+        facts = camera_facts(self.cameras.tobytes(), self.cameras.shape[0])
         depth = facts.det_sign[:, None] * self._projections[..., 2] * self.points_h[:, 3][None, :]
         # A point on a camera's principal plane (its centre included) has depth 0 up to
         # rounding: it is not in front. points_h has unit norm, so the scale is |P row 3|.
@@ -116,7 +136,7 @@ class Triangulation:
         Rays run from each finite camera centre that observed the point to the point; NaN where
         a camera centre is at infinity, the point is invalid, or fewer than two views saw it.
         """
-        centres = _camera_facts(self.cameras.tobytes(), self.cameras.shape[0]).centres
+        centres = camera_facts(self.cameras.tobytes(), self.cameras.shape[0]).centres
         if np.any(np.abs(centres[:, 3]) <= INFINITY_TOL):
             return np.full(len(self), np.nan)
         c = centres[:, :3] / centres[:, 3:]
@@ -136,7 +156,7 @@ class Triangulation:
 
 
 @dataclass(frozen=True)
-class _CameraFacts:
+class CameraFacts:
     """What the derived fields need from the cameras alone, each of length V."""
 
     det_sign: NDArray[np.float64]
@@ -147,12 +167,12 @@ class _CameraFacts:
 
 
 @lru_cache(maxsize=64)
-def _camera_facts(cameras: bytes, views: int) -> _CameraFacts:
+def camera_facts(cameras: bytes, views: int) -> CameraFacts:
     """Sign of det M, |P row 3| and the homogeneous centre of each camera (cached per rig)."""
     Ps = np.frombuffer(cameras).reshape(views, 3, 4)
     det_sign = np.sign(np.linalg.det(Ps[:, :, :3]))
     row3_norm = np.linalg.norm(Ps[:, 2, :], axis=1)
-    facts = _CameraFacts(
+    facts = CameraFacts(
         det_sign=det_sign,
         row3_norm=row3_norm,
         centres=np.array([camera_centre(P) for P in Ps]),
@@ -309,7 +329,7 @@ def build_two_view(
         return build_result(
             cameras, observations, points_h, ok=ok, converged=converged, sigma_px=sigma_px
         )
-    facts = _camera_facts(cameras.tobytes(), 2)
+    facts = camera_facts(cameras.tobytes(), 2)
     unit, valid, points, error, in_front = _accel.finish(
         cameras[0], cameras[1], facts.packed, observations[0], observations[1], points_h, ok,
         overwrite=True,
