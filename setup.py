@@ -37,15 +37,16 @@ setup(
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py", root_dir=HERE))),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml", root_dir=HERE))),
     ],
-    # The compiled kernels of the core (tri_node/triangulation/_kernel.c). optional=True: without
-    # a C compiler the package still installs and the core runs its numpy code, which the kernel
-    # reproduces bit for bit. -ffp-contract=off keeps the compiler from fusing a * b + c, which
-    # numpy never does; -fno-math-errno / -fno-trapping-math only let sqrt inline and selects
-    # vectorise: nothing here changes an IEEE result (no -ffast-math).
+    # The compiled kernels of the core (the C files of tri_node/triangulation/kernel/, one module).
+    # optional=True: without a C compiler the package still installs and the core runs its numpy
+    # code, which the kernel reproduces bit for bit. -ffp-contract=off keeps the compiler from
+    # fusing a * b + c, which numpy never does; -fno-math-errno / -fno-trapping-math only let
+    # sqrt inline and selects vectorise: nothing here changes an IEEE result (no -ffast-math).
     ext_modules=[
         Extension(
             "tri_node.triangulation._kernel",
-            ["tri_node/triangulation/_kernel.c"],
+            sorted(glob("tri_node/triangulation/kernel/*.c", root_dir=HERE)),
+            depends=sorted(glob("tri_node/triangulation/kernel/*.h", root_dir=HERE)),
             extra_compile_args=[
                 "-O3",
                 "-std=c99",

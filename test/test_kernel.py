@@ -1,4 +1,4 @@
-"""The compiled kernels (``tri_node/triangulation/_kernel.c``) against the numpy code they replace.
+"""The compiled kernels (``tri_node/triangulation/kernel/``) against the numpy code they replace.
 
 The kernel claims more than closeness: on every row it finishes it performs numpy's IEEE
 operations in numpy's order, so ``points_h``, ``points``, ``valid``, ``in_front`` and the
@@ -43,8 +43,8 @@ pytestmark = pytest.mark.skipif(
 
 
 def test_the_kernel_is_built_and_enabled() -> None:
-    # The install (.ci/bootstrap, colcon) builds it; without it the targets of issue 6 are out
-    # of reach, so its absence must not pass silently.
+    # The install (.ci/bootstrap, colcon) builds it; without it the core runs at numpy's speed,
+    # so its absence must not pass silently.
     assert _accel.built(), "tri_node.triangulation._kernel was not built (no C compiler?)"
     assert _accel.enabled()
 
@@ -160,13 +160,18 @@ def _hard_rows() -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
 
 #: setup.py's compile flags for the kernel (checked against setup.py below).
 _KERNEL_FLAGS = ("-O3", "-std=c99", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math")
-_KERNEL_SOURCE = Path(__file__).resolve().parent.parent / "tri_node/triangulation/_kernel.c"
+_ROOT = Path(__file__).resolve().parent.parent
+#: The kernel's sources: its C files and the folder of their shared header.
+_KERNEL_DIR = _ROOT / "tri_node/triangulation/kernel"
+_KERNEL_SOURCES = sorted(_KERNEL_DIR.glob("*.c"))
 
 
-def test_the_variant_builds_use_setup_py_s_flags() -> None:
-    setup = (_KERNEL_SOURCE.parent.parent.parent / "setup.py").read_text()
+def test_the_variant_builds_use_setup_py_s_flags_and_sources() -> None:
+    setup = (_ROOT / "setup.py").read_text()
     for flag in _KERNEL_FLAGS:
         assert f'"{flag}"' in setup, flag
+    assert '"tri_node/triangulation/kernel/*.c"' in setup
+    assert _KERNEL_SOURCES and (_KERNEL_DIR / "kernel.h").is_file()
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +190,8 @@ def kernel_variants(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Modul
         path = directory / f"{march}{suffix}"
         subprocess.run(
             [compiler, "-shared", "-fPIC", *_KERNEL_FLAGS, "-pthread", f"-march={march}",
-             "-DTRI_NODE_NO_CLONES", f"-I{include}", str(_KERNEL_SOURCE), "-o", str(path)],
+             "-DTRI_NODE_NO_CLONES", f"-I{include}", f"-I{_KERNEL_DIR}",
+             *map(str, _KERNEL_SOURCES), "-o", str(path)],
             check=True,
             capture_output=True,
             timeout=300,
@@ -759,71 +765,3 @@ def test_sample_median_is_the_pipelines_numpy_median_bit_for_bit() -> None:
         got = _accel.sample_median(values, MEDIAN_SAMPLE)
         assert (math.isnan(got) and math.isnan(expected)) or got == expected, (n, got, expected)
         assert math.isnan(expected) or np.float64(got).tobytes() == np.float64(expected).tobytes()
-
-
-def _median_parts_cases() -> Iterator[tuple[str, list[NDArray[np.float32]]]]:
-    rng = np.random.default_rng(31)
-
-    def split(values: NDArray[np.float32], sizes: Iterator[int]) -> list[NDArray[np.float32]]:
-        parts, start = [], 0
-        for size in sizes:
-            parts.append(np.ascontiguousarray(values[start : start + size]))
-            start += size
-        parts.append(np.ascontiguousarray(values[start:]))
-        return parts
-
-    yield "empty", []
-    yield "empty parts", [np.zeros(0, np.float32)] * 3
-    yield "one value", [np.array([2.5], np.float32)]
-    one, none, four = (np.array(v, np.float32) for v in ([1.0], [], [4.0]))
-    yield "two values", [one, none, four]
-    for m in (3, 4, 17, 1000, 70_001, 300_000):
-        values = (rng.random(m) * 3).astype(np.float32)
-        yield f"uniform {m}", split(values, iter(rng.integers(0, 5000, 400)))
-    values = rng.lognormal(0, 2, 200_000).astype(np.float32)
-    values[::7] *= -1.0
-    values[::11] = np.inf
-    values[5::13] = -np.inf
-    yield "signs and infinities", split(values, iter([1] * 50 + [3000] * 200))
-    yield "all equal", split(np.full(150_001, 0.75, np.float32), iter([7000] * 30))
-    ties = rng.integers(0, 4, 250_000).astype(np.float32)  # a quarter of the values at the median
-    yield "many ties", split(ties, iter([999] * 300))
-    # The values the sample sees (every step-th of the concatenation) are all far from the
-    # middle: the bracket misses and everything is collected.
-    fooled = np.zeros(200_000, np.float32)
-    step = 200_000 // 65536
-    fooled[::step] = 1e30
-    fooled[: 200_000 // 2] -= 1.0
-    yield "sample fooled", split(fooled, iter([50_000] * 3))
-    with_nan = (rng.random(100_000)).astype(np.float32)
-    with_nan[77_777] = np.nan
-    yield "a NaN", split(with_nan, iter([10_000] * 9))
-    zeros = np.zeros(10_001, np.float32)
-    zeros[::2] = -0.0
-    yield "signed zeros", [zeros]
-
-
-@pytest.mark.parametrize("threads", [1, 2])
-def test_median_of_parts_is_numpys_median_of_the_concatenation(threads: int) -> None:
-    from tri_node.pipeline import median_of
-    from tri_node.triangulation import _kernel
-
-    for name, parts in _median_parts_cases():
-        joined = np.concatenate(parts) if parts else np.zeros(0, np.float32)
-        expected = float(np.median(joined)) if joined.size else math.nan
-        got = _kernel.median_of_parts(parts, threads)
-        if math.isnan(expected):
-            assert math.isnan(got), name
-        else:
-            assert got == expected, (name, got, expected)
-            assert got == median_of(joined), name
-
-
-def test_median_of_parts_refuses_what_is_not_float32_vectors() -> None:
-    from tri_node.triangulation import _kernel
-
-    for bad in ([np.zeros(3)], [np.zeros((2, 2), np.float32)], [np.zeros(6, np.float32)[::2]], [3]):
-        with pytest.raises((ValueError, TypeError, BufferError)):
-            _kernel.median_of_parts(bad)
-    with pytest.raises(TypeError):
-        _kernel.median_of_parts(5)

@@ -59,12 +59,12 @@ from tri_node.pipeline import (
     PipelineConfig,
     Problem,
     Report,
-    median_of,
     process_stream,
     read_frame_matches,
     stamp_to_ns,
 )
-from tri_node.triangulation import METHODS, _accel
+from tri_node.triangulation import METHODS
+from tri_node.triangulation.records import median
 
 __all__ = [
     "CAMERA_TOPICS",
@@ -291,12 +291,8 @@ class EvaluationBuilder:
     def _median_reprojection_error(self) -> float:
         """Return the median of every kept valid error (``np.median`` of their concatenation)."""
         parts = [f.valid_error for f in self._outputs.values()]
-        if _accel.enabled() and all(
-            p.dtype == np.float32 and p.ndim == 1 and p.flags.c_contiguous for p in parts
-        ):
-            return _accel.median_of_parts(parts)  # the same number, without the copy
         reproj = np.concatenate(parts) if parts else np.zeros(0)
-        return median_of(reproj, overwrite=True)  # a fresh array
+        return median(reproj, overwrite=True)  # a fresh array
 
     def summary(self) -> Summary:
         """Build the summary of everything added so far."""
@@ -309,8 +305,8 @@ class EvaluationBuilder:
             valid=sum(f.valid for f in frames),
             median_reprojection_error=self._median_reprojection_error(),
             compared=int(e3.size),
-            median_error_3d=median_of(e3, overwrite=True),
-            median_depth_error=median_of(ez, overwrite=True),
+            median_error_3d=median(e3, overwrite=True),
+            median_depth_error=median(ez, overwrite=True),
             problems=dict(self._problems),
         )
 

@@ -7,50 +7,68 @@ and each case the wall time of one call is measured ``--repeats`` times and the 
 as µs per point, points per second and the speed-up over OpenCV's optimal pipeline
 (``cv2.correctMatches`` then ``cv2.triangulatePoints``): ``t_opencv_optimal / t_method``.
 
-The thread limits must be in the environment before numpy loads its BLAS, so this module sets
-them before importing numpy; when numpy was already imported with other settings (say, by a
-test runner calling :func:`main`), :func:`main` runs the benchmark in a child process instead.
+The thread limits must be in the environment before numpy loads its BLAS: ``tri_node bench``
+sets them before it imports this module (:func:`tri_node.bench.cli.limit_threads`); when numpy
+was loaded with other settings (say, by a test runner calling :func:`main`), :func:`main` runs
+the benchmark in a child process instead.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import gc
 import os
+import statistics
+import subprocess
 import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import cast
 
-# TRI_NODE_THREADS: the core's compiled kernels, which split calls of 32,768 rows or more
-# over threads by default, stay on one core too.
-_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "TRI_NODE_THREADS")
-if "numpy" not in sys.modules:
-    for _var in _THREAD_VARS:
-        os.environ[_var] = "1"
-#: Whether the BLAS loaded by this process is limited to one thread.
-THREADS_LIMITED = all(os.environ.get(var) == "1" for var in _THREAD_VARS)
+import cv2
+import numpy as np
+from numpy.typing import NDArray
 
-import argparse  # noqa: E402  (imports follow the thread limits on purpose)
-import contextlib  # noqa: E402
-import gc  # noqa: E402
-import importlib  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import statistics  # noqa: E402
-import subprocess  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
-from dataclasses import asdict, dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import cast  # noqa: E402
-
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from tri_node.triangulation import (  # noqa: E402
+from tri_node.bench.cli import THREAD_VARS, threads_limited
+from tri_node.bench.common import (
+    MachineInfo,
+    add_json_option,
+    head,
+    make_scene,
+    parse_count,
+    parse_positive,
+    write_json,
+)
+from tri_node.data.scenes import Scene
+from tri_node.triangulation import (
     METHODS,
     Method,
-    _accel,
     fundamental_from_projections,
     triangulate,
 )
+from tri_node.triangulation.records import use_kernel
+
+__all__ = [
+    "CASES",
+    "CASE_LABELS",
+    "OPENCV_LINEAR",
+    "OPENCV_OPTIMAL",
+    "POLYNOMIAL_NUMPY",
+    "CaseResult",
+    "ConventionCheck",
+    "build_parser",
+    "check_opencv_convention",
+    "epipolar_residual",
+    "format_tables",
+    "main",
+    "opencv_correct",
+    "opencv_linear",
+    "opencv_optimal",
+    "run_benchmark",
+    "run_case",
+]
 
 #: The two OpenCV reference cases, after the methods of :data:`METHODS`.
 OPENCV_OPTIMAL = "opencv_optimal"
@@ -72,75 +90,6 @@ DEFAULT_MAX_SECONDS = 60.0
 WARMUP_POINTS = 1_000
 
 Array = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class StereoScene:
-    """A seeded stereo rig with noisy correspondences.
-
-    Attributes
-    ----------
-    P0, P1 : ndarray, shape (3, 4)
-        Camera matrices ``K [I | 0]`` and ``K R [I | -c]``, world frame = camera 0's frame.
-    x0, x1 : ndarray, shape (N, 2)
-        Noisy pixels in images 0 and 1 (C-contiguous float64).
-    X : ndarray, shape (N, 3)
-        True points in metres, in camera 0's frame.
-    """
-
-    P0: Array
-    P1: Array
-    x0: Array
-    x1: Array
-    X: Array
-
-    def head(self, n: int) -> StereoScene:
-        """Return the scene restricted to its first ``n`` points (views, no copy)."""
-        return StereoScene(self.P0, self.P1, self.x0[:n], self.x1[:n], self.X[:n])
-
-
-def _rotation(rotvec: Array) -> Array:
-    """Rotation matrix, shape (3, 3), of the rotation vector ``rotvec`` (radians)."""
-    R, _ = cv2.Rodrigues(rotvec.reshape(3, 1))
-    return np.asarray(R, dtype=np.float64)
-
-
-def make_scene(n: int, *, rng: np.random.Generator, sigma_px: float = 1.0) -> StereoScene:
-    """Build the benchmark's stereo scene.
-
-    Parameters
-    ----------
-    n : int
-        Number of points N.
-    rng : numpy.random.Generator
-        Source of the points and of the pixel noise.
-    sigma_px : float, optional
-        Standard deviation of the Gaussian noise on each pixel coordinate, in pixels.
-
-    Returns
-    -------
-    StereoScene
-        Cameras of a 640x480 rig (f = 700 px, principal point at the centre), camera 1 0.2 m to
-        the right of camera 0 and rotated by about 2 degrees; points uniform in image 0 at
-        depths uniform in 2-20 m.
-    """
-    K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
-    R = _rotation(np.array([0.01, -0.03, 0.005]))
-    centre1 = np.array([0.2, 0.0, 0.0])
-    P0 = K @ np.hstack((np.eye(3), np.zeros((3, 1))))
-    P1 = K @ R @ np.hstack((np.eye(3), -centre1[:, None]))
-    pixels = np.column_stack((rng.uniform(0, 640, n), rng.uniform(0, 480, n), np.ones(n)))
-    depth = rng.uniform(2.0, 20.0, n)
-    X = (pixels @ np.linalg.inv(K).T) * depth[:, None]
-    X_h = np.column_stack((X, np.ones(n)))
-
-    def project(P: Array) -> Array:
-        x = X_h @ P.T
-        return x[:, :2] / x[:, 2:]
-
-    x0 = project(P0) + rng.normal(0.0, sigma_px, (n, 2))
-    x1 = project(P1) + rng.normal(0.0, sigma_px, (n, 2))
-    return StereoScene(P0, P1, np.ascontiguousarray(x0), np.ascontiguousarray(x1), X)
 
 
 def opencv_correct(F: Array, x0: Array, x1: Array) -> tuple[Array, Array]:
@@ -224,7 +173,7 @@ class ConventionCheck:
         )
 
 
-def check_opencv_convention(scene: StereoScene) -> ConventionCheck:
+def check_opencv_convention(scene: Scene) -> ConventionCheck:
     """Run ``cv2.correctMatches`` on ``scene`` and measure which F its output satisfies."""
     F = fundamental_from_projections(scene.P0, scene.P1)
     x0_hat, x1_hat = opencv_correct(F, scene.x0, scene.x1)
@@ -283,7 +232,7 @@ class CaseResult:
         return self.n / self.median_s
 
 
-def _runner(case: str, scene: StereoScene, F: Array) -> Callable[[], float]:
+def _runner(case: str, scene: Scene, F: Array) -> Callable[[], float]:
     """Return a callable that runs ``case`` once on ``scene`` and returns its valid fraction."""
     P0, P1, x0, x1 = scene.P0, scene.P1, scene.x0, scene.x1
 
@@ -299,7 +248,7 @@ def _runner(case: str, scene: StereoScene, F: Array) -> Callable[[], float]:
     if case == POLYNOMIAL_NUMPY:
 
         def numpy_only() -> float:
-            with _accel.use_kernel(False):
+            with use_kernel(False):
                 result = triangulate(P0, P1, x0, x1, method="polynomial")
                 _ = result.points, result.reprojection_error, result.in_front
             return float(result.valid.mean())
@@ -324,7 +273,7 @@ def _time_once(run: Callable[[], float]) -> tuple[float, float]:
 
 def run_case(
     case: str,
-    scene: StereoScene,
+    scene: Scene,
     F: Array,
     *,
     repeats: int,
@@ -337,7 +286,7 @@ def run_case(
     ----------
     case : str
         A name of :data:`CASES`.
-    scene : StereoScene
+    scene : Scene
         Cameras and N correspondences.
     F : ndarray, shape (3, 3)
         Fundamental matrix of the scene (for OpenCV's pipeline).
@@ -368,43 +317,6 @@ def run_case(
     except Exception as err:  # report the failure in the table, do not lose the other cases
         return CaseResult(case, n, note=f"failed: {type(err).__name__}: {err}")
     return CaseResult(case, n, tuple(times), valid)
-
-
-@dataclass(frozen=True)
-class MachineInfo:
-    """Where the benchmark ran."""
-
-    cpu: str
-    cpu_count: int
-    python: str
-    numpy: str
-    opencv: str
-    platform: str
-    blas_threads_limited: bool
-
-    @classmethod
-    def collect(cls) -> MachineInfo:
-        """Describe this machine and the library versions."""
-        return cls(
-            cpu=_cpu_model(),
-            cpu_count=len(os.sched_getaffinity(0)),
-            python=platform.python_version(),
-            numpy=np.__version__,
-            opencv=cv2.__version__,
-            platform=platform.platform(),
-            blas_threads_limited=THREADS_LIMITED,
-        )
-
-
-def _cpu_model() -> str:
-    """Return the CPU model from /proc/cpuinfo, or what :mod:`platform` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _label(case: str) -> str:
@@ -460,7 +372,7 @@ def run_benchmark(
     max_seconds: float = DEFAULT_MAX_SECONDS,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
-) -> tuple[list[CaseResult], StereoScene]:
+) -> tuple[list[CaseResult], Scene]:
     """Time every case at every size on one seeded scene.
 
     Parameters
@@ -483,20 +395,20 @@ def run_benchmark(
     -------
     results : list of CaseResult
         One per (size, case).
-    scene : StereoScene
+    scene : Scene
         The scene of the largest size (every size uses its first N points).
     """
     sizes = sorted(sizes)
     scene = make_scene(sizes[-1], rng=np.random.default_rng(seed))
     F = fundamental_from_projections(scene.P0, scene.P1)
-    warm = scene.head(min(WARMUP_POINTS, sizes[0]))
+    warm = head(scene, min(WARMUP_POINTS, sizes[0]))
     for case in cases:  # first calls pay for imports and caches; keep them out of the timings
         with contextlib.suppress(Exception):  # a failing case is reported by its timed run
             _runner(case, warm, F)()
     per_point: dict[str, float] = {}
     results: list[CaseResult] = []
     for n in sizes:
-        sub = scene.head(n)
+        sub = head(scene, n)
         for case in cases:
             predicted = per_point[case] * n if case in per_point else None
             result = run_case(
@@ -513,28 +425,6 @@ def run_benchmark(
     return results, scene
 
 
-def _size(text: str) -> int:
-    """Parse a size such as ``1000``, ``1e5`` or ``10_000`` (argparse type)."""
-    try:
-        value = float(text.replace("_", ""))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of points, got {text!r}") from None
-    if not value.is_integer() or value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return int(value)
-
-
-def _positive(text: str) -> float:
-    """Parse a positive number (argparse type)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def _sizes_text(sizes: Sequence[int]) -> str:
     """Render sizes such as 1000 and 1000000 as ``1e3 1e6`` (powers of ten) for the help."""
     texts = []
@@ -544,61 +434,40 @@ def _sizes_text(sizes: Sequence[int]) -> str:
     return " ".join(texts)
 
 
-#: Suites implemented (and parsed) in their own modules: name -> (module, summary).
-EXTERNAL_SUITES: dict[str, tuple[str, str]] = {
-    "node": (
-        "tri_node.bench.node",
-        "triangulation_node vs a relay over the same DDS transport (see --help)",
-    ),
-    "replay": (
-        "tri_node.bench.replay",
-        "offline replay vs a pure read-and-write of the same bag (see --help)",
-    ),
-    "frame": (
-        "tri_node.bench.frame",
-        "one frame of the node's pipeline, with warm and with evicted caches (see --help)",
-    ),
-}
-
-
-def _build_parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
+    """Return the parser of ``tri_node bench core``."""
     parser = argparse.ArgumentParser(
-        prog="tri_node bench", description="Benchmarks of tri_node (see `tri_node bench core`)."
-    )
-    sub = parser.add_subparsers(dest="suite", metavar="SUITE", required=True)
-    core = sub.add_parser(
-        "core",
-        help="throughput of every triangulation method vs OpenCV",
+        prog="tri_node bench core",
         description="Throughput of every triangulation method of the core and of OpenCV's "
         "pipelines on one seeded stereo scene, one thread, median of --repeats calls.",
     )
-    core.add_argument(
+    parser.add_argument(
         "--sizes",
-        type=_size,
+        type=parse_count,
         nargs="+",
         metavar="N",
         help=f"numbers of points, e.g. 1e5 (default {_sizes_text(DEFAULT_SIZES)})",
     )
-    core.add_argument(
+    parser.add_argument(
         "--quick",
         action="store_true",
         help=f"only N = {_sizes_text(QUICK_SIZES)} (--sizes, when given, wins)",
     )
-    core.add_argument(
+    parser.add_argument(
         "--repeats",
         type=int,
         default=DEFAULT_REPEATS,
         help=f"timed calls per case; the median is reported (default {DEFAULT_REPEATS})",
     )
-    core.add_argument(
+    parser.add_argument(
         "--max-seconds-per-case",
-        type=_positive,
+        type=parse_positive,
         default=DEFAULT_MAX_SECONDS,
         metavar="S",
         help="skip a case predicted to take longer than S seconds per call and stop repeating "
         f"once a case has used S seconds (default {DEFAULT_MAX_SECONDS:g})",
     )
-    core.add_argument(
+    parser.add_argument(
         "--methods",
         nargs="+",
         choices=CASES,
@@ -606,41 +475,30 @@ def _build_parser() -> argparse.ArgumentParser:
         metavar="CASE",
         help="cases to run (default: all): " + ", ".join(CASES),
     )
-    core.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
-    core.add_argument("--json", type=Path, metavar="PATH", help="also write the results here")
-    fallback = sub.add_parser(
-        "fallback",
-        help="how often the Polynomial fast path falls back to the full root set",
-        description="Share of matches whose fast stationary point is not certified (solved "
-        "from all roots instead) and of Lindstrom rows handed to the Polynomial method, per "
-        "scene and noise.",
-    )
-    fallback.add_argument("--points", type=int, default=20_000, help="matches per case")
-    fallback.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")
-    # Suites with their own parser (see EXTERNAL_SUITES): listed here for `--help` only.
-    for name, (_, summary) in EXTERNAL_SUITES.items():
-        sub.add_parser(name, help=summary, add_help=False)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
+    add_json_option(parser)
     return parser
 
 
 def _rerun_with_thread_limits(argv: Sequence[str]) -> int:
-    """Run ``tri_node bench ARGV`` in a child process whose BLAS is limited to one thread."""
+    """Run ``tri_node bench core ARGV`` in a child process whose BLAS is limited to one thread."""
     env = dict(os.environ)
-    env.update({var: "1" for var in _THREAD_VARS})
-    command = [sys.executable, "-m", "tri_node", "bench", *argv]
+    env.update({var: "1" for var in THREAD_VARS})
+    command = [sys.executable, "-m", "tri_node", "bench", "core", *argv]
     return subprocess.run(command, env=env, check=False).returncode
 
 
 def main(argv: Sequence[str]) -> int:
-    """Run ``tri_node bench``; see ``tri_node bench core --help``.
+    """Run ``tri_node bench core``; see ``tri_node bench core --help``.
 
-    ``tri_node bench node`` and ``tri_node bench replay`` are handed, with the arguments after
-    their name, to the ``main`` of the module named in :data:`EXTERNAL_SUITES`.
+    The thread limits must be in the environment before numpy loads its BLAS
+    (:func:`tri_node.bench.cli.limit_threads`); when they are not, the benchmark runs in a
+    child process that has them.
 
     Parameters
     ----------
     argv : sequence of str
-        Arguments after ``tri_node bench``.
+        Arguments after ``tri_node bench core``.
 
     Returns
     -------
@@ -649,23 +507,15 @@ def main(argv: Sequence[str]) -> int:
         2 for a usage error.
     """
     argv = list(argv)
-    if argv and argv[0] in EXTERNAL_SUITES:
-        module = importlib.import_module(EXTERNAL_SUITES[argv[0]][0])
-        return int(module.main(argv[1:]))
-    parser = _build_parser()
+    parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
-    if args.suite == "fallback":
-        from tri_node.bench.fallback import fallback_table
-
-        print(fallback_table(n=args.points, seed=args.seed))
-        return 0
     if args.repeats < 1:
-        print(f"tri_node bench: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
+        print(f"tri_node bench core: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
         return 2
-    if not THREADS_LIMITED:
+    if not threads_limited():
         return _rerun_with_thread_limits(argv)
     cv2.setNumThreads(1)
     sizes = args.sizes or (QUICK_SIZES if args.quick else DEFAULT_SIZES)
@@ -688,7 +538,7 @@ def main(argv: Sequence[str]) -> int:
         seed=args.seed,
         progress=lambda line: print(f"[bench] {line}", file=sys.stderr, flush=True),
     )
-    check = check_opencv_convention(scene.head(min(len(scene.x0), 10_000)))
+    check = check_opencv_convention(head(scene, min(len(scene.x0), 10_000)))
     print(format_tables(results, repeats=args.repeats))
     print(
         "OpenCV F convention (points1 = x0, points2 = x1, x1^T F x0 = 0): "
@@ -721,9 +571,8 @@ def main(argv: Sequence[str]) -> int:
                 for r in results
             ],
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        write_json(args.json, payload)
     failed = {r.case: r for r in reversed(results) if r.note.startswith("failed")}
     for r in failed.values():
-        print(f"tri_node bench: {_label(r.case)} (N={r.n}): {r.note}", file=sys.stderr)
+        print(f"tri_node bench core: {_label(r.case)} (N={r.n}): {r.note}", file=sys.stderr)
     return 1 if failed or not check.ok else 0

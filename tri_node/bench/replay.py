@@ -19,7 +19,7 @@ run on it in alternation, ``--repeats`` times each, in this process, all through
   triangulation).
 
 Reported: the median wall time and CPU time of each job, frames per second, and the ratio
-replay / read + write (target of issue 6: at most 1.5). The input bag is read once before the
+replay / read + write (the target: at most 1.5). The input bag is read once before the
 timed runs so that every run reads it from the page cache.
 """
 
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shutil
 import statistics
 import sys
@@ -55,8 +54,18 @@ from tri_node.bag import (
     normalize_topic,
 )
 from tri_node.bag.replay import CAMERA_TOPICS, MATCHES_TOPIC, POINTS_TOPIC, replay
+from tri_node.bench.cli import threads_limited
+from tri_node.bench.common import (
+    MachineInfo,
+    add_json_option,
+    make_scene,
+    package_version,
+    parse_count,
+    write_json,
+)
 from tri_node.pipeline import Frame, FrameError, FrameOutput, PipelineConfig
-from tri_node.triangulation import METHODS, _accel
+from tri_node.triangulation import METHODS
+from tri_node.triangulation.records import default_threads, use_threads
 
 __all__ = [
     "GLUE",
@@ -73,7 +82,7 @@ __all__ = [
 DEFAULT_FRAMES = 1_000
 DEFAULT_MATCHES = 5_000
 DEFAULT_REPEATS = 3
-#: Target of issue 6: replay time / read + write time.
+#: Target of the replay: its time over the read + write time at most this.
 RATIO_TARGET = 1.5
 #: Time between frames of the generated bag (nanoseconds): 30 Hz.
 FRAME_PERIOD_NS = 33_333_333
@@ -113,8 +122,6 @@ def generate_bag(path: Path, *, frames: int, matches: int, seed: int = 0) -> Non
     tri_node.bag.BagError
         If the bag cannot be written.
     """
-    from tri_node.bench.core import make_scene
-
     rng = np.random.default_rng(seed)
     scene = make_scene(matches, rng=rng, sigma_px=0.0)
     extra = np.zeros(matches, dtype=[("id", np.uint32)])
@@ -404,16 +411,6 @@ def format_results(results: Sequence[JobResult], *, repeats: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = float(text.replace("_", ""))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if not value.is_integer() or value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return int(value)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Return the parser of ``tri_node bench replay``."""
     parser = argparse.ArgumentParser(
@@ -423,17 +420,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--frames",
-        type=_positive_int,
+        type=parse_count,
         help=f"frames in the generated bag (default {DEFAULT_FRAMES:,}; --quick: 30)",
     )
     parser.add_argument(
         "--matches",
-        type=_positive_int,
+        type=parse_count,
         help=f"matches per frame (default {DEFAULT_MATCHES:,}; --quick: 500)",
     )
     parser.add_argument(
         "--repeats",
-        type=_positive_int,
+        type=parse_count,
         help=f"runs per job, median reported (default {DEFAULT_REPEATS}; --quick: 1)",
     )
     parser.add_argument("--quick", action="store_true", help="a smoke run on a tiny bag")
@@ -454,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--threads",
-        type=_positive_int,
+        type=parse_count,
         help="threads of the core's kernels during the replay (default: what `tri_node replay` "
         "uses, the usable cores up to 4; `tri_node bench` keeps BLAS on one thread)",
     )
@@ -464,7 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"also time {GLUE!r}: the replay with every frame's triangulation replaced by a "
         "copy of the first frame's output, a lower bound of the per-frame glue",
     )
-    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the results here")
+    add_json_option(parser)
     return parser
 
 
@@ -504,13 +501,11 @@ def main(argv: Sequence[str]) -> int:
     matches = args.matches or (500 if args.quick else DEFAULT_MATCHES)
     repeats = args.repeats or (1 if args.quick else DEFAULT_REPEATS)
     config = PipelineConfig(method=args.method)
-    threads = args.threads or _accel.default_threads()
+    threads = args.threads or default_threads()
     keep_freed_memory()  # as `tri_node replay` does; the jobs share this process
 
     def progress(line: str) -> None:
         print(f"[bench replay] {line}", file=sys.stderr, flush=True)
-
-    from tri_node.bench.core import THREADS_LIMITED, MachineInfo
 
     machine = MachineInfo.collect()
     with tempfile.TemporaryDirectory(prefix="tri_bench_bag_") as tmp:
@@ -523,7 +518,7 @@ def main(argv: Sequence[str]) -> int:
             size_mb = sum(f.stat().st_size for f in bag.iterdir()) / 1e6
             # `tri_node bench` sets TRI_NODE_THREADS=1 for the core benchmark; the replay runs
             # as `tri_node replay` does unless --threads says otherwise.
-            with _accel.use_threads(threads):
+            with use_threads(threads):
                 results = run_benchmark(
                     bag,
                     frames=frames,
@@ -541,10 +536,10 @@ def main(argv: Sequence[str]) -> int:
     print("# tri_node bench replay\n")
     print(
         f"CPU: {machine.cpu} ({machine.cpu_count} usable cores; BLAS "
-        f"{'1 thread' if THREADS_LIMITED else 'default threads'}; the replay's kernels "
+        f"{'1 thread' if threads_limited() else 'default threads'}; the replay's kernels "
         f"{threads} thread{'s' if threads > 1 else ''})  \n"
         f"Python {machine.python}, numpy {machine.numpy}, rosbags "
-        f"{_version('rosbags')} (MCAP)  \n"
+        f"{package_version('rosbags')} (MCAP)  \n"
         f"Bag: {frames:,} frames × {matches:,} matches (+ 2 camera_info per frame), "
         f"{size_mb:.1f} MB; method {args.method}, seed {args.seed}\n"
     )
@@ -567,18 +562,8 @@ def main(argv: Sequence[str]) -> int:
                 for r in results
             ],
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        write_json(args.json, payload)
     return 0
-
-
-def _version(package: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(package)
-    except PackageNotFoundError:
-        return "unknown"
 
 
 if __name__ == "__main__":

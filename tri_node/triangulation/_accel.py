@@ -1,16 +1,17 @@
 """The compiled kernels of the two-view core, when they were built, and the switch for them.
 
-``_kernel.c`` runs, row by row, the same IEEE operations in the same order as the numpy code of
-the Polynomial method's certified fast path, the ray intersection and the derived fields of a
-two-view result, so the rows it finishes are bit-identical to numpy's (the tests compare both
-paths). Rows it cannot finish (no certificate, a degenerate intersection) are flagged and solved
-by numpy. Without a C compiler at install time the module is absent and numpy does everything.
+The extension ``_kernel`` (C sources in ``kernel/``) runs, row by row, the same IEEE operations
+in the same order as the numpy code of the Polynomial method's certified fast path, the ray
+intersection and the derived fields of a two-view result, so the rows it finishes are
+bit-identical to numpy's (the tests compare both paths). Rows it cannot finish (no certificate,
+a degenerate intersection) are flagged and solved by numpy. Without a C compiler at install
+time the module is absent and numpy does everything.
 
 ``TRI_NODE_KERNEL=0`` in the environment, or :func:`use_kernel` (False), turns it off. Calls
 over many rows split them over threads (the GIL is released); ``TRI_NODE_THREADS=1`` keeps
-them on one core. The threads are a pool started on first use and kept (``_kernel.c``), which
-also runs :func:`records_start` jobs, so that a caller can triangulate a frame while its own
-Python code goes on.
+them on one core. The threads are a pool started on first use and kept (``kernel/pool.c``),
+which also runs :func:`records_start` jobs, so that a caller can triangulate a frame while its
+own Python code goes on.
 """
 
 from __future__ import annotations
@@ -377,17 +378,6 @@ def sample_median(values: Array, max_sample: int) -> float:
     """
     assert _module is not None
     return float(_module.sample_median(_c(values), int(max_sample)))
-
-
-def median_of_parts(parts: Sequence[NDArray[np.float32]]) -> float:
-    """``np.median(np.concatenate(parts))`` of 1-D C-contiguous float32 arrays, not concatenated.
-
-    The same number (the mean of the two middle values computed in float32, as numpy does; NaN
-    for no values or any NaN), from two threads when the kernels may use them. For the
-    replay's summary, whose errors come frame by frame.
-    """
-    assert _module is not None
-    return float(_module.median_of_parts(parts, 2 if _threads > 1 else 1))
 
 
 #: C-contiguous float64 view or copy of an array (a partial: no Python frame per call).

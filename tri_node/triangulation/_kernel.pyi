@@ -1,6 +1,4 @@
-"""Type stub of the compiled module built from ``_kernel.c`` (see ``_accel.py``)."""
-
-from collections.abc import Sequence
+"""Type stub of the compiled module built from ``kernel/*.c`` (see ``_accel.py``)."""
 
 from _typeshed import ReadableBuffer, WriteableBuffer
 
@@ -84,5 +82,3 @@ def records_start(
     /,
 ) -> RecordsJob: ...
 def sample_median(values: ReadableBuffer, max_sample: int, /) -> float: ...
-
-def median_of_parts(parts: Sequence[ReadableBuffer], threads: int = 1, /) -> float: ...

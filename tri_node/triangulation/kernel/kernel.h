@@ -1,0 +1,266 @@
+/*
+ * Compiled per-row kernels of the two-view core (module tri_node.triangulation._kernel): what
+ * the files of this folder share.
+ *
+ * The numpy code in _polynomial.py, _core.py and _result.py is the reference: every function
+ * here performs, row by row, the same IEEE operations in the same order as the numpy
+ * expressions it replaces (no fused multiply-add: the module is built with
+ * -ffp-contract=off), so a row it finishes is bit-identical to the numpy answer. Rows it
+ * cannot finish on the certified fast path are flagged and the caller gives them to numpy.
+ *
+ * Arguments are contiguous float64 (or uint8) buffers; the Python wrapper (_accel.py) checks
+ * their shapes, these files check their byte lengths. The GIL is released while rows run.
+ *
+ *   polynomial.c  the Polynomial method's certified fast path and the ray intersection
+ *   finish.c      the derived fields of a two-view result
+ *   records.c     both in one pass, written into output records
+ *   job.c         that pass on a worker thread (records_start, RecordsJob)
+ *   pool.c        the worker threads that calls split their rows over
+ *   select.c      selection: medians, the sample median, Hartley normalisation
+ *   module.c      buffer checks, the method table and the module's initialisation
+ */
+#ifndef TRI_NODE_KERNEL_H
+#define TRI_NODE_KERNEL_H
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#if !defined(_WIN32)
+#include <pthread.h>
+#include <time.h>
+#endif
+
+/* What is declared below is internal to the extension: only PyInit__kernel is exported. */
+#if defined(__GNUC__)
+#pragma GCC visibility push(hidden)
+#endif
+
+/* Row status written by polynomial(). */
+enum { ROW_DONE = 0, ROW_UNUSABLE = 1, ROW_FALLBACK = 2 };
+
+#define EPS DBL_EPSILON
+/* Rows per stage: the per-row temporaries of a chunk stay in L1. */
+#define CHUNK 128
+
+/*
+ * On x86-64 with GCC, the row loops are compiled for AVX-512 (x86-64-v4), AVX2 (v3) and SSE4.2
+ * (v2) as well as the baseline, chosen at load time (ifunc). Only the vector width differs: no
+ * FMA (-ffp-contract=off), the same IEEE operations, so every variant gives the same bits.
+ * TRI_NODE_NO_CLONES builds one variant only, for the -march given (test_kernel.py compiles
+ * the baseline and v2 that way and compares them with the variant the CPU picks).
+ */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) &&   \
+    !defined(TRI_NODE_NO_CLONES)
+#define ROW_LOOPS                                                                          \
+    __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "arch=x86-64-v2", "default")))
+#else
+#define ROW_LOOPS
+#endif
+
+/* Finite test that vectorises (NaN compares false). */
+#define FINITE(x) (fabs(x) <= DBL_MAX)
+
+/* Inlined into each caller: its loops are compiled (and vectorised) in the caller's clone. */
+#if defined(__GNUC__)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE static inline
+#endif
+
+/* ---- Row maths of the derived fields (finish.c and records.c) --------------------------- */
+
+/*
+ * One row of the derived fields' first stage (build_result): the unit row h of X (unit norm,
+ * deterministic sign); returns good | valid << 1 (good: finite and non-zero).
+ */
+ALWAYS_INLINE int64_t unit_row(double x, double y, double z, double w, double h[4])
+{
+    const double inv_tol = 1.0 / 1e-12;
+    double norm = sqrt(((x * x + y * y) + z * z) + w * w);
+    double scale = copysign(1.0 / norm, w);
+    int64_t good = FINITE(scale) & (norm > 0);
+    int64_t is_valid = good & (fabs(w) * inv_tol > norm);
+    h[0] = x * scale;
+    h[1] = y * scale;
+    h[2] = z * scale;
+    h[3] = w * scale;
+    return good | (is_valid << 1);
+}
+
+/*
+ * One row of the second stage (Triangulation.reprojection_error, in_front) for the unit row
+ * X0..X3 and the pixels p0, p1: the reprojection error into *e; returns whether the point is
+ * in front of both cameras (facts as for finish()).
+ */
+ALWAYS_INLINE int64_t reproject_row(const double *P0, const double *P1, const double *facts,
+                                    double X0, double X1, double X2, double X3, double pu0,
+                                    double pv0, double pu1, double pv1, double *e)
+{
+    double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
+    double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
+    double a2 = ((P0[8] * X0 + P0[9] * X1) + P0[10] * X2) + P0[11] * X3;
+    double b0 = ((P1[0] * X0 + P1[1] * X1) + P1[2] * X2) + P1[3] * X3;
+    double b1 = ((P1[4] * X0 + P1[5] * X1) + P1[6] * X2) + P1[7] * X3;
+    double b2 = ((P1[8] * X0 + P1[9] * X1) + P1[10] * X2) + P1[11] * X3;
+    double du0 = a0 / a2 - pu0, dv0 = a1 / a2 - pv0;
+    double du1 = b0 / b2 - pu1, dv1 = b1 / b2 - pv1;
+    double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
+    *e = sqrt((sq0 + sq1) / 2.0);
+    return ((facts[0] * a2) * X3 > 1e-12 * facts[2]) & ((facts[1] * b2) * X3 > 1e-12 * facts[3]);
+}
+
+/* ---- polynomial.c ----------------------------------------------------------------------- */
+
+/*
+ * The certified fast path and the ray intersection for the n <= CHUNK rows of a chunk, pixels
+ * and points by columns (ROW_LOOPS: one variant per x86-64 level).
+ */
+void polynomial_chunk(const double *restrict F, const double *restrict e0,
+                      const double *restrict e1, const double *restrict P0,
+                      const double *restrict P1, const double *restrict cu0,
+                      const double *restrict cv0, const double *restrict cu1,
+                      const double *restrict cv1, int n, double *restrict X,
+                      uint8_t *restrict status);
+
+PyObject *py_polynomial(PyObject *self, PyObject *args);
+
+/* ---- finish.c --------------------------------------------------------------------------- */
+
+PyObject *py_finish(PyObject *self, PyObject *args);
+
+/* ---- pool.c: splitting rows over threads ------------------------------------------------ */
+
+typedef void (*range_fn)(void *ctx, Py_ssize_t lo, Py_ssize_t hi);
+
+#define MAX_THREADS 8
+
+/*
+ * A pool of worker threads, started on first use and kept: a call hands rows to threads that
+ * are already running instead of starting (and joining) new ones, which on a virtual machine
+ * costs about as much as a few thousand rows. Workers never touch Python objects and hold no
+ * GIL. A task that no worker has picked up yet when its owner waits for it is taken back and
+ * run by the owner, so waiting never queues behind other work.
+ */
+typedef struct task {
+    range_fn fn;
+    void *ctx;
+    Py_ssize_t lo, hi;
+    long long spin_ns; /* how long the worker that ran it polls for the next task */
+    int started, done;
+    unsigned generation; /* pool generation at submission (a fork starts a new one) */
+    struct task *next;
+} task;
+
+/*
+ * Waking a sleeping thread costs tens of microseconds on a virtual machine (its vCPU has to be
+ * scheduled again), so a worker that ran out of tasks, and an owner waiting for its task, poll
+ * for up to SPIN_NS before they sleep: back-to-back calls (the two kernels of one frame, frames
+ * in a tight loop) then find each other awake.
+ */
+#define SPIN_NS 200000
+
+/*
+ * A background job (records_start) is usually one of a stream, one a frame (the replay): the
+ * next comes a frame's worth of the caller's Python later, which is longer than SPIN_NS. The
+ * worker that ran one polls for JOB_SPIN_NS instead, so that the next finds it awake.
+ */
+#define JOB_SPIN_NS 1000000
+
+/* Incremented in a forked child, whose pool starts empty. */
+extern unsigned pool_generation;
+
+/* Register the fork handler; 0 on failure. */
+int pool_init(void);
+/* Queue t for one of `workers` threads (started if fewer run); 0 if none could be started. */
+int pool_submit(task *t, int workers);
+/* Wait until t has run; run it here if no worker has started it (or a fork lost it). */
+void pool_wait(task *t);
+/* fn over [0, n) split into `threads` ranges of whole chunks (see pool.c). */
+void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads);
+
+/* ---- records.c: the records pass -------------------------------------------------------- */
+
+/* Pixel rows of records(): (u, v) pairs of float64 or float32, `stride` bytes apart. */
+typedef struct {
+    const char *p;
+    Py_ssize_t stride;
+    int single; /* float32 */
+} pixel_rows;
+
+/* Bytes of the input records copied into each output record: the carried fields. */
+typedef struct {
+    const char *src;     /* the first input record */
+    Py_ssize_t stride;   /* bytes from one input record to the next */
+    const int64_t *plan; /* (source offset, output offset, size) per field */
+    int fields;          /* number of triples in plan; 0: nothing to carry */
+} carry_plan;
+
+/* The parsed arguments of records() and records_start(). */
+typedef struct {
+    const double *F, *e0, *e1, *P0, *P1, *facts;
+    pixel_rows x0, x1;
+    char *out;
+    double *error;
+    Py_ssize_t n, itemsize, first_bad;
+    double max_pixel;
+    carry_plan carry;
+    /* With sample > 0 and every row done: the sample median of error into *median. */
+    Py_ssize_t sample;
+    double *median;
+    float *error32; /* optional: the errors as float32, packed */
+} records_args;
+
+/* Buffers of records() and records_start(): ten, then src, plan, median and error32 (optional). */
+#define RECORDS_BUFFERS 14
+
+/* Release the buffers taken (one never taken has obj NULL). */
+void release_buffers(Py_buffer *b, int count);
+/* Parse the arguments of records(): 1 with the buffers held, 0 with none held. */
+int records_arguments(PyObject *args, Py_buffer b[RECORDS_BUFFERS], records_args *a,
+                      int *threads);
+/* The rows [lo, hi) of a records() call (a range_fn); lowers a->first_bad if one fails. */
+void records_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi);
+/* Once every row is done: the median of the errors, if asked for (0 if out of memory). */
+int records_median(records_args *a);
+
+PyObject *py_records(PyObject *self, PyObject *args);
+
+/* ---- job.c ------------------------------------------------------------------------------ */
+
+extern PyTypeObject RecordsJobType;
+
+PyObject *py_records_start(PyObject *self, PyObject *args);
+
+/* ---- select.c --------------------------------------------------------------------------- */
+
+/*
+ * np.median of values[::step] (step = ceil(n / max_sample) when n > max_sample), NaN if empty
+ * or any NaN in the sample; sets *no_memory if the sample cannot be allocated. No GIL needed.
+ */
+double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sample,
+                        int *no_memory);
+
+PyObject *py_sample_median(PyObject *self, PyObject *args);
+PyObject *py_normalising(PyObject *self, PyObject *args);
+PyObject *py_frames(PyObject *self, PyObject *args);
+
+/* ---- module.c: buffer checks ------------------------------------------------------------ */
+
+/* Whether a buffer holds native float64 or float32 values. */
+int native_float(const Py_buffer *b);
+/* Whether buf holds items * itemsize bytes; else ValueError naming it, and 0. */
+int check_len(const Py_buffer *buf, Py_ssize_t items, Py_ssize_t itemsize, const char *name);
+/* Release each of count buffers. */
+void release_all(Py_buffer **buffers, size_t count);
+
+#if defined(__GNUC__)
+#pragma GCC visibility pop
+#endif
+
+#endif /* TRI_NODE_KERNEL_H */
