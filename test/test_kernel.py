@@ -298,8 +298,9 @@ def _records_case(
     x1 = (X @ P1.T)[:, :2] / (X @ P1.T)[:, 2:]
     x0 += rng.normal(0, 0.5, x0.shape)
     x1 += rng.normal(0, 0.5, x1.shape)
-    arguments = _records_arguments(P0, P1, x0, x1)
-    assert arguments is not None
+    frame = _records_arguments(P0, P1, x0, x1)
+    assert frame is not None
+    arguments = frame.arguments()
     out = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("e", "f4"), ("id", "u4")])
     return arguments, out, np.zeros(n)
 
@@ -515,15 +516,17 @@ def test_records_read_pixel_rows_in_any_row_layout_with_the_same_bits() -> None:
 
     P0, P1 = arguments[3], arguments[4]
     a32, b32 = x0.astype(np.float32), x1.astype(np.float32)
-    cast64 = _records_arguments(P0, P1, a32.astype(np.float64), b32.astype(np.float64))
-    assert cast64 is not None
+    frame64 = _records_arguments(P0, P1, a32.astype(np.float64), b32.astype(np.float64))
+    assert frame64 is not None
+    cast64 = frame64.arguments()
     out[...], error[...] = 0, 0.0
     rows = _kernel.records(*cast64, out, error, 1e12, 2)
     want32 = (rows, out.tobytes(), error.tobytes())
     assert rows == n
     for (name0, a), (name1, b) in zip(_float32_layouts(a32), _float32_layouts(b32), strict=True):
-        direct = _records_arguments(P0, P1, a, b)
-        assert direct is not None and direct[6] is a and direct[7] is b  # read in place
+        frame = _records_arguments(P0, P1, a, b)
+        assert frame is not None and frame.x0 is a and frame.x1 is b  # read in place
+        direct = frame.arguments()
         for mine, theirs in zip(direct[:6], cast64[:6], strict=True):
             assert mine.tobytes() == theirs.tobytes()
         out[...], error[...] = 0, 0.0
@@ -724,7 +727,7 @@ def test_tri_node_threads_1_keeps_background_jobs_on_the_calling_thread(
         "from test_kernel import _records_case\n"
         "from tri_node.triangulation import _accel, _core\n"
         "arguments, out, error = _records_case(2000, 1)\n"
-        "job = _accel.records_start(*arguments, out, error, 1e12)\n"
+        "job = _accel.records_start(_accel.KernelFrame(*arguments), out, error, 1e12)\n"
         "assert job.wait()\n"
         "print(len(os.listdir('/proc/self/task')))\n"
     )
@@ -745,7 +748,9 @@ def test_tri_node_threads_1_keeps_background_jobs_on_the_calling_thread(
 
 
 def test_sample_median_is_the_pipelines_numpy_median_bit_for_bit() -> None:
-    from tri_node.pipeline import MEDIAN_SAMPLE, median_of
+    from tri_node.triangulation.records import median as median_of
+
+    MEDIAN_SAMPLE = 1024  # the pipeline's sample
 
     rng = np.random.default_rng(8)
     sizes = [0, 1, 2, 3, 4, 1023, 1024, 1025, 2047, 2048, 2049, 5000, 100_003]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import partial
 from types import ModuleType
 from typing import Any
@@ -224,15 +225,39 @@ Carry = tuple[NDArray[np.uint8], NDArray[np.int64]]
 Median = tuple[int, Array]
 
 
+@dataclass(frozen=True, slots=True)
+class KernelFrame:
+    """A frame as :func:`records` reads it: the prepared rig and the pixels.
+
+    Attributes
+    ----------
+    F, e0, e1, P0, P1 : ndarray
+        As for :func:`polynomial` (C-contiguous float64).
+    facts : ndarray, shape (4,)
+        The cameras' packed facts, as for :func:`finish`.
+    x0, x1 : ndarray, shape (N, 2)
+        Pixels, float64 or float32, N >= 1: rows in order with each row's two values adjacent
+        (strides ``(s, itemsize)``, ``s >= 2 itemsize``); rows that are not packed, aligned
+        float64 are gathered per chunk (float32 widened exactly, so the same bits as for the
+        float64 cast).
+    """
+
+    F: Array
+    e0: Array
+    e1: Array
+    P0: Array
+    P1: Array
+    facts: Array
+    x0: Pixels
+    x1: Pixels
+
+    def arguments(self) -> tuple[Any, ...]:
+        """Return the compiled functions' first eight arguments, in their order."""
+        return self.F, self.e0, self.e1, self.P0, self.P1, self.facts, self.x0, self.x1
+
+
 def records(
-    F: Array,
-    e0: Array,
-    e1: Array,
-    P0: Array,
-    P1: Array,
-    facts: Array,
-    x0: Pixels,
-    x1: Pixels,
+    frame: KernelFrame,
     out: NDArray[np.void],
     error: Array,
     max_pixel: float,
@@ -245,15 +270,8 @@ def records(
 
     Parameters
     ----------
-    F, e0, e1, P0, P1 : ndarray
-        As for :func:`polynomial` (C-contiguous float64).
-    facts : ndarray, shape (4,)
-        The cameras' packed facts, as for :func:`finish`.
-    x0, x1 : ndarray, shape (N, 2)
-        Pixels, float64 or float32, N >= 1: rows in order with each row's two values adjacent
-        (strides ``(s, itemsize)``, ``s >= 2 itemsize``); rows that are not packed, aligned
-        float64 are gathered per chunk (float32 widened exactly, so the same bits as for the
-        float64 cast).
+    frame : KernelFrame
+        The prepared rig and the pixels.
     out : structured ndarray, shape (N,)
         C-contiguous records whose first 16 bytes are ``x, y, z, reprojection_error``
         float32; only those bytes are written.
@@ -282,10 +300,9 @@ def records(
         (``out`` and ``error`` partly written): the caller takes the general path.
     """
     assert _module is not None
-    n = x0.shape[0]
+    n = frame.x0.shape[0]
     done = _module.records(
-        F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, threads_for(n),
-        *_extras(carry, median, error32),
+        *frame.arguments(), out, error, max_pixel, threads_for(n), *_extras(carry, median, error32)
     )
     return bool(done == n)
 
@@ -334,14 +351,7 @@ class RecordsJob:
 
 
 def records_start(
-    F: Array,
-    e0: Array,
-    e1: Array,
-    P0: Array,
-    P1: Array,
-    facts: Array,
-    x0: Pixels,
-    x1: Pixels,
+    frame: KernelFrame,
     out: NDArray[np.void],
     error: Array,
     max_pixel: float,
@@ -360,13 +370,12 @@ def records_start(
     """
     assert _module is not None
     extras = _extras(carry, median, error32)
+    n = frame.x0.shape[0]
     if _threads <= 1:
-        done = _module.records(F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, 1, *extras)
-        return RecordsJob(done, x0.shape[0])
-    job = _module.records_start(
-        F, e0, e1, P0, P1, facts, x0, x1, out, error, max_pixel, 1, *extras
-    )
-    return RecordsJob(job, x0.shape[0])
+        done = _module.records(*frame.arguments(), out, error, max_pixel, 1, *extras)
+        return RecordsJob(done, n)
+    job = _module.records_start(*frame.arguments(), out, error, max_pixel, 1, *extras)
+    return RecordsJob(job, n)
 
 
 def sample_median(values: Array, max_sample: int) -> float:

@@ -283,7 +283,7 @@ def triangulate_records(
     if arguments is None:
         return False
     return _accel.records(
-        *arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
+        arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
     )
 
 
@@ -311,17 +311,14 @@ def start_records(
     if arguments is None:
         return None
     return _accel.records_start(
-        *arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
+        arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
     )
 
 
 def _records_arguments(
     P0: ArrayLike, P1: ArrayLike, x0: NDArray[np.floating[Any]], x1: NDArray[np.floating[Any]]
-) -> tuple[Array, Array, Array, Array, Array, Array, Pixels, Pixels] | None:
-    """Return the kernel's inputs for :func:`triangulate_records`, or None where it cannot run.
-
-    The inputs are F, e0, e1, P0, P1, facts, x0, x1 (see ``_accel.records``).
-    """
+) -> _accel.KernelFrame | None:
+    """Return the kernel's inputs for :func:`triangulate_records`, or None where it cannot run."""
     if not _accel.enabled() or x0.shape[0] == 0:
         return None
     try:
@@ -337,7 +334,7 @@ def _records_arguments(
         return None
     e0, e1 = conditioned_epipoles(F, u[:, 0], u[:, 1], v[:, 0], v[:, 1])
     facts = camera_facts(cameras.tobytes(), 2)
-    return F, e0, e1, cameras[0], cameras[1], facts.packed, u, v
+    return _accel.KernelFrame(F, e0, e1, cameras[0], cameras[1], facts.packed, u, v)
 
 
 def _pixel_rows(x: NDArray[np.floating[Any]]) -> NDArray[np.floating[Any]]:
