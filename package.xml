@@ -15,6 +15,8 @@
   <buildtool_depend>python3-setuptools</buildtool_depend>
   <build_depend>python3-dev</build_depend>
 
+  <!-- Every import of the installed code, by its rosdep key (test/test_dependencies.py
+       checks the imports against this list). rosbags has only a pip key; see README.md. -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
@@ -22,11 +24,18 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-skimage</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-yaml</test_depend>
+  <test_depend>python3-catkin-pkg</test_depend>
+  <test_depend>python3-ruamel.yaml</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
