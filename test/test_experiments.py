@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 
 from msg_adapters import create_cloud, create_matches
+from tri_node import paper
 from tri_node.data import scenes
-from tri_node.paper import experiments as ex
+from tri_node.paper import experiments
 from tri_node.triangulation import METHODS, fundamental_from_projections, triangulate
 
 # Middlebury 2014 Motorcycle, quarter size (skimage.data.stereo_motorcycle): calibration.
@@ -111,8 +112,8 @@ def write_standin_bag(path: Path, *, topics: tuple[str, ...] | None = None) -> n
     return X
 
 
-def tiny_settings(seed: int = 5) -> ex.Settings:
-    return ex.Settings(
+def tiny_settings(seed: int = 5) -> paper.Settings:
+    return paper.Settings(
         sigmas_px=(0.0, 1.0, 3.0),
         trials=3,
         points=20,
@@ -135,7 +136,9 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, 
     bag = root / "middlebury_motorcycle"
     write_standin_bag(bag)
     out = root / "out"
-    status = ex.main(["--quick", "--out", str(out), "--real-bag", str(bag), "--no-progress"])
+    status = experiments.main(
+        ["--quick", "--out", str(out), "--real-bag", str(bag), "--no-progress"]
+    )
     yield out, status
 
 
@@ -181,11 +184,20 @@ def test_every_graph_is_a_small_png(quick_run: tuple[Path, int]) -> None:
         assert 10_000 < len(data) <= 150_000, (name, len(data))
 
 
+def test_the_graph_table_is_what_is_drawn(quick_run: tuple[Path, int]) -> None:
+    out, _ = quick_run
+    files = [g.file for g in paper.GRAPHS]
+    assert len(set(files)) == len(files)
+    assert sorted(p.name for p in out.glob("*.png")) == sorted(files)
+
+
 def test_synthetic_csv_covers_the_protocol(quick_run: tuple[Path, int]) -> None:
     out, _ = quick_run
     rows = read_csv(out / "synthetic.csv")
-    settings = ex.Settings.reduced()
-    assert len(rows) == len(ex.SCENARIOS) * len(ex.FRAMES) * len(METHODS) * len(settings.sigmas_px)
+    settings = paper.Settings.reduced()
+    assert len(rows) == len(paper.SCENARIOS) * len(paper.FRAMES) * len(METHODS) * len(
+        settings.sigmas_px
+    )
     keys = {(r["scenario"], r["frame"], r["method"], float(r["sigma_px"])) for r in rows}
     assert len(keys) == len(rows)
     assert {r["method"] for r in rows} == set(METHODS)
@@ -198,7 +210,7 @@ def test_synthetic_csv_covers_the_protocol(quick_run: tuple[Path, int]) -> None:
 def test_timing_csv_has_every_case(quick_run: tuple[Path, int]) -> None:
     out, _ = quick_run
     rows = read_csv(out / "timing.csv")
-    assert [r["case"] for r in rows] == [*METHODS, *ex.OPENCV_CASES]
+    assert [r["case"] for r in rows] == [*METHODS, *paper.OPENCV_CASES]
     rel = np.array([float(r["relative"]) for r in rows])
     assert rel.min() == 1.0  # normalised to the fastest
     assert np.all(np.array([float(r["points_per_s"]) for r in rows]) > 0)
@@ -212,7 +224,7 @@ def test_report_has_claims_graphs_and_discussion(quick_run: tuple[Path, int]) ->
     assert text.count("| **PASS** |") + text.count("| **FAIL** |") + text.count(
         "| **SKIPPED** |"
     ) == len(read_csv(out / "claims.csv"))
-    assert ex.DISCUSSION_BEGIN in text and ex.DISCUSSION_END in text
+    assert paper.DISCUSSION_BEGIN in text and paper.DISCUSSION_END in text
     assert "tri_node experiments --quick --out" in text
 
 
@@ -243,8 +255,8 @@ def test_claim_6_iterative_ls_is_affine_invariant(claims: dict[str, dict[str, st
 def test_polynomial_has_the_smallest_2d_error_everywhere(synthetic: dict) -> None:
     # The Polynomial method reaches the global minimum of every point's reprojection error, so
     # its median (and the mean of medians) cannot be beaten by any method, in any frame.
-    for scenario in ex.SCENARIOS:
-        for frame in ex.FRAMES:
+    for scenario in paper.SCENARIOS:
+        for frame in paper.FRAMES:
             best = column(synthetic, scenario, frame, "polynomial", "err2d_px")
             for method in METHODS:
                 other = column(synthetic, scenario, frame, method, "err2d_px")
@@ -252,8 +264,8 @@ def test_polynomial_has_the_smallest_2d_error_everywhere(synthetic: dict) -> Non
 
 
 def test_lindstrom_matches_polynomial(synthetic: dict) -> None:
-    for scenario in ex.SCENARIOS:
-        for frame in ex.FRAMES:
+    for scenario in paper.SCENARIOS:
+        for frame in paper.FRAMES:
             a = column(synthetic, scenario, frame, "polynomial", "err3d")
             b = column(synthetic, scenario, frame, "lindstrom", "err3d")
             np.testing.assert_allclose(b, a, rtol=1e-6)
@@ -289,9 +301,9 @@ def test_errors_vanish_without_noise(synthetic: dict) -> None:
 
 
 def test_same_seed_same_numbers() -> None:
-    a = ex.run_synthetic(tiny_settings(), scenarios=("c1_near",))
-    b = ex.run_synthetic(tiny_settings(), scenarios=("c1_near",))
-    c = ex.run_synthetic(tiny_settings(seed=6), scenarios=("c1_near",))
+    a = paper.run_synthetic(tiny_settings(), scenarios=("c1_near",))
+    b = paper.run_synthetic(tiny_settings(), scenarios=("c1_near",))
+    c = paper.run_synthetic(tiny_settings(seed=6), scenarios=("c1_near",))
     assert a.rows == b.rows
     assert a.rows != c.rows
 
@@ -299,14 +311,16 @@ def test_same_seed_same_numbers() -> None:
 def test_missing_bag_is_skipped_and_discussion_kept(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(ex, "default_bags_dir", lambda: tmp_path / "no_bags_here")
-    monkeypatch.setattr(ex.Settings, "reduced", classmethod(lambda cls, *, seed: tiny_settings()))
+    monkeypatch.setattr(experiments, "default_bags_dir", lambda: tmp_path / "no_bags_here")
+    monkeypatch.setattr(
+        paper.Settings, "reduced", classmethod(lambda cls, *, seed: tiny_settings())
+    )
     report = tmp_path / "docs" / "EXPERIMENTS.md"
     report.parent.mkdir()
-    report.write_text(f"old\n{ex.DISCUSSION_BEGIN}\nOur notes, kept.\n{ex.DISCUSSION_END}\n")
+    report.write_text(f"old\n{paper.DISCUSSION_BEGIN}\nOur notes, kept.\n{paper.DISCUSSION_END}\n")
     out = tmp_path / "docs" / "experiments"
     args = ["--quick", "--out", str(out), "--report", str(report), "--no-progress"]
-    assert ex.main(args) == 0
+    assert experiments.main(args) == 0
     text = report.read_text()
     assert "Our notes, kept." in text and not text.startswith("old")
     assert "](experiments/graph1.png)" in text  # links relative to the report
@@ -318,11 +332,11 @@ def test_missing_bag_is_skipped_and_discussion_kept(
 
 def test_unreadable_real_bag_is_an_error(tmp_path: Path) -> None:
     args = ["--quick", "--out", str(tmp_path), "--real-bag", str(tmp_path / "nope")]
-    assert ex.main([*args, "--no-progress"]) == 2
+    assert experiments.main([*args, "--no-progress"]) == 2
 
 
 def test_usage_error_returns_2() -> None:
-    assert ex.main(["--quick"]) == 2  # --out is required
+    assert experiments.main(["--quick"]) == 2  # --out is required
 
 
 # --------------------------------------------------------------------------------------------
@@ -332,7 +346,7 @@ def test_usage_error_returns_2() -> None:
 
 def test_load_real_matches_joins_on_id(tmp_path: Path) -> None:
     X = write_standin_bag(tmp_path / "bag")
-    data = ex.load_real_matches(tmp_path / "bag")
+    data = paper.load_real_matches(tmp_path / "bag")
     expected = [i for i in range(N_STANDIN) if i not in (*UNKNOWN_IDS, ORPHAN_ID)]
     assert data.ids.tolist() == expected
     np.testing.assert_allclose(data.X, X[expected])
@@ -341,25 +355,25 @@ def test_load_real_matches_joins_on_id(tmp_path: Path) -> None:
 
 
 def test_find_real_bag_needs_the_topics(tmp_path: Path) -> None:
-    assert ex.find_real_bag(tmp_path / "absent") is None
+    assert paper.find_real_bag(tmp_path / "absent") is None
     write_standin_bag(tmp_path / "middlebury_images", topics=("/left/camera_info",))
-    assert ex.find_real_bag(tmp_path) is None
+    assert paper.find_real_bag(tmp_path) is None
     write_standin_bag(tmp_path / "middlebury_motorcycle")
-    assert ex.find_real_bag(tmp_path) == tmp_path / "middlebury_motorcycle"
+    assert paper.find_real_bag(tmp_path) == tmp_path / "middlebury_motorcycle"
 
 
 def test_bag_without_ground_truth_raises(tmp_path: Path) -> None:
     write_standin_bag(
         tmp_path / "bag", topics=("/left/camera_info", "/right/camera_info", "/matches")
     )
-    with pytest.raises(ex.RealDataError, match="ground_truth/points"):
-        ex.load_real_matches(tmp_path / "bag")
+    with pytest.raises(paper.RealDataError, match="ground_truth/points"):
+        paper.load_real_matches(tmp_path / "bag")
 
 
 def test_run_real_recovers_the_frame_exactly(tmp_path: Path) -> None:
     write_standin_bag(tmp_path / "bag")
-    data = ex.load_real_matches(tmp_path / "bag")
-    res = ex.run_real(data, tiny_settings(), methods=("polynomial", "midpoint"))
+    data = paper.load_real_matches(tmp_path / "bag")
+    res = paper.run_real(data, tiny_settings(), methods=("polynomial", "midpoint"))
     assert res.frame_residual < 1e-8  # metres
     assert res.fundamental_rel_diff < 1e-8
     assert 0.05 < res.correction_px < 0.5  # the stand-in's matches carry 0.2 px noise
@@ -373,10 +387,10 @@ def test_eight_point_and_canonical_cameras_agree_with_the_rig() -> None:
     rng = np.random.default_rng(3)
     scene = scenes.random_pose(rng, n=30, sigma=0.0)
     F_true = fundamental_from_projections(scene.P0, scene.P1)
-    F = ex.eight_point(scene.x0_true, scene.x1_true)
+    F = paper.eight_point(scene.x0_true, scene.x1_true)
     sign = np.sign(np.sum(F * F_true))
     np.testing.assert_allclose(F, sign * F_true, atol=1e-8)
-    Q0, Q1 = ex.canonical_cameras(F, rng.standard_normal(3))
+    Q0, Q1 = paper.canonical_cameras(F, rng.standard_normal(3))
     F_q = fundamental_from_projections(Q0, Q1)
     np.testing.assert_allclose(F_q, np.sign(np.sum(F_q * F)) * F, atol=1e-8)
     # The left block of Q1 is invertible, so Midpoint runs in this frame; on exact matches
@@ -390,7 +404,7 @@ def test_fit_homography_3d_recovers_a_known_transform() -> None:
     H = scenes.random_projective_frame(rng)
     X = rng.uniform(-1.0, 1.0, (20, 3))
     Xh = np.column_stack((X, np.ones(20))) @ np.linalg.inv(H).T  # points in H's source frame
-    H_fit = ex.fit_homography_3d(Xh, X)
+    H_fit = paper.fit_homography_3d(Xh, X)
     back = np.column_stack((X, np.ones(20))) @ np.linalg.inv(H).T @ H_fit.T
     np.testing.assert_allclose(back[:, :3] / back[:, 3:], X, atol=1e-9)
 
@@ -403,7 +417,7 @@ def test_fit_homography_3d_recovers_a_known_transform() -> None:
 def test_frames_normalise_camera_0() -> None:
     rng = np.random.default_rng(2)
     scene = scenes.configuration_1(rng, n=10, sigma=0.0)
-    hs = ex.frame_transforms(scene.P0, scene.P1, scene.X, rng)
+    hs = paper.frame_transforms(scene.P0, scene.P1, scene.X, rng)
     identity = np.hstack((np.eye(3), np.zeros((3, 1))))
     for name in ("affine", "projective"):
         P = scene.P0 @ np.linalg.inv(hs[name])
@@ -417,15 +431,15 @@ def test_frames_normalise_camera_0() -> None:
 
 def test_mean_of_medians() -> None:
     err = np.array([1.0, 2.0, 3.0, 10.0, 20.0, np.inf])
-    assert ex.mean_of_medians(err, 2) == pytest.approx((2.0 + 20.0) / 2)
+    assert paper.mean_of_medians(err, 2) == pytest.approx((2.0 + 20.0) / 2)
     mask = np.array([True, True, False, True, True, False])
-    assert ex.mean_of_medians(err, 2, mask) == pytest.approx((1.5 + 15.0) / 2)
+    assert paper.mean_of_medians(err, 2, mask) == pytest.approx((1.5 + 15.0) / 2)
 
 
 def test_rank_correlation() -> None:
-    assert ex.rank_correlation([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert ex.rank_correlation([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    assert -1.0 < ex.rank_correlation([1, 2, 2, 3], [1, 3, 2, 4]) < 1.0
+    assert paper.rank_correlation([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert paper.rank_correlation([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert -1.0 < paper.rank_correlation([1, 2, 2, 3], [1, 3, 2, 4]) < 1.0
 
 
 def test_settings_are_validated() -> None:
@@ -437,11 +451,11 @@ def test_settings_are_validated() -> None:
 
 def test_progress_bar_reaches_100_percent() -> None:
     stream = io.StringIO()
-    bar = ex.Progress(3, stream=stream)
+    bar = paper.Progress(3, stream=stream)
     for _ in range(3):
         bar.step("work")
     bar.close()
     assert "100.0%" in stream.getvalue() and stream.getvalue().endswith("\n")
     quiet = io.StringIO()
-    ex.Progress(2, enabled=False, stream=quiet).step("x")
+    paper.Progress(2, enabled=False, stream=quiet).step("x")
     assert quiet.getvalue() == ""

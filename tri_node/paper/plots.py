@@ -1,9 +1,9 @@
-"""Line plots for ``tri_node experiments``: one PNG per graph, curves labelled by method.
+"""Line and bar plots for ``tri_node experiments``: one PNG per graph, curves labelled by method.
 
-Kept apart from :mod:`tri_node.paper.experiments` so that the protocol and the claims do not
-depend on
-matplotlib; this module only turns numbers into pictures. The Agg backend is selected on first
-use, so no display is needed.
+The only module of :mod:`tri_node.paper` that uses matplotlib, so that the protocol and the
+claims do not depend on it; it only turns numbers into pictures (which numbers go in which
+graph is the table of :mod:`tri_node.paper.graphs`). The Agg backend is selected on first use,
+so no display is needed.
 """
 
 from __future__ import annotations
@@ -157,6 +157,7 @@ def save_bar_plot(
     ours: Sequence[float],
     paper: Sequence[float],
     *,
+    ylabel: str = "time relative to the fastest (1 = fastest, log scale)",
     dpi: int = 90,
 ) -> None:
     """Bar chart of relative times: this run next to the paper's table (section 8).
@@ -173,6 +174,8 @@ def save_bar_plot(
         Relative time of each case in this run (1 = the fastest); NaN for none.
     paper : sequence of float
         The paper's relative time of each case (NaN where the paper has no entry).
+    ylabel : str, optional
+        Vertical axis label.
     dpi : int, optional
         Resolution.
     """
@@ -186,7 +189,7 @@ def save_bar_plot(
         ax.bar(pos + 0.2, paper, width=0.4, label="paper (section 8)", color="tab:orange")
         ax.set_xticks(pos, list(labels), rotation=35, ha="right", fontsize=8)
         ax.set_yscale("log")
-        ax.set_ylabel("time relative to the fastest (1 = fastest, log scale)")
+        ax.set_ylabel(ylabel)
         ax.set_title(title, fontsize=10)
         ax.grid(True, axis="y", alpha=0.3)
         ax.legend(fontsize=8)
