@@ -60,6 +60,9 @@ setup(
         )
     ],
     install_requires=["setuptools"],
+    # As the ament_python template declares it: `colcon test` runs pytest on packages whose
+    # test requirements name it (and falls back to unittest, which finds nothing here).
+    extras_require={"test": ["pytest"]},
     zip_safe=False,
     entry_points={
         "console_scripts": [

@@ -28,8 +28,11 @@ from tri_node import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "tri_node"
-#: What colcon needs of the source tree (the package's own files, nothing else).
+#: What a ROS workspace holds of the package (a clone of the repository, without its git data).
 SOURCES = (
+    "README.md",
+    "docs",
+    ".ci",
     "package.xml",
     "setup.py",
     "setup.cfg",
@@ -38,6 +41,19 @@ SOURCES = (
     "msg_adapters",
     "launch",
     "config",
+    "test",
+    "bags",
+)
+#: The tests `colcon test` runs in the workspace: quick ones that need the compiled kernel
+#: (which colcon builds into build/, not into the source tree), the bundled bags and the
+#: package's data files.
+COLCON_TEST_SUBSET = (
+    "test/test_kernel.py::test_every_compiled_variant_gives_the_same_bits",
+    "test/test_kernel.py::test_sample_median_is_the_pipelines_numpy_median_bit_for_bit",
+    "test/test_doctests.py",
+    "test/test_bags.py::test_the_expected_bags_are_bundled",
+    "test/test_bags.py::test_every_frame_has_cameras_matches_and_aligned_ground_truth",
+    "test/test_dependencies.py",
 )
 REQUIRED_EXEC_DEPENDS = {
     "rclpy",
@@ -145,11 +161,8 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
             shutil.copytree(path, src / name, ignore=ignore)
         elif path.is_file():
             shutil.copy2(path, src / name)
-    env = dict(os.environ, COLCON_HOME=str(ws / ".colcon"))
     command = [
-        str(_colcon()),
-        "--log-base",
-        str(ws / "log"),
+        *_colcon_command(ws),
         "build",
         "--base-paths",
         str(ws / "src"),
@@ -158,11 +171,70 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         "--install-base",
         str(ws / "install"),
     ]
+    env = _colcon_env(ws)
     done = subprocess.run(
         command, cwd=ws, env=env, capture_output=True, text=True, timeout=300, check=False
     )
     assert done.returncode == 0, f"colcon build failed:\n{done.stdout}\n{done.stderr}"
     yield ws / "install"
+
+
+def _colcon_command(ws: Path) -> list[str]:
+    return [str(_colcon()), "--log-base", str(ws / "log")]
+
+
+def _colcon_env(ws: Path) -> dict[str, str]:
+    env = dict(os.environ, COLCON_HOME=str(ws / ".colcon"))
+    env.pop("PYTEST_ADDOPTS", None)
+    return env
+
+
+def test_colcon_test_runs_the_tests_from_the_workspace(colcon_install: Path) -> None:
+    # `colcon test` runs pytest in the package's source directory (declared in setup.py's
+    # extras_require["test"]), where no kernel was compiled: test/conftest.py makes the tests
+    # import the package colcon built. `colcon test-result` then reads the JUnit file.
+    ws = colcon_install.parent
+    paths = ["--build-base", str(ws / "build"), "--install-base", str(colcon_install)]
+    env = _colcon_env(ws)
+    env["ROS_LOG_DIR"] = str(ws / "ros_log")
+    done = subprocess.run(
+        [
+            *_colcon_command(ws),
+            "test",
+            *paths,
+            "--base-paths",
+            str(ws / "src"),
+            "--event-handlers",
+            "console_direct+",
+            "--return-code-on-test-failure",
+            "--pytest-args",
+            "-p",
+            "no:cacheprovider",
+            *COLCON_TEST_SUBSET,
+        ],
+        cwd=ws,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, f"colcon test failed:\n{done.stdout[-6000:]}\n{done.stderr}"
+    assert "no tests ran" not in done.stdout and " passed" in done.stdout, done.stdout[-3000:]
+    assert " failed" not in done.stdout, done.stdout[-6000:]
+    result = subprocess.run(
+        [*_colcon_command(ws), "test-result", "--test-result-base", str(ws / "build"), "--all"],
+        cwd=ws,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert result.returncode == 0, f"colcon test-result:\n{result.stdout}\n{result.stderr}"
+    summary = result.stdout.strip().splitlines()[-1]
+    tests = int(summary.split()[1]) if summary.startswith("Summary:") else 0
+    assert tests >= 40 and "0 errors, 0 failures" in summary, result.stdout
 
 
 def test_colcon_installs_ament_layout(colcon_install: Path) -> None:
@@ -264,17 +336,17 @@ def _wait_for_node(name: str, process: subprocess.Popen[str], timeout_s: float) 
         rclpy.shutdown(context=context)
 
 
-def test_colcon_installed_node_starts_and_stops(colcon_install: Path) -> None:
-    if not (ROOT / "tri_node" / "node.py").is_file():
-        pytest.skip("tri_node/ros/node.py does not exist yet (written by another part of the team)")
-    executable = colcon_install / PACKAGE / "lib" / PACKAGE / "triangulation_node"
+@pytest.mark.parametrize("executable", ["triangulation_node", "feature_matcher_node"])
+def test_colcon_installed_node_starts_and_stops(colcon_install: Path, executable: str) -> None:
+    # What `ros2 run tri_node EXECUTABLE` runs: the script colcon put in lib/tri_node.
+    script = colcon_install / PACKAGE / "lib" / PACKAGE / executable
     env = _installed_env(colcon_install)
     env["ROS_LOG_DIR"] = str(colcon_install.parent / "ros_log")
     process = subprocess.Popen(
-        [str(executable)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [str(script)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     try:
-        joined = _wait_for_node("triangulation_node", process, timeout_s=30)
+        joined = _wait_for_node(executable, process, timeout_s=30)
         running = process.poll() is None
         process.send_signal(signal.SIGINT)
         stdout, stderr = process.communicate(timeout=30)
@@ -283,7 +355,7 @@ def test_colcon_installed_node_starts_and_stops(colcon_install: Path) -> None:
             process.kill()
             process.communicate()
     assert running, f"the node exited on its own ({process.returncode}):\n{stdout}\n{stderr}"
-    assert joined, f"triangulation_node never appeared in the ROS graph:\n{stderr}"
+    assert joined, f"{executable} never appeared in the ROS graph:\n{stderr}"
     assert process.returncode == 0, f"exit status {process.returncode} on SIGINT:\n{stderr}"
     assert "Traceback" not in stderr, stderr
 
