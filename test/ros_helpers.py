@@ -1,13 +1,13 @@
 """DDS test fixtures: an rclpy context with an executor, and a feeder node for the node tests.
 
-Everything runs in-process over real DDS (Fast DDS): :class:`RosSession` owns one
+Everything runs in-process over real DDS (Fast DDS): :class:`RosContext` owns one
 ``rclpy.context.Context`` and a ``SingleThreadedExecutor``; :class:`Feeder` is a node with the
 publishers a stereo front end would have (``left/camera_info``, ``right/camera_info``,
 ``matches``) and subscriptions to ``points`` and ``/rosout`` (the node's warnings). Everything
-is torn down in :meth:`RosSession.close`, which fixtures call in their teardown.
+is torn down in :meth:`RosContext.close`, which fixtures call in their teardown.
 
 The project's conftest sets ``ROS_DOMAIN_ID`` to a random value and limits discovery to
-localhost before any test imports rclpy; :class:`RosSession` passes that domain explicitly.
+localhost before any test imports rclpy; :class:`RosContext` passes that domain explicitly.
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def cloud_array(msg: PointCloud2) -> NDArray[np.void]:
     return np.array(read_points(msg))
 
 
-class RosSession:
+class RosContext:
     """One rclpy context, its executor and the nodes spun by it.
 
     Parameters
@@ -100,7 +100,7 @@ class RosSession:
         self._nodes: list[Node] = []
 
     def add(self, node: NodeT) -> NodeT:
-        """Spin ``node`` with this session's executor; it is destroyed by :meth:`close`."""
+        """Spin ``node`` with this context's executor; it is destroyed by :meth:`close`."""
         self._nodes.append(node)
         self.executor.add_node(node)
         return node
@@ -127,12 +127,12 @@ class RosSession:
         while time.monotonic() < deadline:
             self.executor.spin_once(timeout_sec=0.01)
 
-    def __enter__(self) -> RosSession:
-        """Return the session; :meth:`close` runs on leaving the ``with`` block."""
+    def __enter__(self) -> RosContext:
+        """Return this object; :meth:`close` runs on leaving the ``with`` block."""
         return self
 
     def __exit__(self, *exc: object) -> None:
-        """Close the session, whatever happened inside the block."""
+        """Close the context, whatever happened inside the block."""
         self.close()
 
     def close(self) -> None:
@@ -149,8 +149,8 @@ class Feeder:
 
     Parameters
     ----------
-    session : RosSession
-        Session that spins the feeder.
+    ros : RosContext
+        The ROS context that spins the feeder.
     matches_topic : str, optional
         Topic to publish matches on (to test remapping).
     name : str, optional
@@ -158,10 +158,10 @@ class Feeder:
     """
 
     def __init__(
-        self, session: RosSession, *, matches_topic: str = "matches", name: str = "feeder"
+        self, ros: RosContext, *, matches_topic: str = "matches", name: str = "feeder"
     ) -> None:
-        self.session = session
-        self.node = session.add(Node(name, context=session.context))
+        self.ros = ros
+        self.node = ros.add(Node(name, context=ros.context))
         self.left = self.node.create_publisher(CameraInfo, "left/camera_info", 10)
         self.right = self.node.create_publisher(CameraInfo, "right/camera_info", 10)
         self.matches = self.node.create_publisher(PointCloud2, matches_topic, 10)
@@ -192,10 +192,10 @@ class Feeder:
                 )
             )
 
-        if not self.session.spin_until(connected, timeout):
+        if not self.ros.spin_until(connected, timeout):
             raise TimeoutError(f"{node.get_name()} did not connect to the feeder in {timeout} s")
         # Let the node's publisher see our subscription too.
-        self.session.spin_until(
+        self.ros.spin_until(
             lambda: any(
                 info.node_name == self.node.get_name()
                 for info in node.get_subscriptions_info_by_topic(node.resolve_topic_name("points"))
@@ -218,7 +218,7 @@ class Feeder:
                     return msg
             return None
 
-        self.session.spin_until(lambda: find() is not None, timeout)
+        self.ros.spin_until(lambda: find() is not None, timeout)
         return find()
 
     def clouds_for(self, stamp_ns: int) -> list[PointCloud2]:
@@ -234,7 +234,7 @@ class Feeder:
                     return log
             return None
 
-        self.session.spin_until(lambda: find() is not None, timeout)
+        self.ros.spin_until(lambda: find() is not None, timeout)
         return find()
 
 

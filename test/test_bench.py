@@ -6,6 +6,8 @@ No test asserts a timing: only that each case ran and produced a positive throug
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
 import os
 import re
@@ -16,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tri_node.bench import cli as bench_cli
+from tri_node.bench import common
 from tri_node.bench import core as bench
 from tri_node.triangulation import METHODS, fundamental_from_projections
 
@@ -26,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, object]]:
     """Run ``tri_node bench core --quick --sizes 200`` once; return its stdout and JSON."""
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    env = {k: v for k, v in os.environ.items() if k not in bench._THREAD_VARS}
+    env = {k: v for k, v in os.environ.items() if k not in bench_cli.THREAD_VARS}
     done = subprocess.run(
         [sys.executable, "-m", "tri_node", "bench", "core", "--quick", "--sizes", "200",
          "--json", str(out)],
@@ -94,7 +98,7 @@ def test_quick_run_reports_machine_and_single_thread(
 
 
 def test_opencv_uses_the_same_fundamental_matrix_convention() -> None:
-    scene = bench.make_scene(500, rng=np.random.default_rng(3))
+    scene = common.make_scene(500, rng=np.random.default_rng(3))
     F = fundamental_from_projections(scene.P0, scene.P1)
     # As the benchmark calls it: points1 = x0, points2 = x1, F with x1^T F x0 = 0.
     x0_hat, x1_hat = bench.opencv_correct(F, scene.x0, scene.x1)
@@ -109,8 +113,8 @@ def test_opencv_uses_the_same_fundamental_matrix_convention() -> None:
 
 
 def test_scene_matches_its_description() -> None:
-    scene = bench.make_scene(2000, rng=np.random.default_rng(1))
-    again = bench.make_scene(2000, rng=np.random.default_rng(1))
+    scene = common.make_scene(2000, rng=np.random.default_rng(1))
+    again = common.make_scene(2000, rng=np.random.default_rng(1))
     np.testing.assert_array_equal(scene.x0, again.x0)
     assert scene.x0.shape == scene.x1.shape == (2000, 2)
     assert scene.x0.flags.c_contiguous and scene.x1.flags.c_contiguous
@@ -124,8 +128,11 @@ def test_scene_matches_its_description() -> None:
     assert 0.9 < noise.std() < 1.1  # 1 px Gaussian noise per coordinate
     centre1 = np.linalg.svd(scene.P1)[2][-1]
     np.testing.assert_allclose(centre1[:3] / centre1[3], [0.2, 0.0, 0.0], atol=1e-12)
-    head = scene.head(10)
-    assert head.x0.shape == (10, 2) and np.shares_memory(head.x0, scene.x0)
+    np.testing.assert_array_equal(scene.x0_true, true0)
+    assert scene.sigma == 1.0 and not scene.x0.flags.writeable
+    head = common.head(scene, 10)
+    assert head.x0.shape == head.x0_true.shape == (10, 2) and head.X.shape == (10, 3)
+    assert np.shares_memory(head.x0, scene.x0)
 
 
 def test_speedup_is_opencv_optimal_time_over_method_time() -> None:
@@ -144,7 +151,7 @@ def test_speedup_is_opencv_optimal_time_over_method_time() -> None:
 
 
 def test_case_predicted_too_slow_is_skipped_without_running() -> None:
-    scene = bench.make_scene(50, rng=np.random.default_rng(0))
+    scene = common.make_scene(50, rng=np.random.default_rng(0))
     F = fundamental_from_projections(scene.P0, scene.P1)
     result = bench.run_case("polynomial", scene, F, repeats=5, max_seconds=1.0, predicted_s=100.0)
     assert not result.measured and result.note.startswith("skipped")
@@ -153,8 +160,8 @@ def test_case_predicted_too_slow_is_skipped_without_running() -> None:
 
 
 def test_failing_case_is_reported_not_raised() -> None:
-    scene = bench.make_scene(20, rng=np.random.default_rng(0))
-    bad = bench.StereoScene(scene.P0, scene.P1, scene.x0, scene.x1[:10], scene.X)
+    scene = common.make_scene(20, rng=np.random.default_rng(0))
+    bad = dataclasses.replace(scene, x1=scene.x1[:10])
     F = fundamental_from_projections(scene.P0, scene.P1)
     result = bench.run_case("polynomial", bad, F, repeats=1, max_seconds=1.0, predicted_s=None)
     assert not result.measured
@@ -165,24 +172,53 @@ def test_failing_case_is_reported_not_raised() -> None:
     ("text", "expected"), [("1000", 1000), ("1e5", 100_000), ("10_000", 10_000)]
 )
 def test_size_argument_accepts_scientific_notation(text: str, expected: int) -> None:
-    assert bench._size(text) == expected
+    assert common.parse_count(text) == expected
 
 
 @pytest.mark.parametrize("text", ["0", "-5", "1.5", "1e-3", "many"])
 def test_size_argument_rejects_non_counts(text: str) -> None:
     with pytest.raises(argparse.ArgumentTypeError, match=re.escape(repr(text))):
-        bench._size(text)
+        common.parse_count(text)
+
+
+@pytest.mark.parametrize("text", ["0", "-1", "inf", "nan", "fast"])
+def test_positive_argument_rejects_what_is_not_a_finite_positive_number(text: str) -> None:
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(repr(text))):
+        common.parse_positive(text)
 
 
 def test_bench_rejects_bad_options(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench.main(["core", "--repeats", "0"]) == 2
-    assert "--repeats must be >= 1, got 0" in capsys.readouterr().err
-    assert bench.main(["core", "--methods", "no_such_method"]) == 2
-    assert bench.main([]) == 2
+    assert bench_cli.main(["core", "--repeats", "0"]) == 2
+    assert "argument --repeats: expected an integer >= 1, got '0'" in capsys.readouterr().err
+    assert bench_cli.main(["core", "--methods", "no_such_method"]) == 2
+    assert bench_cli.main([]) == 2
+    assert bench_cli.main(["no_such_suite"]) == 2
+
+
+def test_bench_help_lists_every_suite(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench_cli.main(["--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())  # the help wraps long lines
+    for name, (module, summary) in bench_cli.SUITES.items():
+        assert name in out and summary in out
+        assert callable(importlib.import_module(module).main)
+
+
+def test_every_suite_has_its_own_help(capsys: pytest.CaptureFixture[str]) -> None:
+    for name in bench_cli.SUITES:
+        assert bench_cli.main([name, "--help"]) == 0
+        assert f"tri_node bench {name}" in capsys.readouterr().out
+
+
+def test_bench_fallback_prints_a_row_per_scene_and_path(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench_cli.main(["fallback", "--points", "200"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert len(rows) == 1 + 2 * 5  # the header, then two paths for each of five scenes
+    assert all(row.count("%") == 5 for row in rows[1:])
+    assert bench_cli.main(["fallback", "--points", "0"]) == 2
 
 
 def test_bench_frame_reports_hot_and_cold_times(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench.main(["frame", "--sizes", "50", "300", "--frames", "3", "--calls", "9"]) == 0
+    assert bench_cli.main(["frame", "--sizes", "50", "300", "--frames", "3", "--calls", "9"]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if re.match(r"\| [\d,]+ \|", line)]
     assert [row.split("|")[1].strip() for row in rows] == ["50", "300"]
@@ -193,6 +229,6 @@ def test_bench_frame_reports_hot_and_cold_times(capsys: pytest.CaptureFixture[st
 
 
 def test_bench_frame_rejects_bad_options() -> None:
-    assert bench.main(["frame", "--sizes", "0"]) == 2
-    assert bench.main(["frame", "--evict-mb", "-1"]) == 2
-    assert bench.main(["frame", "--method", "best"]) == 2
+    assert bench_cli.main(["frame", "--sizes", "0"]) == 2
+    assert bench_cli.main(["frame", "--evict-mb", "-1"]) == 2
+    assert bench_cli.main(["frame", "--method", "best"]) == 2

@@ -3,18 +3,20 @@
 The node benchmark runs for real (``--quick``: two tiny sizes, one short round) with its own
 child processes over DDS; the tests check that every row is there with positive numbers, that
 no frame was lost with reliable QoS, and the helpers the numbers rest on (stamps in the
-serialised messages, the QoS override parameters, the replay's baseline). The last section pins
-the behaviour of the per-frame path that the speed work of issue 6 rewrote (NaN placement,
-``is_dense``, the point-layout cache of ``read_points``).
+serialised messages, the QoS override parameters, the callback timers, the replay's baseline).
+The last section pins the behaviour of the per-frame fast path (NaN placement, ``is_dense``,
+the point-layout cache of ``read_points``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -24,12 +26,16 @@ import pytest
 import yaml
 from numpy.typing import NDArray
 
-from msg_adapters import Matches, PointCloudError, read_points
+from msg_adapters import Matches, PointCloudError, SerializedCloud, read_points
 from tri_node.bag import BagReader
+from tri_node.bench import callbacks, driver, harness, relay
+from tri_node.bench import cli as bench_cli
 from tri_node.bench import node as bench_node
 from tri_node.bench import replay as bench_replay
+from tri_node.bench.common import make_scene
 from tri_node.pipeline import Frame, PipelineConfig, process_frame
 from tri_node.triangulation import triangulate
+from tri_node.triangulation.records import default_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -76,7 +82,7 @@ def test_quick_run_has_a_row_per_size_and_process_with_positive_numbers(
     stdout, _ = node_run
     rows = _rows(stdout, 10)
     seen = {(int(_number(r[0])), r[1]) for r in rows}
-    targets = (*bench_node.TARGETS, bench_node.GLUE)  # --bound adds the node without triangulation
+    targets = (*harness.TARGETS, harness.GLUE)  # --bound adds the node without triangulation
     assert seen == {(n, t) for n in bench_node.QUICK_SIZES for t in targets}, stdout
     for row in rows:
         fps, p50, p99, cpu, driver_cpu, frames, lost, late = map(_number, row[2:])
@@ -116,15 +122,13 @@ def test_bound_table_compares_the_glue_with_the_relay_and_the_node(
 
 
 def test_glue_stand_in_triangulates_the_first_frame_of_each_size_only() -> None:
-    from tri_node.bench.core import make_scene
-
     calls: list[int] = []
 
     def real(frame: Frame[Any], config: PipelineConfig, **kwargs: Any) -> Any:
         calls.append(frame.stamp_ns)
         return process_frame(frame, config, **kwargs)
 
-    stand_in = bench_node.glue_process_frame(real)
+    stand_in = relay.glue_process_frame(real)
     config = PipelineConfig()
     frames = []
     for k, n in enumerate((30, 30, 30, 50, 30)):
@@ -140,7 +144,7 @@ def test_glue_stand_in_triangulates_the_first_frame_of_each_size_only() -> None:
         assert output.stamp_ns == frame.stamp_ns
         assert output.points is first.points  # the same points, not triangulated again
         assert output.serialized is not None  # this frame's stamp, the first frame's points:
-        again = bench_node.SerializedCloud.from_points(frame.stamp_ns, "left", first.points)
+        again = SerializedCloud.from_points(frame.stamp_ns, "left", first.points)
         assert output.serialized.data.tobytes() == again.data.tobytes()
     # The first output of a size is the real one.
     real_output = process_frame(frames[0], config)
@@ -169,42 +173,42 @@ def test_quick_run_json_holds_every_latency_and_the_settings(
 
 def test_stamp_patch_round_trips_through_the_serialised_message() -> None:
     x = np.array([[1.0, 2.0], [3.0, 4.0]])
-    template = bench_node.matches_template(x, x + 1)
+    template = driver.matches_template(x, x + 1)
     for seq in (0, 1, 999, 123_456):
-        assert bench_node.frame_of(bench_node.stamp_message(template, seq)) == seq
+        assert driver.frame_of(driver.stamp_message(template, seq)) == seq
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import PointCloud2
 
-    msg = deserialize_message(bench_node.stamp_message(template, 7), PointCloud2)
+    msg = deserialize_message(driver.stamp_message(template, 7), PointCloud2)
     stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-    assert stamp == bench_node.START_NS + 7 * 1_000_000
+    assert stamp == driver.START_NS + 7 * 1_000_000
     assert msg.width == 2 and [f.name for f in msg.fields] == ["u0", "v0", "u1", "v1", "id"]
 
 
 def test_a_frame_back_after_the_stall_timeout_is_late_and_one_never_back_is_lost() -> None:
-    template = bench_node.matches_template(np.zeros((1, 2)), np.ones((1, 2)))
+    template = driver.matches_template(np.zeros((1, 2)), np.ones((1, 2)))
     published: list[int] = []
-    loop = bench_node._Loop(published.append, window=2, first_seq=10)
+    loop = driver.Loop(published.append, window=2, first_seq=10)
     loop.fill()
     assert published == [10, 11] and loop.lost == 0
     loop.give_up()  # 10 and 11 outstanding past the stall timeout
     loop.fill()
     assert published == [10, 11, 12, 13] and loop.lost == 2
     for seq in (12, 10, 13, 10, 9):  # 10 late, then a duplicate; 9 is of an earlier loop
-        loop.receive(bench_node.stamp_message(template, seq))
+        loop.receive(driver.stamp_message(template, seq))
     assert loop.late == 1 and loop.lost == 1 and len(loop.latencies) == 3
     assert sorted(loop.given_up) == [11] and sorted(loop.sent_at) == [14, 15]
 
 
 def test_params_file_overrides_the_qos_of_both_topics_of_the_node(tmp_path: Path) -> None:
     P = np.hstack((np.eye(3), np.zeros((3, 1))))
-    path = bench_node.params_file(
+    path = harness.params_file(
         tmp_path / "node.yaml", "node", reliable=True, depth=7, cameras=(P, P), method="midpoint"
     )
     params = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
     assert params["method"] == "midpoint"
     assert params["left_p"] == P.ravel().tolist()
-    ns = bench_node.namespace("node")
+    ns = harness.namespace("node")
     overrides = params["qos_overrides"]
     assert overrides[f"{ns}/matches"]["subscription"] == {
         "history": "keep_last",
@@ -213,13 +217,13 @@ def test_params_file_overrides_the_qos_of_both_topics_of_the_node(tmp_path: Path
     }
     assert overrides[f"{ns}/points"]["publisher"]["reliability"] == "reliable"
     relay = yaml.safe_load(
-        bench_node.params_file(
+        harness.params_file(
             tmp_path / "relay.yaml", "relay", reliable=False, depth=3, cameras=(P, P), method="x"
         ).read_text()
     )["/**"]["ros__parameters"]
     assert "left_p" not in relay
     assert (
-        relay["qos_overrides"][f"{bench_node.namespace('relay')}/matches"]["subscription"][
+        relay["qos_overrides"][f"{harness.namespace('relay')}/matches"]["subscription"][
             "reliability"
         ]
         == "best_effort"
@@ -227,9 +231,75 @@ def test_params_file_overrides_the_qos_of_both_topics_of_the_node(tmp_path: Path
 
 
 def test_bad_options_are_usage_errors() -> None:
-    assert bench_node.main(["--window", "0"]) == 2
-    assert bench_node.main(["--duration", "-1"]) == 2
-    assert bench_replay.main(["--frames", "1.5"]) == 2
+    assert bench_cli.main(["node", "--window", "0"]) == 2
+    assert bench_cli.main(["node", "--duration", "-1"]) == 2
+    assert bench_cli.main(["replay", "--frames", "1.5"]) == 2
+    with pytest.raises(SystemExit):  # a suite's main, called directly, exits as argparse does
+        bench_node.main(["--rate", "0"])
+
+
+def test_child_commands_run_the_node_as_it_ships_unless_its_callbacks_are_timed(
+    tmp_path: Path,
+) -> None:
+    params, timing = tmp_path / "p.yaml", tmp_path / "t.json"
+
+    def own(target: harness.Target, **kwargs: Any) -> list[str]:
+        command = harness.child_command(target, params, **kwargs)
+        ns = harness.namespace(target)
+        assert command[-4:] == ["-r", f"__ns:={ns}", "--params-file", str(params)]
+        return command[1 : command.index("--ros-args")]
+
+    assert own("node") == ["-m", "tri_node.ros.node"]
+    assert own("relay") == ["-m", "tri_node.bench.relay"]
+    assert own("glue") == ["-m", "tri_node.bench.relay", "--glue"]
+    timed = ["--callback-timing", str(timing)]
+    assert own("node", timing=timing) == ["-m", "tri_node.bench.relay", "--node", *timed]
+    assert own("relay", timing=timing) == ["-m", "tri_node.bench.relay", *timed]
+    assert own("glue", timing=timing) == ["-m", "tri_node.bench.relay", "--glue", *timed]
+    profiled = own("relay", profile=tmp_path / "profile.txt")
+    assert profiled[:2] == ["-m", "pyinstrument"]
+    assert profiled[-2:] == ["-m", "tri_node.bench.relay"]
+
+
+def test_callback_timers_keep_the_calls_inside_the_timed_loops(tmp_path: Path) -> None:
+    timers = callbacks.CallbackTimers()
+    work = timers.timed(lambda k: sum(range(k)), "callback")
+    assert work(10_000) == sum(range(10_000))  # the wrapped call returns what the call does
+    before = time.monotonic_ns()
+    for _ in range(5):
+        work(10_000)
+    window = (before, time.monotonic_ns())
+    work(10_000)  # after the window: left out
+    timers.dump(tmp_path / "t.json")
+    timing = callbacks.summarise(tmp_path / "t.json", [window])
+    assert timing.turns == 5 and timing.frames == 0
+    assert timing.callback_us > 0
+    assert math.isnan(timing.publish_us) and math.isnan(timing.process_frame_us)
+    assert timing.frames_per_turn == 0.0
+    assert callbacks.summarise(tmp_path / "t.json", []).turns == 0
+
+
+def test_callback_timing_option_parses() -> None:
+    parser = bench_node.build_parser()
+    assert parser.parse_args(["--callback-timing"]).callback_timing is True
+    assert parser.parse_args([]).callback_timing is False
+
+
+def test_callback_timing_run_times_each_process(tmp_path: Path) -> None:
+    args = ["node", "--sizes", "100", "--rounds", "1", "--duration", "0.2", "--bound"]
+    stdout, report = _run([*args, "--callback-timing"], tmp_path)
+    section = stdout.split("### Callbacks")[1]
+    rows = {r[1]: r for r in _rows(section, 8)}
+    assert set(rows) == {*harness.TARGETS, harness.GLUE}, stdout
+    for target, row in rows.items():
+        callback_us, turns, frames_a_turn = _number(row[2]), _number(row[5]), _number(row[6])
+        assert callback_us > 0 and turns >= 2 * bench_node.MIN_FRAMES and frames_a_turn >= 1
+        assert (row[3] == "n/a") == (target == "relay")  # process_frame: the node's, the glue's
+    assert rows["relay"][7] == "" and _number(rows["node"][7]) == pytest.approx(
+        _number(rows["node"][2]) - _number(rows["relay"][2]), abs=0.11
+    )
+    for r in report["results"]:  # type: ignore[attr-defined]
+        assert r["callbacks"]["turns"] == int(_number(rows[r["target"]][5]))
 
 
 # -- tri_node bench replay --quick ------------------------------------------------------------
@@ -247,10 +317,8 @@ def test_replay_quick_run_reports_every_job_and_the_ratio(tmp_path: Path) -> Non
     )
     assert f"replay / read + write = {ratio:.2f}" in stdout
     # The replay runs with the kernels' default threads (as `tri_node replay`), not bench's 1.
-    from tri_node.triangulation import _accel
-
-    assert report["threads"] == _accel.default_threads()
-    assert f"the replay's kernels {_accel.default_threads()} thread" in stdout
+    assert report["threads"] == default_threads()
+    assert f"the replay's kernels {default_threads()} thread" in stdout
 
 
 def test_replay_bound_job_replays_every_frame_without_triangulating(tmp_path: Path) -> None:
@@ -261,20 +329,18 @@ def test_replay_bound_job_replays_every_frame_without_triangulating(tmp_path: Pa
     bench_replay.generate_bag(bag, frames=5, matches=40, seed=2)
     real = replay(bag, tmp_path / "real")
     calls: list[int] = []
-    spied = pipeline._start_frame
 
-    def spy(*args: object, **kwargs: object) -> object:
-        calls.append(1)
-        return spied(*args, **kwargs)  # type: ignore[arg-type]
+    class Spy(pipeline.FrameStage):
+        def start(self, *args: Any, **kwargs: Any) -> Any:
+            calls.append(1)
+            return super().start(*args, **kwargs)
 
-    pipeline._start_frame = spy  # type: ignore[assignment]
-    try:
+    spy = Spy()
+    with pipeline.use_stage(spy):
         with bench_replay.without_triangulation():
             stubbed = replay(bag, tmp_path / "stub")
         assert calls == [1]  # the first frame only, for the output that stands in for all
-        assert pipeline._start_frame is spy  # restored on exit
-    finally:
-        pipeline._start_frame = spied
+        assert pipeline.current_stage() is spy  # restored on exit
     # One cloud per frame, each with its frame's stamp, all holding the first frame's points.
     with BagReader(tmp_path / "real") as a, BagReader(tmp_path / "stub") as b:
         real_clouds = [m.decode() for m in a.messages(["points"])]
@@ -311,13 +377,11 @@ def test_read_write_baseline_writes_every_matches_message_unchanged(tmp_path: Pa
         assert copies == originals
 
 
-# -- the per-frame path after the speed work: same output as before ---------------------------
+# -- the per-frame fast path: the same output as the general path ----------------------------
 
 
 def _mixed_frame(n: int = 60) -> tuple[Frame[Matches], NDArray[np.bool_]]:
     """Build a frame where some matches are non-finite and some points lie behind a camera."""
-    from tri_node.bench.core import make_scene
-
     scene = make_scene(n, rng=np.random.default_rng(5))
     x0, x1 = scene.x0.copy(), scene.x1.copy()
     x0[3, 1] = np.nan

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from rclpy.node import Node
-from ros_helpers import RosSession
+from ros_helpers import RosContext
 from rosbags.interfaces import QosHistory
 from test_bags import BAGS_DIR, check_jazzy_metadata, read_with_mcap
 
@@ -49,14 +49,14 @@ def image_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture
-def spinning() -> Iterator[RosSession]:
-    session = RosSession()
-    thread = threading.Thread(target=session.executor.spin, daemon=True)
+def spinning() -> Iterator[RosContext]:
+    ros = RosContext()
+    thread = threading.Thread(target=ros.executor.spin, daemon=True)
     thread.start()
     try:
-        yield session
+        yield ros
     finally:
-        session.close()
+        ros.close()
         thread.join(timeout=5.0)
 
 
@@ -113,7 +113,7 @@ def test_image_bag_holds_the_pair_calibration_and_disparity(image_bag: Path) -> 
 # -- play and record --------------------------------------------------------------------------
 
 
-def test_play_and_record_round_trip_messages_and_qos(spinning: RosSession, tmp_path: Path) -> None:
+def test_play_and_record_round_trip_messages_and_qos(spinning: RosContext, tmp_path: Path) -> None:
     player_node = spinning.add(Node("test_player", context=spinning.context))
     recorder_node = spinning.add(Node("test_recorder", context=spinning.context))
     player = play.BagPlayer(player_node, SIM, rate=4.0)
@@ -141,7 +141,7 @@ def test_play_and_record_round_trip_messages_and_qos(spinning: RosSession, tmp_p
     assert log_times == sorted(log_times)
 
 
-def test_player_rejects_a_missing_topic_and_a_bad_rate(spinning: RosSession) -> None:
+def test_player_rejects_a_missing_topic_and_a_bad_rate(spinning: RosContext) -> None:
     node = spinning.add(Node("test_player_errors", context=spinning.context))
     with pytest.raises(BagError, match="lacks the topic"):
         play.BagPlayer(node, SIM, topics=["nope"])
@@ -149,7 +149,7 @@ def test_player_rejects_a_missing_topic_and_a_bad_rate(spinning: RosSession) -> 
         play.BagPlayer(node, SIM, rate=-1.0)
 
 
-def test_recorder_needs_a_publisher_or_a_type(spinning: RosSession, tmp_path: Path) -> None:
+def test_recorder_needs_a_publisher_or_a_type(spinning: RosContext, tmp_path: Path) -> None:
     node = spinning.add(Node("test_recorder_errors", context=spinning.context))
     with pytest.raises(BagError, match="no publisher on /nothing_here"):
         record.BagRecorder(node, tmp_path / "a", ["nothing_here"], wait=0.1)
@@ -245,7 +245,9 @@ def test_demo_runs_the_live_chain_on_the_middlebury_pair(
     assert status == 0
     assert "frames                       1" in stdout
     depth_mm = float(stdout.split("median depth error vs truth")[1].split()[0])
-    assert 2.0 < depth_mm < 12.0  # the issue: about 7 mm
+    assert 2.0 < depth_mm < 12.0  # about 7 mm
+    equal, _, points_n, verdict = stdout.split("rgb vs left image")[1].split()[:4]
+    assert equal == points_n and int(points_n) > 500 and verdict == "equal"
     # The recorded bag: the matcher's matches and the node's cloud, readable with mcap.
     bag = out / "clouds"
     info = check_jazzy_metadata(bag)
@@ -265,6 +267,13 @@ def test_demo_runs_the_live_chain_on_the_middlebury_pair(
     np.testing.assert_array_equal(
         points["z"], np.where(res.valid, res.points[:, 2], np.nan).astype(np.float32)
     )
+    # Each point's rgb is the left image's pixel nearest to its match, bit for bit.
+    left = middlebury.load_motorcycle().left
+    col, row = (np.floor(matches.x0[:, k] + 0.5).astype(int) for k in (0, 1))
+    colour = left[row, col].astype(np.uint32)
+    expected = (colour[:, 0] << 16) | (colour[:, 1] << 8) | colour[:, 2]
+    np.testing.assert_array_equal(np.asarray(points["rgb"]).view(np.uint32), expected)
+    np.testing.assert_array_equal(np.asarray(matches.extra["rgb"]).view(np.uint32), expected)
     # The same matches as the committed bag made offline with the same matcher options.
     with BagReader(BAGS_DIR / "middlebury_motorcycle") as reader:
         (committed,) = [read_matches(m.decode()) for m in reader.messages(["matches"])]
@@ -272,6 +281,25 @@ def test_demo_runs_the_live_chain_on_the_middlebury_pair(
     png = out / "cloud.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert png.stat().st_size > 50_000
+
+
+def test_demo_fails_when_the_rgb_check_fails(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    class Summary:
+        def lines(self, **_: Any) -> list[str]:
+            return ["  frames                       1"]
+
+    def run_live(**_: Any) -> demo.DemoResult:
+        return demo.DemoResult(
+            Summary(), tmp_path, None, 2.5, 1.0, rgb_points=939, rgb_equal=938
+        )
+
+    monkeypatch.setattr(demo, "run_live", run_live)
+    assert demo.main(["--image-bag", str(tmp_path)]) == 1
+    captured = capsys.readouterr()
+    assert "rgb vs left image            938 of 939 equal: FAILED" in captured.out
+    assert "rgb is not the left image's colour" in captured.err
 
 
 def test_demo_rejects_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:

@@ -18,10 +18,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import Feeder, RosSession, matches_message, next_stamp
+from ros_helpers import Feeder, RosContext, matches_message, next_stamp
 
 from tri_node.demo import camera_info_message, demo_scene
 from tri_node.pipeline import Problem
+from tri_node.ros import DIAGNOSTICS_TOPIC, TriangulationNode
 from tri_node.ros.diagnostics import (
     DIAGNOSTICS_PARAMETERS,
     FLAG_PROBLEMS,
@@ -29,7 +30,6 @@ from tri_node.ros.diagnostics import (
     DiagnosticsTracker,
     Level,
 )
-from tri_node.ros.node import DIAGNOSTICS_TOPIC, TriangulationNode
 from tri_node.triangulation import triangulate
 
 SCENE = demo_scene(np.random.default_rng(5), n=40, sigma=0.5)
@@ -103,7 +103,7 @@ def test_config_rejects_bad_values_naming_them(options: dict[str, Any], needles:
 
 def test_config_defaults_and_parameter_names() -> None:
     cfg = DiagnosticsConfig()
-    assert cfg.period_sec == 1.0  # the issue asks for once a second
+    assert cfg.period_sec == 1.0  # once a second by default
     assert cfg.drop_warn_fraction < cfg.drop_error_fraction
     assert cfg.no_input_warn_sec < cfg.no_input_error_sec
     assert set(DIAGNOSTICS_PARAMETERS) == {
@@ -334,14 +334,14 @@ StartNode = Callable[..., TriangulationNode]
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[RosSession]:
-    with RosSession() as ros:
+def ros() -> Iterator[RosContext]:
+    with RosContext() as ros:
         yield ros
 
 
 @pytest.fixture(scope="module")
-def feeder(session: RosSession) -> Feeder:
-    return Feeder(session, name="diagnostics_feeder")
+def feeder(ros: RosContext) -> Feeder:
+    return Feeder(ros, name="diagnostics_feeder")
 
 
 @pytest.fixture(scope="module")
@@ -352,18 +352,18 @@ def diagnostics(feeder: Feeder) -> list[DiagnosticArray]:
 
 
 @pytest.fixture
-def start_node(session: RosSession, feeder: Feeder) -> Iterator[StartNode]:
+def start_node(ros: RosContext, feeder: Feeder) -> Iterator[StartNode]:
     started: list[TriangulationNode] = []
 
     def start(**params: Any) -> TriangulationNode:
         # A fresh name per node: statuses of earlier tests' nodes may still be in the list.
         node = TriangulationNode(
             f"diagnosed_{next_stamp() % 10**12}",
-            context=session.context,
+            context=ros.context,
             parameter_overrides=[Parameter(name, value=value) for name, value in params.items()],
         )
         started.append(node)
-        session.add(node)
+        ros.add(node)
         feeder.wait_connected(node)
         return node
 
@@ -371,7 +371,7 @@ def start_node(session: RosSession, feeder: Feeder) -> Iterator[StartNode]:
         yield start
     finally:
         for node in started:
-            session.remove(node)
+            ros.remove(node)
 
 
 def statuses(received: list[DiagnosticArray], node: TriangulationNode) -> list[DiagnosticStatus]:
@@ -380,7 +380,7 @@ def statuses(received: list[DiagnosticArray], node: TriangulationNode) -> list[D
 
 
 def wait_status(
-    session: RosSession,
+    ros: RosContext,
     received: list[DiagnosticArray],
     node: TriangulationNode,
     predicate: Callable[[DiagnosticStatus], bool],
@@ -392,7 +392,7 @@ def wait_status(
         found[:] = [s for s in statuses(received, node) if predicate(s)]
         return bool(found)
 
-    assert session.spin_until(check, timeout), [
+    assert ros.spin_until(check, timeout), [
         (s.level, s.message) for s in statuses(received, node)
     ]
     return found[-1]
@@ -407,16 +407,16 @@ def send_good(feeder: Feeder, stamp: int) -> None:
     for publisher, P in ((feeder.left, SCENE.P0), (feeder.right, SCENE.P1)):
         publisher.publish(camera_info_message(P, stamp_ns=stamp, frame_id="cam"))
     feeder.matches.publish(matches_message(stamp, SCENE.x0, SCENE.x1))
-    feeder.session.spin_for(0.02)
+    feeder.ros.spin_for(0.02)
 
 
 def send_bad(feeder: Feeder, msg: Any) -> None:
     feeder.matches.publish(msg)
-    feeder.session.spin_for(0.02)
+    feeder.ros.spin_for(0.02)
 
 
 def test_node_publishes_counts_on_absolute_diagnostics(
-    session: RosSession, feeder: Feeder, diagnostics: list[DiagnosticArray], start_node: StartNode
+    ros: RosContext, feeder: Feeder, diagnostics: list[DiagnosticArray], start_node: StartNode
 ) -> None:
     node = start_node()
     assert node.diagnostics_config == DiagnosticsConfig()
@@ -429,7 +429,7 @@ def test_node_publishes_counts_on_absolute_diagnostics(
     bad = matches_message(next_stamp(), SCENE.x0, SCENE.x1)
     bad.fields = bad.fields[:3]
     send_bad(feeder, bad)
-    status = wait_status(session, diagnostics, node, lambda s: values(s)["matches received"] == "6")
+    status = wait_status(ros, diagnostics, node, lambda s: values(s)["matches received"] == "6")
     got = values(status)
     assert status.hardware_id == node.get_fully_qualified_name()
     assert got["frames published"] == "5"
@@ -447,7 +447,7 @@ def test_node_publishes_counts_on_absolute_diagnostics(
 
 
 def test_node_status_turns_error_for_sustained_drops(
-    session: RosSession, feeder: Feeder, diagnostics: list[DiagnosticArray], start_node: StartNode
+    ros: RosContext, feeder: Feeder, diagnostics: list[DiagnosticArray], start_node: StartNode
 ) -> None:
     node = start_node(**{"diagnostics.period_sec": 0.2})
     for _ in range(10):
@@ -455,7 +455,7 @@ def test_node_status_turns_error_for_sustained_drops(
         bad.data = bad.data[:-4]
         send_bad(feeder, bad)
     status = wait_status(
-        session, diagnostics, node, lambda s: values(s)["dropped: malformed_matches"] == "10"
+        ros, diagnostics, node, lambda s: values(s)["dropped: malformed_matches"] == "10"
     )
     assert status.level == DiagnosticStatus.ERROR
     assert "dropped 10 of 10 matches" in status.message and "malformed_matches" in status.message
@@ -463,7 +463,7 @@ def test_node_status_turns_error_for_sustained_drops(
 
 
 def test_node_status_warns_for_some_drops_then_recovers(
-    session: RosSession, feeder: Feeder, diagnostics: list[DiagnosticArray], start_node: StartNode
+    ros: RosContext, feeder: Feeder, diagnostics: list[DiagnosticArray], start_node: StartNode
 ) -> None:
     node = start_node(**{"diagnostics.period_sec": 0.2, "diagnostics.window_sec": 1.5})
     stamps = []
@@ -480,7 +480,7 @@ def test_node_status_warns_for_some_drops_then_recovers(
     # A status published while the eight were still arriving may count fewer (2 of 7 is a WARN
     # too): wait for one that has seen them all.
     status = wait_status(
-        session,
+        ros,
         diagnostics,
         node,
         lambda s: s.level == DiagnosticStatus.WARN and "of 8 matches" in s.message,
@@ -490,9 +490,9 @@ def test_node_status_warns_for_some_drops_then_recovers(
     # The drops leave the 1.5 s window while good frames keep coming.
     for _ in range(30):
         send_good(feeder, next_stamp())
-        session.spin_for(0.03)
+        ros.spin_for(0.03)
     wait_status(
-        session,
+        ros,
         diagnostics,
         node,
         lambda s: s.level == DiagnosticStatus.OK and values(s)["drop fraction"] == "0.0000",
@@ -500,7 +500,7 @@ def test_node_status_warns_for_some_drops_then_recovers(
 
 
 def test_node_status_without_input_turns_warn_then_error(
-    session: RosSession, diagnostics: list[DiagnosticArray], start_node: StartNode
+    ros: RosContext, diagnostics: list[DiagnosticArray], start_node: StartNode
 ) -> None:
     node = start_node(
         **{
@@ -509,16 +509,16 @@ def test_node_status_without_input_turns_warn_then_error(
             "diagnostics.no_input_error_sec": 0.8,
         }
     )
-    warn = wait_status(session, diagnostics, node, lambda s: s.level == DiagnosticStatus.WARN)
+    warn = wait_status(ros, diagnostics, node, lambda s: s.level == DiagnosticStatus.WARN)
     assert "no matches received for" in warn.message
-    error = wait_status(session, diagnostics, node, lambda s: s.level == DiagnosticStatus.ERROR)
+    error = wait_status(ros, diagnostics, node, lambda s: s.level == DiagnosticStatus.ERROR)
     assert "no matches received for" in error.message
     levels = [s.level for s in statuses(diagnostics, node)]
     assert levels.index(DiagnosticStatus.WARN) < levels.index(DiagnosticStatus.ERROR)
 
 
 def test_diagnostics_parameters_are_read_only_and_checked(
-    session: RosSession, start_node: StartNode
+    ros: RosContext, start_node: StartNode
 ) -> None:
     node = start_node(**{"diagnostics.window_sec": 3.0})
     assert node.diagnostics_config.window_sec == 3.0
@@ -528,14 +528,14 @@ def test_diagnostics_parameters_are_read_only_and_checked(
     for bad in ({"diagnostics.period_sec": 0.0}, {"diagnostics.drop_warn_fraction": 0.9}):
         with pytest.raises(ParameterException) as info:
             TriangulationNode(
-                context=session.context,
+                context=ros.context,
                 parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()],
             )
         assert next(iter(bad)) in str(info.value) or "drop_error_fraction" in str(info.value)
 
 
 def test_an_unexpected_error_is_counted_and_spares_the_other_frames(
-    session: RosSession,
+    ros: RosContext,
     feeder: Feeder,
     start_node: StartNode,
     monkeypatch: pytest.MonkeyPatch,

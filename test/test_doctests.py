@@ -38,6 +38,8 @@ DOCTEST_MODULES = (
     "tri_node.triangulation._polynomial",
     "tri_node.triangulation._result",
     "tri_node.triangulation.records",
+    "tri_node.matching.matcher",
+    "tri_node.data.stereo",
 )
 
 #: The core's examples run again on the numpy path, as on a machine without a C compiler.

@@ -17,7 +17,7 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import RosSession, header, next_stamp
+from ros_helpers import RosContext, header, next_stamp
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from msg_adapters import read_matches
@@ -47,7 +47,7 @@ def info_msg(P: np.ndarray, stamp: int, frame_id: str) -> CameraInfo:
 class Rig:
     """The matcher node and a feeder with image/camera_info publishers and a matches sink."""
 
-    def __init__(self, session: RosSession, **params: Any) -> None:
+    def __init__(self, ros: RosContext, **params: Any) -> None:
         reliable = [
             Parameter(f"qos_overrides./{t}.subscription.reliability", value="reliable")
             for t in (
@@ -58,11 +58,11 @@ class Rig:
             )
         ]
         overrides = [Parameter(k, value=v) for k, v in params.items()] + reliable
-        self.session = session
-        self.node = session.add(
-            FeatureMatcherNode(context=session.context, parameter_overrides=overrides)
+        self.ros = ros
+        self.node = ros.add(
+            FeatureMatcherNode(context=ros.context, parameter_overrides=overrides)
         )
-        self.feeder = session.add(Node("matcher_feeder", context=session.context))
+        self.feeder = ros.add(Node("matcher_feeder", context=ros.context))
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.left = self.feeder.create_publisher(Image, "left/image_rect", qos)
         self.right = self.feeder.create_publisher(Image, "right/image_rect", qos)
@@ -71,7 +71,7 @@ class Rig:
         self.matches: list[PointCloud2] = []
         self.feeder.create_subscription(PointCloud2, "matches", self.matches.append, qos)
         publishers = (self.left, self.right, self.left_info, self.right_info)
-        assert session.spin_until(
+        assert ros.spin_until(
             lambda: (
                 all(p.get_subscription_count() > 0 for p in publishers)
                 and self.node.count_subscribers("/matches") > 0
@@ -81,7 +81,7 @@ class Rig:
     def send_cameras(self, pair: TexturedPair, stamp: int) -> None:
         self.left_info.publish(info_msg(pair.P0, stamp, "cam_left"))
         self.right_info.publish(info_msg(pair.P1, stamp, "cam_right"))
-        self.session.spin_for(0.05)
+        self.ros.spin_for(0.05)
 
     def send_pair(self, pair: TexturedPair, stamp: int, *, right_stamp: int | None = None) -> None:
         self.left.publish(image_msg(pair.left, stamp, "cam_left"))
@@ -90,20 +90,20 @@ class Rig:
         )
 
     def wait(self, count: int) -> bool:
-        return self.session.spin_until(lambda: len(self.matches) >= count)
+        return self.ros.spin_until(lambda: len(self.matches) >= count)
 
 
 @pytest.fixture
-def session() -> Iterator[RosSession]:
-    s = RosSession()
+def ros() -> Iterator[RosContext]:
+    s = RosContext()
     try:
         yield s
     finally:
         s.close()
 
 
-def test_matches_cloud_is_match_stereo_with_the_epipolar_gate(session: RosSession) -> None:
-    rig = Rig(session)
+def test_matches_cloud_is_match_stereo_with_the_epipolar_gate(ros: RosContext) -> None:
+    rig = Rig(ros)
     stamp = next_stamp()
     rig.send_cameras(PAIR, stamp)
     rig.send_pair(PAIR, stamp)
@@ -118,6 +118,7 @@ def test_matches_cloud_is_match_stereo_with_the_epipolar_gate(session: RosSessio
         ("v1", 7),
         ("id", 6),
         ("score", 7),
+        ("rgb", 7),
     ]
     got = read_matches(cloud)
     F = fundamental_from_projections(PAIR.P0, PAIR.P1)
@@ -129,8 +130,8 @@ def test_matches_cloud_is_match_stereo_with_the_epipolar_gate(session: RosSessio
     np.testing.assert_array_equal(got.extra["score"], expected.score)
 
 
-def test_without_camera_info_auto_gating_does_not_gate(session: RosSession) -> None:
-    rig = Rig(session, ratio=0.95)
+def test_without_camera_info_auto_gating_does_not_gate(ros: RosContext) -> None:
+    rig = Rig(ros, ratio=0.95)
     rig.send_pair(PAIR, next_stamp())
     assert rig.wait(1)
     got = read_matches(rig.matches[0])
@@ -138,11 +139,11 @@ def test_without_camera_info_auto_gating_does_not_gate(session: RosSession) -> N
     assert got.x0.shape == ungated.x0.shape
 
 
-def test_gating_on_waits_for_camera_info(session: RosSession) -> None:
-    rig = Rig(session, epipolar_gating="on", detector="orb")
+def test_gating_on_waits_for_camera_info(ros: RosContext) -> None:
+    rig = Rig(ros, epipolar_gating="on", detector="orb")
     stamp = next_stamp()
     rig.send_pair(PAIR, stamp)
-    session.spin_for(0.3)
+    ros.spin_for(0.3)
     assert rig.matches == []  # held until the cameras are known
     rig.send_cameras(PAIR, stamp)
     assert rig.wait(1)
@@ -151,11 +152,11 @@ def test_gating_on_waits_for_camera_info(session: RosSession) -> None:
     np.testing.assert_array_equal(read_matches(rig.matches[0]).x0, expected.x0.astype(np.float32))
 
 
-def test_images_pair_only_with_the_same_stamp(session: RosSession) -> None:
-    rig = Rig(session)
+def test_images_pair_only_with_the_same_stamp(ros: RosContext) -> None:
+    rig = Rig(ros)
     a, b = next_stamp(), next_stamp()
     rig.send_pair(PAIR, a, right_stamp=b)
-    session.spin_for(0.3)
+    ros.spin_for(0.3)
     assert rig.matches == []
     rig.send_pair(PAIR, b)  # the left image of b completes the right image of b
     assert rig.wait(1)
@@ -164,8 +165,8 @@ def test_images_pair_only_with_the_same_stamp(session: RosSession) -> None:
     )
 
 
-def test_rgb_images_are_accepted(session: RosSession) -> None:
-    rig = Rig(session)
+def test_rgb_images_are_accepted(ros: RosContext) -> None:
+    rig = Rig(ros)
     stamp = next_stamp()
     rgb0 = np.repeat(PAIR.left[..., None], 3, axis=2)
     rgb1 = np.repeat(PAIR.right[..., None], 3, axis=2)
@@ -176,8 +177,8 @@ def test_rgb_images_are_accepted(session: RosSession) -> None:
     assert read_matches(rig.matches[0]).x0.shape == expected.x0.shape
 
 
-def test_invalid_parameters_are_rejected(session: RosSession) -> None:
-    rig = Rig(session)
+def test_invalid_parameters_are_rejected(ros: RosContext) -> None:
+    rig = Rig(ros)
     for name, value in (("detector", "surf"), ("ratio", 2.0), ("epipolar_gating", "maybe")):
         (result,) = rig.node.set_parameters([Parameter(name, value=value)])
         assert not result.successful

@@ -38,7 +38,7 @@ from ros_helpers import (
     QUIET,
     TIMEOUT,
     Feeder,
-    RosSession,
+    RosContext,
     cloud_array,
     iter_fields,
     matches_message,
@@ -51,14 +51,11 @@ from msg_adapters import AdapterError, parse_cloud
 from tri_node.demo import DEMO_K, camera_info_message, demo_scene
 from tri_node.demo import main as demo_main
 from tri_node.pipeline import PipelineConfig, Problem
+from tri_node.ros import TriangulationNode
 from tri_node.ros.diagnostics import DiagnosticsConfig
-from tri_node.ros.node import (
-    NODE_NAME,
-    PARAMETER_NAMES,
-    QUEUED_PER_TURN,
-    TriangulationNode,
-    take_queued,
-)
+from tri_node.ros.node import NODE_NAME
+from tri_node.ros.parameters import PARAMETER_NAMES
+from tri_node.ros.transport import QUEUED_PER_TURN, deserialize_matches, take_queued
 from tri_node.triangulation import triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,29 +72,29 @@ StartNode = Callable[..., TriangulationNode]
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[RosSession]:
-    with RosSession() as ros:
+def ros() -> Iterator[RosContext]:
+    with RosContext() as ros:
         yield ros
 
 
 @pytest.fixture(scope="module")
-def feeder(session: RosSession) -> Feeder:
-    return Feeder(session)
+def feeder(ros: RosContext) -> Feeder:
+    return Feeder(ros)
 
 
 @pytest.fixture
-def start_node(session: RosSession, feeder: Feeder) -> Iterator[StartNode]:
+def start_node(ros: RosContext, feeder: Feeder) -> Iterator[StartNode]:
     """Start a TriangulationNode with parameters (keyword arguments) and wait for DDS."""
     started: list[TriangulationNode] = []
 
     def start(*, cli_args: list[str] | None = None, **params: Any) -> TriangulationNode:
         node = TriangulationNode(
-            context=session.context,
+            context=ros.context,
             cli_args=cli_args,
             parameter_overrides=[Parameter(name, value=value) for name, value in params.items()],
         )
         started.append(node)
-        session.add(node)
+        ros.add(node)
         if cli_args is None:
             feeder.wait_connected(node)
         return node
@@ -106,7 +103,7 @@ def start_node(session: RosSession, feeder: Feeder) -> Iterator[StartNode]:
         yield start
     finally:
         for node in started:
-            session.remove(node)
+            ros.remove(node)
 
 
 def infos(frame: str = "stereo_left") -> tuple[CameraInfo, CameraInfo]:
@@ -228,18 +225,18 @@ def test_qos_sensor_data_in_reliable_out_and_overridable(
     assert pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE
     assert points_publisher(node).qos_profile.depth == 10
     assert node.has_parameter("qos_overrides./matches.subscription.depth")
-    feeder.session.remove(node)
+    feeder.ros.remove(node)
 
     overridden = TriangulationNode(
-        context=feeder.session.context,
+        context=feeder.ros.context,
         parameter_overrides=[
             Parameter("qos_overrides./points.publisher.reliability", value="best_effort"),
             Parameter("qos_overrides./points.publisher.depth", value=3),
         ],
     )
-    feeder.session.add(overridden)
+    feeder.ros.add(overridden)
     try:
-        assert feeder.session.spin_until(
+        assert feeder.ros.spin_until(
             lambda: any(
                 i.node_name == NODE_NAME for i in graph.get_publishers_info_by_topic("/points")
             )
@@ -250,11 +247,11 @@ def test_qos_sensor_data_in_reliable_out_and_overridable(
         assert pub.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
         assert points_publisher(overridden).qos_profile.depth == 3
     finally:
-        feeder.session.remove(overridden)
+        feeder.ros.remove(overridden)
 
 
-def test_remapped_matches_topic(start_node: StartNode, session: RosSession) -> None:
-    remapped = Feeder(session, matches_topic="stereo/matches", name="remap_feeder")
+def test_remapped_matches_topic(start_node: StartNode, ros: RosContext) -> None:
+    remapped = Feeder(ros, matches_topic="stereo/matches", name="remap_feeder")
     try:
         node = start_node(cli_args=["--ros-args", "-r", "matches:=stereo/matches"])
         remapped.wait_connected(node)
@@ -263,7 +260,7 @@ def test_remapped_matches_topic(start_node: StartNode, session: RosSession) -> N
         send_frame(remapped, stamp)
         assert_equals_core(expect_cloud(remapped, stamp))
     finally:
-        session.remove(remapped.node)
+        ros.remove(remapped.node)
 
 
 def test_carried_fields_follow_the_points(start_node: StartNode, feeder: Feeder) -> None:
@@ -342,7 +339,7 @@ def camera_info_topics(node: TriangulationNode) -> list[str]:
 
 
 def test_a_camera_given_as_a_parameter_has_no_camera_info_subscription(
-    start_node: StartNode, feeder: Feeder, session: RosSession
+    start_node: StartNode, feeder: Feeder, ros: RosContext
 ) -> None:
     # Each subscription costs the executor's every turn: only those the cameras need.
     node = start_node(left_p=SCENE.P0.ravel().tolist())
@@ -437,7 +434,7 @@ def test_exact_sync_in_either_arrival_order(start_node: StartNode, feeder: Feede
     assert_equals_core(expect_cloud(feeder, first))
     second = next_stamp()
     feeder.matches.publish(matches_message(second, SCENE.x0, SCENE.x1))
-    feeder.session.spin_for(QUIET)
+    feeder.ros.spin_for(QUIET)
     assert feeder.clouds_for(second) == []  # waiting for its camera_info
     feeder.send_cameras(second, *infos())
     assert_equals_core(expect_cloud(feeder, second))
@@ -454,7 +451,7 @@ def test_approximate_sync_within_the_slop(start_node: StartNode, feeder: Feeder)
 def test_latest_sync_reuses_the_last_camera_info(start_node: StartNode, feeder: Feeder) -> None:
     start_node(camera_sync="latest")
     feeder.send_cameras(next_stamp(), *infos())
-    feeder.session.spin_for(0.05)
+    feeder.ros.spin_for(0.05)
     for _ in range(3):
         stamp = next_stamp()
         feeder.matches.publish(matches_message(stamp, SCENE.x0, SCENE.x1))
@@ -469,7 +466,7 @@ def test_never_matching_stamps_warn_with_the_fix_and_the_node_recovers(
     for stamp in stamps:
         feeder.send_cameras(stamp + 1_000, *infos())  # 1 µs off: never equal
         feeder.matches.publish(matches_message(stamp, SCENE.x0, SCENE.x1))
-        feeder.session.spin_for(0.02)
+        feeder.ros.spin_for(0.02)
     message = warned(feeder, "[no_matching_stamp]", f"stamp {stamps[0]} ns")
     assert "camera_sync:=latest" in message and "camera_sync:=approximate" in message
     assert all(feeder.clouds_for(s) == [] for s in stamps)
@@ -501,7 +498,7 @@ def test_malformed_clouds(start_node: StartNode, feeder: Feeder) -> None:
     for msg in malformed_clouds(stamp := next_stamp()):
         feeder.send_cameras(stamp, *infos())
         feeder.matches.publish(msg)
-        feeder.session.spin_for(0.02)
+        feeder.ros.spin_for(0.02)
     message = warned(feeder, "[malformed_matches]", f"stamp {stamp} ns")
     assert "u0, v0, u1, v1" in message
     assert node.problem_counts == {Problem.MALFORMED_MATCHES: 3}
@@ -521,10 +518,11 @@ def test_matches_are_read_in_place_else_deserialised_else_dropped(
     padded = plain + bytes(8)
     with pytest.raises(AdapterError):
         parse_cloud(padded)
-    assert type(node._parse_matches(plain)).__name__ == "CloudView"
-    assert isinstance(node._parse_matches(padded), PointCloud2)
+    assert isinstance(deserialize_matches(padded), PointCloud2)
     garbage = b"\x00\x07\x00\x00" + bytes(3)  # neither plain CDR nor anything rclpy reads
-    assert node._parse_matches(garbage) is None
+    with pytest.raises(ValueError):
+        deserialize_matches(garbage)
+    node._on_matches(garbage)
     assert node.problem_counts == {Problem.MALFORMED_MATCHES: 1}
     assert "cannot be deserialised as a sensor_msgs/PointCloud2" in warned(
         feeder, "[malformed_matches]", "message of 7 bytes"
@@ -534,7 +532,7 @@ def test_matches_are_read_in_place_else_deserialised_else_dropped(
         msg = matches_message(stamp, SCENE.x0, SCENE.x1)
         raw = serialize_message(msg) + (bytes(8) if data is padded else b"")
         node._on_matches(raw)
-        feeder.session.spin_for(0.05)
+        feeder.ros.spin_for(0.05)
         assert_equals_core(expect_cloud(feeder, stamp))
     assert node.problem_counts == {Problem.MALFORMED_MATCHES: 1}
 
@@ -607,14 +605,14 @@ def test_take_queued_stops_when_the_callback_says_so_or_the_handle_is_gone() -> 
     assert take_queued(gone, lambda d: True, deadline=math.inf) == 0  # type: ignore[arg-type]
 
 
-def _queue_matches(session: RosSession, feeder: Feeder, stamps: list[int]) -> None:
+def _queue_matches(ros: RosContext, feeder: Feeder, stamps: list[int]) -> None:
     """Publish matches at ``stamps`` (no camera_info) while nothing spins the node.
 
     Returns once a probe subscription of this process, spun by an executor of its own, has
     them all, and a little later: by then they wait in the node's queue too.
     """
-    probe = Node("queue_probe", context=session.context)
-    executor = SingleThreadedExecutor(context=session.context)
+    probe = Node("queue_probe", context=ros.context)
+    executor = SingleThreadedExecutor(context=ros.context)
     got: list[bytes] = []
     try:
         probe.create_subscription(PointCloud2, "matches", got.append, 10, raw=True)
@@ -648,14 +646,14 @@ def _count_turns(node: TriangulationNode) -> list[int]:
 
 
 def test_queued_matches_are_taken_in_one_turn_none_lost_or_reordered(
-    start_node: StartNode, feeder: Feeder, session: RosSession
+    start_node: StartNode, feeder: Feeder, ros: RosContext
 ) -> None:
     node = start_node(left_p=SCENE.P0.ravel().tolist(), right_p=SCENE.P1.ravel().tolist())
     turns = _count_turns(node)
     stamps = [next_stamp() for _ in range(4)]  # within the sensor-data depth of 5
-    _queue_matches(session, feeder, stamps)
+    _queue_matches(ros, feeder, stamps)
     first = len(feeder.clouds)
-    assert session.spin_until(lambda: len(feeder.clouds) >= first + len(stamps))
+    assert ros.spin_until(lambda: len(feeder.clouds) >= first + len(stamps))
     assert [ns_of(msg) for msg in feeder.clouds[first:]] == stamps
     for msg in feeder.clouds[first:]:
         assert_equals_core(cloud_array(msg))
@@ -663,13 +661,13 @@ def test_queued_matches_are_taken_in_one_turn_none_lost_or_reordered(
 
 
 def test_queued_matches_wait_their_turn_while_a_frame_waits_for_its_camera_info(
-    start_node: StartNode, feeder: Feeder, session: RosSession
+    start_node: StartNode, feeder: Feeder, ros: RosContext
 ) -> None:
     node = start_node()  # camera_sync exact: each matches waits for its camera_infos
     turns = _count_turns(node)
     stamps = [next_stamp() for _ in range(3)]
-    _queue_matches(session, feeder, stamps)
-    assert session.spin_until(lambda: node.messages_received[0] >= len(stamps))
+    _queue_matches(ros, feeder, stamps)
+    assert ros.spin_until(lambda: node.messages_received[0] >= len(stamps))
     # Each turn stopped after its matches, which waited: the camera_info callbacks came next.
     assert turns[0] == len(stamps)
     for stamp in stamps:
@@ -706,7 +704,7 @@ def test_degenerate_camera_info(start_node: StartNode, feeder: Feeder, kind: str
     send_frame(feeder, stamp, cameras=(left, right))
     message = warned(feeder, "[invalid_camera_info]", f"stamp {stamp} ns")
     assert "left/camera_info" in message and "left_p" in message
-    feeder.session.spin_for(QUIET)
+    feeder.ros.spin_for(QUIET)
     assert feeder.clouds_for(stamp) == []
     good = next_stamp()
     send_frame(feeder, good)
@@ -717,7 +715,7 @@ def test_missing_camera_info(start_node: StartNode, feeder: Feeder) -> None:
     start_node(camera_sync="latest", queue_size=1)
     first, second = next_stamp(), next_stamp()
     feeder.matches.publish(matches_message(first, SCENE.x0, SCENE.x1))
-    feeder.session.spin_for(0.02)
+    feeder.ros.spin_for(0.02)
     feeder.matches.publish(matches_message(second, SCENE.x0, SCENE.x1))
     message = warned(feeder, "[no_camera_info]", f"stamp {first} ns")
     assert "left/camera_info and right/camera_info" in message
@@ -743,9 +741,9 @@ def test_warnings_are_throttled_per_problem(start_node: StartNode, feeder: Feede
     stamps = [next_stamp() for _ in range(3)]
     for stamp in stamps:
         send_frame(feeder, stamp)
-        feeder.session.spin_for(0.02)
+        feeder.ros.spin_for(0.02)
     warned(feeder, "[too_many_points]", str(stamps[0]))
-    feeder.session.spin_for(0.1)
+    feeder.ros.spin_for(0.1)
     logged = [log for log in feeder.logs if "[too_many_points]" in log.msg]
     assert sum(str(s) in log.msg for s in stamps for log in logged) == 1
     assert node.problem_counts == {Problem.TOO_MANY_POINTS: 3}
@@ -814,7 +812,7 @@ def test_params_file_through_ros_args(tmp_path: Path) -> None:
             ),
         ),
     ):
-        ros = RosSession(args=["--ros-args", "--params-file", str(path)])
+        ros = RosContext(args=["--ros-args", "--params-file", str(path)])
         try:
             feeder = Feeder(ros)
             node = ros.add(TriangulationNode(context=ros.context))
@@ -839,7 +837,7 @@ def set_remotely(feeder: Feeder, **params: Any) -> list[SetParametersResult]:
     client = AsyncParameterClient(feeder.node, NODE_NAME)
     assert client.wait_for_services(timeout_sec=5.0)
     future = client.set_parameters([Parameter(k, value=v) for k, v in params.items()])
-    assert feeder.session.spin_until(future.done)
+    assert feeder.ros.spin_until(future.done)
     response = future.result()
     assert response is not None
     return list(response.results)
@@ -857,7 +855,7 @@ def test_parameters_set_at_run_time_take_effect(start_node: StartNode, feeder: F
     # Switching to latest sync keeps the queued matches and releases them.
     queued = next_stamp()
     feeder.matches.publish(matches_message(queued, SCENE.x0, SCENE.x1))
-    feeder.session.spin_for(0.05)
+    feeder.ros.spin_for(0.05)
     assert feeder.clouds_for(queued) == []
     assert node.set_parameters([Parameter("camera_sync", value="latest")])[0].successful
     assert_equals_core(expect_cloud(feeder, queued), method="midpoint")
@@ -908,12 +906,12 @@ def test_invalid_parameter_combination_is_rejected(start_node: StartNode) -> Non
     assert node.config.undistort and node.config.fixed_projections == (None, None)
 
 
-def test_invalid_startup_parameter_raises(session: RosSession) -> None:
+def test_invalid_startup_parameter_raises(ros: RosContext) -> None:
     from rclpy.exceptions import ParameterException
 
     with pytest.raises(ParameterException, match="bogus"):
         TriangulationNode(
-            context=session.context, parameter_overrides=[Parameter("method", value="bogus")]
+            context=ros.context, parameter_overrides=[Parameter("method", value="bogus")]
         )
 
 

@@ -29,10 +29,10 @@ from tri_node.pipeline import (
     Frame,
     FrameAssembler,
     FrameError,
+    IngestError,
     PipelineConfig,
     Problem,
-    _Pending,
-    median_of,
+    ingest_matches,
     ns_to_stamp,
     output_dtype,
     process_frame,
@@ -41,7 +41,10 @@ from tri_node.pipeline import (
     stamp_to_ns,
     undistort_pixels,
 )
+from tri_node.pipeline import process as process_module
+from tri_node.pipeline.assembly import _Pending  # the queue's entry, for _AlwaysQueued
 from tri_node.triangulation import Method, triangulate
+from tri_node.triangulation.records import kernel_enabled, use_kernel, use_threads
 
 SCENE = demo_scene(np.random.default_rng(3), n=40, sigma=0.5)
 MS = 1_000_000  # one millisecond in nanoseconds
@@ -326,7 +329,8 @@ def test_pending_matches_are_bounded_and_overflow_is_reported() -> None:
     assert asm.add_matches(S0, "a").reports == ()
     assert asm.add_matches(S0 + MS, "b").reports == ()
     done = asm.add_matches(S0 + 2 * MS, "c")
-    (report,) = done.reports
+    (report,) = done.dropped
+    assert done.notes == ()
     assert (report.problem, report.stamp_ns) == (Problem.NO_MATCHING_STAMP, S0)
     assert "queue full" in report.message
     assert "nothing received on left/camera_info" in report.message
@@ -348,13 +352,39 @@ def test_matches_paired_with_a_rejected_camera_info_are_dropped_at_once() -> Non
     rank2 = SCENE.P0.copy()
     rank2[2] = rank2[0] + rank2[1]
     arrival = asm.add_camera_info(LEFT, S0, info(rank2))
-    (report,) = arrival.reports
+    (report,) = arrival.notes  # about the camera_info: no matches dropped
+    assert arrival.dropped == () and arrival.reports == (report,)
     assert report.problem is Problem.INVALID_CAMERA_INFO and "rank" in report.message
     asm.add_camera_info(RIGHT, S0, info(SCENE.P1))
     done = asm.add_matches(S0, "m")
-    assert done.frames == () and done.waiting == 0
-    assert [r.problem for r in done.reports] == [Problem.INVALID_CAMERA_INFO]
-    assert "left/camera_info" in done.reports[0].message
+    assert done.frames == () and done.waiting == 0 and done.notes == ()
+    assert [r.problem for r in done.dropped] == [Problem.INVALID_CAMERA_INFO]
+    assert "left/camera_info" in done.dropped[0].message
+
+
+def test_a_rejected_camera_info_notes_itself_first_then_drops_the_matches_waiting_for_it() -> None:
+    asm = assembler()
+    asm.add_camera_info(RIGHT, S0, info(SCENE.P1))
+    waiting = asm.add_matches(S0, "m")
+    assert waiting.waiting == 1 and waiting.queued == S0
+    done = asm.add_camera_info(LEFT, S0, info(np.zeros((3, 4))))
+    (note,) = done.notes
+    (drop,) = done.dropped
+    assert "ignored left/camera_info" in note.message
+    assert drop.stamp_ns == S0 and "dropped matches" in drop.message
+    assert done.reports == (note, drop) and done.waiting == 0 and done.queued is None
+
+
+def test_queued_names_the_added_matches_only_while_it_waits() -> None:
+    asm = assembler(queue_size=2)
+    assert asm.add_matches(S0, "a").queued == S0
+    assert asm.add_matches(S0 + MS, "b").queued == S0 + MS  # behind another one
+    asm.add_camera_info(LEFT, S0 + 2 * MS, info(SCENE.P0))
+    asm.add_camera_info(RIGHT, S0 + 2 * MS, info(SCENE.P1))
+    done = asm.add_matches(S0 + 2 * MS, "c")  # completes at once, and drops "a" (queue full)
+    assert [f.matches for f in done.frames] == ["c"] and done.queued is None
+    assert [r.stamp_ns for r in done.dropped] == [S0]
+    assert asm.add_camera_info(LEFT, S0 + 3 * MS, info(SCENE.P0)).queued is None
 
 
 def test_cameras_given_as_parameters_need_no_camera_info() -> None:
@@ -381,7 +411,7 @@ def test_reconfigure_keeps_queued_messages_and_trims_the_queues() -> None:
     for k in range(1, 4):
         asm.add_matches(S0 + k * MS, f"m{k}")  # no camera_info with these stamps
     shrunk = asm.reconfigure(PipelineConfig(queue_size=2))
-    assert [r.stamp_ns for r in shrunk.reports] == [S0 + MS]
+    assert [r.stamp_ns for r in shrunk.dropped] == [S0 + MS] and shrunk.notes == ()
     released = asm.reconfigure(PipelineConfig(camera_sync="latest"))
     assert [f.matches for f in released.frames] == ["m2", "m3"]
     assert asm.waiting == 0
@@ -408,9 +438,7 @@ def test_real_camera_info_messages_are_accepted() -> None:
 
 def test_median_of_a_large_frame_is_taken_over_an_even_sample() -> None:
     big = demo_scene(np.random.default_rng(8), n=3 * MEDIAN_SAMPLE + 7, sigma=0.5)
-    out = process_frame(
-        frame(matches(big.x0, big.x1), P0=big.P0, P1=big.P1), PipelineConfig()
-    )
+    out = process_frame(frame(matches(big.x0, big.x1), P0=big.P0, P1=big.P1), PipelineConfig())
     expected = triangulate(big.P0, big.P1, big.x0, big.x1).reprojection_error
     assert out.valid.all()
     step = -(-expected.size // MEDIAN_SAMPLE)
@@ -440,7 +468,6 @@ def test_counts_are_right_with_and_without_non_finite_input() -> None:
     assert dirty.stats.n_behind == 1
     assert dirty.stats.n_valid == SCENE.x0.shape[0] - 3
     assert not dirty.is_dense
-
 
 
 def test_output_equals_the_core_on_the_same_inputs() -> None:
@@ -686,6 +713,129 @@ def test_read_frame_matches_wraps_adapter_errors() -> None:
     assert "v1" in str(excinfo.value) and str(S0) in str(excinfo.value)
 
 
+# --------------------------------------------------------------------------------------------
+# Matches ingest: the node's and the replay's way in
+# --------------------------------------------------------------------------------------------
+
+
+def _serialized_matches(stamp: int, x0: NDArray[np.floating], x1: NDArray[np.floating]) -> bytes:
+    from msg_adapters import SerializedCloud
+
+    n = x0.shape[0]
+    points = np.zeros(n, dtype=[(k, "<f4") for k in ("u0", "v0", "u1", "v1")] + [("id", "<u4")])
+    points["u0"], points["v0"] = x0[:, 0], x0[:, 1]
+    points["u1"], points["v1"] = x1[:, 0], x1[:, 1]
+    points["id"] = np.arange(n)
+    return SerializedCloud.from_points(stamp, "cam", points).data.tobytes()
+
+
+def _fixed_assembler(**options: Any) -> FrameAssembler[Any]:
+    return assembler(left_p=tuple(SCENE.P0.ravel()), right_p=tuple(SCENE.P1.ravel()), **options)
+
+
+def test_ingest_reads_plain_cdr_in_place_and_other_bytes_with_the_decoder() -> None:
+    from msg_adapters import parse_cloud
+
+    data = _serialized_matches(S0, SCENE.x0, SCENE.x1)
+    decoded: list[int] = []
+
+    def decode(raw: Any) -> Any:
+        decoded.append(len(raw))
+        return parse_cloud(bytes(raw)[: len(data)])  # stands in for another decoder
+
+    asm = _fixed_assembler()
+    (f,) = ingest_matches(asm, data, decode=decode).frames
+    assert decoded == [] and f.stamp_ns == S0 and f.frame_id == "cam"
+    np.testing.assert_array_equal(f.matches.x0, SCENE.x0.astype(np.float32))
+    assert f.matches.extra["id"].tolist() == list(range(SCENE.x0.shape[0]))
+    padded = data + bytes(8)  # parse_cloud refuses more than 3 bytes after the message
+    (g,) = ingest_matches(asm, padded, decode=decode).frames
+    assert decoded == [len(padded)] and g.matches.x0.tobytes() == f.matches.x0.tobytes()
+    # An already deserialised message takes the same way.
+    (h,) = ingest_matches(asm, parse_cloud(data)).frames
+    assert h.matches.x0.tobytes() == f.matches.x0.tobytes()
+
+
+def test_ingest_drops_bytes_that_neither_reader_reads_with_stamp_zero() -> None:
+    garbage = b"\x00\x07\x00\x00" + bytes(3)
+
+    def refuse(raw: Any) -> Any:
+        raise ValueError("not a PointCloud2")
+
+    for decode in (None, refuse):
+        asm = _fixed_assembler()
+        done = ingest_matches(asm, garbage, decode=decode)
+        (report,) = done.dropped
+        assert done.frames == () and done.notes == () and done.waiting == 0
+        assert (report.problem, report.stamp_ns) == (Problem.MALFORMED_MATCHES, 0)
+        assert "matches message of 7 bytes that cannot be deserialised" in report.message
+    assert "not a PointCloud2" in report.message
+
+    def broken(raw: Any) -> Any:
+        raise RuntimeError("decoder bug")
+
+    with pytest.raises(RuntimeError, match="decoder bug"):  # only ValueError means "unreadable"
+        ingest_matches(_fixed_assembler(), garbage, decode=broken)
+
+
+def test_ingest_drops_a_cloud_claiming_more_than_max_points_before_reading_it() -> None:
+    claim = SimpleNamespace(
+        header=SimpleNamespace(stamp=SimpleNamespace(sec=5, nanosec=7), frame_id="cam"),
+        width=3_000_000_000,
+        height=1,
+    )  # no fields, no data: reading it would fail
+    asm = _fixed_assembler(max_points=100)
+    done = ingest_matches(asm, claim)
+    (report,) = done.dropped
+    assert (report.problem, report.stamp_ns) == (Problem.TOO_MANY_POINTS, 5_000_000_007)
+    assert "3000000000 matches > max_points=100" in report.message
+    n = SCENE.x0.shape[0]
+    at_limit = _fixed_assembler(max_points=n)
+    assert len(ingest_matches(at_limit, _serialized_matches(S0, SCENE.x0, SCENE.x1)).frames) == 1
+    below = _fixed_assembler(max_points=n - 1)
+    (report,) = ingest_matches(below, _serialized_matches(S0, SCENE.x0, SCENE.x1)).dropped
+    assert f"{n} matches > max_points={n - 1}" in report.message
+
+
+def test_ingest_drops_a_cloud_off_the_schema_and_keeps_the_waiting_count() -> None:
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    asm = assembler()
+    asm.add_matches(S0 - MS, "waiting")
+    bad = PointCloud2()
+    bad.header.stamp.sec = 3
+    bad.height, bad.width = 1, 0
+    bad.fields = [PointField(name="u0", offset=0, datatype=PointField.FLOAT32, count=1)]
+    bad.point_step = 4
+    done = ingest_matches(asm, bad)
+    (report,) = done.dropped
+    assert (report.problem, report.stamp_ns) == (Problem.MALFORMED_MATCHES, 3_000_000_000)
+    assert done.waiting == 1 == asm.waiting and done.queued is None
+
+
+def test_ingest_wraps_a_reader_bug_with_the_stamp(monkeypatch: pytest.MonkeyPatch) -> None:
+    from tri_node.pipeline import ingest as ingest_module
+
+    def buggy(stamp_ns: int, cloud: Any) -> Any:
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(ingest_module, "read_frame_matches", buggy)
+    with pytest.raises(IngestError) as excinfo:
+        ingest_matches(_fixed_assembler(), _serialized_matches(S0, SCENE.x0, SCENE.x1))
+    assert excinfo.value.stamp_ns == S0
+    assert isinstance(excinfo.value.error, ZeroDivisionError)
+    assert excinfo.value.__cause__ is excinfo.value.error
+
+
+def test_ingest_queues_matches_that_wait_for_their_camera_info() -> None:
+    asm = assembler()
+    done = ingest_matches(asm, _serialized_matches(S0, SCENE.x0, SCENE.x1))
+    assert (done.frames, done.dropped, done.waiting, done.queued) == ((), (), 1, S0)
+    asm.add_camera_info(LEFT, S0, info(SCENE.P0))
+    (f,) = asm.add_camera_info(RIGHT, S0, info(SCENE.P1)).frames
+    assert f.stamp_ns == S0 and f.frame_id == "cam"
+
+
 def test_pipeline_imports_without_rclpy() -> None:
     code = (
         "import sys\n"
@@ -695,17 +845,6 @@ def test_pipeline_imports_without_rclpy() -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-
-
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 9, 10, 1001, 1002])
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_median_of_is_numpys_median(n: int, dtype: type) -> None:
-    values = np.random.default_rng(n).normal(size=n).astype(dtype)
-    assert median_of(values) == np.median(values)
-    values[n // 2] = np.nan
-    assert np.isnan(median_of(values))
-    assert np.isnan(median_of(np.zeros(0)))
-
 
 
 # --------------------------------------------------------------------------------------------
@@ -739,8 +878,6 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     with_extra: bool,
     from_message: bool,
 ) -> None:
-    from tri_node import pipeline
-
     rng = np.random.default_rng(11)
     scene = demo_scene(rng, n=300, sigma=0.5)
     x0, x1 = scene.x0.copy(), scene.x1.copy()
@@ -767,29 +904,27 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     config = PipelineConfig(keep_invalid=keep_invalid, max_reprojection_error=max_error)
     f = frame(m, P0=scene.P0, P1=scene.P1)
     calls: list[bool] = []
-    real = pipeline.triangulate_records
+    real = process_module.triangulate_records
 
     def spy(*args: Any, **kwargs: Any) -> bool:
         calls.append(real(*args, **kwargs))
         return calls[-1]
 
     usual: list[int] = []
-    real_usual = pipeline._finish_usual
+    real_usual = process_module._finish_usual  # white box: which finish ran
 
     def spy_usual(*args: Any) -> Any:
         usual.append(1)
         return real_usual(*args)
 
-    monkeypatch.setattr(pipeline, "triangulate_records", spy)
-    monkeypatch.setattr(pipeline, "_finish_usual", spy_usual)
+    monkeypatch.setattr(process_module, "triangulate_records", spy)
+    monkeypatch.setattr(process_module, "_finish_usual", spy_usual)
     fast = process_frame(f, config)
-    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args, **kwargs: False)
+    monkeypatch.setattr(process_module, "triangulate_records", lambda *args, **kwargs: False)
     general = process_frame(f, config)
     # The fast path takes the frame exactly when every point is valid before the filters;
     # its short finish when, besides, no filter is on and nothing is left to numpy.
-    from tri_node.triangulation import _accel
-
-    assert calls == [bad_row is None and _accel.enabled()]
+    assert calls == [bad_row is None and kernel_enabled()]
     if calls[0] and not max_error and not with_extra:
         assert usual == [1]
     elif not calls[0]:
@@ -810,9 +945,9 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
         typestore,
     )
 
-    monkeypatch.setattr(pipeline, "triangulate_records", spy)
+    monkeypatch.setattr(process_module, "triangulate_records", spy)
     fast_wire = process_frame(f, config, serialized=True)
-    monkeypatch.setattr(pipeline, "triangulate_records", lambda *args, **kwargs: False)
+    monkeypatch.setattr(process_module, "triangulate_records", lambda *args, **kwargs: False)
     general_wire = process_frame(f, config, serialized=True)
     cloud = messages.cloud(f.stamp_ns, f.frame_id, general.points, is_dense=general.is_dense)
     expected = bytes(typestore().serialize_cdr(cloud, POINT_CLOUD2))
@@ -827,25 +962,22 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
 
 
 def test_fast_path_splits_a_large_frame_over_threads_with_the_same_bits() -> None:
-    from tri_node.triangulation import _accel
-    from tri_node.triangulation._core import triangulate_records
-
-    if not _accel.enabled():
+    if not kernel_enabled():
         pytest.skip("the compiled kernel is not built or switched off")
-    scene = demo_scene(np.random.default_rng(12), n=_accel.PARALLEL_MIN_ROWS + 300, sigma=0.5)
-    dtype, _ = output_dtype()
-    n = scene.x0.shape[0]
+    # Above the kernel's threshold for splitting a call over threads (32,768 rows).
+    scene = demo_scene(np.random.default_rng(12), n=32_768 + 300, sigma=0.5)
+    f = frame(matches(scene.x0, scene.x1), P0=scene.P0, P1=scene.P1)
     got = {}
     for threads in (1, 2, 3):
-        out, error = np.zeros(n, dtype=dtype), np.zeros(n)
-        with _accel.use_threads(threads):
-            assert _accel.threads_for(n) == threads
-            assert triangulate_records(scene.P0, scene.P1, scene.x0, scene.x1, out, error)
-        got[threads] = (out.tobytes(), error.tobytes())
+        with use_threads(threads):
+            out = process_frame(f, PipelineConfig())
+        got[threads] = (out.points.tobytes(), out.stats)
     assert got[1] == got[2] == got[3]
     reference = triangulate(scene.P0, scene.P1, scene.x0, scene.x1)
-    assert np.array_equal(out["x"], reference.points[:, 0].astype(np.float32))
-    assert np.array_equal(error, reference.reprojection_error)
+    assert np.array_equal(out.points["x"], reference.points[:, 0].astype(np.float32))
+    assert np.array_equal(
+        out.points["reprojection_error"], reference.reprojection_error.astype(np.float32)
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -867,7 +999,6 @@ def _outputs_equal(a: Any, b: Any) -> bool:
 
 def test_process_stream_packs_the_errors_of_frames_the_kernel_did_whole() -> None:
     from tri_node.pipeline import process_stream
-    from tri_node.triangulation import _accel
 
     rng = np.random.default_rng(23)
     items: list[tuple[int, Any]] = []
@@ -883,7 +1014,7 @@ def test_process_stream_packs_the_errors_of_frames_the_kernel_did_whole() -> Non
         for packed in (False, True):
             results = list(process_stream(iter(items), config, packed_errors=packed))
             for (k, _), (_, out) in zip(items, results, strict=True):
-                whole = packed and _accel.enabled() and k != 2
+                whole = packed and kernel_enabled() and k != 2
                 if config.max_reprojection_error:  # points dropped: not the whole frame
                     whole = whole and out.stats.n_valid == out.stats.n_matches
                 if not whole:
@@ -898,18 +1029,16 @@ def test_process_stream_packs_the_errors_of_frames_the_kernel_did_whole() -> Non
 def test_process_stream_keeps_the_order_and_gives_process_frames_answers(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from tri_node import pipeline
     from tri_node.pipeline import process_stream
-    from tri_node.triangulation import _accel
 
     jobs: list[Any] = []
-    real = pipeline.start_records
+    real = process_module.start_records
 
     def spy(*args: Any, **kwargs: Any) -> Any:
         jobs.append(real(*args, **kwargs))
         return jobs[-1]
 
-    monkeypatch.setattr(pipeline, "start_records", spy)
+    monkeypatch.setattr(process_module, "start_records", spy)
 
     rng = np.random.default_rng(21)
     config = PipelineConfig(max_points=2500, max_reprojection_error=0.6)
@@ -951,17 +1080,16 @@ def test_process_stream_keeps_the_order_and_gives_process_frames_answers(
         assert kinds == {"error", "nan", "usual"}
         # The frames that got past the checks ran as background jobs (with the kernel built).
         processed = sum(1 for _, r in results if hasattr(r, "stats"))
-        assert len(jobs) == (processed if _accel.enabled() else 0)
+        assert len(jobs) == (processed if kernel_enabled() else 0)
 
 
 def test_process_stream_without_the_kernel_is_process_frame() -> None:
     from tri_node.pipeline import process_stream
-    from tri_node.triangulation import _accel
 
     scene = demo_scene(np.random.default_rng(22), n=500, sigma=0.5)
     f = Frame(S0, scene.P0, scene.P1, "cam", matches(scene.x0, scene.x1), (None, None))
     config = PipelineConfig()
-    with _accel.use_kernel(False):
+    with use_kernel(False):
         ((tag, result),) = list(process_stream([("only", f)], config))
         assert tag == "only"
         assert _outputs_equal(result, process_frame(f, config))
@@ -982,9 +1110,7 @@ def test_a_frame_id_the_message_cannot_carry_drops_only_that_frame_when_serialis
     good = Frame(S0 + 1, scene.P0, scene.P1, "camera", m, (None, None))
     assert process_frame(bad, config).points.shape == (50,)  # unserialised: no message to build
     for fast in (True, False):
-        from tri_node.triangulation import _accel
-
-        with _accel.use_kernel(fast):
+        with use_kernel(fast):
             with pytest.raises(FrameError) as excinfo:
                 process_frame(bad, config, serialized=True)
             assert excinfo.value.problem is Problem.FIELD_COLLISION
@@ -1045,6 +1171,45 @@ def test_process_stream_holds_back_at_most_stream_frames_and_stream_lag_items() 
         else:
             assert result == f"message {tag}"
     assert seen == list(range(200))
+
+
+def test_use_stage_runs_the_streams_frames_through_the_stage_and_restores_it() -> None:
+    from tri_node.pipeline import FrameStage, current_stage, process_stream, use_stage
+
+    scene = demo_scene(np.random.default_rng(26), n=80, sigma=0.5)
+    m = matches(scene.x0[:40], scene.x1[:40])
+    good = Frame(S0, scene.P0, scene.P1, "cam", m, (None, None))
+    bad = Frame(S0 + 1, scene.P0, scene.P1, "cam", matches(scene.x0, scene.x1), (None, None))
+    calls: list[str] = []
+
+    class Spy(FrameStage):
+        def start(self, frame: Any, config: PipelineConfig, **options: Any) -> Any:
+            calls.append("start")
+            return super().start(frame, config, **options)
+
+        def finish(self, started: Any, config: PipelineConfig) -> Any:
+            calls.append("finish")
+            return super().finish(started, config)
+
+    config = PipelineConfig(max_points=60)
+    items = [(0, good), (1, "note"), (2, bad), (3, good)]
+    plain = list(process_stream(items, config))
+    default = current_stage()
+    with use_stage(Spy()) as spy:
+        assert current_stage() is spy
+        spied = list(process_stream(items, config))
+    assert current_stage() is default
+    # All three in flight, then collected; the frame that fails to start is not finished.
+    assert calls == ["start"] * 3 + ["finish"] * 2
+    assert [tag for tag, _ in spied] == [0, 1, 2, 3] and spied[1] == (1, "note")
+    assert isinstance(spied[2][1], FrameError)
+    assert spied[2][1].problem is Problem.TOO_MANY_POINTS
+    for (_, a), (_, b) in zip(plain, spied, strict=True):
+        assert a == b if isinstance(a, str) else (type(a) is type(b))
+    assert _outputs_equal(plain[0][1], spied[0][1]) and _outputs_equal(plain[3][1], spied[3][1])
+    with pytest.raises(TypeError, match="FrameStage"):
+        with use_stage(object()):  # type: ignore[arg-type]
+            pass
 
 
 def test_a_repeated_calibration_is_read_once_and_a_changed_one_again() -> None:

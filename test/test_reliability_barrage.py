@@ -32,7 +32,7 @@ from rcl_interfaces.msg import Log
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import RosSession, cloud_array, matches_message, next_stamp, ns_of
+from ros_helpers import RosContext, cloud_array, matches_message, next_stamp, ns_of
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from tri_node.demo import camera_info_message, demo_scene
@@ -172,10 +172,10 @@ class Expected:
 class Barrage:
     """Publishers to the node, a subscription to its clouds and logs, and the bookkeeping."""
 
-    def __init__(self, session: RosSession, node: TriangulationNode) -> None:
-        self.session = session
+    def __init__(self, ros: RosContext, node: TriangulationNode) -> None:
+        self.ros = ros
         self.node = node
-        self.me = session.add(Node("barrage", context=session.context))
+        self.me = ros.add(Node("barrage", context=ros.context))
         self.left = self.me.create_publisher(CameraInfo, "left/camera_info", RELIABLE)
         self.right = self.me.create_publisher(CameraInfo, "right/camera_info", RELIABLE)
         self.matches = self.me.create_publisher(PointCloud2, "matches", RELIABLE)
@@ -197,8 +197,8 @@ class Barrage:
                 self.me.count_publishers("/points") > 0
             )
 
-        assert self.session.spin_until(connected, 10.0)
-        self.session.spin_for(0.2)  # let the node's writer match our reader too
+        assert self.ros.spin_until(connected, 10.0)
+        self.ros.spin_for(0.2)  # let the node's writer match our reader too
 
     # -- publishing ----------------------------------------------------------------------------
 
@@ -217,7 +217,7 @@ class Barrage:
         return list(self.node.messages_received) == self.expected.sent
 
     def wait_caught_up(self) -> None:
-        assert self.session.spin_until(self.caught_up, 10.0), (
+        assert self.ros.spin_until(self.caught_up, 10.0), (
             f"the node took {self.node.messages_received} of {self.expected.sent} messages"
         )
 
@@ -285,8 +285,8 @@ class Barrage:
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[RosSession]:
-    with RosSession() as ros:
+def ros() -> Iterator[RosContext]:
+    with RosContext() as ros:
         yield ros
 
 
@@ -297,7 +297,7 @@ class Outcome:
 
 
 @pytest.fixture(scope="module")
-def outcome(session: RosSession) -> Outcome:
+def outcome(ros: RosContext) -> Outcome:
     overrides = [
         Parameter(f"qos_overrides./{topic}.subscription.{policy}", value=value)
         for topic in ("matches", "left/camera_info", "right/camera_info")
@@ -305,10 +305,10 @@ def outcome(session: RosSession) -> Outcome:
     ]
     overrides.append(Parameter("qos_overrides./points.publisher.depth", value=DEPTH))
     # Its own name: /rosout routes logs by logger name, shared with other modules' nodes.
-    node = session.add(
-        TriangulationNode(TARGET, context=session.context, parameter_overrides=overrides)
+    node = ros.add(
+        TriangulationNode(TARGET, context=ros.context, parameter_overrides=overrides)
     )
-    barrage = Barrage(session, node)
+    barrage = Barrage(ros, node)
     barrage.wait_connected()
     started = time.monotonic()
     r = 0
@@ -316,8 +316,8 @@ def outcome(session: RosSession) -> Outcome:
         barrage.round(r)
         r += 1
     expected_clouds = len(barrage.expected.valid_frames) + len(barrage.expected.flagged_frames)
-    session.spin_until(lambda: len(barrage.clouds) >= expected_clouds, 10.0)
-    session.spin_for(0.3)  # anything extra (a cloud that must not come) would arrive now
+    ros.spin_until(lambda: len(barrage.clouds) >= expected_clouds, 10.0)
+    ros.spin_for(0.3)  # anything extra (a cloud that must not come) would arrive now
     return Outcome(barrage, time.monotonic() - started)
 
 
@@ -393,7 +393,7 @@ def test_every_message_is_accounted_for(outcome: Outcome) -> None:
 
 
 def test_the_node_never_hit_an_unexpected_error_and_still_works(
-    outcome: Outcome, session: RosSession
+    outcome: Outcome, ros: RosContext
 ) -> None:
     barrage = outcome.barrage
     mine = [log for log in barrage.logs if log.name == TARGET]
@@ -401,7 +401,7 @@ def test_the_node_never_hit_an_unexpected_error_and_still_works(
     stamp = next_stamp()
     before = len(barrage.clouds)
     barrage.frame(stamp, good(stamp))
-    assert session.spin_until(lambda: len(barrage.clouds) > before)
+    assert ros.spin_until(lambda: len(barrage.clouds) > before)
     assert ns_of(barrage.clouds[-1]) == stamp
 
 

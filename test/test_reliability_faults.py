@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import RosSession, matches_message, next_stamp
+from ros_helpers import RosContext, matches_message, next_stamp
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from tri_node.bag import BagReader, replay
@@ -207,13 +207,13 @@ RELIABLE = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[RosSession]:
-    with RosSession() as ros:
+def ros() -> Iterator[RosContext]:
+    with RosContext() as ros:
         yield ros
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_the_node_exits_cleanly_on_signals_under_load(session: RosSession, signum: int) -> None:
+def test_the_node_exits_cleanly_on_signals_under_load(ros: RosContext, signum: int) -> None:
     """Regression: SIGINT while rclpy converted an incoming message gave a RuntimeError.
 
     rclpy's KeyboardInterrupt, raised inside ``take_message``, surfaced as ``RuntimeError:
@@ -229,7 +229,7 @@ def test_the_node_exits_cleanly_on_signals_under_load(session: RosSession, signu
         stderr=subprocess.PIPE,
         text=True,
     )
-    feeder = session.add(Node("busy_feeder", namespace=namespace, context=session.context))
+    feeder = ros.add(Node("busy_feeder", namespace=namespace, context=ros.context))
     clouds: list[PointCloud2] = []
     try:
         left = feeder.create_publisher(CameraInfo, "left/camera_info", RELIABLE)
@@ -248,7 +248,7 @@ def test_the_node_exits_cleanly_on_signals_under_load(session: RosSession, signu
             bad.data = bad.data[:-1]
             matches.publish(good)
             matches.publish(bad)
-            session.spin_for(0.005)
+            ros.spin_for(0.005)
         assert len(clouds) >= 20, "the node did not get busy"
         process.send_signal(signum)  # while frames keep arriving
         for _ in range(20):
@@ -258,6 +258,6 @@ def test_the_node_exits_cleanly_on_signals_under_load(session: RosSession, signu
         if process.poll() is None:
             process.kill()
             process.communicate()
-        session.remove(feeder)
+        ros.remove(feeder)
     assert process.returncode == 0, stderr
     assert "Traceback" not in stderr

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from ros_helpers import Feeder, RosSession, matches_message, next_stamp
+from ros_helpers import Feeder, RosContext, matches_message, next_stamp
 
 from msg_adapters import read_matches
 from tri_node.demo import camera_info_message, demo_scene
@@ -37,36 +37,36 @@ LIMIT = 12
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[RosSession]:
-    with RosSession() as ros:
+def ros() -> Iterator[RosContext]:
+    with RosContext() as ros:
         yield ros
 
 
 @pytest.fixture(scope="module")
-def feeder(session: RosSession) -> Feeder:
-    return Feeder(session, name="limits_feeder")
+def feeder(ros: RosContext) -> Feeder:
+    return Feeder(ros, name="limits_feeder")
 
 
 @pytest.fixture(scope="module")
-def node(session: RosSession, feeder: Feeder) -> Iterator[TriangulationNode]:
+def node(ros: RosContext, feeder: Feeder) -> Iterator[TriangulationNode]:
     started = TriangulationNode(
         "limited_node",
-        context=session.context,
+        context=ros.context,
         parameter_overrides=[Parameter("max_points", value=LIMIT)],
     )
-    session.add(started)
+    ros.add(started)
     feeder.wait_connected(started)
     try:
         yield started
     finally:
-        session.remove(started)
+        ros.remove(started)
 
 
 def send(feeder: Feeder, stamp: int, msg: object) -> None:
     for publisher, P in ((feeder.left, SCENE.P0), (feeder.right, SCENE.P1)):
         publisher.publish(camera_info_message(P, stamp_ns=stamp, frame_id="cam"))
     feeder.matches.publish(msg)
-    feeder.session.spin_for(0.02)
+    feeder.ros.spin_for(0.02)
 
 
 def test_max_points_is_inclusive(node: TriangulationNode, feeder: Feeder) -> None:
@@ -95,7 +95,7 @@ def test_a_cloud_claiming_billions_of_points_is_dropped_unread(
     msg.width = 2**32 - 1
     send(feeder, stamp, msg)
     # (The warning itself is throttled: the previous test logged this kind of problem.)
-    assert feeder.session.spin_until(
+    assert feeder.ros.spin_until(
         lambda: (
             node.diagnostics().dropped[Problem.TOO_MANY_POINTS]
             == before[Problem.TOO_MANY_POINTS] + 1
@@ -133,7 +133,7 @@ UNSAFE_YAML = {"load", "load_all", "unsafe_load", "full_load", "unsafe_load_all"
 #: Modules allowed to import a module by name, and why.
 IMPORT_BY_NAME = {
     "tri_node/cli.py": "subcommand modules, from the constant SUBCOMMANDS table",
-    "tri_node/bench/core.py": "benchmark suites, from the constant EXTERNAL_SUITES table",
+    "tri_node/bench/cli.py": "benchmark suites, from the constant SUITES table",
     "tri_node/bag/play.py": "the message package named by a bag's type (see the xfail below)",
 }
 

@@ -1,10 +1,10 @@
 """Tests of ``tri_node soak``: options, the verdict, and a 60-second run of the real thing.
 
-The 60-second run is the issue's in-suite soak: the node as its own process, 30 Hz x 2000
-matches through DDS for 60 s, then SIGINT. It asserts that no frame was lost, that the sync
-queue stayed within ``queue_size``, that the node's own counts agree and that it exited
-cleanly; it asserts no time and no RSS figure (those are reported, and measured over 10 minutes
-in docs/RELIABILITY.md). It is the one slow test of the reliability suite (about 65 s).
+The 60-second run is the in-suite soak: the node as its own process, 30 Hz x 2000 matches
+through DDS for 60 s, then SIGINT. It asserts that no frame was lost, that the sync queue
+stayed within ``queue_size``, that the node's own counts agree and that it exited cleanly; it
+asserts no time and no RSS figure (those are reported, and measured over 10 minutes in
+docs/RELIABILITY.md). It is the one slow test of the reliability suite (about 65 s).
 """
 
 from __future__ import annotations

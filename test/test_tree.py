@@ -81,7 +81,7 @@ def test_the_tree_keeps_no_development_diary() -> None:
 
 
 def _docs() -> list[Path]:
-    return sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md"]
+    return [*sorted((ROOT / "docs").rglob("*.md")), ROOT / "README.md"]
 
 
 def test_the_docs_quote_no_commits() -> None:

@@ -67,7 +67,7 @@ class Subcommand:
 
 SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "demo", "run the main job on the bundled data and print a summary"),
-    Subcommand("bench", "bench.core", "benchmarks; `tri_node bench core`: every method vs OpenCV"),
+    Subcommand("bench", "bench.cli", "benchmarks; `tri_node bench core`: every method vs OpenCV"),
     Subcommand(
         "replay",
         "bag.replay",

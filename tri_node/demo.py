@@ -12,10 +12,13 @@ Python-only environment does not have (:class:`tri_node.bag.play.BagPlayer`,
 record``); the player publishes every topic with the QoS recorded in the bag.
 
 It then prints a summary (frames, points, valid fraction, median reprojection error, median 3D
-and depth error against Middlebury's ground-truth disparity) and draws ``out/demo/cloud.png``:
-the left image with the matches coloured by triangulated depth, beside a top view of the cloud.
+and depth error against Middlebury's ground-truth disparity, and whether every point's ``rgb``
+is the left image's colour at its match: the demo fails if not) and draws
+``out/demo/cloud.png``: the left image with the matches coloured by triangulated depth, beside
+a top view of the cloud with the points in their ``rgb`` colour (depth colours for a cloud
+without ``rgb``).
 
-``tri_node demo --synthetic`` runs the earlier single synthetic frame instead (no images).
+``tri_node demo --synthetic`` runs a single synthetic frame instead (no images).
 """
 
 from __future__ import annotations
@@ -33,7 +36,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tri_node.data import scenes
+from tri_node.data.stereo import (
+    DEMO_BASELINE_M,
+    DEMO_IMAGE_SIZE,
+    DEMO_K,
+    camera_info_message,
+    demo_scene,
+)
 from tri_node.triangulation import METHODS
 
 __all__ = [
@@ -42,7 +51,6 @@ __all__ = [
     "DEMO_IMAGE_SIZE",
     "DEMO_K",
     "DemoResult",
-    "DemoScene",
     "camera_info_message",
     "demo_scene",
     "main",
@@ -50,144 +58,10 @@ __all__ = [
     "run_synthetic",
 ]
 
-FloatArray = NDArray[np.float64]
 
 #: Where the demo writes its bag and picture, relative to the working directory (the
 #: repository root under ``bash .ci/bootstrap demo``).
 DEFAULT_OUT = Path("out") / "demo"
-
-# --------------------------------------------------------------------------------------------
-# The synthetic scene (kept for ``--synthetic`` and for the pipeline tests)
-# --------------------------------------------------------------------------------------------
-
-#: Calibration of both synthetic demo cameras: focal length 700 px, principal point centred.
-DEMO_K: FloatArray = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
-DEMO_K.setflags(write=False)
-#: Synthetic image size (width, height) in pixels.
-DEMO_IMAGE_SIZE = (640, 480)
-#: Distance between the synthetic camera centres (metres), along the left camera's x axis.
-DEMO_BASELINE_M = 0.3
-
-
-@dataclass(frozen=True)
-class DemoScene:
-    """A rectified stereo scene whose points are visible in both images.
-
-    Attributes
-    ----------
-    P0, P1 : ndarray, shape (3, 4)
-        Left and right camera matrices (metres to pixels); ``P1[0, 3] = -fx * baseline`` as in
-        a ROS stereo camera_info.
-    X : ndarray, shape (N, 3)
-        True points in the left camera's frame (metres).
-    x0, x1 : ndarray, shape (N, 2)
-        Noisy pixels in the left and right image.
-    sigma : float
-        Pixel noise standard deviation per axis (pixels).
-    """
-
-    P0: FloatArray
-    P1: FloatArray
-    X: FloatArray
-    x0: FloatArray
-    x1: FloatArray
-    sigma: float
-
-
-def demo_scene(rng: np.random.Generator, *, n: int = 500, sigma: float = 0.5) -> DemoScene:
-    """Draw the synthetic scene: points 2-8 m in front of a 0.3 m rectified pair.
-
-    Parameters
-    ----------
-    rng : numpy.random.Generator
-        Source of randomness (points and noise).
-    n : int, optional
-        Number of points ``N``, >= 0.
-    sigma : float, optional
-        Pixel noise standard deviation per axis (pixels), >= 0.
-
-    Returns
-    -------
-    DemoScene
-        ``N`` points whose exact projections fall inside the 640x480 images.
-    """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-        raise ValueError(f"n must be a non-negative integer, got {n!r}")
-    width, height = DEMO_IMAGE_SIZE
-    draw = max(4 * n, 16)
-    scene = scenes.rectified(
-        rng, n=draw, baseline=DEMO_BASELINE_M, distance=5.0, radius=3.0, sigma=sigma, K=DEMO_K
-    )
-    inside = np.ones(draw, dtype=bool)
-    for x in (scene.x0_true, scene.x1_true):
-        inside &= (x[:, 0] >= 0) & (x[:, 0] < width) & (x[:, 1] >= 0) & (x[:, 1] < height)
-    inside &= scene.X[:, 2] >= 2.0
-    keep = np.flatnonzero(inside)[:n]
-    if keep.size < n:  # pragma: no cover - the ball is drawn four times larger than needed
-        raise RuntimeError(f"only {keep.size} of {n} demo points fell inside both images")
-    return DemoScene(
-        P0=np.array(scene.P0),
-        P1=np.array(scene.P1),
-        X=scene.X[keep].copy(),
-        x0=scene.x0[keep].copy(),
-        x1=scene.x1[keep].copy(),
-        sigma=float(sigma),
-    )
-
-
-def camera_info_message(
-    P: NDArray[np.floating],
-    *,
-    stamp_ns: int,
-    frame_id: str,
-    K: NDArray[np.floating] | None = None,
-    D: Sequence[float] = (),
-    R: NDArray[np.floating] | None = None,
-    distortion_model: str = "plumb_bob",
-    size: tuple[int, int] = DEMO_IMAGE_SIZE,
-) -> Any:
-    """Build an rclpy ``sensor_msgs/CameraInfo`` for a camera.
-
-    Parameters
-    ----------
-    P : ndarray, shape (3, 4)
-        Projection matrix of the rectified image (metres to pixels).
-    stamp_ns : int
-        ``header.stamp`` (nanoseconds).
-    frame_id : str
-        ``header.frame_id``.
-    K : ndarray, shape (3, 3), optional
-        Intrinsics of the raw image; default ``P[:, :3]``.
-    D : sequence of float, optional
-        Distortion coefficients (plumb_bob: k1, k2, t1, t2, k3); default none.
-    R : ndarray, shape (3, 3), optional
-        Rectification rotation; default identity.
-    distortion_model : str, optional
-        ``plumb_bob``, ``rational_polynomial`` or ``equidistant``.
-    size : tuple of int, optional
-        Image (width, height) in pixels.
-
-    Returns
-    -------
-    sensor_msgs.msg.CameraInfo
-        The message.
-    """
-    from sensor_msgs.msg import CameraInfo
-
-    from tri_node.pipeline import ns_to_stamp
-
-    P = np.asarray(P, dtype=np.float64)
-    msg = CameraInfo()
-    msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(stamp_ns)
-    msg.header.frame_id = frame_id
-    msg.width, msg.height = int(size[0]), int(size[1])
-    msg.distortion_model = distortion_model
-    msg.d = [float(v) for v in D]
-    msg.k = np.asarray(P[:, :3] if K is None else K, dtype=np.float64).ravel()
-    msg.r = np.asarray(np.eye(3) if R is None else R, dtype=np.float64).ravel()
-    msg.p = P.ravel()
-    return msg
-
 
 # --------------------------------------------------------------------------------------------
 # The live chain on the Middlebury pair
@@ -210,6 +84,11 @@ class DemoResult:
         Median triangulated depth of the valid points (metres).
     seconds : float
         Wall time from starting the nodes to the last cloud.
+    rgb_points : int
+        Points in the recorded clouds.
+    rgb_equal : int
+        Of them, those whose ``rgb`` field is the colour of the left image's pixel nearest to
+        their match (none if the clouds have no ``rgb``).
     """
 
     summary: Any
@@ -217,6 +96,13 @@ class DemoResult:
     picture: Path | None
     median_depth: float
     seconds: float
+    rgb_points: int = 0
+    rgb_equal: int = 0
+
+    @property
+    def rgb_ok(self) -> bool:
+        """Whether there are points and every one carries its left pixel's colour."""
+        return self.rgb_points > 0 and self.rgb_equal == self.rgb_points
 
 
 def _qos_reliable(*topics_and_entities: tuple[str, str]) -> list[Any]:
@@ -378,7 +264,15 @@ def run_live(
         _draw(png, evaluation)
     depths = evaluation.xyz[np.isfinite(evaluation.xyz).all(axis=1), 2]
     median_depth = float(np.median(depths)) if depths.size else math.nan
-    return DemoResult(evaluation.summary, bag_path, png, median_depth, seconds)
+    return DemoResult(
+        evaluation.summary,
+        bag_path,
+        png,
+        median_depth,
+        seconds,
+        rgb_points=evaluation.xyz.shape[0],
+        rgb_equal=evaluation.rgb_equal,
+    )
 
 
 def _wait_connected(player: Any, graph: Any, timeout: float) -> bool:
@@ -410,6 +304,24 @@ class _Evaluation:
     uv: NDArray[np.float64]
     xyz: NDArray[np.float64]
     truth: NDArray[np.float64]
+    #: Colour of each point from its ``rgb`` field, shape (M, 3); None without the field.
+    rgb: NDArray[np.uint8] | None
+    #: Points whose ``rgb`` is the left image's colour at their match.
+    rgb_equal: int
+
+
+def _left_colour(left: NDArray[Any], uv: NDArray[np.float64]) -> NDArray[np.uint32]:
+    """``0x00RRGGBB`` of the left image's pixel nearest to each match (0 where none is)."""
+    out = np.zeros(uv.shape[0], dtype=np.uint32)
+    height, width = left.shape[:2]
+    with np.errstate(invalid="ignore"):
+        col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+        inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    pixel = left[row[inside].astype(np.intp), col[inside].astype(np.intp)].astype(np.uint32)
+    if pixel.ndim == 1:  # a mono image: R = G = B
+        pixel = np.repeat(pixel[:, None], 3, axis=1)
+    out[inside] = (pixel[:, 0] << 16) | (pixel[:, 1] << 8) | pixel[:, 2]
+    return out
 
 
 _GT_DTYPE = np.dtype([("x", np.float64), ("y", np.float64), ("z", np.float64), ("id", np.uint32)])
@@ -421,11 +333,13 @@ def _evaluate(bag_path: Path, image_bag: Path) -> _Evaluation:
     from tri_node.bag import BagReader, messages, normalize_topic
     from tri_node.bag.replay import EvaluationBuilder
     from tri_node.data import middlebury
+    from tri_node.matching.matcher import unpack_rgb
 
     inputs = ("ground_truth/disparity", "left/image_rect")
     with BagReader(image_bag, require=inputs) as bag:
         decoded = {normalize_topic(m.topic): m.decode() for m in bag.messages(inputs)}
     disparity = image_array(decoded["ground_truth/disparity"])
+    left = image_array(decoded["left/image_rect"])
     matches_by_stamp: dict[int, Any] = {}
     clouds: list[tuple[int, NDArray[np.void]]] = []
     with BagReader(bag_path, require=("matches", "points")) as bag:
@@ -436,7 +350,9 @@ def _evaluate(bag_path: Path, image_bag: Path) -> _Evaluation:
             else:
                 clouds.append((messages.stamp_ns(msg), np.array(read_points(msg))))
     evaluation = EvaluationBuilder()
-    uv, xyz, truth = [], [], []
+    uv, xyz, truth, rgb = [], [], [], []
+    has_rgb = bool(clouds) and all("rgb" in (points.dtype.names or ()) for _, points in clouds)
+    rgb_equal = 0
     for stamp, matches in matches_by_stamp.items():
         true_xyz = middlebury.ground_truth_points(matches.x0, disparity)
         known = np.isfinite(true_xyz).all(axis=1)
@@ -453,17 +369,24 @@ def _evaluate(bag_path: Path, image_bag: Path) -> _Evaluation:
             uv.append(found.x0)
         else:  # points were dropped (keep_invalid false): no pixel to draw them at
             uv.append(np.full((points.shape[0], 2), np.nan))
+        if has_rgb:  # compared as bits: the field holds 0x00RRGGBB, not a number
+            bits = np.ascontiguousarray(points["rgb"], dtype=np.float32).view(np.uint32)
+            pixel = np.isfinite(uv[-1]).all(axis=1)
+            rgb_equal += int(np.count_nonzero(pixel & (bits == _left_colour(left, uv[-1]))))
+            rgb.append(unpack_rgb(bits))
     return _Evaluation(
         summary=evaluation.summary(),
-        left=image_array(decoded["left/image_rect"]),
+        left=left,
         uv=np.concatenate(uv) if uv else np.zeros((0, 2)),
         xyz=np.concatenate(xyz) if xyz else np.zeros((0, 3)),
         truth=np.concatenate(truth) if truth else np.zeros((0, 3)),
+        rgb=(np.concatenate(rgb) if rgb else np.zeros((0, 3), np.uint8)) if has_rgb else None,
+        rgb_equal=rgb_equal,
     )
 
 
 def _draw(path: Path, result: _Evaluation) -> None:
-    """Draw the left image with the matches coloured by depth beside a top view."""
+    """Draw the left image with the matches coloured by depth beside a top view in rgb."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -484,15 +407,21 @@ def _draw(path: Path, result: _Evaluation) -> None:
     ax_top.scatter(
         result.truth[:, 0], result.truth[:, 2], s=5, c="0.75", lw=0, label="ground truth"
     )
-    ax_top.scatter(x, z, c=z, cmap="turbo", vmin=lo, vmax=hi, s=5, lw=0, label="triangulated")
+    if result.rgb is not None:  # the points in their own colour, from the rgb field
+        ax_top.scatter(x, z, c=result.rgb[ok] / 255.0, s=9, lw=0, label="triangulated (rgb)")
+        ax_top.set_title("top view of the cloud, points in their rgb colour")
+    else:
+        ax_top.scatter(x, z, c=z, cmap="turbo", vmin=lo, vmax=hi, s=5, lw=0, label="triangulated")
+        ax_top.set_title("top view of the cloud")
     ax_top.set_xlabel("x (m), left camera frame")
     ax_top.set_ylabel("z = depth (m)")
-    ax_top.set_title("top view of the cloud")
     ax_top.set_xlim(np.percentile(x, 1) - 0.3, np.percentile(x, 99) + 0.3) if x.size else None
     ax_top.set_ylim(max(0.0, lo - 0.4), hi + 0.4)
     ax_top.grid(True, alpha=0.3)
     ax_top.legend(loc="lower right", markerscale=3)
-    fig.colorbar(dots, ax=ax_top, label="depth (m)", shrink=0.9)
+    # The depth scale belongs to the image's dots; beside the top view too when it uses it.
+    depth_axes = ax_img if result.rgb is not None else ax_top
+    fig.colorbar(dots, ax=depth_axes, label="depth (m)", shrink=0.9)
     summary = result.summary
     fig.suptitle(
         f"Middlebury 2014 Motorcycle through tri_node: {summary.valid} points, median depth "
@@ -657,8 +586,8 @@ def main(argv: Sequence[str]) -> int:
     Returns
     -------
     int
-        0 on success, 1 if the chain produced no cloud in time or a bag failed, 2 for bad
-        arguments.
+        0 on success; 1 if the chain produced no cloud in time, a bag failed, or a point's
+        ``rgb`` is not the left image's colour at its match; 2 for bad arguments.
     """
     parser = _parser()
     try:
@@ -702,9 +631,17 @@ def main(argv: Sequence[str]) -> int:
     for line in summary.lines(unit="mm", scale=1000.0):
         print(line)
     print(f"  median depth                 {result.median_depth:.2f} m")
+    verdict = "equal" if result.rgb_ok else "equal: FAILED"
+    print(f"  rgb vs left image            {result.rgb_equal} of {result.rgb_points} {verdict}")
     print(f"  bag                          {result.bag}")
     if result.picture is not None:
         print(f"  picture                      {result.picture}")
+    if not result.rgb_ok:
+        print(
+            "tri_node demo: error: the cloud's rgb is not the left image's colour at every match",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -1,8 +1,9 @@
 """``tri_node replay``: triangulate the matches of a recorded bag offline, without DDS.
 
 The bag's messages are fed in log-time order to the very code the live node runs
-(:class:`tri_node.pipeline.FrameAssembler`, :func:`tri_node.pipeline.process_frame`,
-:func:`tri_node.pipeline.read_frame_matches`); only the transport differs. Every option of the
+(:func:`tri_node.pipeline.ingest_matches`, :class:`tri_node.pipeline.FrameAssembler`,
+:func:`tri_node.pipeline.process_stream`, which gives what :func:`tri_node.pipeline.process_frame`
+gives); only the transport differs. Every option of the
 node is an option here (``--method``, ``--camera-sync``, ``--max-reprojection-error``, ...). The
 clouds go to ``/points`` in a new rosbag2 bag (MCAP, metadata version 9), stamped and framed
 as the node would publish them and logged at the log time of the message that completed the
@@ -59,8 +60,8 @@ from tri_node.pipeline import (
     PipelineConfig,
     Problem,
     Report,
+    ingest_matches,
     process_stream,
-    read_frame_matches,
     stamp_to_ns,
 )
 from tri_node.triangulation import METHODS
@@ -611,14 +612,23 @@ def _feed(
 ) -> list[Report | Frame[MatchesLike]]:
     """Hand one bag message to the assembler (or the evaluation): its reports, then its frames.
 
-    camera_infos are decoded by ``decoder``: a repeated calibration is decoded once and handed
-    on with each message's own stamp (the message object, and so the header the frames keep in
+    Matches go through :func:`tri_node.pipeline.ingest_matches`, as in the node: read in place
+    (``msg_adapters.parse_cloud``) unless their bytes need ``BagMessage.decode``. camera_infos
+    are decoded by ``decoder``: a repeated calibration is decoded once and handed on with each
+    message's own stamp (the message object, and so the header the frames keep in
     ``camera_infos``, is the first of the run).
     """
     try:
+        if name == MATCHES_TOPIC:
+            assembly = ingest_matches(
+                assembler,
+                message.data if message.msgtype == POINT_CLOUD2 else message.decode(),
+                decode=lambda _data: message.decode(),  # says what is wrong, or reads it
+            )
+            return [*assembly.notes, *assembly.dropped, *assembly.frames]
         if name in CAMERA_TOPICS:
             stamp, msg = decoder.decode_stamped(message)
-        elif name in (MATCHES_TOPIC, GROUND_TRUTH_TOPIC):
+        elif name == GROUND_TRUTH_TOPIC:
             msg = _read_cloud(message)
             stamp = stamp_to_ns(msg.header.stamp)
         else:
@@ -633,16 +643,9 @@ def _feed(
         except AdapterError as err:
             raise BagError(f"malformed ground truth at stamp {stamp} ns: {err}") from err
         return []
-    if name == MATCHES_TOPIC:
-        try:
-            matches = read_frame_matches(stamp, msg)
-        except FrameError as err:
-            return [err.report]
-        assembly = assembler.add_matches(stamp, matches, frame_id=str(msg.header.frame_id))
-    else:
-        camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
-        assembly = assembler.add_camera_info(camera, stamp, msg)
-    return [*assembly.reports, *assembly.frames]
+    camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
+    assembly = assembler.add_camera_info(camera, stamp, msg)
+    return [*assembly.notes, *assembly.dropped, *assembly.frames]
 
 
 def _read_cloud(message: BagMessage) -> Any:

@@ -455,7 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--repeats",
-        type=int,
+        type=parse_count,
         default=DEFAULT_REPEATS,
         help=f"timed calls per case; the median is reported (default {DEFAULT_REPEATS})",
     )
@@ -503,18 +503,15 @@ def main(argv: Sequence[str]) -> int:
     Returns
     -------
     int
-        0 on success; 1 if a case failed or OpenCV's F convention check did not pass;
-        2 for a usage error.
+        0 on success; 1 if a case failed or OpenCV's F convention check did not pass.
+
+    Raises
+    ------
+    SystemExit
+        For a usage error (status 2) or ``--help`` (0), as argparse does.
     """
     argv = list(argv)
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
-    if args.repeats < 1:
-        print(f"tri_node bench core: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
-        return 2
+    args = build_parser().parse_args(argv)
     if not threads_limited():
         return _rerun_with_thread_limits(argv)
     cv2.setNumThreads(1)

@@ -33,7 +33,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tri_node.allocator import keep_freed_memory
-from tri_node.triangulation import METHODS
+from tri_node.bag import messages
+from tri_node.bench.common import make_scene, parse_count, parse_positive
+from tri_node.pipeline import (
+    Frame,
+    FrameAssembler,
+    MatchesLike,
+    PipelineConfig,
+    process_frame,
+    read_frame_matches,
+)
+from tri_node.triangulation import METHODS, triangulate
 
 __all__ = ["FrameTiming", "format_results", "main", "run_benchmark"]
 
@@ -105,18 +115,6 @@ def _time_size(
     n: int, frames: int, calls: int, junk: NDArray[np.float64], method: str, seed: int
 ) -> FrameTiming:
     """Build ``frames`` frames of ``n`` matches and time the three variants on them."""
-    from tri_node.bag import messages
-    from tri_node.bench.core import make_scene
-    from tri_node.pipeline import (
-        Frame,
-        FrameAssembler,
-        MatchesLike,
-        PipelineConfig,
-        process_frame,
-        read_frame_matches,
-    )
-    from tri_node.triangulation import triangulate
-
     rng = np.random.default_rng(seed)
     scene = make_scene(n, rng=rng, sigma_px=0.0)
     config = PipelineConfig(
@@ -186,9 +184,11 @@ def format_results(results: Sequence[FrameTiming], *, evict_mb: float, method: s
 
 
 def main(argv: Sequence[str]) -> int:
-    """Run ``tri_node bench frame``; returns 0, or 2 for a usage error."""
-    from tri_node.bench.core import _positive, _size  # the argument types of ``bench core``
+    """Run ``tri_node bench frame``, print the table and return 0.
 
+    ``argv`` holds the arguments after ``tri_node bench frame``; a usage error raises
+    ``SystemExit`` (status 2), as argparse does.
+    """
     parser = argparse.ArgumentParser(
         prog="tri_node bench frame",
         description="Thread CPU time of one frame of the node's pipeline (process_frame), with "
@@ -196,16 +196,18 @@ def main(argv: Sequence[str]) -> int:
     )
     parser.add_argument(
         "--sizes",
-        type=_size,
+        type=parse_count,
         nargs="+",
         metavar="N",
         help="matches per frame (default 100 2000 10000; --quick: 100 1000)",
     )
-    parser.add_argument("--frames", type=_size, default=DEFAULT_FRAMES, help="distinct frames")
-    parser.add_argument("--calls", type=_size, default=DEFAULT_CALLS, help="timed calls each")
+    parser.add_argument(
+        "--frames", type=parse_count, default=DEFAULT_FRAMES, help="distinct frames"
+    )
+    parser.add_argument("--calls", type=parse_count, default=DEFAULT_CALLS, help="timed calls each")
     parser.add_argument(
         "--evict-mb",
-        type=_positive,
+        type=parse_positive,
         default=DEFAULT_EVICT_MB,
         metavar="MB",
         help="megabytes written before each cold call (default 8)",
@@ -215,10 +217,7 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="a smoke run: N = 100 and 1000, at most 60 calls"
     )
-    try:
-        args = parser.parse_args(list(argv))
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
+    args = parser.parse_args(list(argv))
     sizes = args.sizes or ([100, 1000] if args.quick else list(DEFAULT_SIZES))
     calls = min(args.calls, 60) if args.quick else args.calls
     results = run_benchmark(

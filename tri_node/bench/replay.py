@@ -63,7 +63,15 @@ from tri_node.bench.common import (
     parse_count,
     write_json,
 )
-from tri_node.pipeline import Frame, FrameError, FrameOutput, PipelineConfig
+from tri_node.pipeline import (
+    Frame,
+    FrameError,
+    FrameOutput,
+    FrameStage,
+    PipelineConfig,
+    current_stage,
+    use_stage,
+)
 from tri_node.triangulation import METHODS
 from tri_node.triangulation.records import default_threads, use_threads
 
@@ -231,55 +239,51 @@ class JobResult:
 def without_triangulation() -> Iterator[None]:
     """Run the replay's frames without their triangulation: a bound, not a result.
 
-    Inside the block, :func:`tri_node.pipeline.process_stream` starts no work for a frame and
-    returns, for every frame, the first frame's :class:`~tri_node.pipeline.FrameOutput` with
-    the frame's stamp (and its points copied into the frame's own serialised message when the
-    stream is serialised); everything else (reading, pairing, packing, writing, evaluating) runs as
-    in the replay. The time is a lower bound of what the replay's per-frame glue costs, the
-    same array being packed frame after frame (so it stays in the caches). The pipeline's
-    functions are restored on exit.
+    Inside the block, :func:`tri_node.pipeline.process_stream` runs its frames through a
+    :class:`~tri_node.pipeline.FrameStage` (:func:`~tri_node.pipeline.use_stage`) that starts
+    no work for a frame and gives, for every frame, the first frame's
+    :class:`~tri_node.pipeline.FrameOutput` with the frame's stamp (and its points copied into
+    the frame's own serialised message when the stream is serialised); everything else
+    (reading, pairing, packing, writing, evaluating) runs as in the replay. The time is a lower
+    bound of what the replay's per-frame glue costs, the same array being packed frame after
+    frame (so it stays in the caches). The first frame is processed by the stage in use when
+    the block is entered; that stage is back on exit.
     """
-    from tri_node import pipeline
+    real = current_stage()
+    first: list[FrameOutput | FrameError] = []
 
-    real_start, real_collect = pipeline._start_frame, pipeline._collect
-    first: list[FrameOutput] = []
+    class Untriangulated(FrameStage):
+        def start(
+            self,
+            frame: Frame[Any],
+            config: PipelineConfig,
+            *,
+            serialized: bool = False,
+            packed_errors: bool = False,
+        ) -> Any:
+            # No work: the frame stands for itself until it is finished.
+            return frame, serialized, packed_errors
 
-    def start(
-        frame: Frame[Any],
-        config: PipelineConfig,
-        *,
-        background: bool,
-        serialized: bool = False,
-        packed_errors: bool = False,
-    ) -> Any:
-        # No work: the frame stands for itself until it is collected.
-        return frame, serialized, packed_errors
+        def finish(self, started: Any, config: PipelineConfig) -> FrameOutput:
+            frame, serialized, packed_errors = started
+            if not first:
+                try:
+                    begun = real.start(frame, config, packed_errors=packed_errors)
+                    first.append(real.finish(begun, config))
+                except FrameError as err:
+                    first.append(err)
+            output = first[0]
+            if isinstance(output, FrameError):
+                raise output.with_traceback(None)
+            wire = None
+            if serialized:  # the first frame's points copied into this frame's message
+                wire = SerializedCloud.from_points(
+                    frame.stamp_ns, frame.frame_id, output.points, is_dense=output.is_dense
+                )
+            return dataclasses.replace(output, stamp_ns=frame.stamp_ns, serialized=wire)
 
-    def collect(entry: tuple[Any, Any], config: PipelineConfig) -> tuple[Any, Any]:
-        tag, item = entry
-        if not (isinstance(item, tuple) and len(item) == 3 and isinstance(item[0], Frame)):
-            return entry
-        frame, serialized, packed_errors = item
-        if not first:
-            started = real_start(frame, config, background=False, packed_errors=packed_errors)
-            first.append(real_collect((tag, started), config)[1])
-        output = first[0]
-        if isinstance(output, FrameError):
-            return tag, output
-        wire = None
-        if serialized:  # the first frame's points copied into this frame's message
-            wire = SerializedCloud.from_points(
-                frame.stamp_ns, frame.frame_id, output.points, is_dense=output.is_dense
-            )
-        return tag, dataclasses.replace(output, stamp_ns=frame.stamp_ns, serialized=wire)
-
-    pipeline._start_frame = start
-    pipeline._collect = collect
-    try:
+    with use_stage(Untriangulated()):
         yield
-    finally:
-        pipeline._start_frame = real_start
-        pipeline._collect = real_collect
 
 
 def _time(job: Callable[[], Any]) -> tuple[float, float]:
@@ -492,11 +496,7 @@ def main(argv: Sequence[str]) -> int:
     int
         0 on success; 1 if a bag cannot be written or read; 2 for a usage error.
     """
-    parser = build_parser()
-    try:
-        args = parser.parse_args(list(argv))
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
+    args = build_parser().parse_args(list(argv))
     frames = args.frames or (30 if args.quick else DEFAULT_FRAMES)
     matches = args.matches or (500 if args.quick else DEFAULT_MATCHES)
     repeats = args.repeats or (1 if args.quick else DEFAULT_REPEATS)

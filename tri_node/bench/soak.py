@@ -386,9 +386,9 @@ class _Driver:
         from std_msgs.msg import Header
 
         from msg_adapters import create_matches
-        from tri_node.demo import camera_info_message, demo_scene
+        from tri_node.data.stereo import camera_info_message, demo_scene
         from tri_node.pipeline import ns_to_stamp
-        from tri_node.ros.node import DIAGNOSTICS_TOPIC, sensor_qos
+        from tri_node.ros import DIAGNOSTICS_TOPIC, sensor_qos
 
         self._ns_to_stamp = ns_to_stamp
         self.options = options

@@ -1,1 +1,1 @@
-"""Data for tri_node: the paper's synthetic scenes, the simulator and the Middlebury pair."""
+"""Data for tri_node: the paper's scenes, the demo's rig, the simulator, the Middlebury pair."""

@@ -6,6 +6,9 @@ that pass Lowe's ratio test and, when a fundamental matrix is given, those whose
 within ``epipolar_threshold`` pixels of each other's epipolar line. The result is what the
 matches schema carries: ``x0``, ``x1`` (pixels in the left and right image), an ``id`` per match
 and a ``score`` in [0, 1] (``1 - d1 / d2`` of the ratio test: higher is more distinctive).
+:func:`sample_rgb` gives each match the colour of its left pixel, packed as the ``rgb`` field
+of PCL and RViz (the uint32 ``0x00RRGGBB`` stored in a FLOAT32 field); :func:`unpack_rgb`
+splits such a field back into its channels.
 
 Images come as numpy arrays (``msg_adapters.image_array`` reads a ``sensor_msgs/Image``). The
 ``feature_matcher_node`` (:mod:`tri_node.matching.node`) and the
@@ -19,7 +22,7 @@ from typing import Any, Literal, get_args
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "DETECTORS",
@@ -29,7 +32,9 @@ __all__ = [
     "epipolar_distance",
     "match_extra",
     "match_stereo",
+    "sample_rgb",
     "to_gray",
+    "unpack_rgb",
 ]
 
 Detector = Literal["sift", "orb"]
@@ -281,7 +286,9 @@ def match_stereo(
     )
 
 
-def match_extra(result: MatchResult, *, first_id: int = 0) -> NDArray[np.void]:
+def match_extra(
+    result: MatchResult, *, first_id: int = 0, rgb: NDArray[np.float32] | None = None
+) -> NDArray[np.void]:
     """Build the per-match fields the matches cloud carries besides the pixels.
 
     Parameters
@@ -290,13 +297,166 @@ def match_extra(result: MatchResult, *, first_id: int = 0) -> NDArray[np.void]:
         Matches of one image pair.
     first_id : int, optional
         Id of the first match; the others follow in order.
+    rgb : ndarray of float32, shape (N,), optional
+        Packed colour of each match, as :func:`sample_rgb` gives it for the left image at
+        ``result.x0``; stored bit for bit.
 
     Returns
     -------
     structured ndarray, shape (N,)
-        Fields ``id`` (uint32) and ``score`` (float32).
+        Fields ``id`` (uint32) and ``score`` (float32), then ``rgb`` (float32) if given.
+
+    Raises
+    ------
+    ValueError
+        If ``rgb`` is not a float32 array of shape (N,).
     """
-    extra = np.zeros(len(result), dtype=[("id", np.uint32), ("score", np.float32)])
+    names: list[tuple[str, Any]] = [("id", np.uint32), ("score", np.float32)]
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (len(result),) or rgb.dtype != np.float32:
+            raise ValueError(
+                f"rgb must be a float32 array of shape ({len(result)},), got {rgb.dtype} of "
+                f"shape {rgb.shape}"
+            )
+        names.append(("rgb", np.float32))
+    extra = np.zeros(len(result), dtype=names)
     extra["id"] = np.arange(first_id, first_id + len(result), dtype=np.uint32)
     extra["score"] = result.score
+    if rgb is not None:
+        # Through a uint32 view: the values are bit patterns, not numbers.
+        extra["rgb"].view(np.uint32)[...] = rgb.view(np.uint32)
     return extra
+
+
+def sample_rgb(
+    image: NDArray[Any], x: NDArray[np.floating], *, bgr: bool = False
+) -> NDArray[np.float32]:
+    """Colour of an image at pixels, packed as the ``rgb`` field of a point cloud.
+
+    Each pixel position takes the colour of its nearest pixel: column ``floor(u + 0.5)``, row
+    ``floor(v + 0.5)`` (OpenCV convention, the centre of the top-left pixel is (0, 0)). Nearest
+    rather than bilinear because keypoints sit on corners and edges, where interpolation would
+    blend the two sides into a colour the scene does not have; it is also what the ROS stereo
+    and depth drivers do, and the sampled colour is exactly a pixel of the image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W) or (H, W, 3)
+        The image (the left one for a matches cloud). Three channels are RGB unless ``bgr``;
+        one channel is grey, giving R = G = B. uint8 is taken as is, uint16 (``mono16``) is
+        scaled to 8 bits by 1/257 (as :func:`to_gray`: 65535 -> 255), and floating point
+        (``32FC1``) is read as an intensity in [0, 1]: clipped to it, scaled by 255 and
+        rounded, NaN giving black.
+    x : ndarray, shape (N, 2)
+        Pixel positions ``(u, v)``, finite, inside the image: -0.5 <= u < W - 0.5 and
+        -0.5 <= v < H - 0.5.
+    bgr : bool, optional
+        The three channels are in BGR order (ignored for grey images).
+
+    Returns
+    -------
+    ndarray of float32, shape (N,)
+        The uint32 ``0x00RRGGBB`` of each pixel reinterpreted as float32, the convention of
+        PCL's ``PointXYZRGB`` and of RViz's "RGB8" colour transformer. Such a float is
+        positive and zero, denormal or tiny (below 2.36e-38), never NaN or infinite; it is a
+        bit pattern, not a number, to be copied and never cast (:func:`unpack_rgb` reads it).
+
+    Raises
+    ------
+    ValueError
+        If the image has another shape or dtype, or ``x`` is not (N, 2), not finite or
+        outside the image.
+
+    Examples
+    --------
+    An orange pixel at row 1, column 2 of a black image, sampled at and near its centre:
+
+    >>> import numpy as np
+    >>> from tri_node.matching.matcher import sample_rgb
+    >>> image = np.zeros((2, 3, 3), dtype=np.uint8)
+    >>> image[1, 2] = (255, 128, 0)
+    >>> rgb = sample_rgb(image, np.array([[2.0, 1.0], [1.6, 0.7], [0.4, 0.2]]))
+    >>> rgb.dtype, [hex(bits) for bits in rgb.view(np.uint32)]
+    (dtype('float32'), ['0xff8000', '0xff8000', '0x0'])
+
+    A grey ``mono16`` image gives R = G = B, scaled to 8 bits:
+
+    >>> grey = np.array([[65535, 25700]], dtype=np.uint16)
+    >>> [hex(bits) for bits in sample_rgb(grey, np.array([[0.0, 0.0], [1.0, 0.0]])).view(np.uint32)]
+    ['0xffffff', '0x646464']
+    """
+    a = np.asarray(image)
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
+        raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {a.shape}")
+    if a.dtype not in (np.uint8, np.uint16) and a.dtype.kind != "f":
+        raise ValueError(f"image must have dtype uint8, uint16 or floating point, got {a.dtype}")
+    pts = np.asarray(x, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"x must have shape (N, 2), got {pts.shape}")
+    height, width = a.shape[:2]
+    finite = np.isfinite(pts).all(axis=1)
+    col = np.floor(pts[:, 0] + 0.5)
+    row = np.floor(pts[:, 1] + 0.5)
+    bad = ~finite | (col < 0) | (col >= width) | (row < 0) | (row >= height)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(
+            f"x must be finite pixels inside the {width} x {height} image (-0.5 <= u < "
+            f"{width - 0.5:g}, -0.5 <= v < {height - 0.5:g}), got ({pts[k, 0]:g}, "
+            f"{pts[k, 1]:g}) at row {k}"
+        )
+    values = a[row.astype(np.intp), col.astype(np.intp)]
+    if values.dtype == np.uint16:
+        values = values // 257
+    elif values.dtype.kind == "f":
+        level = np.clip(values.astype(np.float64), 0.0, 1.0)
+        values = np.rint(np.where(np.isnan(level), 0.0, level) * 255.0)
+    channels = values.astype(np.uint32)
+    if channels.ndim == 1:
+        red = green = blue = channels
+    else:
+        red, green, blue = channels[:, 0], channels[:, 1], channels[:, 2]
+        if bgr:
+            red, blue = blue, red
+    packed = (red << 16) | (green << 8) | blue
+    return packed.view(np.float32)
+
+
+def unpack_rgb(rgb: ArrayLike) -> NDArray[np.uint8]:
+    """Split packed ``rgb`` field values into their red, green and blue channels.
+
+    Parameters
+    ----------
+    rgb : array_like of float32 or uint32, shape (...)
+        Values of an ``rgb`` field (the uint32 ``0x00RRGGBB`` reinterpreted as float32, as
+        :func:`sample_rgb` packs them), or those bits as uint32. The top byte is ignored.
+
+    Returns
+    -------
+    ndarray of uint8, shape (..., 3)
+        R, G, B.
+
+    Raises
+    ------
+    ValueError
+        If ``rgb`` holds another dtype (a cast would change the bits).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tri_node.matching.matcher import unpack_rgb
+    >>> rgb = np.array([0xFF8000, 0x646464], dtype=np.uint32).view(np.float32)
+    >>> unpack_rgb(rgb).tolist()
+    [[255, 128, 0], [100, 100, 100]]
+    """
+    a = np.asarray(rgb)
+    if a.dtype.kind not in "fu" or a.dtype.itemsize != 4:
+        raise ValueError(f"rgb must hold float32 or uint32 values, got {a.dtype}")
+    # A byte-order conversion (a big-endian field) is a byte swap, then the bits are read.
+    bits = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("=")).view(np.uint32)
+    out = np.empty((*bits.shape, 3), dtype=np.uint8)
+    out[..., 0] = (bits >> 16) & 0xFF
+    out[..., 1] = (bits >> 8) & 0xFF
+    out[..., 2] = bits & 0xFF
+    return out

@@ -3,10 +3,15 @@
 Subscriptions: ``left/image_rect`` and ``right/image_rect`` (sensor_msgs/Image: mono8, rgb8,
 bgr8 or mono16; sensor-data QoS), paired by exact stamp; ``left/camera_info`` and
 ``right/camera_info`` (sensor-data QoS) for the epipolar gate. Publication: ``matches``
-(sensor_msgs/PointCloud2 in the matches schema: FLOAT32 ``u0, v0, u1, v1``, then ``id`` UINT32
-and ``score`` FLOAT32; reliable, depth 10), with the left image's header. Topic names are
-relative and remappable; QoS can be overridden with the ``qos_overrides.*`` parameters (e.g.
-a reliable image subscription for large images on a lossy link).
+(sensor_msgs/PointCloud2 in the matches schema: FLOAT32 ``u0, v0, u1, v1``, then ``id`` UINT32,
+``score`` FLOAT32 and ``rgb`` FLOAT32; reliable, depth 10), with the left image's header.
+``rgb`` is the colour of the left image's pixel nearest to each match, the uint32
+``0x00RRGGBB`` stored as the bits of a FLOAT32 (PCL's and RViz's convention; R = G = B for mono
+images, mono16 scaled to 8 bits), from :func:`tri_node.matching.matcher.sample_rgb`. An image
+pair in another encoding (``32FC1``: the detectors read integer images) is dropped with a
+warning. Topic names are relative and remappable; QoS can be overridden with the
+``qos_overrides.*`` parameters (e.g. a reliable image subscription for large images on a lossy
+link).
 
 Parameters (validated; changes apply to the next pair):
 
@@ -16,18 +21,19 @@ Parameters (validated; changes apply to the next pair):
 * ``epipolar_threshold`` (2.0): gate distance in pixels, 0 = no gate;
 * ``epipolar_gating`` (``auto``): ``auto`` gates with the latest camera_info pair when there
   is one, ``on`` holds image pairs until both camera_infos have arrived, ``off`` never gates;
-* ``queue_size`` (5): images kept per side while waiting for their partner.
+* ``queue_size`` (5): images kept per side while waiting for their partner;
+* ``publish_rgb`` (true): add the ``rgb`` field.
 
-The callbacks only unpack, call :func:`tri_node.matching.matcher.match_stereo` and pack: the
-matching
-itself lives in :mod:`tri_node.matching.matcher`, free of ROS.
+The callbacks only unpack, call :func:`tri_node.matching.matcher.match_stereo` and
+:func:`~tri_node.matching.matcher.sample_rgb`, and pack: the matching itself lives in
+:mod:`tri_node.matching.matcher`, free of ROS.
 """
 
 from __future__ import annotations
 
 import sys
 from collections import OrderedDict
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import rclpy
@@ -46,15 +52,28 @@ from tri_node.matching.matcher import (
     MatcherConfig,
     match_extra,
     match_stereo,
+    sample_rgb,
 )
 from tri_node.triangulation import fundamental_from_projections
 
-__all__ = ["GATING_MODES", "NODE_NAME", "FeatureMatcherNode", "main"]
+__all__ = ["GATING_MODES", "IMAGE_ENCODINGS", "NODE_NAME", "FeatureMatcherNode", "main"]
 
 #: Default node name.
 NODE_NAME = "feature_matcher_node"
 #: Values of the ``epipolar_gating`` parameter.
 GATING_MODES = ("auto", "on", "off")
+#: Image encodings the node matches.
+IMAGE_ENCODINGS = ("mono8", "rgb8", "bgr8", "mono16")
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """The node's parameters, checked."""
+
+    config: MatcherConfig
+    gating: str
+    queue_size: int
+    publish_rgb: bool
 
 
 def _sensor_qos() -> QoSProfile:
@@ -132,7 +151,14 @@ class FeatureMatcherNode(Node):
         self.declare_parameter(
             "queue_size", 5, ParameterDescriptor(description="Images kept per side, >= 1")
         )
-        self._config, self._gating, self._queue_size = self._read(self._values())
+        self.declare_parameter(
+            "publish_rgb",
+            True,
+            ParameterDescriptor(
+                description="Add the rgb field: the left image's colour at each match"
+            ),
+        )
+        self._settings = self._read(self._values())
         self.add_post_set_parameters_callback(self._apply)
         self._images: tuple[OrderedDict[int, Image], OrderedDict[int, Image]] = (
             OrderedDict(),
@@ -164,19 +190,25 @@ class FeatureMatcherNode(Node):
         self.get_logger().info(
             f"matching {self.resolve_topic_name('left/image_rect')} and "
             f"{self.resolve_topic_name('right/image_rect')} into "
-            f"{self.resolve_topic_name('matches')} with {self._config.detector}"
+            f"{self.resolve_topic_name('matches')} with {self._settings.config.detector}"
         )
 
     # -- parameters ----------------------------------------------------------------------------
 
-    _NAMES = ("detector", "ratio", "max_features", "epipolar_threshold", "epipolar_gating")
-    _OWN = frozenset((*_NAMES, "queue_size"))
+    _NAMES = (
+        "detector",
+        "ratio",
+        "max_features",
+        "epipolar_threshold",
+        "epipolar_gating",
+        "queue_size",
+        "publish_rgb",
+    )
+    _OWN = frozenset(_NAMES)
 
     def _values(self, changes: list[Parameter] | None = None) -> dict[str, Any]:
         values = {
-            name: self.get_parameter(name).value
-            for name in (*self._NAMES, "queue_size")
-            if self.has_parameter(name)
+            name: self.get_parameter(name).value for name in self._NAMES if self.has_parameter(name)
         }
         for p in changes or ():
             if p.name in self._OWN:
@@ -184,7 +216,7 @@ class FeatureMatcherNode(Node):
         return values
 
     @staticmethod
-    def _read(values: dict[str, Any]) -> tuple[MatcherConfig, str, int]:
+    def _read(values: dict[str, Any]) -> _Settings:
         names = {f.name for f in fields(MatcherConfig)}
         config = MatcherConfig(**{k: v for k, v in values.items() if k in names})
         gating = values.get("epipolar_gating", "auto")
@@ -193,7 +225,10 @@ class FeatureMatcherNode(Node):
         queue = values.get("queue_size", 5)
         if isinstance(queue, bool) or not isinstance(queue, int) or queue < 1:
             raise ValueError(f"queue_size must be an integer >= 1, got {queue!r}")
-        return config, str(gating), int(queue)
+        publish_rgb = values.get("publish_rgb", True)
+        if not isinstance(publish_rgb, bool):
+            raise ValueError(f"publish_rgb must be true or false, got {publish_rgb!r}")
+        return _Settings(config, str(gating), int(queue), publish_rgb)
 
     def _validate(self, parameters: list[Parameter]) -> SetParametersResult:
         if not any(p.name in self._OWN for p in parameters):
@@ -208,14 +243,19 @@ class FeatureMatcherNode(Node):
         parameters = [p for p in parameters if p.name in self._OWN]
         if not parameters:
             return
-        self._config, self._gating, self._queue_size = self._read(self._values())
+        self._settings = self._read(self._values())
         changed = ", ".join(f"{p.name}={p.value!r}" for p in parameters)
         self.get_logger().info(f"parameters changed: {changed}")
 
     @property
     def config(self) -> MatcherConfig:
         """The matcher options in use."""
-        return self._config
+        return self._settings.config
+
+    @property
+    def publish_rgb(self) -> bool:
+        """Whether the matches carry the ``rgb`` field."""
+        return self._settings.publish_rgb
 
     # -- callbacks -----------------------------------------------------------------------------
 
@@ -247,7 +287,7 @@ class FeatureMatcherNode(Node):
         def callback(msg: Image) -> None:
             queue = self._images[side]
             queue[_stamp(msg)] = msg
-            while len(queue) > self._queue_size:
+            while len(queue) > self._settings.queue_size:
                 queue.popitem(last=False)
             self._drain()
 
@@ -255,25 +295,32 @@ class FeatureMatcherNode(Node):
 
     def _drain(self) -> None:
         """Match every pair whose two images (and, with gating ``on``, cameras) are there."""
-        if self._gating == "on" and self._fundamental is None:
+        if self._settings.gating == "on" and self._fundamental is None:
             return
         left, right = self._images
         for stamp in [s for s in left if s in right]:
             self._match(left.pop(stamp), right.pop(stamp))
 
     def _match(self, left: Image, right: Image) -> None:
+        settings = self._settings
         try:
+            other = [e for e in (left.encoding, right.encoding) if e not in IMAGE_ENCODINGS]
+            if other:
+                raise ValueError(
+                    f"the matcher reads {', '.join(IMAGE_ENCODINGS)} images, got {other[0]!r}"
+                )
             image0, image1 = image_array(left), image_array(right)
         except ValueError as err:
             self.get_logger().warning(f"dropped an image pair: {err}", throttle_duration_sec=5.0)
             return
-        F = None if self._gating == "off" else self._fundamental
+        F = None if settings.gating == "off" else self._fundamental
         bgr = (left.encoding == "bgr8", right.encoding == "bgr8")
         if any(bgr):
             image0 = image0[..., ::-1] if bgr[0] else image0
             image1 = image1[..., ::-1] if bgr[1] else image1
-        result = match_stereo(image0, image1, config=self._config, F=F)
-        extra = match_extra(result)
+        result = match_stereo(image0, image1, config=settings.config, F=F)
+        rgb = sample_rgb(image0, result.x0) if settings.publish_rgb else None
+        extra = match_extra(result, rgb=rgb)
         cloud = create_matches(
             left.header,
             result.x0,

@@ -10,8 +10,9 @@ is False and the caller runs :func:`~tri_node.triangulation.triangulate` instead
 the records would have held.
 
 The switches for the kernel (:func:`kernel_enabled`, :func:`use_kernel`, :func:`use_threads`,
-:func:`default_threads`) and the frame statistic the pipeline reports (:func:`sample_median`)
-are here too, so that nothing outside the core reaches its private modules.
+:func:`default_threads`), the frame statistic the pipeline reports (:func:`sample_median`) and
+the count of matches the fast path certifies (:func:`certified_rows`, for ``tri_node bench
+fallback``) are here too, so that nothing outside the core reaches its private modules.
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import _accel, _core
+from . import _accel, _core, _polynomial
 from ._accel import Carry, Median, RecordsJob, carry_plan, default_threads, use_kernel, use_threads
+from ._validate import as_fundamental, as_point_pair
 
 __all__ = [
     "RECORD_FIELDS",
@@ -33,6 +35,7 @@ __all__ = [
     "RecordsJob",
     "RecordsRequest",
     "carry_plan",
+    "certified_rows",
     "default_threads",
     "kernel_enabled",
     "median",
@@ -47,7 +50,7 @@ __all__ = [
 RECORD_FIELDS: tuple[str, ...] = ("x", "y", "z", "reprojection_error")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen dataclass's __init__ costs ~1.5 µs a frame more
 class RecordsRequest:
     """One frame for :func:`triangulate_records` or :func:`start_records`.
 
@@ -276,3 +279,54 @@ def median(values: NDArray[np.floating[Any]], *, overwrite: bool = False) -> flo
     if m % 2:
         return float(part[half])
     return float((part[:half].max() + part[half]) / 2.0)
+
+
+def certified_rows(
+    F: ArrayLike, x0: ArrayLike, x1: ArrayLike
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Tell which matches the Polynomial method's certified fast path solves.
+
+    The L2 correction (section 4) takes, for each match, the stationary point of the cost
+    ``s(t)`` (eq. 7) that a few Newton steps reach and certifies it globally optimal with the
+    bound ``s(t) >= t^2 / (1 + f^2 t^2)``; a match it cannot certify is solved from the full
+    root set of the degree-6 polynomial instead, to the same answer, more slowly. This runs
+    that correction as :func:`~tri_node.triangulation.correct_matches` does and reports, per
+    match, which way it went.
+
+    Parameters
+    ----------
+    F : array_like, shape (3, 3)
+        Fundamental matrix with ``x1^T F x0 = 0``, rank 2; any scale and sign.
+    x0, x1 : array_like, shape (N, 2)
+        Measured pixels in images 0 and 1.
+
+    Returns
+    -------
+    ok : ndarray of bool, shape (N,)
+        Finite input and a defined optimum (False when both points sit on their epipoles).
+    certified : ndarray of bool, shape (N,)
+        The fast path's stationary point was proved global; False for the rows solved from the
+        full root set, and for rows that are not ``ok``.
+
+    Raises
+    ------
+    ValueError
+        On wrong shapes, non-finite F or F not of rank 2.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tri_node.triangulation import fundamental_from_projections
+    >>> from tri_node.triangulation.records import certified_rows
+    >>> K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    >>> P0 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    >>> P1 = K @ np.hstack([np.eye(3), [[-1.0], [0.0], [0.0]]])
+    >>> F = fundamental_from_projections(P0, P1)
+    >>> ok, certified = certified_rows(F, [[321.0, 240.0]], [[220.0, 241.0]])
+    >>> ok.tolist(), certified.tolist()
+    ([True], [True])
+    """
+    prepared = _polynomial.prepare_fundamental(as_fundamental(F))
+    p0, p1 = as_point_pair(x0, x1)
+    correction = _polynomial.correct(prepared, p0, p1)
+    return correction.ok, correction.certified
