@@ -177,7 +177,8 @@ def test_quick_run_succeeds(quick_run: tuple[Path, int]) -> None:
 
 def test_every_graph_is_a_small_png(quick_run: tuple[Path, int]) -> None:
     out, _ = quick_run
-    names = [f"graph{i}.png" for i in range(1, 10)] + ["timing.png", "nonconvergence.png"]
+    names = [f"graph{i}.png" for i in range(1, 10)]
+    names += ["timing.png", "nonconvergence.png", "nonconvergence_frames.png"]
     for name in names:
         data = (out / name).read_bytes()
         assert data.startswith(b"\x89PNG\r\n\x1a\n"), name
@@ -207,6 +208,49 @@ def test_synthetic_csv_covers_the_protocol(quick_run: tuple[Path, int]) -> None:
             assert value >= 0 and not np.isnan(value), (r, name)
 
 
+def test_convergence_csv_covers_the_study(quick_run: tuple[Path, int]) -> None:
+    out, _ = quick_run
+    rows = read_csv(out / "convergence.csv")
+    settings = paper.Settings.reduced()
+    keys = {(r["scenario"], r["frame"], r["method"], float(r["sigma_px"])) for r in rows}
+    assert (
+        len(keys)
+        == len(rows)
+        == len(paper.SCENARIOS)
+        * len(paper.CONVERGENCE_FRAMES)
+        * len(("iterative_eigen", "iterative_ls"))
+        * len(settings.sigmas_px)
+    )
+    for r in rows:
+        # A looser stopping tolerance follows the same iterates and stops no later, so it never
+        # leaves more rows unconverged.
+        assert float(r["nonconverged_rate_paper"]) <= float(r["nonconverged_rate"]), r
+
+
+def test_convergence_strict_rows_are_the_graph_rows(
+    quick_run: tuple[Path, int], synthetic: dict
+) -> None:
+    out, _ = quick_run
+    for r in read_csv(out / "convergence.csv"):
+        if r["frame"] in paper.FRAMES:
+            graph = synthetic[(r["scenario"], r["frame"], r["method"])][float(r["sigma_px"])]
+            assert float(r["nonconverged_rate"]) == graph["nonconverged_rate"]
+            assert float(r["err3d"]) == graph["err3d"]
+
+
+def test_progress_counts_every_call() -> None:
+    class Counter(paper.Progress):
+        calls = 0
+
+        def step(self, label: str, n: int = 1) -> None:
+            Counter.calls += n
+
+    settings = tiny_settings()
+    paper.run_synthetic(settings, scenarios=("c1_near",), progress=Counter(1, enabled=False))
+    per_level = len(paper.FRAMES) * len(METHODS) + paper.convergence_steps(METHODS)
+    assert Counter.calls == len(settings.sigmas_px) * per_level
+
+
 def test_timing_csv_has_every_case(quick_run: tuple[Path, int]) -> None:
     out, _ = quick_run
     rows = read_csv(out / "timing.csv")
@@ -234,7 +278,9 @@ def test_real_data_ran_on_the_standin(
     out, _ = quick_run
     rows = read_csv(out / "real.csv")
     assert {r["method"] for r in rows} == set(METHODS)
+    assert {r["frame"] for r in rows} == set(paper.REAL_FRAMES)
     assert claims["8"]["status"] in ("PASS", "FAIL")
+    assert claims["8b"]["status"] in ("PASS", "FAIL")
     text = (out / "EXPERIMENTS.md").read_text()
     assert f"{N_STANDIN - len(UNKNOWN_IDS) - 1} matches with ground truth" in text
 
@@ -377,10 +423,14 @@ def test_run_real_recovers_the_frame_exactly(tmp_path: Path) -> None:
     assert res.frame_residual < 1e-8  # metres
     assert res.fundamental_rel_diff < 1e-8
     assert 0.05 < res.correction_px < 0.5  # the stand-in's matches carry 0.2 px noise
-    zero = {r.method: r.err3d_mean for r in res.rows if r.sigma_px == 0}
-    assert max(zero.values()) < 1e-8
-    noisy = {r.method: r.err3d_mean for r in res.rows if r.sigma_px == 3.0}
-    assert noisy["midpoint"] > noisy["polynomial"]
+    zero = [r.err3d_mean for r in res.rows if r.sigma_px == 0]
+    assert len(zero) == 2 * len(paper.REAL_FRAMES) and max(zero) < 1e-8
+    noisy = {(r.frame, r.method): r.err3d_mean for r in res.rows if r.sigma_px == 3.0}
+    assert noisy[("projective", "midpoint")] > noisy[("projective", "polynomial")]
+    # The optimal method is projective invariant: the same answers in both frames.
+    assert noisy[("projective", "polynomial")] == pytest.approx(
+        noisy[("euclidean", "polynomial")], rel=1e-9
+    )
 
 
 def test_eight_point_and_canonical_cameras_agree_with_the_rig() -> None:
@@ -407,6 +457,163 @@ def test_fit_homography_3d_recovers_a_known_transform() -> None:
     H_fit = paper.fit_homography_3d(Xh, X)
     back = np.column_stack((X, np.ones(20))) @ np.linalg.inv(H).T @ H_fit.T
     np.testing.assert_allclose(back[:, :3] / back[:, 3:], X, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# The projective frames and the stopping tolerance
+# --------------------------------------------------------------------------------------------
+
+
+def standin_scene(n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the stand-in rig with points 2-5 m away across the image: (P0, P1, X)."""
+    rng = np.random.default_rng(8)
+    P0, P1 = middlebury_cameras()
+    u, v = rng.uniform(40.0, 700.0, n), rng.uniform(40.0, 460.0, n)
+    z = rng.uniform(2.0, 5.0, n)
+    return P0, P1, np.column_stack(((u - CX0) * z / FOCAL, (v - CY) * z / FOCAL, z))
+
+
+def assert_plane_at_infinity_off_the_scene(
+    frame: paper.RealFrame, P0: np.ndarray, P1: np.ndarray, X: np.ndarray
+) -> None:
+    c0, c1 = scenes.camera_centre(P0), scenes.camera_centre(P1)
+    extent = max(float(np.linalg.norm(X - c0, axis=1).max()), float(np.linalg.norm(c1 - c0)))
+    required = paper.PLANE_CLEARANCE * extent
+    assert paper.PLANE_CLEARANCE >= 1.0
+    assert frame.required == pytest.approx(required, rel=1e-12)
+    # The plane the frame sends to infinity, twice: from the fitted map back to the Euclidean
+    # frame (a frame point with last coordinate 0) and from the cameras alone.
+    from_fit = np.linalg.inv(frame.H)[3]
+    from_cameras = paper.frame_change(P0, P1, frame.Q0, frame.Q1)[3]
+    for plane in (from_fit, from_cameras):
+        targets = np.vstack((X, c0, c1))
+        distance = np.abs(targets @ plane[:3] + plane[3]) / np.linalg.norm(plane[:3])
+        assert distance.min() >= required * (1 - 1e-9), (distance.min(), required)
+    assert frame.clearance.clearance >= required * (1 - 1e-9)
+    # In the frame itself no point is near infinity: the noise-free points triangulated there
+    # have a last coordinate of one sign, well away from 0.
+    res = triangulate(frame.Q0, frame.Q1, scenes.project(P0, X), scenes.project(P1, X))
+    w = res.points_h[:, 3] / np.linalg.norm(res.points_h[:, :3], axis=1)
+    assert np.all(w * np.sign(w[0]) > 0)
+
+
+@pytest.mark.parametrize("seed", [paper.settings.DEFAULT_SEED, 5, 11, 12345])
+def test_real_frame_keeps_its_plane_at_infinity_off_the_scene(seed: int) -> None:
+    P0, P1, X = standin_scene()
+    x0, x1 = scenes.project(P0, X), scenes.project(P1, X)
+    frame = paper.real_frame(P0, P1, X, x0, x1, paper.settings.generators(seed)["real"])
+    assert_plane_at_infinity_off_the_scene(frame, P0, P1, X)
+    assert frame.residual < 1e-8
+
+
+def test_real_frame_of_the_middlebury_bag_keeps_its_plane_off_the_scene() -> None:
+    bag = paper.find_real_bag(paper.real.default_bags_dir())
+    if bag is None:
+        pytest.skip("no Middlebury matches bag in bags/")
+    data = paper.load_real_matches(bag)
+    x0, x1 = scenes.project(data.P0, data.X), scenes.project(data.P1, data.X)
+    rng = paper.settings.generators(paper.settings.DEFAULT_SEED)["real"]
+    frame = paper.real_frame(data.P0, data.P1, data.X, x0, x1, rng)
+    assert_plane_at_infinity_off_the_scene(frame, data.P0, data.P1, data.X)
+
+
+def test_real_frame_is_fixed_by_the_seed() -> None:
+    P0, P1, X = standin_scene()
+    x0, x1 = scenes.project(P0, X), scenes.project(P1, X)
+
+    def draw(seed: int) -> paper.RealFrame:
+        return paper.real_frame(P0, P1, X, x0, x1, paper.settings.generators(seed)["real"])
+
+    a, b, c = draw(3), draw(3), draw(4)
+    np.testing.assert_array_equal(a.v, b.v)
+    np.testing.assert_array_equal(a.Q1, b.Q1)
+    np.testing.assert_array_equal(a.H, b.H)
+    assert a.clearance == b.clearance
+    assert not np.allclose(a.v, c.v)
+    # run_real draws the same frame from the run's seed.
+    data = paper.RealData(P0, P1, x0, x1, X, np.arange(len(X)), "stand-in")
+    res = paper.run_real(data, tiny_settings(seed=3), methods=("polynomial",))
+    assert res.frame is not None
+    np.testing.assert_array_equal(res.frame.v, draw(3).v)
+
+
+def test_real_frame_rejects_matches_of_other_cameras() -> None:
+    P0, P1, X = standin_scene()
+    other = P1.copy()
+    other[1, 3] = 0.2 * FOCAL  # a vertical baseline as well: another F
+    with pytest.raises(paper.RealDataError, match="do not fit the cameras"):
+        paper.real_frame(
+            P0, P1, X, scenes.project(P0, X), scenes.project(other, X), np.random.default_rng(0)
+        )
+
+
+def test_frame_change_recovers_a_known_transform() -> None:
+    rng = np.random.default_rng(9)
+    scene = scenes.random_pose(rng, n=10, sigma=0.0)
+    H = scenes.random_projective_frame(rng)
+    Q0, Q1 = scene.P0 @ np.linalg.inv(H), 3.7 * scene.P1 @ np.linalg.inv(H)
+    np.testing.assert_allclose(paper.frame_change(scene.P0, scene.P1, Q0, Q1), H, atol=1e-9)
+    with pytest.raises(ValueError, match="not related by a homography"):
+        paper.frame_change(scene.P0, scene.P1, Q0, scenes.random_pose(rng, n=10).P1)
+
+
+def test_canonical_v_sends_the_chosen_plane_to_infinity() -> None:
+    rng = np.random.default_rng(10)
+    scene = scenes.random_pose(rng, n=10, sigma=0.0)
+    F = fundamental_from_projections(scene.P0, scene.P1)
+    plane = np.append(rng.standard_normal(3), 5.0)
+    v = paper.canonical_v(F, scene.P0, scene.P1, plane)
+    H = paper.frame_change(scene.P0, scene.P1, *paper.canonical_cameras(F, v))
+    got = H[3] / np.linalg.norm(H[3])
+    want = plane / np.linalg.norm(plane)
+    np.testing.assert_allclose(got * np.sign(got @ want), want, atol=1e-9)  # up to scale
+
+
+def test_canonical_frame_of_a_scene_maps_back_exactly() -> None:
+    rng = np.random.default_rng(2)
+    scene = scenes.configuration_1(rng, n=10, sigma=0.0)
+    (Q0, Q1), H = paper.canonical_frame(scene.P0, scene.P1, rng)
+    np.testing.assert_array_equal(Q0, np.hstack((np.eye(3), np.zeros((3, 1)))))
+    errors = paper.measure(
+        scene.P0,
+        scene.P1,
+        H,
+        scene.x0_true,
+        scene.x1_true,
+        scene.X,
+        "polynomial",
+        cameras=(Q0, Q1),
+    )
+    assert errors.err3d.max() < 1e-9 and errors.err2d.max() < 1e-6
+
+
+def test_plane_clearance_measures_signed_distances() -> None:
+    P0, P1 = middlebury_cameras()  # camera 0 at the origin, camera 1 at x = 0.193
+    X = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 3.0]])
+    c = paper.plane_clearance(np.array([0.0, 0.0, -2.0, 4.0]), P0, P1, X)  # the plane z = 2
+    assert c.plane == pytest.approx((0.0, 0.0, -1.0, 2.0))
+    assert (c.camera_0, c.camera_1) == pytest.approx((2.0, 2.0))
+    assert (c.points_min, c.points_max, c.points_nearest) == pytest.approx((-1.0, 1.0, 1.0))
+    assert c.clearance == pytest.approx(1.0) and c.splits_scene
+
+
+def test_iterative_rtol_is_the_stopping_tolerance() -> None:
+    rng = np.random.default_rng(1)
+    scene = scenes.configuration_1(rng, n=400, distance=0.15, sigma=5.0)
+    H = paper.frame_transforms(scene.P0, scene.P1, scene.X, rng)["projective"]
+    Q0, Q1 = scene.P0 @ np.linalg.inv(H), scene.P1 @ np.linalg.inv(H)
+    for method in ("iterative_eigen", "iterative_ls"):
+        default = triangulate(Q0, Q1, scene.x0, scene.x1, method=method)
+        strict = triangulate(Q0, Q1, scene.x0, scene.x1, method=method, iterative_rtol=1e-10)
+        loose = triangulate(Q0, Q1, scene.x0, scene.x1, method=method, iterative_rtol=1e-3)
+        np.testing.assert_array_equal(default.points_h, strict.points_h)
+        np.testing.assert_array_equal(default.converged, strict.converged)
+        assert np.all(loose.converged[strict.converged])  # stops no later
+    assert not triangulate(Q0, Q1, scene.x0, scene.x1, method="iterative_eigen").converged.all()
+    bad_values: tuple[Any, ...] = (0.0, -1e-3, float("nan"), float("inf"), True, "1e-3")
+    for bad in bad_values:
+        with pytest.raises(ValueError, match="iterative_rtol"):
+            triangulate(Q0, Q1, scene.x0, scene.x1, method="iterative_ls", iterative_rtol=bad)
 
 
 # --------------------------------------------------------------------------------------------

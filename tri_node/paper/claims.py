@@ -27,9 +27,12 @@ from tri_node.paper.synthetic import SyntheticResults
 from tri_node.paper.timing import TimingRow, rank_correlation
 from tri_node.triangulation import METHODS
 
-__all__ = ["Claim", "evaluate_claims"]
+__all__ = ["HIGH_NOISE_PX", "Claim", "evaluate_claims", "sci"]
 
 Array = NDArray[np.float64]
+
+#: Noise levels from this one up (pixels) are "high noise": claim 8b reports the medians there.
+HIGH_NOISE_PX = 5.0
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,12 @@ def _spread(curves: Iterable[Array]) -> Array:
 
 def _fmt(v: float) -> str:
     return f"{v:.3g}"
+
+
+def sci(v: float) -> str:
+    """Format a tolerance as ``1e-3``."""
+    mantissa, exponent = f"{v:.0e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
 
 
 def evaluate_claims(
@@ -279,35 +288,60 @@ def evaluate_claims(
             )
         )
         near = ("linear_ls", "linear_eigen", "iterative_ls", "iterative_eigen")
-        r8b = float(max((real.curve(m)[rpos] / rp).max() for m in near))
-        l8b = float(min((real.curve(m)[rpos] / rp).min() for m in near))
+        means = {m: real.curve(m)[rpos] / rp for m in near}
+        worst_m = max(near, key=lambda m: float(means[m].max()))
+        r8b = float(means[worst_m].max())
+        at = float(real.sigmas[rpos][int(np.argmax(means[worst_m]))])
+        l8b = float(min(means[m].min() for m in near))
+        high = real.sigmas[rpos] >= HIGH_NOISE_PX
+        rpm = real.curve("polynomial", "err3d_median")[rpos]
+        medians = [real.curve(m, "err3d_median")[rpos][high] / rpm[high] for m in near]
+        med = (
+            f"; medians at σ >= {HIGH_NOISE_PX:g} px: {float(min(r.min() for r in medians)):.3f}"
+            f" to {float(max(r.max() for r in medians)):.3f} x Polynomial's"
+            if high.any()
+            else ""
+        )
         claims.append(
             Claim(
                 "8b",
                 real_text["8b"],
-                f"each within {c['close_ratio']} x of Polynomial (either way) at every σ > 0",
-                f"ratio to Polynomial from {_fmt(l8b)} to {_fmt(r8b)}",
-                _status(r8b <= c["close_ratio"] and l8b >= 1.0 / c["close_ratio"]),
+                f"mean 3D error of each no worse than {c['close_ratio']} x Polynomial's at every "
+                "σ > 0 (one-sided: the sentence says they are not much worse than the optimal "
+                "method)",
+                f"mean ratio to Polynomial at most {r8b:.3f} ({LABELS[worst_m]}, {at:g} px), "
+                f"at least {l8b:.3f}{med}",
+                _status(bool(rpos.any()) and r8b <= c["close_ratio"]),
             )
         )
 
-    # 9. Non-convergence near the epipoles.
+    # 9. Non-convergence near the epipoles, in the projective frame (Graph 4's).
     above = sig > 2.0
-    rates = {
-        m: float(np.mean([cur("c1_near", f, m, "nonconverged_rate")[above].mean() for f in FRAMES]))
-        for m in ITERATIVE
-    }
+
+    def rate(frame: str, method: str, column: str) -> float:
+        return float(syn.convergence_curve("c1_near", frame, method, column)[pos][above].mean())
+
+    paper_rates = {m: rate("projective", m, "nonconverged_rate_paper") for m in ITERATIVE}
+    strict = {m: rate("projective", m, "nonconverged_rate") for m in ITERATIVE}
+    canon = {m: rate("canonical", m, "nonconverged_rate_paper") for m in ITERATIVE}
+
+    def listed(rates: dict[str, float]) -> str:
+        return ", ".join(f"{LABELS[m]} {v:.2%}" for m, v in rates.items())
+
     claims.append(
         Claim(
             "9",
             "Iterative-LS and Iterative-Eigen fail to converge near the epipoles about 1 % of "
             "the time above 2 px (perhaps 5 %) (Graph 4, section 5.2).",
-            f"for each, the rate over σ > 2 px (mean of the three frames, near points) is in "
-            f"[{c['nonconv_low']:.1%}, {c['nonconv_high']:.0%}]",
-            "; ".join(f"{LABELS[m]} {v:.2%}" for m, v in rates.items()),
+            f"for each, the mean rate over σ > 2 px in the projective frame (near points) is in "
+            f"[{c['nonconv_low']:.1%}, {c['nonconv_high']:.0%}], stopping as the paper does "
+            f"when the weights' ratio changes by at most {sci(c['paper_rtol'])} within 10 "
+            "iterations",
+            f"paper's stop: {listed(paper_rates)}; the core's stop (1e-10): {listed(strict)}; "
+            f"canonical frame of F, paper's stop: {listed(canon)}",
             _status(
                 bool(above.any())
-                and all(c["nonconv_low"] <= v <= c["nonconv_high"] for v in rates.values())
+                and all(c["nonconv_low"] <= v <= c["nonconv_high"] for v in paper_rates.values())
             ),
         )
     )

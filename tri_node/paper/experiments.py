@@ -20,6 +20,7 @@ from tri_node.paper.claims import evaluate_claims
 from tri_node.paper.graphs import make_graphs
 from tri_node.paper.progress import Progress
 from tri_node.paper.real import (
+    REAL_FRAMES,
     TOPIC_GROUND_TRUTH,
     TOPIC_MATCHES,
     RealData,
@@ -32,7 +33,7 @@ from tri_node.paper.real import (
 )
 from tri_node.paper.report import write_csv, write_report, write_timing_csv
 from tri_node.paper.settings import DEFAULT_SEED, FRAMES, OPENCV_CASES, SCENARIOS, Settings
-from tri_node.paper.synthetic import run_synthetic
+from tri_node.paper.synthetic import convergence_steps, run_synthetic
 from tri_node.paper.timing import run_timing
 from tri_node.triangulation import METHODS
 
@@ -113,18 +114,20 @@ def main(argv: list[str]) -> int:
             except RealDataError as err:
                 skipped = f"skipped: {err}"
 
-    n_syn = len(SCENARIOS) * len(settings.sigmas_px) * len(FRAMES) * len(METHODS)
-    n_real = len(settings.sigmas_px) * len(METHODS) if data is not None else 0
+    steps = len(FRAMES) * len(METHODS) + convergence_steps(METHODS)
+    n_syn = len(SCENARIOS) * len(settings.sigmas_px) * steps
+    n_real = len(settings.sigmas_px) * len(METHODS) * len(REAL_FRAMES) if data is not None else 0
     n_time = (len(METHODS) + len(OPENCV_CASES)) * (1 + settings.timing_repeats)
     progress = Progress(n_syn + n_real + n_time, enabled=not args.no_progress)
     start = time.perf_counter()
     load_start = os.getloadavg()[0]
     syn = run_synthetic(settings, progress=progress)
-    real = (
-        run_real(data, settings, progress=progress)
-        if data is not None
-        else RealResults(source=source, skipped=skipped)
-    )
+    real = RealResults(source=source, skipped=skipped)
+    if data is not None:
+        try:
+            real = run_real(data, settings, progress=progress)
+        except RealDataError as err:
+            real = RealResults(source=source, skipped=f"skipped: {err}")
     load_timing = os.getloadavg()[0]
     timing = run_timing(settings, progress=progress)
     progress.close()
@@ -132,6 +135,7 @@ def main(argv: list[str]) -> int:
 
     write_csv(out / "synthetic.csv", syn.rows)
     write_csv(out / "invariance.csv", syn.invariance)
+    write_csv(out / "convergence.csv", syn.convergence)
     write_timing_csv(out / "timing.csv", timing)
     write_csv(out / "claims.csv", claims)
     real_csv = out / "real.csv"

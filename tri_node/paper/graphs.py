@@ -45,10 +45,13 @@ class Series:
     scenario : str
         Key of :data:`~tri_node.paper.settings.SCENARIOS` (synthetic graphs only).
     frame : str
-        One of :data:`~tri_node.paper.settings.FRAMES` (synthetic graphs only).
+        One of :data:`~tri_node.paper.settings.FRAMES` (synthetic graphs; for the
+        non-convergence graphs one of :data:`~tri_node.paper.settings.CONVERGENCE_FRAMES`) or of
+        :data:`~tri_node.paper.real.REAL_FRAMES` (the real-data graph).
     column : str
-        Field of :class:`~tri_node.paper.synthetic.SyntheticRow` or
-        :class:`~tri_node.paper.real.RealRow` drawn.
+        Field of :class:`~tri_node.paper.synthetic.SyntheticRow`,
+        :class:`~tri_node.paper.synthetic.ConvergenceRow` or :class:`~tri_node.paper.real.RealRow`
+        drawn.
     suffix : str
         Appended to the method's label in the legend.
     dashed : bool
@@ -85,9 +88,10 @@ class GraphSpec:
         The curves (bars for ``source="timing"``), in legend order.
     caption : str
         Caption in the report.
-    source : {"synthetic", "real", "timing"}
-        The results drawn: the section 6 runs, the real data (drawn only when it ran) or the
-        section 8 timing (a bar chart of relative times next to the paper's).
+    source : {"synthetic", "convergence", "real", "timing"}
+        The results drawn: the section 6 runs, their non-convergence study, the real data
+        (drawn only when it ran) or the section 8 timing (a bar chart of relative times next to
+        the paper's).
     xlabel : str
         Horizontal axis label (line graphs).
     note : str
@@ -104,7 +108,7 @@ class GraphSpec:
     ylabel: str
     series: tuple[Series, ...]
     caption: str
-    source: Literal["synthetic", "real", "timing"] = "synthetic"
+    source: Literal["synthetic", "convergence", "real", "timing"] = "synthetic"
     xlabel: str = NOISE_AXIS
     note: str = PROTOCOL_NOTE
     percent: bool = False
@@ -229,6 +233,7 @@ GRAPHS: tuple[GraphSpec, ...] = (
         tuple(
             Series(
                 m,
+                frame="projective",
                 column="err3d_mean",
                 dashed=m not in _EMPHASIS,
                 width=2.0 if m in _EMPHASIS else 1.0,
@@ -252,10 +257,39 @@ GRAPHS: tuple[GraphSpec, ...] = (
     ),
     GraphSpec(
         "nonconvergence.png",
-        "Non-convergence of the iterative methods (near points)",
+        "Non-convergence in the projective frame (near points)",
         "rows not converged in 10 iterations",
-        _euclidean_projective([(m, 1.5) for m in ITERATIVE], "nonconverged_rate", FRAME_PAIR),
-        "Non-convergence rate of Iterative-Eigen and Iterative-LS, near points, per frame.",
+        tuple(
+            Series(m, frame="projective", column=column, suffix=suffix, dashed=dashed)
+            for m in ITERATIVE
+            for column, suffix, dashed in (
+                ("nonconverged_rate_paper", " (stop at 1e-3)", False),
+                ("nonconverged_rate", " (stop at 1e-10)", True),
+            )
+        ),
+        "Non-convergence rate of Iterative-Eigen and Iterative-LS in the projective frame, near "
+        "points: stopping as the paper does, when the weights' ratio changes by at most 1e-3 "
+        "(solid), and by the core's rule, 1e-10 (dashed).",
+        source="convergence",
+        note="",
+        percent=True,
+    ),
+    GraphSpec(
+        "nonconvergence_frames.png",
+        "Non-convergence: projective vs canonical frame of F (near points)",
+        "rows not converged in 10 iterations",
+        tuple(
+            Series(m, frame=frame, column="nonconverged_rate_paper", suffix=suffix, dashed=dashed)
+            for m in ITERATIVE
+            for frame, suffix, dashed in (
+                ("projective", " (projective)", False),
+                ("canonical", " (canonical of F)", True),
+            )
+        ),
+        "Non-convergence rate (stop at 1e-3) of the iterative methods in the projective frame "
+        "(solid, plane at infinity 2x the scene's extent away) and in the canonical frame of F "
+        "(dashed, random v), near points.",
+        source="convergence",
         note="",
         percent=True,
     ),
@@ -316,7 +350,12 @@ def draw(
         if real is None or real.skipped:
             return False
         x = real.sigmas
-        curves = [real.curve(s.method, s.column) for s in spec.series]
+        curves = [real.curve(s.method, s.column, s.frame) for s in spec.series]
+    elif spec.source == "convergence":
+        x = syn.sigmas
+        curves = [
+            syn.convergence_curve(s.scenario, s.frame, s.method, s.column) for s in spec.series
+        ]
     else:
         x = syn.sigmas
         curves = [syn.curve(s.scenario, s.frame, s.method, s.column) for s in spec.series]

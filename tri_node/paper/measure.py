@@ -13,12 +13,14 @@ from tri_node.paper.settings import PLANE_FACTOR
 from tri_node.triangulation import triangulate
 
 __all__ = [
+    "PlaneClearance",
     "PointErrors",
     "dehomogenize",
     "frame_transforms",
     "mean_of_medians",
     "measure",
     "noisy_views",
+    "plane_clearance",
     "projective_plane",
 ]
 
@@ -61,6 +63,76 @@ def projective_plane(
     # n . X - (D + n . c0) = 0, divided by -(D + n . c0) ... rescaled so that pi . C0 = 1.
     pi = np.concatenate((n, [-(distance + float(n @ c0))]))
     return np.asarray(pi / float(pi @ np.append(c0, 1.0)), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class PlaneClearance:
+    """Where the plane a frame sends to infinity lies relative to the scene.
+
+    Distances are signed, in world units, positive on camera 0's side of the plane.
+
+    Attributes
+    ----------
+    plane : tuple of float
+        ``(n, d)`` with ``n`` a unit normal: the plane is ``n . X + d = 0`` and the signed
+        distance of ``X`` is ``n . X + d`` (> 0 at camera 0's centre).
+    camera_0, camera_1 : float
+        Signed distances of the two camera centres.
+    points_min, points_max : float
+        Smallest and largest signed distance of a point.
+    points_nearest : float
+        Smallest absolute distance of a point.
+    """
+
+    plane: tuple[float, float, float, float]
+    camera_0: float
+    camera_1: float
+    points_min: float
+    points_max: float
+    points_nearest: float
+
+    @property
+    def clearance(self) -> float:
+        """float: Smallest distance to a point or a camera centre."""
+        return min(abs(self.camera_0), abs(self.camera_1), self.points_nearest)
+
+    @property
+    def splits_scene(self) -> bool:
+        """bool: Whether the plane has scene points or camera 1 on the far side from camera 0."""
+        return self.points_min < 0 or self.camera_1 < 0
+
+
+def plane_clearance(plane: Array, P0: Array, P1: Array, X: Array) -> PlaneClearance:
+    """Measure the distances from ``plane`` to the camera centres and the points.
+
+    Parameters
+    ----------
+    plane : ndarray, shape (4,)
+        Homogeneous plane (world frame), not through camera 0's centre.
+    P0, P1 : ndarray, shape (3, 4)
+        Finite cameras.
+    X : ndarray, shape (N, 3)
+        Points (world units), N >= 1.
+
+    Returns
+    -------
+    PlaneClearance
+        The plane with a unit normal and the signed distances.
+    """
+    c0 = np.append(scenes.camera_centre(P0), 1.0)
+    c1 = np.append(scenes.camera_centre(P1), 1.0)
+    pi = np.asarray(plane, dtype=np.float64) / float(np.linalg.norm(plane[:3]))
+    if float(pi @ c0) < 0:
+        pi = -pi
+    d = X @ pi[:3] + pi[3]
+    return PlaneClearance(
+        plane=(float(pi[0]), float(pi[1]), float(pi[2]), float(pi[3])),
+        camera_0=float(pi @ c0),
+        camera_1=float(pi @ c1),
+        points_min=float(d.min()),
+        points_max=float(d.max()),
+        points_nearest=float(np.abs(d).min()),
+    )
 
 
 def frame_transforms(P0: Array, P1: Array, X: Array, rng: np.random.Generator) -> dict[str, Array]:
@@ -155,6 +227,9 @@ def measure(
     x1: Array,
     X_true: Array,
     method: str,
+    *,
+    cameras: tuple[Array, Array] | None = None,
+    iterative_rtol: float | None = None,
 ) -> PointErrors:
     """Triangulate in the frame ``H`` and measure the errors of every point.
 
@@ -170,6 +245,12 @@ def measure(
         True points (world units, Euclidean frame).
     method : str
         One of :data:`~tri_node.triangulation.METHODS`.
+    cameras : tuple of ndarray, optional
+        The cameras the method sees, when they are ``P H^-1`` only up to the scale of each (a
+        canonical pair of F and its :func:`~tri_node.paper.projective.frame_change`); default
+        ``P H^-1``.
+    iterative_rtol : float, optional
+        Stopping tolerance of the iterative methods (``triangulate``'s; default the core's).
 
     Returns
     -------
@@ -178,8 +259,15 @@ def measure(
         propagates.
     """
     H_inv = np.asarray(np.linalg.inv(H), dtype=np.float64)
-    Q0, Q1 = P0 @ H_inv, P1 @ H_inv
-    res = triangulate(Q0, Q1, x0, x1, method=method)  # type: ignore[arg-type]
+    Q0, Q1 = (P0 @ H_inv, P1 @ H_inv) if cameras is None else cameras
+    res = triangulate(
+        Q0,
+        Q1,
+        x0,
+        x1,
+        method=method,  # type: ignore[arg-type]
+        iterative_rtol=iterative_rtol,
+    )
     Xh = res.points_h  # unit norm, NaN where the method produced nothing
     # 2D residual in the frame used (the reprojection does not depend on the frame).
     d = []

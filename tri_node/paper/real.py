@@ -1,9 +1,10 @@
 """The real-data experiment of section 7 (Graph 9) on the Middlebury Motorcycle matches.
 
 :func:`load_real_matches` reads the matches, their ground truth and the cameras from a bag
-(:func:`find_real_bag` looks for it in ``bags/``); :func:`run_real` builds a projective frame
-from the noise-free matches once, then triangulates noisy matches in it and measures the error
-in the Euclidean frame.
+(:func:`find_real_bag` looks for it in ``bags/``); :func:`real_frame` builds a projective frame
+from the noise-free matches once, with its plane at infinity well away from the scene;
+:func:`run_real` triangulates noisy matches in it (and, for comparison, in the Euclidean frame)
+and measures the error in the Euclidean frame.
 """
 
 from __future__ import annotations
@@ -18,23 +19,37 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tri_node.data import scenes
-from tri_node.paper.measure import dehomogenize, noisy_views
+from tri_node.paper.measure import (
+    PlaneClearance,
+    dehomogenize,
+    noisy_views,
+    plane_clearance,
+    projective_plane,
+)
 from tri_node.paper.progress import Progress, advance
-from tri_node.paper.projective import canonical_cameras, eight_point, fit_homography_3d
-from tri_node.paper.settings import Settings, generators
+from tri_node.paper.projective import (
+    canonical_cameras,
+    canonical_v,
+    eight_point,
+    fit_homography_3d,
+)
+from tri_node.paper.settings import PLANE_CLEARANCE, PLANE_FACTOR, Settings, generators
 from tri_node.triangulation import METHODS, fundamental_from_projections, triangulate
 
 __all__ = [
+    "REAL_FRAMES",
     "TOPIC_CAMERAS",
     "TOPIC_GROUND_TRUTH",
     "TOPIC_MATCHES",
     "RealData",
     "RealDataError",
+    "RealFrame",
     "RealResults",
     "RealRow",
     "default_bags_dir",
     "find_real_bag",
     "load_real_matches",
+    "real_frame",
     "run_real",
 ]
 
@@ -45,6 +60,9 @@ Array = NDArray[np.float64]
 TOPIC_MATCHES = "matches"
 TOPIC_GROUND_TRUTH = "ground_truth/points"
 TOPIC_CAMERAS = ("left/camera_info", "right/camera_info")
+#: Frames the real data are triangulated in: the projective one of Graph 9, and the Euclidean
+#: one (the bag's cameras) for comparison.
+REAL_FRAMES = ("projective", "euclidean")
 
 
 class RealDataError(ValueError):
@@ -196,13 +214,114 @@ def load_real_matches(bag: Path) -> RealData:
 
 
 @dataclass(frozen=True)
+class RealFrame:
+    """The projective frame of the real-data experiment, computed once from noise-free matches.
+
+    Attributes
+    ----------
+    Q0, Q1 : ndarray, shape (3, 4)
+        The cameras ``(I | 0)`` and ``([e1]_x F + e1 v^T | e1)`` of the eight-point ``F``.
+    v : ndarray, shape (3,)
+        The free vector of that pair, chosen so that the plane sent to infinity is the one
+        drawn by :func:`~tri_node.paper.measure.projective_plane`.
+    H : ndarray, shape (4, 4)
+        The fitted transformation from this frame to the Euclidean one (``H X ~ (X_true, 1)``).
+    residual : float
+        Largest 3D distance (metres) between the ground truth and the noise-free reconstruction
+        mapped by ``H``.
+    clearance : PlaneClearance
+        Where the plane that ``H`` sends to infinity lies (metres).
+    required : float
+        The distance it must keep from every point and camera centre (metres):
+        :data:`~tri_node.paper.settings.PLANE_CLEARANCE` times the scene's extent (the largest
+        distance from camera 0's centre to a point or to camera 1's centre).
+    """
+
+    Q0: Array
+    Q1: Array
+    v: Array
+    H: Array
+    residual: float
+    clearance: PlaneClearance
+    required: float
+
+
+def real_frame(
+    P0: Array, P1: Array, X: Array, x0: Array, x1: Array, rng: np.random.Generator
+) -> RealFrame:
+    """Build the projective frame of the real-data experiment from noise-free matches.
+
+    ``F`` comes from the matches by the normalised eight-point algorithm and the cameras are its
+    canonical pair (HZ 9.15), as in a projective reconstruction. The plane that pair sends to
+    infinity depends on ``v``: the plane is drawn as in the synthetic protocol
+    (:func:`~tri_node.paper.measure.projective_plane`: a random normal,
+    :data:`~tri_node.paper.settings.PLANE_FACTOR` times the scene's extent from camera 0) and
+    ``v`` solved for it (:func:`~tri_node.paper.projective.canonical_v`), so that no point is
+    near infinity in this frame. The noise-free points are triangulated there and ``H`` fitted
+    to bring them onto the ground truth.
+
+    Parameters
+    ----------
+    P0, P1 : ndarray, shape (3, 4)
+        The Euclidean cameras (metres to pixels).
+    X : ndarray, shape (N, 3)
+        Ground-truth points (metres), N >= 8.
+    x0, x1 : ndarray, shape (N, 2)
+        Their exact projections (pixels).
+    rng : numpy.random.Generator
+        Source of the plane's normal (three standard-normal draws).
+
+    Returns
+    -------
+    RealFrame
+        The frame, its fit and where its plane at infinity lies.
+
+    Raises
+    ------
+    RealDataError
+        If the matches' F is not the cameras' or the plane comes closer than
+        :attr:`RealFrame.required` to a point or camera centre (the data do not fit the
+        cameras).
+    """
+    F = eight_point(x0, x1)
+    c0 = scenes.camera_centre(P0)
+    extent = max(
+        float(np.max(np.linalg.norm(X - c0, axis=1))),
+        float(np.linalg.norm(scenes.camera_centre(P1) - c0)),
+    )
+    try:
+        v = canonical_v(F, P0, P1, projective_plane(P0, P1, X, rng, factor=PLANE_FACTOR))
+    except ValueError as err:  # F of the matches is not the cameras' F
+        raise RealDataError(f"the matches do not fit the cameras: {err}") from err
+    Q0, Q1 = canonical_cameras(F, v)
+    noise_free = triangulate(Q0, Q1, x0, x1, method="polynomial")
+    H = fit_homography_3d(noise_free.points_h, X)
+    back = dehomogenize(noise_free.points_h, H)
+    residual = float(np.max(np.linalg.norm(back - X, axis=1)))
+    # A point X_f of this frame is H X_f in the Euclidean one: the plane at infinity
+    # (X_f[3] = 0) is the last row of inv(H).
+    clearance = plane_clearance(np.linalg.inv(H)[3], P0, P1, X)
+    required = PLANE_CLEARANCE * extent
+    if not clearance.clearance >= required * (1.0 - 1e-9):
+        raise RealDataError(
+            f"the projective frame's plane at infinity passes {clearance.clearance:.3g} m from "
+            f"the scene, closer than {required:.3g} m (the matches do not fit the cameras)"
+        )
+    return RealFrame(
+        Q0=Q0, Q1=Q1, v=v, H=H, residual=residual, clearance=clearance, required=required
+    )
+
+
+@dataclass(frozen=True)
 class RealRow:
-    """One data point of Graph 9.
+    """One data point of Graph 9 (or of the same run in the Euclidean frame).
 
     Attributes
     ----------
     method : str
         Triangulation method.
+    frame : str
+        One of :data:`REAL_FRAMES`: where the method triangulated.
     sigma_px : float
         Added noise (pixels per axis).
     err3d_mean : float
@@ -216,6 +335,7 @@ class RealRow:
     """
 
     method: str
+    frame: str
     sigma_px: float
     err3d_mean: float
     err3d_median: float
@@ -248,6 +368,8 @@ class RealResults:
         reconstruction mapped by the fitted ``H``.
     depth_range : tuple of float
         Smallest and largest ground-truth depth (metres).
+    frame : RealFrame or None
+        The projective frame (None when skipped).
     """
 
     source: str
@@ -258,10 +380,14 @@ class RealResults:
     fundamental_rel_diff: float = math.nan
     frame_residual: float = math.nan
     depth_range: tuple[float, float] = (math.nan, math.nan)
+    frame: RealFrame | None = None
 
-    def curve(self, method: str, column: str = "err3d_mean") -> Array:
-        """Return one column over the noise levels for ``method``."""
-        rows = sorted((r for r in self.rows if r.method == method), key=lambda r: r.sigma_px)
+    def curve(self, method: str, column: str = "err3d_mean", frame: str = "projective") -> Array:
+        """Return one column over the noise levels for ``method`` in ``frame``."""
+        rows = sorted(
+            (r for r in self.rows if r.method == method and r.frame == frame),
+            key=lambda r: r.sigma_px,
+        )
         return np.array([float(getattr(r, column)) for r in rows])
 
     @property
@@ -281,14 +407,17 @@ def run_real(
 
     1. The matches are replaced by the projections of the ground truth with the bag's cameras:
        they now agree exactly with the Euclidean model.
-    2. A projective frame is computed once from these noise-free matches: ``F`` by the
-       normalised eight-point algorithm, cameras ``(I | 0)`` and ``([e1]_x F + e1 v^T | e1)``
-       (``v`` random, fixed by the seed), the noise-free points triangulated there and ``H``
-       fitted (linear DLT) to bring them onto the ground truth.
+    2. A projective frame is computed once from these noise-free matches (:func:`real_frame`):
+       ``F`` by the normalised eight-point algorithm, cameras ``(I | 0)`` and
+       ``([e1]_x F + e1 v^T | e1)`` with ``v`` such that the plane sent to infinity is at
+       least :data:`~tri_node.paper.settings.PLANE_CLEARANCE` times the scene's extent from
+       every point and camera centre (drawn from the seed), and ``H`` fitted (linear DLT) to
+       bring the noise-free points triangulated there onto the ground truth.
     3. For each noise level, ``real_runs`` draws of Gaussian noise are added to the noise-free
        matches; every method triangulates in the projective frame; ``H`` maps the points to the
        Euclidean frame, where the error is measured. The data point is the mean error over all
-       points of all runs, as in the paper.
+       points of all runs, as in the paper (the median is kept beside it). The same
+       measurements are also triangulated with the bag's cameras (the Euclidean frame).
 
     Parameters
     ----------
@@ -316,11 +445,9 @@ def run_real(
     F_cam = fundamental_from_projections(data.P0, data.P1)
     sign = 1.0 if float(np.sum(F * F_cam)) >= 0 else -1.0
     f_diff = float(np.linalg.norm(F - sign * F_cam))
-    Q0, Q1 = canonical_cameras(F, rng.standard_normal(3))
-    noise_free = triangulate(Q0, Q1, x0, x1, method="polynomial")
-    H = fit_homography_3d(noise_free.points_h, data.X)
-    back = dehomogenize(noise_free.points_h, H)
-    residual = float(np.max(np.linalg.norm(back - data.X, axis=1)))
+    frame = real_frame(data.P0, data.P1, data.X, x0, x1, rng)
+    cameras = {"projective": (frame.Q0, frame.Q1), "euclidean": (data.P0, data.P1)}
+    to_euclidean = {"projective": frame.H, "euclidean": np.eye(4)}
     n = len(data.X)
     runs = settings.real_runs
     noise = rng.standard_normal((runs, 2, n, 2))
@@ -328,14 +455,18 @@ def run_real(
     rows: list[RealRow] = []
     for sigma in settings.sigmas_px:
         m0, m1 = noisy_views(x0, x1, noise, sigma)
-        for method in methods:
-            advance(progress, f"real σ={sigma:g} {method}")
+        for frame_name, method in ((f, m) for f in REAL_FRAMES for m in methods):
+            advance(progress, f"real σ={sigma:g} {frame_name} {method}")
+            Q0, Q1 = cameras[frame_name]
             res = triangulate(Q0, Q1, m0, m1, method=method)  # type: ignore[arg-type]
-            err = np.linalg.norm(dehomogenize(res.points_h, H) - X_true, axis=1)
+            err = np.linalg.norm(
+                dehomogenize(res.points_h, to_euclidean[frame_name]) - X_true, axis=1
+            )
             err = np.where(np.isfinite(err), err, np.inf)
             rows.append(
                 RealRow(
                     method=method,
+                    frame=frame_name,
                     sigma_px=float(sigma),
                     err3d_mean=float(np.mean(err)),
                     err3d_median=float(np.median(err)),
@@ -350,6 +481,7 @@ def run_real(
         n_points=n,
         correction_px=correction,
         fundamental_rel_diff=f_diff,
-        frame_residual=residual,
+        frame_residual=frame.residual,
         depth_range=(float(z.min()), float(z.max())),
+        frame=frame,
     )

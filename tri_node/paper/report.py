@@ -10,20 +10,23 @@ import csv
 import math
 import os
 import platform
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
-from tri_node.paper.claims import Claim
+from tri_node.paper.claims import HIGH_NOISE_PX, Claim, sci
+from tri_node.paper.measure import PlaneClearance
 from tri_node.paper.real import RealResults
 from tri_node.paper.settings import (
+    CONVERGENCE_FRAMES,
     CRITERIA,
-    FRAMES,
     ITERATIVE,
     LABELS,
     PAPER_METHODS,
+    PLANE_CLEARANCE,
     PLANE_FACTOR,
     SCENARIOS,
     Settings,
@@ -39,6 +42,8 @@ __all__ = [
     "write_report",
     "write_timing_csv",
 ]
+
+Array = NDArray[np.float64]
 
 DISCUSSION_BEGIN = "<!-- BEGIN DISCUSSION: hand-written, kept when the report is regenerated -->"
 DISCUSSION_END = "<!-- END DISCUSSION -->"
@@ -99,19 +104,57 @@ def _num(v: float) -> str:
     return f"{v:.4g}"
 
 
+#: The noise levels (pixels) the report's tables show; the CSVs have every level.
+TABLE_SIGMAS = (1.0, 2.0, 5.0, 10.0)
+
+
+def _sigma_table(
+    sigmas: Sequence[float],
+    columns: Sequence[tuple[str, Array]],
+    *,
+    pick: Sequence[float] = TABLE_SIGMAS,
+    fmt: Callable[[float], str] = lambda v: _num(v),
+) -> str:
+    """Table of the noise levels in ``pick`` (rows) against ``columns`` (label, values)."""
+    index = [i for i, s in enumerate(sigmas) if s in pick]
+    rows = [[f"{sigmas[i]:g}"] + [fmt(float(v[i])) for _, v in columns] for i in index]
+    return _table(["σ (px)", *[label for label, _ in columns]], rows)
+
+
 def _curve_table(
     syn: SyntheticResults, scenario: str, series: Sequence[tuple[str, str, str, str]]
 ) -> str:
     """Table of selected noise levels (rows) against series (label, frame, method, column)."""
-    pick = [i for i, s in enumerate(syn.sigmas_px) if s in (1.0, 2.0, 5.0, 10.0)]
-    header = ["σ (px)", *[label for label, *_ in series]]
-    rows = []
-    for i in pick:
-        row = [f"{syn.sigmas_px[i]:g}"]
-        for _, frame, method, col in series:
-            row.append(_num(float(syn.curve(scenario, frame, method, col)[i])))
-        rows.append(row)
-    return _table(header, rows)
+    columns = [
+        (label, syn.curve(scenario, frame, method, col)) for label, frame, method, col in series
+    ]
+    return _sigma_table(syn.sigmas_px, columns)
+
+
+def _plane_row(scene: str, frame: str, p: PlaneClearance, unit: str) -> list[str]:
+    """One row of the table of planes at infinity: distances in ``unit``."""
+    side = "both sides" if p.points_min < 0 < p.points_max else "camera 0's side"
+    if p.points_max < 0:
+        side = "far side"
+    u = f" {unit}" if unit else ""
+    return [
+        scene,
+        frame,
+        f"{p.camera_0:.3g}{u}",
+        f"{p.camera_1:.3g}{u}",
+        f"{p.points_nearest:.3g}{u}",
+        f"{p.points_min:.3g} to {p.points_max:.3g}{u} ({side})",
+    ]
+
+
+PLANE_HEADER = (
+    "scene",
+    "frame",
+    "camera 0",
+    "camera 1",
+    "nearest point",
+    "points (signed distance)",
+)
 
 
 def _preserved_discussion(report: Path) -> str:
@@ -184,15 +227,22 @@ def write_report(
         "whose kernels are picked per CPU (the scenes are the same everywhere).\n"
     )
     md.append("## Claims\n")
+    close = CRITERIA["close_ratio"]
     md.append(
         "Each claim of the paper is decided by the run itself, by a criterion fixed from the "
-        'paper\'s wording before any result was seen: "close" / "almost the same" = within '
-        f'{CRITERIA["close_ratio"]}x (max/min), "far" = at least {CRITERIA["far_ratio"]:g}x, '
-        f'"exactly invariant" = curves differ by less than {CRITERIA["exact_rtol"]:g} '
-        f'(relative), "off scale" = more than {CRITERIA["off_scale_ratio"]:g}x the '
-        f'Polynomial method, "clearly better" = at least {CRITERIA["clear_ratio"]:g}x. '
-        "Comparisons use every noise level above 0. Configuration 1 near points unless "
-        "stated.\n"
+        'paper\'s wording before any result was seen: "almost equally" / "almost the same" / '
+        f'"almost indistinguishable" = within {close}x (max/min); "close to the Polynomial '
+        f'method" / "almost as good" = no worse than {close}x Polynomial (one-sided); "far" = '
+        f'at least {CRITERIA["far_ratio"]:g}x; "exactly invariant" = curves differ by less '
+        f'than {CRITERIA["exact_rtol"]:g} (relative); "off scale" = more than '
+        f'{CRITERIA["off_scale_ratio"]:g}x the Polynomial method; "clearly better" = at least '
+        f'{CRITERIA["clear_ratio"]:g}x; "about 1 %, perhaps 5 %" = between '
+        f"{CRITERIA['nonconv_low']:.1%} and {CRITERIA['nonconv_high']:.0%}; an iterative "
+        'method has converged, as section 5.2 stops ("when the change in the weights is '
+        'small"), when the ratio of its two weights changes by at most '
+        f"{sci(CRITERIA['paper_rtol'])} within 10 iterations (the core's own rule, 1e-10, is "
+        "reported beside it). Comparisons use every noise level above 0. Configuration 1 "
+        "near points unless stated.\n"
     )
     md.append(
         _table(
@@ -215,8 +265,24 @@ def write_report(
         "- Frames: Euclidean (no change); affine and projective with H chosen so that camera 0 "
         "becomes (I | 0) (section 6). The affine H is then unique (H = [[K, 0], [0, 1]] here); "
         "the projective one also sends to infinity a plane with a random normal at "
-        f"{PLANE_FACTOR:g} x the scene's extent from camera 0. The methods see the cameras "
-        "P H^-1; their points are mapped back with H^-1 before the 3D error is measured.\n"
+        f"{PLANE_FACTOR:g} x the scene's extent (the largest distance from camera 0 to a point "
+        "or to camera 1) from camera 0, hence at least "
+        f"{PLANE_CLEARANCE:g} x the extent from every point and camera. The methods see the "
+        "cameras P H^-1; their points are mapped back with H^-1 before the 3D error is "
+        "measured. The non-convergence study adds a fourth frame, the canonical pair "
+        "(I | 0), ([e1]x F + e1 v^T | e1) of the cameras' unit-norm F with v drawn from "
+        "N(0, 1): a projective reconstruction from F when nothing chooses where its plane at "
+        "infinity falls. Where the two projective frames put that plane (units):\n\n"
+        + _table(
+            PLANE_HEADER,
+            (
+                _plane_row(scenario, f, syn.plane(scenario, f), "")
+                for scenario in SCENARIOS
+                for f in ("projective", "canonical")
+                if any(p.scenario == scenario and p.frame == f for p in syn.planes)
+            ),
+        )
+        + "\n\n"
         "- 2D error: RMS over the two views of the distance between the measured (noisy) "
         "pixels and the reprojection of the triangulated point, i.e. "
         "`Triangulation.reprojection_error`, which is sqrt(cost (2) / 2) - the paper's 2D "
@@ -225,9 +291,13 @@ def write_report(
         "row with no finite point counts as an infinite error. Each data point is the mean "
         "over trials of the median over the 50 points.\n"
         "- Iterative methods: the core stops after 10 re-weightings and answers the rows that "
-        "did not converge with the Polynomial method (section 5.2), flagging them; the graphs "
-        "use those answers, except Graph 4, which ignores the rows that did not converge in "
-        "some frame, as the paper's does.\n"
+        "did not converge with the Polynomial method (section 5.2), flagging them; a row has "
+        "converged when the ratio of its two weights changed by at most 1e-10 (relative) from "
+        "one iteration to the next. The graphs use those answers, except Graph 4, which "
+        "ignores the rows that did not converge in some frame, as the paper's does. The "
+        "non-convergence study (and claim 9) runs the iterative methods again with the "
+        f"paper's kind of rule, {sci(CRITERIA['paper_rtol'])} within the same 10 iterations "
+        "(`triangulate(..., iterative_rtol=...)`).\n"
     )
     if syn.notes:
         md.append("Notes from the run:\n\n" + "\n".join(f"- {n}" for n in syn.notes) + "\n")
@@ -299,16 +369,31 @@ def write_report(
     md.append(per_frame(near, ITERATIVE, ("euclidean", "affine"), "err3d"))
     md.append("## Non-convergence of the iterative methods\n")
     fig("nonconvergence.png")
+    fig("nonconvergence_frames.png")
+    md.append(
+        "Fraction of rows not converged in 10 iterations, per frame (E Euclidean, A affine, "
+        "P projective, C canonical of F), under the paper's kind of stop "
+        f"({sci(CRITERIA['paper_rtol'])}) and the core's (1e-10); the last row is the mean "
+        "over the noise levels above 2 px (claim 9):\n"
+    )
     for scenario in SCENARIOS:
-        md.append(f"{SCENARIOS[scenario][0]}, fraction of rows not converged in 10 iterations:\n")
-        md.append(
-            _curve_table(
-                syn,
-                scenario,
-                [(f"{L[m]} {f}", f, m, "nonconverged_rate") for m in ITERATIVE for f in FRAMES],
-            )
-            + "\n"
-        )
+        if not any(r.scenario == scenario for r in syn.convergence):
+            continue
+        for column, rule in (
+            ("nonconverged_rate_paper", f"stop at {sci(CRITERIA['paper_rtol'])}"),
+            ("nonconverged_rate", "stop at 1e-10"),
+        ):
+            md.append(f"{SCENARIOS[scenario][0]}, {rule}:\n")
+            columns = [
+                (f"{L[m]} {f[0].upper()}", syn.convergence_curve(scenario, f, m, column))
+                for m in ITERATIVE
+                for f in CONVERGENCE_FRAMES
+            ]
+            above = syn.sigmas > 2.0
+            mean_row = ["mean σ > 2"] + [
+                f"{float(np.mean(v[above])):.4g}" if above.any() else "-" for _, v in columns
+            ]
+            md.append(_sigma_table(syn.sigmas_px, columns) + "\n| " + " | ".join(mean_row) + " |\n")
     md.append("## Graph 9: real data\n")
     if real.skipped:
         md.append(f"{real.skipped}\n")
@@ -322,18 +407,57 @@ def write_report(
             "the noise-free projective reconstruction onto the ground truth to within "
             f"{real.frame_residual:.1e} m. Errors are in metres.\n"
         )
-        fig("graph9.png")
-        pick = [s for s in real.sigmas if s in (1.0, 2.0, 5.0, 10.0)]
-        md.append(
-            _table(
-                ["σ (px)", *[L[m] for m in METHODS]],
-                (
-                    [f"{s:g}"]
-                    + [_num(float(real.curve(m)[list(real.sigmas).index(s)])) for m in METHODS]
-                    for s in pick
-                ),
+        if real.frame is not None:
+            fr = real.frame
+            n_, d_ = np.array(fr.clearance.plane[:3]), fr.clearance.plane[3]
+            md.append(
+                "The projective frame is the canonical pair (I | 0), ([e1]x F + e1 v^T | e1) of "
+                "the eight-point F, with v = ("
+                + ", ".join(f"{x:.4g}" for x in fr.v)
+                + ") chosen so that the plane it sends to infinity is drawn as in the synthetic "
+                f"protocol ({PLANE_FACTOR:g} x the scene's extent of "
+                f"{fr.required / PLANE_CLEARANCE:.3g} m from camera 0, random normal): the plane "
+                "n . X + d = 0 with n = ("
+                + ", ".join(f"{x:.3f}" for x in n_)
+                + f"), d = {d_:.3g} m. It must keep at least {fr.required:.3g} m "
+                f"({PLANE_CLEARANCE:g} x the extent) from every point and camera centre; it "
+                f"is at {fr.clearance.clearance:.3g} m from the nearest:\n\n"
+                + _table(PLANE_HEADER, [_plane_row("real data", "projective", fr.clearance, "m")])
+                + "\n"
             )
+        fig("graph9.png")
+
+        def real_table(column: str, frame: str) -> str:
+            cols = [(L[m], real.curve(m, column, frame)) for m in METHODS]
+            return _sigma_table(list(real.sigmas), cols) + "\n"
+
+        md.append(
+            "Mean 3D error (the graph), projective frame:\n\n"
+            + real_table("err3d_mean", "projective")
+        )
+        md.append(
+            "Median 3D error, projective frame:\n\n" + real_table("err3d_median", "projective")
+        )
+        near4 = ("linear_ls", "linear_eigen", "iterative_ls", "iterative_eigen")
+        ratios = []
+        for m in near4:
+            for col in ("err3d_mean", "err3d_median"):
+                ratios.append(
+                    (
+                        f"{L[m]} {col.split('_')[1]}",
+                        real.curve(m, col) / real.curve("polynomial", col),
+                    )
+                )
+        high = [float(s) for s in real.sigmas if s >= HIGH_NOISE_PX]
+        md.append(
+            f"Ratio to Polynomial at high noise (σ >= {HIGH_NOISE_PX:g} px), mean and median, "
+            "projective frame (claim 8b):\n\n"
+            + _sigma_table(list(real.sigmas), ratios, pick=high, fmt=lambda v: f"{v:.3f}")
             + "\n"
+        )
+        md.append(
+            "The same measurements triangulated with the bag's cameras (Euclidean frame), mean "
+            "3D error:\n\n" + real_table("err3d_mean", "euclidean")
         )
     md.append("## Timing (section 8)\n")
     n = timing[0].n if timing else 0
@@ -374,8 +498,10 @@ def write_report(
     md.append("## Files\n")
     md.append(
         "In `" + rel.as_posix() + "/`: `synthetic.csv` (every scene, frame, method and noise "
-        "level), `invariance.csv` (point-wise frame comparisons), `timing.csv`, `real.csv` "
-        "(Graph 9; absent when skipped), `claims.csv` and the PNG figures.\n"
+        "level), `invariance.csv` (point-wise frame comparisons), `convergence.csv` (the "
+        "iterative methods per scene, frame and noise level under both stopping rules), "
+        "`timing.csv`, `real.csv` (Graph 9 and the Euclidean-frame comparison; absent when "
+        "skipped), `claims.csv` and the PNG figures.\n"
     )
     md.append("## Discussion\n")
     md.append(DISCUSSION_BEGIN + "\n" + _preserved_discussion(report) + "\n" + DISCUSSION_END)

@@ -9,7 +9,10 @@
 * Every method of :data:`~tri_node.triangulation.METHODS` in the three :data:`FRAMES`:
   Euclidean (no change), affine and projective, the transformation ``H`` chosen so that
   camera 0 becomes ``(I | 0)`` (section 6); the projective one also sends to infinity a plane
-  :data:`PLANE_FACTOR` times the scene's extent away.
+  :data:`PLANE_FACTOR` times the scene's extent away. The non-convergence study adds the
+  ``canonical`` frame of the fundamental matrix (:data:`CONVERGENCE_FRAMES`), and the real data
+  are triangulated in a canonical frame whose plane at infinity is placed as the projective
+  one's (at least :data:`PLANE_CLEARANCE` times the extent from every point and camera centre).
 * Noise levels :data:`FULL_SIGMAS` (the reduced ``--quick`` run: :data:`QUICK_SIGMAS`), trials,
   points and the seed in :class:`Settings`; one seed fixes every random draw of a run
   (:func:`generators`).
@@ -28,6 +31,7 @@ from tri_node.data import scenes
 
 __all__ = [
     "C1_DISTANCE",
+    "CONVERGENCE_FRAMES",
     "CRITERIA",
     "DEFAULT_SEED",
     "FRAMES",
@@ -37,6 +41,7 @@ __all__ = [
     "OPENCV_CASES",
     "PAPER_METHODS",
     "PAPER_RELATIVE_TIMES",
+    "PLANE_CLEARANCE",
     "PLANE_FACTOR",
     "QUICK_SIGMAS",
     "SCENARIOS",
@@ -47,6 +52,11 @@ __all__ = [
 
 #: The frames of section 6, in the order they are reported.
 FRAMES: tuple[str, ...] = ("euclidean", "affine", "projective")
+#: The frames of the non-convergence study: those of section 6 and ``canonical``, the camera
+#: pair ``(I | 0), ([e1]_x F + e1 v^T | e1)`` of the cameras' fundamental matrix with ``v`` drawn
+#: from N(0, 1) (a projective reconstruction from F, as on real data, with no care where its
+#: plane at infinity falls).
+CONVERGENCE_FRAMES: tuple[str, ...] = (*FRAMES, "canonical")
 #: The seven methods of the paper (section 5), in the order of its section 8 table.
 PAPER_METHODS: tuple[str, ...] = (
     "polynomial",
@@ -103,7 +113,8 @@ QUICK_SIGMAS: tuple[float, ...] = (0.0, 1.0, 2.0, 5.0, 10.0)
 
 #: The decision rules of the claims table, fixed from the paper's wording before any run.
 CRITERIA: dict[str, float] = {
-    # "close", "almost the same", "almost indistinguishable": max/min of the curves <= 1.2.
+    # "close", "almost the same", "almost indistinguishable": max/min of the curves <= 1.2;
+    # "close to the Polynomial method" (Graph 9): no worse than 1.2x Polynomial (one-sided).
     "close_ratio": 1.2,
     # "far below", "far worse", "very bad": at least 3x.
     "far_ratio": 3.0,
@@ -120,6 +131,10 @@ CRITERIA: dict[str, float] = {
     # Non-convergence "about 1 %" ... "perhaps 5 %": same order of magnitude, 0.1 % to 10 %.
     "nonconv_low": 0.001,
     "nonconv_high": 0.10,
+    # Section 5.2: "one stops when the change in the weights is small. Exactly when to stop is
+    # not critical": converged when the ratio of the two weights changes by at most 1e-3 within
+    # the 10 iterations (the core's own rule, 1e-10, is reported beside it).
+    "paper_rtol": 1e-3,
     # "non-convergence is not a problem" away from the epipoles: below 0.1 %.
     "nonconv_negligible": 0.001,
 }
@@ -129,6 +144,9 @@ CRITERIA: dict[str, float] = {
 #: camera 0's centre, in a random direction: a genuinely projective change that leaves every
 #: point and both cameras finite.
 PLANE_FACTOR = 2.0
+#: Such a plane is at least this many times the extent from every point and camera centre
+#: (``PLANE_FACTOR - 1``): the distance the real-data frame is checked against.
+PLANE_CLEARANCE = PLANE_FACTOR - 1.0
 
 #: Seed of a run unless ``--seed`` says otherwise.
 DEFAULT_SEED = 1997
@@ -215,9 +233,10 @@ def build_scene(name: str, points: int, rng: np.random.Generator) -> scenes.Scen
 def generators(seed: int) -> dict[str, np.random.Generator]:
     """Return independent generators for the parts of a run, fixed by ``seed``.
 
-    One per key of :data:`SCENARIOS`, then ``timing`` and ``real``, spawned in that order from
+    One per key of :data:`SCENARIOS`, then ``timing``, ``real`` and one ``canonical_<scenario>``
+    per scenario (the ``v`` of its canonical frame), spawned in that order from
     ``numpy.random.SeedSequence(seed)``: a part draws the same numbers whatever else runs.
     """
-    names = (*SCENARIOS, "timing", "real")
+    names = (*SCENARIOS, "timing", "real", *(f"canonical_{s}" for s in SCENARIOS))
     children = np.random.SeedSequence(seed).spawn(len(names))
     return {name: np.random.default_rng(child) for name, child in zip(names, children, strict=True)}
