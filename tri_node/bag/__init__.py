@@ -1,7 +1,9 @@
 """rosbag2 bags (MCAP storage) as tri_node reads and writes them, and the tools built on them.
 
-This package is the one place tri_node touches bag files: :class:`BagReader` and
-:class:`BagWriter` wrap ``rosbags``, and every failure is one :class:`BagError`
+This package is the one place tri_node touches bag files: :class:`BagWriter` writes them as
+ROS 2 Jazzy's rosbag2 does (``<bag>_0.mcap``, every CRC written, :mod:`tri_node.bag.mcap_writer`),
+:class:`BagReader` reads them (``metadata.yaml`` with ``rosbags``, MCAP files with every CRC
+checked, :mod:`tri_node.bag.mcap_reader`), and every failure is one :class:`BagError`
 (:class:`ReaderError` or :class:`WriterError`) whose message names the bag and the problem.
 :mod:`tri_node.bag.messages` builds the messages the bags carry. The ``replay``, ``play`` and
 ``record`` modules are the ``tri_node`` subcommands of the same names.

@@ -1,4 +1,10 @@
-"""Reading rosbag2 directories (MCAP storage) with ``rosbags``; every failure is a ReaderError."""
+"""Reading rosbag2 directories; every failure is a ReaderError naming the bag and the problem.
+
+``rosbags`` reads ``metadata.yaml`` (and sqlite3 storage); the messages of MCAP storage files
+come from :class:`tri_node.bag.mcap_reader.McapFile`, which checks every CRC a file carries
+(its summary's on opening, each chunk's as it is read, the data section's at its end) in the
+one pass over the file that reading the messages takes.
+"""
 
 from __future__ import annotations
 
@@ -20,8 +26,11 @@ from rosbags.rosbag2 import (
     Reader,
 )
 from rosbags.rosbag2 import ReaderError as RosbagsReaderError
+from rosbags.rosbag2.reader import DirectoryReader
+from rosbags.rosbag2.storage_mcap import McapReader
 
 from tri_node.bag.errors import ReaderError
+from tri_node.bag.mcap_reader import McapFile, summary_crc_problem
 from tri_node.bag.messages import typestore, with_header
 
 # --------------------------------------------------------------------------------------------
@@ -235,14 +244,16 @@ class BagReader:
     ------
     ReaderError
         On opening: the path does not exist or is not a directory, ``metadata.yaml`` is missing
-        or invalid, a storage file is missing, truncated or corrupt, or a required topic is
-        absent.
+        or invalid, a storage file is missing, truncated or corrupt (its summary fails its CRC
+        check, say), or a required topic is absent.
     """
 
     def __init__(self, path: str | Path, *, require: Iterable[str] = ()) -> None:
         self.path = Path(path)
         self._require = tuple(normalize_topic(t) for t in require)
         self._reader: Reader | None = None
+        # The MCAP storage files and rosbags' view of their channels; None: rosbags reads.
+        self._files: list[tuple[McapReader, McapFile]] | None = None
 
     def __enter__(self) -> BagReader:
         """Open the bag."""
@@ -276,10 +287,20 @@ class BagReader:
             reader = Reader(self.path)
             reader.open()
         except _OPEN_ERRORS as err:
+            # A file whose footer or summary fails its CRC check says so more precisely.
+            problems = map(summary_crc_problem, sorted(self.path.glob("*.mcap")))
+            crc = next((p for p in problems if p is not None), None)
+            if crc is not None:
+                raise ReaderError(f"cannot open bag {self.path}: {crc}") from err
             raise ReaderError(
                 f"cannot open bag {self.path}: {_describe(err)} (the bag is incomplete or corrupt)"
             ) from err
         self._reader = reader
+        try:
+            self._files = _mcap_files(reader)
+        except (ReaderError, OSError) as err:
+            self.close()
+            raise ReaderError(f"cannot open bag {self.path}: {_describe(err)}") from err
         topics = self.topics
         missing = [t for t in self._require if t not in topics]
         if missing:
@@ -292,6 +313,7 @@ class BagReader:
 
     def close(self) -> None:
         """Close the bag (idempotent)."""
+        self._files = None
         if self._reader is not None:
             reader, self._reader = self._reader, None
             try:
@@ -356,8 +378,9 @@ class BagReader:
         Raises
         ------
         ReaderError
-            If a storage file turns out to be truncated or corrupt, or holds fewer messages
-            than its metadata promises.
+            If a storage file turns out to be truncated or corrupt (a chunk fails its CRC check
+            as it is read, the data section after its last message; the message names the file
+            and the record), or holds fewer messages than its metadata promises.
         """
         reader = self._open_reader
         wanted = None if topics is None else {normalize_topic(t) for t in topics}
@@ -369,8 +392,13 @@ class BagReader:
             return
         seen = 0
         last = -math.inf
+        source: Iterator[tuple[Connection, int, bytes]]
+        if self._files is None:
+            source = reader.messages(connections=connections)
+        else:
+            source = self._mcap_messages(self._files, connections)
         try:
-            for conn, log_time, data in reader.messages(connections=connections):
+            for conn, log_time, data in source:
                 if log_time < last:  # pragma: no cover - rosbags merges storage in time order
                     raise ReaderError(f"bag {self.path}: messages are not in log-time order")
                 last = log_time
@@ -388,10 +416,58 @@ class BagReader:
                 f"these topics but the storage holds {seen}"
             )
 
+    def _mcap_messages(
+        self, files: list[tuple[McapReader, McapFile]], connections: list[Connection]
+    ) -> Iterator[tuple[Connection, int, bytes]]:
+        """Yield the messages on ``connections``, file after file, as rosbags gives them."""
+        for storage, file in files:
+            # rosbags' match of a file's channels to the topics of metadata.yaml.
+            by_channel: dict[int, Connection] = {}
+            for channel in storage.connections:
+                conn = next(
+                    (
+                        c
+                        for c in connections
+                        if c.topic == channel.topic
+                        and c.msgtype == channel.msgtype
+                        and c.ext == channel.ext
+                        and (not channel.digest or not c.digest or c.digest == channel.digest)
+                    ),
+                    None,
+                )
+                if conn is not None:
+                    by_channel[channel.id] = conn
+            if not by_channel:
+                continue
+            try:
+                for channel_id, log_time, data in file.messages(by_channel):
+                    yield by_channel[channel_id], log_time, data
+            except ReaderError as err:
+                raise ReaderError(f"bag {self.path}: {err}") from err
+
+
+def _mcap_files(reader: Reader) -> list[tuple[McapReader, McapFile]] | None:
+    """Open the MCAP files of a bag that rosbags opened; None where rosbags must read.
+
+    rosbags reads sqlite3 storage and messages compressed one by one (``compression_mode:
+    message``); a file-compressed bag's storage files are the ones rosbags decompressed.
+    """
+    bag = reader.storage
+    if not isinstance(bag, DirectoryReader) or bag.metadata.compression_mode == "message":
+        return None
+    storages = [s for s in bag.storages if isinstance(s, McapReader)]
+    if not storages or len(storages) != len(bag.storages):
+        return None
+    files = []
+    for storage in storages:
+        file = McapFile(Path(str(storage.path)))
+        file.open()
+        files.append((storage, file))
+    return files
+
 
 def _describe(err: BaseException) -> str:
     text = str(err).strip() or type(err).__name__
     if isinstance(err, (RosbagsReaderError, ReaderError)):
         return text
     return f"{type(err).__name__}: {text}"
-
