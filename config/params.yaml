@@ -2,7 +2,13 @@
 #   ros2 run tri_node triangulation_node --ros-args --params-file config/params.yaml
 # Every value here can also be changed at run time (ros2 param set /triangulation_node ...);
 # invalid values are rejected with a reason. See docs/node.md for the full description.
-triangulation_node:
+#
+# The key /**/triangulation_node matches a node of that name in any namespace (/stereo/... with
+# `-r __ns:=/stereo` or the launch file's namespace:=stereo, and the root namespace), and no
+# other node: feature_matcher_node also has a queue_size parameter (images, default 5), which a
+# /** key would set as well wherever the two share this file (one launch, one container). A node
+# renamed with `-r __node:=NAME` needs a copy keyed /**/NAME (or /** for every node).
+/**/triangulation_node:
   ros__parameters:
     # Triangulation method: polynomial (Hartley & Sturm's optimal, default), poly_abs,
     # linear_eigen, linear_ls, iterative_eigen, iterative_ls, midpoint or lindstrom.

@@ -779,7 +779,7 @@ def test_parameters_are_declared_with_descriptors(start_node: StartNode) -> None
 
 def test_params_file_matches_the_code_defaults() -> None:
     with PARAMS_FILE.open() as stream:
-        values = yaml.safe_load(stream)["triangulation_node"]["ros__parameters"]
+        values = yaml.safe_load(stream)["/**/triangulation_node"]["ros__parameters"]
     diagnostics = values.pop("diagnostics")
     assert diagnostics == asdict(DiagnosticsConfig())
     assert set(values) == set(PARAMETER_NAMES)

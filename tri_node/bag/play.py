@@ -10,6 +10,15 @@ __ns:=/stereo`` moves them all.
 Before the first message the player waits, up to ``--wait`` seconds, until every topic it
 publishes has a subscriber: DDS discovery takes a moment, and messages published before it
 completes are lost.
+
+With ``--clock [HZ]`` it also publishes the bag's time on ``/clock`` (``rosgraph_msgs/Clock``,
+``HZ`` = 40 messages per wall second by default, keep last 1, best effort: what ``ros2 bag play
+--clock`` does), the time source of nodes run with ``use_sim_time:=true``. The clock stands at
+the bag's first log time from the player's start (while it waits for subscribers), runs from
+the first played message at ``--rate`` times wall speed (moving to each message's log time as
+it is published with ``--rate 0``), goes back to the start for each ``--loop`` and keeps
+running after the last message until the player exits. A ``/clock`` topic recorded in the bag
+is not played then.
 """
 
 from __future__ import annotations
@@ -17,10 +26,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import math
 import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +38,21 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 
 from tri_node.bag import BagError, BagReader, normalize_topic
 
-__all__ = ["BagPlayer", "main", "message_class", "qos_profile"]
+__all__ = [
+    "CLOCK_TOPIC",
+    "DEFAULT_CLOCK_HZ",
+    "BagPlayer",
+    "PlaybackClock",
+    "clock_qos",
+    "main",
+    "message_class",
+    "qos_profile",
+]
+
+#: Topic of the simulated time (absolute: the time source of every rclpy or rclcpp node reads it).
+CLOCK_TOPIC = "/clock"
+#: /clock messages per wall second for ``--clock`` without a value (``ros2 bag play``'s default).
+DEFAULT_CLOCK_HZ = 40.0
 
 
 def message_class(msgtype: str) -> Any:
@@ -127,6 +151,112 @@ def qos_profile(profiles: Sequence[Qos]) -> Any:
     )
 
 
+def clock_qos() -> Any:
+    """Return the QoS profile ``/clock`` is published with.
+
+    rclcpp's ``ClockQoS``, which ``ros2 bag play --clock`` uses: the sensor-data profile with a
+    depth of 1 (keep last 1, best effort, volatile). rclpy's time source subscribes with best
+    effort and depth 1, so only the newest time counts.
+
+    Returns
+    -------
+    rclpy.qos.QoSProfile
+        A fresh profile.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1,
+        reliability=ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+class PlaybackClock:
+    """The bag time a player is at: standing at one instant, or running from one at a rate.
+
+    Parameters
+    ----------
+    start_ns : int
+        Bag time it stands at first (nanoseconds).
+    monotonic : callable, optional
+        Wall clock (seconds); ``time.monotonic`` by default.
+    """
+
+    def __init__(self, start_ns: int, *, monotonic: Callable[[], float] = time.monotonic) -> None:
+        self._monotonic = monotonic
+        # (bag time at the reference instant ns, wall time of that instant s, speed factor)
+        self._state = (int(start_ns), monotonic(), 0.0)
+
+    def hold(self, bag_ns: int) -> None:
+        """Stand at ``bag_ns`` (nanoseconds) until told otherwise."""
+        self._state = (int(bag_ns), self._monotonic(), 0.0)
+
+    def run(self, bag_ns: int, rate: float, *, wall: float | None = None) -> None:
+        """Run from ``bag_ns`` (nanoseconds) at ``wall`` (default now), ``rate`` times wall speed.
+
+        Raises
+        ------
+        ValueError
+            If ``rate`` is not a finite number > 0.
+        """
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"rate must be a finite number > 0, got {rate!r}")
+        start = self._monotonic() if wall is None else float(wall)
+        self._state = (int(bag_ns), start, float(rate))
+
+    def now_ns(self) -> int:
+        """Return the bag time now (nanoseconds)."""
+        bag_ns, wall, rate = self._state  # one tuple: consistent when read from another thread
+        if rate == 0.0:
+            return bag_ns
+        return bag_ns + max(0, round((self._monotonic() - wall) * rate * 1e9))
+
+
+class _ClockPublisher:
+    """Publish a :class:`PlaybackClock` on ``/clock`` from a thread, ``hz`` times a second.
+
+    The node need not spin (a thread, not an rclpy timer); the thread ends on :meth:`close`,
+    or once publishing fails because the node or its context was destroyed.
+    """
+
+    def __init__(self, node: Any, clock: PlaybackClock, hz: float) -> None:
+        from rosgraph_msgs.msg import Clock
+
+        self._message = Clock
+        self._clock = clock
+        self._period = 1.0 / hz
+        self._publisher = node.create_publisher(Clock, CLOCK_TOPIC, clock_qos())
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="tri_node-play-clock", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.publish()
+            except Exception:  # the node or its context is gone: the player has finished
+                return
+            self._stop.wait(self._period)
+
+    def publish(self) -> None:
+        """Publish the clock's time now."""
+        with self._lock:
+            if self._stop.is_set():
+                return
+            msg = self._message()
+            msg.clock.sec, msg.clock.nanosec = divmod(self._clock.now_ns(), 1_000_000_000)
+            self._publisher.publish(msg)
+
+    def close(self) -> None:
+        """Stop publishing (the thread ends within one period)."""
+        with self._lock:
+            self._stop.set()
+        self._thread.join(timeout=5.0)
+
+
 class BagPlayer:
     """Publish the messages of a bag on a node, with the recorded QoS and timing.
 
@@ -140,13 +270,25 @@ class BagPlayer:
         Only these topics (with or without leading slash); default all.
     rate : float, optional
         Playback speed factor; 0 publishes as fast as possible.
+    clock_hz : float, optional
+        Also publish the bag time on ``/clock`` this many times a wall second (see the module
+        docstring; a recorded ``/clock`` topic is then not played). Default: no ``/clock``.
+        Call :meth:`close` to stop it.
 
     Raises
     ------
     tri_node.bag.BagError
         If the bag cannot be read or lacks a requested topic.
     ValueError
-        For a negative rate or a message type that is not installed.
+        For a negative rate, a ``clock_hz`` that is not > 0, or a message type that is not
+        installed.
+
+    Attributes
+    ----------
+    published : int
+        Messages published so far (every :meth:`play`).
+    clock : PlaybackClock or None
+        The bag time published on ``/clock``; None without ``clock_hz``.
     """
 
     def __init__(
@@ -156,16 +298,22 @@ class BagPlayer:
         *,
         topics: Iterable[str] | None = None,
         rate: float = 1.0,
+        clock_hz: float | None = None,
     ) -> None:
         if not rate >= 0:
             raise ValueError(f"rate must be >= 0 (0 = as fast as possible), got {rate!r}")
+        if clock_hz is not None and not (math.isfinite(clock_hz) and clock_hz > 0):
+            raise ValueError(f"clock_hz must be a finite number > 0, got {clock_hz!r}")
         self._node = node
         self._bag = Path(bag)
         self._rate = float(rate)
         wanted = None if topics is None else [normalize_topic(t) for t in topics]
         with BagReader(self._bag, require=wanted or ()) as reader:
             infos = reader.topics
+            start_ns = reader.start_time
         self._topics = list(infos) if wanted is None else wanted
+        if clock_hz is not None:  # the player is the time source: not the recorded one
+            self._topics = [t for t in self._topics if t != normalize_topic(CLOCK_TOPIC)]
         self._publishers: dict[str, Any] = {}
         for name in self._topics:
             info = infos[name]
@@ -173,6 +321,11 @@ class BagPlayer:
                 message_class(info.msgtype), name, qos_profile(info.qos)
             )
         self.published = 0
+        self.clock: PlaybackClock | None = None
+        self._clock_publisher: _ClockPublisher | None = None
+        if clock_hz is not None:
+            self.clock = PlaybackClock(start_ns)
+            self._clock_publisher = _ClockPublisher(node, self.clock, clock_hz)
 
     @property
     def topics(self) -> list[str]:
@@ -222,6 +375,7 @@ class BagPlayer:
             If the bag turns out to be truncated or corrupt.
         """
         count = 0
+        clock, ticker = self.clock, self._clock_publisher
         with BagReader(self._bag) as reader:
             start_wall = time.monotonic()
             first: int | None = None
@@ -230,6 +384,12 @@ class BagPlayer:
                     break
                 if first is None:
                     first = message.log_time
+                    if clock is not None and ticker is not None and self._rate > 0:
+                        clock.run(first, self._rate, wall=start_wall)
+                        ticker.publish()  # the jump to the start, without waiting for a tick
+                if clock is not None and ticker is not None and self._rate == 0:
+                    clock.hold(message.log_time)
+                    ticker.publish()
                 if self._rate > 0:
                     due = start_wall + (message.log_time - first) / 1e9 / self._rate
                     delay = due - time.monotonic()
@@ -262,6 +422,12 @@ class BagPlayer:
         wait = Duration(nanoseconds=int(timeout * 1e9))
         return all(pub.wait_for_all_acked(wait) for pub in self._publishers.values())
 
+    def close(self) -> None:
+        """Stop publishing ``/clock`` (nothing to do without ``clock_hz``); safe to repeat."""
+        if self._clock_publisher is not None:
+            self._clock_publisher.close()
+            self._clock_publisher = None
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -282,6 +448,18 @@ def _parser() -> argparse.ArgumentParser:
         help="wait this long for every topic to have a subscriber first (5.0)",
     )
     parser.add_argument("--loop", action="store_true", help="play again and again until SIGINT")
+    parser.add_argument(
+        "--clock",
+        type=float,
+        nargs="?",
+        const=DEFAULT_CLOCK_HZ,
+        default=None,
+        metavar="HZ",
+        help=(
+            "publish the bag time on /clock, HZ times a second "
+            f"({DEFAULT_CLOCK_HZ:g} without a value), for nodes with use_sim_time:=true"
+        ),
+    )
     return parser
 
 
@@ -308,6 +486,8 @@ def main(argv: Sequence[str]) -> int:
         args = parser.parse_args(args_list)
         if not args.rate >= 0 or not args.wait >= 0:
             parser.error("--rate and --wait must be >= 0")
+        if args.clock is not None and not (math.isfinite(args.clock) and args.clock > 0):
+            parser.error(f"--clock must be a finite number of Hz > 0, got {args.clock:g}")
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
 
@@ -316,9 +496,12 @@ def main(argv: Sequence[str]) -> int:
 
     rclpy.init(args=["tri_node_play", *ros_args])
     node = None
+    player: BagPlayer | None = None
     try:
         node = Node("tri_node_player")
-        player = BagPlayer(node, args.bag, topics=args.topics, rate=args.rate)
+        player = BagPlayer(node, args.bag, topics=args.topics, rate=args.rate, clock_hz=args.clock)
+        if args.clock is not None:
+            node.get_logger().info(f"publishing the bag time on {CLOCK_TOPIC} at {args.clock:g} Hz")
         if not player.wait_for_subscribers(args.wait):
             lonely = [t for t in player.topics if node.count_subscribers(t) == 0]
             node.get_logger().warning(
@@ -336,6 +519,8 @@ def main(argv: Sequence[str]) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        if player is not None:
+            player.close()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

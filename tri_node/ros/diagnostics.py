@@ -5,7 +5,10 @@ for its camera_info, published, dropped for a :class:`~tri_node.pipeline.Problem
 :class:`DiagnosticsTracker`; once a period it asks for a :class:`DiagnosticsSnapshot`, which it
 turns into a ``diagnostic_msgs/DiagnosticStatus``. Recording an event is O(1) and memory is
 bounded whatever the message rate: counts live in a fixed ring of time buckets, samples (per
-frame processing times, reprojection errors, sync waits) in bounded deques.
+frame processing times, reprojection errors, sync waits) in bounded deques. Its times are
+steady wall-clock seconds (``time.monotonic``), also when the node runs on simulated time
+(``use_sim_time``): they describe the node's work, and a simulated clock may stand still or
+jump back (a looping bag).
 
 The status level follows these rules, over the last ``window_sec`` seconds:
 

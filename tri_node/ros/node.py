@@ -16,6 +16,13 @@ The node is glue: each callback unpacks the message, hands it to the shared pipe
 publishes it. Bad input never stops it: every problem is logged as a throttled warning that says
 what to fix, counted in the diagnostics, and the next valid frame is processed. A matches message
 claiming more than ``max_points`` points is dropped before any of it is read.
+
+Clocks: a cloud carries its matches' stamp, whatever the clock. ``/diagnostics`` is timed and
+stamped on the node's clock, which is the simulated time of ``/clock`` under
+``use_sim_time:=true`` (as for any ROS timer): one message per ``diagnostics.period_sec`` of
+that time, the first as soon as the first ``/clock`` message arrives, none before it nor while
+the clock stands still. The durations the diagnostics report (rates, window, time without
+input, processing and sync waits) are measured on the steady wall clock either way.
 """
 
 from __future__ import annotations
@@ -88,12 +95,14 @@ from tri_node.ros.transport import (
     subscribe_matches,
 )
 
-__all__ = ["NODE_NAME", "WARN_THROTTLE_SEC", "TriangulationNode", "main"]
+__all__ = ["NODE_NAME", "USE_SIM_TIME", "WARN_THROTTLE_SEC", "TriangulationNode", "main"]
 
 #: Default name of the node (``ros2 run tri_node triangulation_node``).
 NODE_NAME = "triangulation_node"
 #: Each kind of problem is logged at most once per this many seconds.
 WARN_THROTTLE_SEC = 5.0
+#: rclpy's parameter (declared by every node) that puts the node's clock on ``/clock``.
+USE_SIM_TIME = "use_sim_time"
 
 
 class TriangulationNode(Node):
@@ -153,6 +162,7 @@ class TriangulationNode(Node):
             diagnostics_qos(),
             event_callbacks=PublisherEventCallbacks(use_default_callbacks=False),
         )
+        # On the node's clock: simulated time under use_sim_time (see the module docstring).
         self._diagnostics_timer = self.create_timer(
             self._diagnostics.config.period_sec, self._publish_diagnostics
         )
@@ -161,6 +171,7 @@ class TriangulationNode(Node):
             f"{self.resolve_topic_name('points')} with method={self._config.method}, "
             f"camera_sync={self._config.camera_sync}"
         )
+        self._log_clock()
 
     # -- state for tests and diagnostics -------------------------------------------------------
 
@@ -352,8 +363,18 @@ class TriangulationNode(Node):
         """Reject values (or combinations) the pipeline cannot use, saying why."""
         return check_parameters(self, parameters)
 
+    def _log_clock(self) -> None:
+        """Say, under ``use_sim_time``, that ``/diagnostics`` waits for ``/clock``."""
+        if self.get_parameter(USE_SIM_TIME).value:
+            self.get_logger().info(
+                f"{USE_SIM_TIME} is true: /diagnostics runs on /clock time, from the first "
+                "/clock message on (play a bag with --clock)"
+            )
+
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Rebuild the configuration after a successful change; queued messages are kept."""
+        if any(p.name == USE_SIM_TIME for p in parameters):
+            self._log_clock()
         if not touches_pipeline(parameters):
             return
         self._config = PipelineConfig.from_mapping(pipeline_values(self))
