@@ -1,7 +1,8 @@
 """Tests of the bundled bags in bags/ and of the bag helpers (tri_node.bag, simulate).
 
-Sections: the bags as files (size, metadata.yaml as Jazzy writes it, readable with rosbags and
-with mcap + mcap-ros2-support); their content (topics, ground truth aligned by id, noise
+Sections: the bags as files (size, metadata.yaml and the MCAP storage as Jazzy writes them,
+every CRC present and valid, readable with rosbags and with mcap + mcap-ros2-support); their
+content (topics, ground truth aligned by id, noise
 recorded); reproducibility (tri_node simulate writes the same messages again); and, for every
 bundled bag, a launch-free DDS test that feeds every message in order to an in-process
 triangulation_node and checks its clouds against triangulate() and the ground truth.
@@ -24,6 +25,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from numpy.typing import NDArray
 from ruamel.yaml import YAML
+from test_bag_format import REINDEX_PATTERN, check_jazzy_storage
 
 from msg_adapters import projection_from_camera_info, read_matches, read_points
 from tri_node.bag import (
@@ -38,6 +40,7 @@ from tri_node.bag import (
     typestore,
 )
 from tri_node.data import middlebury, simulate
+from tri_node.matching.matcher import sample_rgb
 from tri_node.triangulation import triangulate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -67,10 +70,13 @@ def check_jazzy_metadata(bag: Path) -> dict[str, Any]:
     assert info["storage_identifier"] == "mcap"
     assert info["compression_format"] in ("", "zstd")
     assert info["compression_mode"] in ("", "file", "message")
-    assert isinstance(info["ros_distro"], str)
+    assert info["ros_distro"] == "jazzy"
     assert info["custom_data"] is None or isinstance(info["custom_data"], dict)
     paths = info["relative_file_paths"]
     assert paths and all((bag / p).is_file() for p in paths)
+    # Named <bag>_<N>.mcap, as Jazzy's recorder names them and `ros2 bag reindex` finds them.
+    assert paths == [f"{bag.name}_{k}.mcap" for k in range(len(paths))]
+    assert all(REINDEX_PATTERN.fullmatch(p) for p in paths)
     assert [f["path"] for f in info["files"]] == paths
     assert sum(f["message_count"] for f in info["files"]) == info["message_count"]
     assert isinstance(info["starting_time"]["nanoseconds_since_epoch"], int)
@@ -99,7 +105,7 @@ def read_with_mcap(bag: Path) -> list[tuple[str, str, int, Any]]:
     out = []
     (mcap_file,) = sorted(bag.glob("*.mcap"))
     with mcap_file.open("rb") as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        reader = make_reader(stream, validate_crcs=True, decoder_factories=[DecoderFactory()])
         for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
             assert schema is not None
             out.append((channel.topic, schema.name, message.log_time, decoded))
@@ -152,6 +158,11 @@ def test_metadata_is_what_jazzy_writes(bag: Path) -> None:
 
 
 @pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+def test_storage_is_what_jazzy_writes_with_every_crc(bag: Path) -> None:
+    check_jazzy_storage(bag)
+
+
+@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
 def test_mcap_reader_decodes_the_same_messages_as_rosbags(bag: Path) -> None:
     via_mcap = read_with_mcap(bag)
     with BagReader(bag) as reader:
@@ -187,7 +198,13 @@ def test_every_frame_has_cameras_matches_and_aligned_ground_truth(bag: Path) -> 
         assert np.isin(truth["id"], ids).all()  # ground truth aligned with matches by id
         assert truth.dtype["x"] == np.float64
         assert frame["matches"].header.frame_id == frame["left/camera_info"].header.frame_id
-        assert frame["ground_truth/points"].header.frame_id == frame["matches"].header.frame_id
+        # The truth is in the frame of the cameras' p: the left optical frame, or a projective one.
+        points_frame = (
+            simulate.PROJECTIVE_FRAME
+            if bag.name.endswith("_projective")
+            else frame["matches"].header.frame_id
+        )
+        assert frame["ground_truth/points"].header.frame_id == points_frame
         all_ids += ids.tolist()
     assert len(set(all_ids)) == len(all_ids)  # and within the bag
 
@@ -224,8 +241,11 @@ def test_projective_bag_cameras_are_not_euclidean() -> None:
     frame = next(frames_of(BAGS_DIR / "sim_config1_near_projective"))
     P0 = projection_from_camera_info(frame["left/camera_info"])
     assert not np.allclose(P0[:, :3] / P0[2, 2], np.diag([700.0, 700.0, 1.0]) / 1.0)
-    assert frame["left/camera_info"].header.frame_id == "projective_world"
-    assert not np.any(frame["left/camera_info"].k)  # no calibration in a projective frame
+    assert frame["left/camera_info"].header.frame_id == "left_camera_optical_frame"
+    assert frame["ground_truth/points"].header.frame_id == "projective_world"
+    # k and r are the Euclidean camera's, before the change of frame: they do not describe p.
+    np.testing.assert_array_equal(frame["left/camera_info"].k, np.diag([700.0, 700.0, 1.0]).ravel())
+    np.testing.assert_array_equal(frame["left/camera_info"].r, np.eye(3).ravel())
 
 
 def test_middlebury_bag_matches_the_ground_truth_depth() -> None:
@@ -239,13 +259,17 @@ def test_middlebury_bag_matches_the_ground_truth_depth() -> None:
     matches = read_matches(frame["matches"])
     truth = read_points(frame["ground_truth/points"])
     assert 800 <= len(matches.x0) <= 1100
-    assert set(matches.extra.dtype.names or ()) == {"id", "score"}
+    assert set(matches.extra.dtype.names or ()) == {"id", "score", "rgb"}
+    # The colour of each match is the left image's at its nearest pixel.
+    left = middlebury.load_motorcycle().left
+    expected_rgb = sample_rgb(left, matches.x0)
+    assert matches.extra["rgb"].tobytes() == expected_rgb.tobytes()
     assert len(truth) >= 0.85 * len(matches.x0)
     res = triangulate(P0, P1, matches.x0, matches.x1)
     row = {int(i): k for k, i in enumerate(matches.extra["id"])}
     rows = np.array([row[int(i)] for i in truth["id"]])
     depth_error = np.abs(res.points[rows, 2] - truth["z"])
-    # The issue: about 7 mm median depth error at about 2.6 m for the correct matches.
+    # About 7 mm median depth error at about 2.6 m for the correct matches.
     assert np.median(depth_error) < 0.012
     assert 2.3 < np.median(truth["z"]) < 2.9
 
@@ -444,20 +468,20 @@ def test_reader_messages_filter_topics_and_empty_selection() -> None:
 def live_node() -> Iterator[tuple[Any, Any, Any]]:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
-    from ros_helpers import RosSession
+    from ros_helpers import RosContext
 
     from tri_node.bag.play import message_class
     from tri_node.ros.node import TriangulationNode, points_qos
 
-    session = RosSession()
+    ros = RosContext()
     try:
         # Reliable subscriptions so that no message can be lost (the default is best effort).
         reliable = [
             Parameter(f"qos_overrides./{topic}.subscription.reliability", value="reliable")
             for topic in ("matches", "left/camera_info", "right/camera_info")
         ]
-        node = session.add(TriangulationNode(context=session.context, parameter_overrides=reliable))
-        feeder = session.add(Node("bag_feeder", context=session.context))
+        node = ros.add(TriangulationNode(context=ros.context, parameter_overrides=reliable))
+        feeder = ros.add(Node("bag_feeder", context=ros.context))
         publishers = {
             topic: feeder.create_publisher(
                 message_class(
@@ -474,20 +498,20 @@ def live_node() -> Iterator[tuple[Any, Any, Any]]:
         feeder.create_subscription(
             message_class(POINT_CLOUD2), "points", clouds.append, points_qos(), raw=True
         )
-        assert session.spin_until(
+        assert ros.spin_until(
             lambda: (
                 all(publishers[t].get_subscription_count() > 0 for t in REQUIRED_TOPICS[:3])
                 and node.count_subscribers("/points") > 0
             )
         )
-        yield session, publishers, clouds
+        yield ros, publishers, clouds
     finally:
-        session.close()
+        ros.close()
 
 
 def feed_bag(live: tuple[Any, Any, Any], bag: Path) -> list[bytes]:
     """Publish every message of the bag in log-time order; return one raw cloud per frame."""
-    session, publishers, clouds = live
+    ros, publishers, clouds = live
     out: list[bytes] = []
     with BagReader(bag) as reader:
         for message in reader.messages():
@@ -495,11 +519,11 @@ def feed_bag(live: tuple[Any, Any, Any], bag: Path) -> list[bytes]:
             before = len(clouds)
             publishers[topic].publish(message.data)
             if topic == "matches":
-                assert session.spin_until(lambda b=before: len(clouds) > b), f"no cloud for {bag}"
+                assert ros.spin_until(lambda b=before: len(clouds) > b), f"no cloud for {bag}"
                 out.extend(clouds[before:])
             else:
-                session.spin_for(0.002)
-    session.spin_for(0.05)
+                ros.spin_for(0.002)
+    ros.spin_for(0.05)
     return out
 
 

@@ -40,6 +40,8 @@ from tri_node.data.stereo import (
     DEMO_BASELINE_M,
     DEMO_IMAGE_SIZE,
     DEMO_K,
+    LEFT_FRAME,
+    RIGHT_FRAME,
     camera_info_message,
     demo_scene,
 )
@@ -349,7 +351,8 @@ def _evaluate(bag_path: Path, image_bag: Path) -> _Evaluation:
                 matches_by_stamp[messages.stamp_ns(msg)] = read_matches(msg)
             else:
                 clouds.append((messages.stamp_ns(msg), np.array(read_points(msg))))
-    evaluation = EvaluationBuilder()
+    # Every ground truth is added before the clouds: all of them wait for their cloud.
+    evaluation = EvaluationBuilder(window=max(len(matches_by_stamp), 1))
     uv, xyz, truth, rgb = [], [], [], []
     has_rgb = bool(clouds) and all("rgb" in (points.dtype.names or ()) for _, points in clouds)
     rgb_equal = 0
@@ -490,13 +493,11 @@ def run_synthetic(args: argparse.Namespace) -> int:
             and feeder.count_publishers("points") > 0
         ):
             executor.spin_once(timeout_sec=0.01)
-        header = Header(frame_id="stereo_left")
+        header = Header(frame_id=LEFT_FRAME)
         header.stamp.sec, header.stamp.nanosec = ns_to_stamp(stamp_ns)
-        publishers[0].publish(
-            camera_info_message(scene.P0, stamp_ns=stamp_ns, frame_id="stereo_left")
-        )
+        publishers[0].publish(camera_info_message(scene.P0, stamp_ns=stamp_ns, frame_id=LEFT_FRAME))
         publishers[1].publish(
-            camera_info_message(scene.P1, stamp_ns=stamp_ns, frame_id="stereo_right")
+            camera_info_message(scene.P1, stamp_ns=stamp_ns, frame_id=RIGHT_FRAME)
         )
         publishers[2].publish(
             create_matches(

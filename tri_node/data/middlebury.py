@@ -9,6 +9,13 @@ is at x = 311.193 + 31.086), baseline 193.001 mm. A left pixel with disparity ``
 lies at depth ``Z = f * B / (d + doffs)``. Pixels without ground truth hold ``inf`` in this copy
 (not NaN, as the docstring says); they are treated as unknown.
 
+The camera_infos are those of a rectified ROS stereo pair (:func:`projections`): ``p`` is
+``(fx' 0 cx' Tx; 0 fy' cy' 0; 0 0 1 0)`` with ``Tx = 0`` for the left camera and
+``Tx = -f B`` for the right one, ``k = p[:, :3]``, ``r`` the identity, ``plumb_bob`` with zero
+coefficients, 741 x 500 pixels. They, the images and the matches are stamped with the cameras'
+optical frames (:data:`LEFT_FRAME`, :data:`RIGHT_FRAME`, REP 103), and the ground truth, like the
+node's output, with the left one.
+
 Two bags are made from it:
 
 * the **image bag** (``/left/image_rect``, ``/right/image_rect`` as ``rgb8``, both
@@ -48,7 +55,8 @@ from tri_node.bag import (
     BagWriter,
     messages,
 )
-from tri_node.matching.matcher import MatcherConfig, match_extra, match_stereo
+from tri_node.data import stereo
+from tri_node.matching.matcher import MatcherConfig, match_extra, match_stereo, sample_rgb
 from tri_node.triangulation import fundamental_from_projections
 
 __all__ = [
@@ -85,9 +93,9 @@ DOFFS = 31.086
 BASELINE_M = 0.193001
 #: Image size (width, height) in pixels.
 IMAGE_SIZE = (741, 500)
-#: frame_id of the left and right camera.
-LEFT_FRAME = "motorcycle_left"
-RIGHT_FRAME = "motorcycle_right"
+#: frame_id of the left and right camera: their optical frames (REP 103).
+LEFT_FRAME = stereo.LEFT_FRAME
+RIGHT_FRAME = stereo.RIGHT_FRAME
 #: Stamp of the single frame (2024-01-01T00:00:00Z, nanoseconds), fixed for reproducibility.
 STAMP_NS = 1_704_067_200 * 1_000_000_000
 
@@ -196,8 +204,8 @@ def ground_truth_points(
     Returns
     -------
     ndarray, shape (N, 3)
-        Points in the left camera frame (metres); NaN rows where there is no ground truth or
-        the pixel is outside the image.
+        Points in the left camera's optical frame (metres); NaN rows where there is no ground
+        truth or the pixel is outside the image.
     """
     x = np.asarray(x0, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 2:
@@ -337,7 +345,8 @@ def write_matches_bag(
     pair = load_motorcycle()
     P0, P1 = projections()
     result = match_stereo(pair.left, pair.right, config=cfg, F=fundamental_from_projections(P0, P1))
-    extra = match_extra(result)
+    # The colour of each match, sampled from the left image as the matcher node does.
+    extra = match_extra(result, rgb=sample_rgb(pair.left, result.x0))
     truth_xyz = ground_truth_points(result.x0, pair.disparity)
     known = np.isfinite(truth_xyz).all(axis=1)
     truth = np.zeros(int(known.sum()), dtype=_GT_DTYPE)

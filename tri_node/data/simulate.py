@@ -6,14 +6,35 @@ configuration 2 (nearly parallel aerial cameras), and configuration 1 with both 
 into a random projective frame. Each bag holds, per frame, ``/left/camera_info`` and
 ``/right/camera_info`` (the camera matrices in ``p``), ``/matches`` (fields ``u0, v0, u1, v1``
 and ``id``) and ``/ground_truth/points`` (the true points, fields ``x, y, z`` FLOAT64 and the
-same ``id``, in the frame the node's output is in). Frames cycle through several noise levels;
-the level of each frame and everything needed to regenerate the bag are recorded in the
-``custom_data`` of ``metadata.yaml``:
+same ``id``, in the frame the cameras' ``p`` take their points in). Frames cycle through several
+noise levels; the level of each frame and everything needed to regenerate the bag are recorded
+in the ``custom_data`` of ``metadata.yaml``:
 
 * ``tri_node.scene``, ``tri_node.seed``, ``tri_node.points``, ``tri_node.frames_per_level``;
 * ``tri_node.noise_px``: JSON list of the pixel noise (standard deviation per axis) of every
   frame, in stamp order;
-* ``tri_node.command``: the command line that writes the same bag again.
+* ``tri_node.command``: the command line that writes the same bag again;
+* ``tri_node.projective_frame`` (the projective scene only): what its ``p``, ``k`` and ``r`` are.
+
+Frames (REP 103) and CameraInfo: the camera_infos are stamped with the cameras' optical frames,
+:data:`~tri_node.data.stereo.LEFT_FRAME` and :data:`~tri_node.data.stereo.RIGHT_FRAME`, the
+matches with the left one. The scenes' world frame is the left camera's optical frame (camera 0
+is ``K (I | 0)``), so ``p`` of both cameras takes points in the left optical frame and the
+ground truth is stamped with it, as the node's output is. ``k`` and ``r`` are the
+:func:`~tri_node.bag.messages.decompose_projection` of each camera (``P[:, :3] = s k r^T``; for
+these scenes ``k = diag(700, 700, 1)`` up to rounding and ``s`` within a few ulps of 1), ``d``
+the zeros of ``plumb_bob``, the image 700 x 700 pixels. Configuration 1's cameras are
+``k (I | t)`` with ``r = I`` (the rear camera's ``t = (0, 0, 1)``: a Tz that sensor_msgs'
+stereo convention does not foresee); configuration 2's right camera is rotated, so its ``r`` is
+not the identity and its ``p`` has a left 3x3 of ``s k r^T``, which is not upper triangular.
+
+In the projective scene, ``p`` is ``P H^-1`` and the truth ``H X``: both are in the projective
+frame :data:`PROJECTIVE_FRAME`, which is no Euclidean frame, so no ``k``, ``r`` can make such a
+``p`` a camera in an optical frame. There ``k`` and ``r`` are those of the Euclidean camera
+before the change of frame (the true calibration of the images: ``diag(700, 700, 1)`` and the
+identity) and do not describe ``p``; only ``p`` is meant to be used (tri_node reads nothing
+else). The ground truth is stamped :data:`PROJECTIVE_FRAME`; the node's output keeps the left
+camera_info's frame unless its ``frame_id`` parameter is set (``--frame-id projective_world``).
 
 Everything follows from the seed: stamps start at a fixed epoch and advance by 100 ms, so two
 runs write the same messages (the bags in ``bags/`` are checked against a fresh run by the
@@ -43,11 +64,13 @@ from tri_node.bag import (
     messages,
 )
 from tri_node.data import scenes
+from tri_node.data.stereo import LEFT_FRAME, RIGHT_FRAME
 
 __all__ = [
     "BUNDLED",
     "FRAME_PERIOD_NS",
     "NOISE_LEVELS",
+    "PROJECTIVE_FRAME",
     "SCENES",
     "START_NS",
     "SceneName",
@@ -79,6 +102,13 @@ LOG_DELAY_NS = {
 }
 #: Nominal image size of the paper's cameras (principal point at the image centre, (0, 0)).
 PAPER_IMAGE_SIZE = (700, 700)
+#: frame_id of the ground truth of the projective scene: points in a projective frame.
+PROJECTIVE_FRAME = "projective_world"
+#: What the projective scene's camera_infos hold (its bags' ``tri_node.projective_frame``).
+_PROJECTIVE_NOTE = (
+    "p of both camera_infos and /ground_truth/points are in a projective frame (cameras P H^-1, "
+    "points H X); k and r are the cameras' calibration before that change and do not describe p"
+)
 
 _GT_DTYPE = np.dtype([("x", np.float64), ("y", np.float64), ("z", np.float64), ("id", np.uint32)])
 
@@ -155,7 +185,7 @@ class SimulatedFrame:
     stamp : int
         Stamp of every message of the frame (nanoseconds).
     P0, P1 : ndarray, shape (3, 4)
-        Left and right camera matrices (world units to pixels).
+        Left and right camera matrices (world units to pixels), as the camera_infos' ``p``.
     X : ndarray, shape (N, 3)
         True points in the world frame of ``P0`` and ``P1`` (world units).
     x0, x1 : ndarray, shape (N, 2)
@@ -165,7 +195,14 @@ class SimulatedFrame:
     sigma : float
         Pixel noise standard deviation per axis (pixels).
     left_frame, right_frame : str
-        ``frame_id`` of the left and right camera_info.
+        ``frame_id`` of the left and right camera_info: the cameras' optical frames.
+    points_frame : str
+        ``frame_id`` of ``X`` (the ground truth): the left optical frame, or
+        :data:`PROJECTIVE_FRAME`.
+    P0_metric, P1_metric : ndarray, shape (3, 4)
+        The cameras in the left camera's optical frame (before the projective change of frame;
+        the arrays ``P0``, ``P1`` themselves in a Euclidean scene): the camera_infos' ``k``
+        and ``r`` are their :func:`~tri_node.bag.messages.decompose_projection`.
     """
 
     stamp: int
@@ -178,6 +215,9 @@ class SimulatedFrame:
     sigma: float
     left_frame: str
     right_frame: str
+    points_frame: str
+    P0_metric: NDArray[np.float64]
+    P1_metric: NDArray[np.float64]
 
 
 def _draw(rng: np.random.Generator, scene: str, n: int, sigma: float) -> scenes.Scene:
@@ -192,7 +232,8 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
     """Draw every frame of a simulation (deterministic in ``sim``).
 
     For the projective scene one transformation ``H`` (:func:`scenes.random_projective_frame`)
-    is drawn first and applied to every frame: cameras ``P H^-1``, points ``H X``.
+    is drawn first and applied to every frame: cameras ``P H^-1``, points ``H X`` (in
+    :data:`PROJECTIVE_FRAME`).
 
     Parameters
     ----------
@@ -207,11 +248,11 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
     rng = np.random.default_rng(sim.seed)
     projective = sim.scene.endswith("_projective")
     H = scenes.random_projective_frame(rng) if projective else None
-    left_frame = "projective_world" if projective else "left_camera"
     frames = []
     for k, sigma in enumerate(sim.frame_noise):
         scene = _draw(rng, sim.scene, sim.points, sigma)
         P0, P1, X = np.array(scene.P0), np.array(scene.P1), np.array(scene.X)
+        P0_metric, P1_metric = P0, P1
         if H is not None:
             P0, P1 = scenes.transform_cameras(P0, P1, H)
             X = scenes.transform_points(H, X)
@@ -225,8 +266,11 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
                 x1=np.array(scene.x1),
                 ids=(np.arange(sim.points) + k * sim.points).astype(np.uint32),
                 sigma=float(sigma),
-                left_frame=left_frame,
-                right_frame="right_camera",
+                left_frame=LEFT_FRAME,
+                right_frame=RIGHT_FRAME,
+                points_frame=PROJECTIVE_FRAME if projective else LEFT_FRAME,
+                P0_metric=P0_metric,
+                P1_metric=P1_metric,
             )
         )
     return frames
@@ -264,8 +308,9 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
         "tri_node.noise_px": json.dumps(sim.frame_noise),
         "tri_node.command": sim.command(out.name),
     }
+    if sim.scene.endswith("_projective"):
+        custom["tri_node.projective_frame"] = _PROJECTIVE_NOTE
     width, height = PAPER_IMAGE_SIZE
-    projective = sim.scene.endswith("_projective")
     with BagWriter(out, force=force, custom_data=custom) as bag:
         bag.add_topic("/left/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
         bag.add_topic("/right/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
@@ -273,14 +318,13 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
         bag.add_topic("/ground_truth/points", POINT_CLOUD2, qos=[RELIABLE_QOS])
         for frame in frames:
             t = frame.stamp
-            # In a projective frame the cameras have no meaningful K: leave it zero.
-            zero = np.zeros((3, 3)) if projective else None
-            for topic, P, frame_id in (
-                ("/left/camera_info", frame.P0, frame.left_frame),
-                ("/right/camera_info", frame.P1, frame.right_frame),
+            for topic, P, metric, frame_id in (
+                ("/left/camera_info", frame.P0, frame.P0_metric, frame.left_frame),
+                ("/right/camera_info", frame.P1, frame.P1_metric, frame.right_frame),
             ):
+                cal = messages.decompose_projection(metric)
                 info = messages.camera_info(
-                    P, stamp=t, frame_id=frame_id, width=width, height=height, K=zero
+                    P, stamp=t, frame_id=frame_id, width=width, height=height, K=cal.k, R=cal.r
                 )
                 bag.write(topic, t + LOG_DELAY_NS[topic], info)
             extra = np.zeros(frame.ids.shape[0], dtype=[("id", np.uint32)])
@@ -296,7 +340,7 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
             bag.write(
                 "/ground_truth/points",
                 t + LOG_DELAY_NS["/ground_truth/points"],
-                messages.cloud(t, frame.left_frame, truth),
+                messages.cloud(t, frame.points_frame, truth),
             )
     return len(frames)
 
