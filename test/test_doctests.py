@@ -40,6 +40,7 @@ DOCTEST_MODULES = (
     "tri_node.triangulation.records",
     "tri_node.matching.matcher",
     "tri_node.data.stereo",
+    "tri_node.bag.messages",
 )
 
 #: The core's examples run again on the numpy path, as on a machine without a C compiler.

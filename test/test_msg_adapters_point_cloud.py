@@ -925,7 +925,7 @@ def test_matches_schema_example_runs() -> None:
     exec(compile(blocks[1], "README.md", "exec"), namespace)
     from rclpy.serialization import deserialize_message
 
-    header = Header(frame_id="left_camera")
+    header = Header(frame_id="left_camera_optical_frame")
     header.stamp.sec = 1_700_000_000
     expected = create_cloud(
         header, namespace["points"], msg_class=PointCloud2, field_class=PointField
