@@ -41,6 +41,7 @@ DOCTEST_MODULES = (
     "tri_node.matching.matcher",
     "tri_node.data.stereo",
     "tri_node.bag.messages",
+    "tri_node.bag.summary",
 )
 
 #: The core's examples run again on the numpy path, as on a machine without a C compiler.

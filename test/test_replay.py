@@ -192,6 +192,15 @@ def test_replay_function_returns_a_summary_consistent_with_the_output(tmp_path: 
     assert 0 < result.summary.median_error_3d < 0.05
 
 
+def test_a_result_keeps_the_first_reports_and_the_summary_counts_every_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(replay, "MAX_REPORTS", 3)
+    result = replay.replay(SIM, tmp_path / "out", config=PipelineConfig(max_points=10))
+    assert [r.problem.value for r in result.reports] == ["too_many_points"] * 3
+    assert result.summary.problems == {"too_many_points": 8}
+    assert result.summary.frames == 0
+
 
 def test_summary_counts_and_medians_match_a_direct_computation() -> None:
     rng = np.random.default_rng(5)
@@ -202,7 +211,7 @@ def test_summary_counts_and_medians_match_a_direct_computation() -> None:
         for name in ("x", "y", "z", "reprojection_error"):
             cloud[name] = rng.random(size)
         cloud["id"] = np.arange(size)
-        cloud["z"][:: 3] = np.nan  # invalid points published as NaN
+        cloud["z"][::3] = np.nan  # invalid points published as NaN
         clouds.append(cloud)
     truth = clouds[0][["x", "y", "z", "id"]].copy()
     truth["z"] = 1.0
@@ -229,30 +238,28 @@ def test_summary_counts_and_medians_match_a_direct_computation() -> None:
             assert np.isnan(summary.median_depth_error)
 
 
-def test_summary_keeps_only_the_latest_cloud_of_a_stamp_across_buffer_growth() -> None:
-    # The builder keeps every frame's valid errors in one growing buffer: a cloud that
-    # replaces an earlier one of its stamp must take the earlier errors out of the median,
-    # growth (past the first 1,024 slots) and a float64 cloud among float32 ones must keep
-    # every value, and a summary must not disturb the next one.
+def test_summary_counts_every_cloud_exactly_across_buffer_growth() -> None:
+    # Every cloud counts, a repeated stamp too; the exact median must keep every value through
+    # the growth of its buffer (past the first 1,024 slots) and a float64 cloud among float32
+    # ones, and a summary must not disturb the next one.
     rng = np.random.default_rng(11)
     layout = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("reprojection_error", "<f4")]
     evaluation = replay.EvaluationBuilder(compare=False)
-    kept: dict[int, np.ndarray] = {}
+    kept: list[np.ndarray] = []
     for step, (stamp, size) in enumerate(((0, 900), (1, 700), (0, 5), (2, 3000), (1, 1))):
         dtype = layout if step != 3 else [(n, "<f8") for n, _ in layout]
         cloud = np.zeros(size, dtype=dtype)
         cloud["reprojection_error"] = rng.random(size) + 10.0 * stamp + step
         cloud["z"][::4] = np.nan
         evaluation.add_output(stamp, cloud, n_matches=size)
-        valid = cloud[np.isfinite(cloud["z"])]["reprojection_error"]
-        kept[stamp] = valid.astype(np.float64)
+        kept.append(cloud[np.isfinite(cloud["z"])]["reprojection_error"])
         summary, again = evaluation.summary(), evaluation.summary()  # a summary changes nothing
-        assert again.median_reprojection_error == summary.median_reprojection_error
-        assert (again.valid, again.points) == (summary.valid, summary.points)
-        expected = np.concatenate(list(kept.values()))
-        assert summary.median_reprojection_error == pytest.approx(float(np.median(expected)))
+        assert again == summary
+        expected = np.concatenate(kept)
+        assert summary.median_reprojection_error == float(np.median(expected))
+        assert summary.reprojection_error_bound == 0.0
         assert summary.valid == expected.shape[0]
-        assert summary.frames == len(kept)
+        assert summary.frames == step + 1
 
 
 # --------------------------------------------------------------------------------------------

@@ -16,20 +16,20 @@ exit status 1.
 
 At the end a summary is printed: frames, points, valid fraction, median reprojection error and,
 when the bag has ``/ground_truth/points`` (aligned with the matches by ``id``), the median 3D
-and depth errors.
+and depth errors (:mod:`tri_node.bag.summary`: counts exact, medians exact up to
+``EXACT_VALUES`` values and within a stated bound past that, in memory that does not grow
+with the bag).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 import threading
 import time
-from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, fields
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -48,6 +48,7 @@ from tri_node.bag import (
     StampedDecoder,
     normalize_topic,
 )
+from tri_node.bag.summary import EvaluationBuilder, Summary
 from tri_node.pipeline import (
     LEFT,
     RIGHT,
@@ -65,12 +66,12 @@ from tri_node.pipeline import (
     stamp_to_ns,
 )
 from tri_node.triangulation import METHODS
-from tri_node.triangulation.records import median
 
 __all__ = [
     "CAMERA_TOPICS",
     "GROUND_TRUTH_TOPIC",
     "MATCHES_TOPIC",
+    "MAX_REPORTS",
     "POINTS_TOPIC",
     "EvaluationBuilder",
     "ReplayResult",
@@ -91,245 +92,9 @@ POINTS_TOPIC = "/points"
 EXIT_BAG = 1
 #: Exit status for bad arguments.
 EXIT_USAGE = 2
-
-
-# --------------------------------------------------------------------------------------------
-# Summary of a run (shared with the demo)
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Summary:
-    """What a replay (or the demo) produced.
-
-    Attributes
-    ----------
-    frames : int
-        Clouds produced.
-    matches : int
-        Matches in those frames.
-    points : int
-        Points published (``matches`` unless invalid points are dropped).
-    valid : int
-        Valid points (finite, in front of both cameras, within the thresholds).
-    median_reprojection_error : float
-        Median RMS reprojection error of the valid points (pixels); NaN without valid points.
-    compared : int
-        Valid points with a ground-truth point of the same ``id`` and stamp (0 without ground
-        truth).
-    median_error_3d : float
-        Median distance to the ground-truth point (world units, metres for real data); NaN
-        when nothing was compared.
-    median_depth_error : float
-        Median ``|z - z_true|`` (world units); NaN when nothing was compared.
-    problems : dict of str to int
-        How often each problem (:class:`tri_node.pipeline.Problem`) dropped or flagged
-        something.
-    """
-
-    frames: int
-    matches: int
-    points: int
-    valid: int
-    median_reprojection_error: float
-    compared: int
-    median_error_3d: float
-    median_depth_error: float
-    problems: dict[str, int] = field(default_factory=dict)
-
-    @property
-    def valid_fraction(self) -> float:
-        """Valid points per match (NaN without matches)."""
-        return self.valid / self.matches if self.matches else math.nan
-
-    def lines(self, *, unit: str = "world units", scale: float = 1.0) -> list[str]:
-        """Return the summary as aligned text lines, for a terminal.
-
-        Parameters
-        ----------
-        unit : str, optional
-            Name of the unit the 3D errors are printed in.
-        scale : float, optional
-            Errors are multiplied by this first (e.g. 1000 for metres to ``mm``).
-        """
-        out = [
-            f"  frames                       {self.frames}",
-            f"  points                       {self.points} (from {self.matches} matches)",
-            f"  valid fraction               {self.valid_fraction:.3f}",
-            f"  median reprojection error    {self.median_reprojection_error:.3f} px",
-        ]
-        if self.compared:
-            out += [
-                f"  median 3D error vs truth     {self.median_error_3d * scale:.4g} {unit} "
-                f"({self.compared} points with ground truth)",
-                f"  median depth error vs truth  {self.median_depth_error * scale:.4g} {unit}",
-            ]
-        else:
-            out.append("  ground truth                 none in the bag")
-        for name, count in sorted(self.problems.items()):
-            out.append(f"  problem {name:<21}{count}")
-        return out
-
-
-class EvaluationBuilder:
-    """Accumulate output clouds and ground truth into a :class:`Summary`.
-
-    Output points and ground truth are matched by stamp and ``id`` (the matches' ``id`` field
-    that the pipeline carries into the output); either may arrive first. A later cloud with the
-    stamp of an earlier one replaces it.
-
-    Parameters
-    ----------
-    compare : bool, optional
-        Keep the coordinates and ids of the output for the comparison with ground truth (the
-        default). Without it ground truth is still counted but nothing is compared, and each
-        cloud costs only its counts and the reprojection errors of its valid points.
-    """
-
-    def __init__(self, *, compare: bool = True) -> None:
-        self._compare = compare
-        self._outputs: dict[int, _FrameEvaluation] = {}
-        self._truth: dict[int, NDArray[np.void]] = {}
-        self._matches = 0
-        self._problems: Counter[str] = Counter()
-
-    def add_output(
-        self,
-        stamp: int,
-        points: NDArray[np.void],
-        *,
-        n_matches: int,
-        valid: NDArray[np.bool_] | None = None,
-        valid_errors: NDArray[np.floating] | None = None,
-    ) -> None:
-        """Add one output cloud.
-
-        Parameters
-        ----------
-        stamp : int
-            Its stamp (nanoseconds).
-        points : structured ndarray, shape (M,)
-            Fields ``x, y, z, reprojection_error`` (NaN where invalid) and, to compare with
-            ground truth, ``id``.
-        n_matches : int
-            Matches of the frame (>= M).
-        valid : ndarray of bool, shape (M,), optional
-            Which points are valid, if known (``FrameOutput.valid``); else a point is valid
-            where x, y and z are finite.
-        valid_errors : ndarray, shape (n_valid,), optional
-            ``points["reprojection_error"][valid]`` if the caller has it packed
-            (``FrameOutput.valid_errors``): kept as it is (do not change it), no copy.
-        """
-        names = points.dtype.names or ()
-        if valid is None:
-            valid = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
-        n_valid = int(np.count_nonzero(valid))
-        error = points["reprojection_error"]
-        if valid_errors is not None and valid_errors.shape == (n_valid,):
-            valid_error = valid_errors
-        else:
-            valid_error = error.copy() if n_valid == valid.shape[0] else error[valid]
-        kept = None
-        if self._compare and "id" in names:
-            kept = _columns(points, ("x", "y", "z", "id"))
-        self._outputs[int(stamp)] = _FrameEvaluation(
-            points=int(points.shape[0]), valid=n_valid, valid_error=valid_error, columns=kept
-        )
-        self._matches += int(n_matches)
-
-    def add_ground_truth(self, stamp: int, points: NDArray[np.void]) -> None:
-        """Add the ground truth of one frame (fields ``x, y, z, id``).
-
-        Parameters
-        ----------
-        stamp : int
-            Stamp of the frame (nanoseconds).
-        points : structured ndarray, shape (K,)
-            True points (world units) with the ``id`` of their match.
-        """
-        self._truth[int(stamp)] = _columns(points, ("x", "y", "z", "id"))
-
-    def note(self, problem: str) -> None:
-        """Count one problem (a :class:`tri_node.pipeline.Problem` value)."""
-        self._problems[str(problem)] += 1
-
-    @property
-    def frames(self) -> int:
-        """Output clouds added so far."""
-        return len(self._outputs)
-
-    def errors(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """3D and depth errors of every valid point with ground truth.
-
-        Returns
-        -------
-        error_3d, error_depth : ndarray, shape (K,)
-            ``|X - X_true|`` and ``|z - z_true|`` (world units).
-        """
-        e3: list[NDArray[np.float64]] = []
-        ez: list[NDArray[np.float64]] = []
-        for stamp, frame in self._outputs.items():
-            truth = self._truth.get(stamp)
-            out = frame.columns
-            if truth is None or out is None or truth.size == 0:
-                continue
-            order = np.argsort(truth["id"], kind="stable")
-            ids = truth["id"][order]
-            pos = np.searchsorted(ids, out["id"])
-            pos = np.clip(pos, 0, max(ids.size - 1, 0))
-            hit = ids[pos] == out["id"]
-            xyz = np.stack([out[n].astype(np.float64) for n in ("x", "y", "z")], axis=1)
-            hit &= np.isfinite(xyz).all(axis=1)
-            rows = order[pos[hit]]
-            true_xyz = np.stack([truth[n].astype(np.float64) for n in ("x", "y", "z")], axis=1)
-            diff = xyz[hit] - true_xyz[rows]
-            e3.append(np.linalg.norm(diff, axis=1))
-            ez.append(np.abs(diff[:, 2]))
-        if not e3:
-            return np.zeros(0), np.zeros(0)
-        return np.concatenate(e3), np.concatenate(ez)
-
-    def _median_reprojection_error(self) -> float:
-        """Return the median of every kept valid error (``np.median`` of their concatenation)."""
-        parts = [f.valid_error for f in self._outputs.values()]
-        reproj = np.concatenate(parts) if parts else np.zeros(0)
-        return median(reproj, overwrite=True)  # a fresh array
-
-    def summary(self) -> Summary:
-        """Build the summary of everything added so far."""
-        frames = self._outputs.values()
-        e3, ez = self.errors()
-        return Summary(
-            frames=len(self._outputs),
-            matches=self._matches,
-            points=sum(f.points for f in frames),
-            valid=sum(f.valid for f in frames),
-            median_reprojection_error=self._median_reprojection_error(),
-            compared=int(e3.size),
-            median_error_3d=median(e3, overwrite=True),
-            median_depth_error=median(ez, overwrite=True),
-            problems=dict(self._problems),
-        )
-
-
-@dataclass(frozen=True)
-class _FrameEvaluation:
-    """What the summary needs of one output cloud."""
-
-    points: int
-    valid: int
-    valid_error: NDArray[np.floating]
-    columns: NDArray[np.void] | None
-
-
-def _columns(points: NDArray[np.void], names: Iterable[str]) -> NDArray[np.void]:
-    """Copy the named fields that exist into a compact native-order array."""
-    present = [n for n in names if n in (points.dtype.names or ())]
-    dtype = [(n, points.dtype[n].newbyteorder("=")) for n in present]
-    out = np.zeros(points.shape[0], dtype=dtype)
-    for n in present:
-        out[n] = points[n]
-    return out
+#: Problem reports a :class:`ReplayResult` keeps (the first ones; ``Summary.problems`` counts
+#: every one).
+MAX_REPORTS = 1_000
 
 
 # --------------------------------------------------------------------------------------------
@@ -437,7 +202,8 @@ class ReplayResult:
     messages : int
         Input messages read.
     reports : tuple of tri_node.pipeline.Report
-        Every problem, in order (the node would have logged each as a warning).
+        The problems, in order (the node would have logged each as a warning): the first
+        :data:`MAX_REPORTS` of them (``summary.problems`` counts every one).
     world_units : str
         Unit of the world frame from the bag's ``custom_data`` (``tri_node.world_units``, e.g.
         ``m``); empty when the bag does not say.
@@ -556,16 +322,19 @@ def replay(
                     if copy_inputs:
                         yield message.log_time, message
                     name = normalize_topic(message.topic)
-                    for item in _feed(name, message, assembler, evaluation, decoder):
+                    for item in _feed(name, message, assembler, decoder):
                         yield message.log_time, item
 
             # Each frame's kernel runs on a worker thread while the next messages are read and
-            # the previous frame is written (process_stream keeps the order).
+            # the previous frame is written (process_stream keeps the order, so the ground truth
+            # meets the output of its frame a few items away).
             for log_time, item in process_stream(
                 stream(), cfg, serialized=True, packed_errors=True
             ):
                 if isinstance(item, BagMessage):
                     out.write_raw(item.topic, item.log_time, item.data)
+                elif isinstance(item, _GroundTruth):
+                    evaluation.add_ground_truth(item.stamp_ns, item.points)
                 elif isinstance(item, Report):
                     _record(item, reports, evaluation)
                 elif isinstance(item, FrameError):
@@ -603,14 +372,21 @@ def replay(
     )
 
 
+@dataclass(frozen=True, eq=False)
+class _GroundTruth:
+    """The ground truth of one frame, on its way to the evaluation in the stream's order."""
+
+    stamp_ns: int
+    points: NDArray[np.void]
+
+
 def _feed(
     name: str,
     message: BagMessage,
     assembler: FrameAssembler[MatchesLike],
-    evaluation: EvaluationBuilder,
     decoder: StampedDecoder,
-) -> list[Report | Frame[MatchesLike]]:
-    """Hand one bag message to the assembler (or the evaluation): its reports, then its frames.
+) -> list[Report | Frame[MatchesLike] | _GroundTruth]:
+    """Hand one bag message to the assembler: its reports, then its frames (or ground truth).
 
     Matches go through :func:`tri_node.pipeline.ingest_matches`, as in the node: read in place
     (``msg_adapters.parse_cloud``) unless their bytes need ``BagMessage.decode``. camera_infos
@@ -639,10 +415,15 @@ def _feed(
         ) from err
     if name == GROUND_TRUTH_TOPIC:
         try:
-            evaluation.add_ground_truth(stamp, read_points(msg))
+            points = read_points(msg)
         except AdapterError as err:
             raise BagError(f"malformed ground truth at stamp {stamp} ns: {err}") from err
-        return []
+        missing = [n for n in ("x", "y", "z", "id") if n not in (points.dtype.names or ())]
+        if missing:
+            raise BagError(
+                f"malformed ground truth at stamp {stamp} ns: no field {', '.join(missing)}"
+            )
+        return [_GroundTruth(stamp, points)]
     camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
     assembly = assembler.add_camera_info(camera, stamp, msg)
     return [*assembly.notes, *assembly.dropped, *assembly.frames]
@@ -663,7 +444,8 @@ def _read_cloud(message: BagMessage) -> Any:
 
 
 def _record(report: Report, reports: list[Report], evaluation: EvaluationBuilder) -> None:
-    reports.append(report)
+    if len(reports) < MAX_REPORTS:
+        reports.append(report)
     evaluation.note(report.problem.value)
 
 
