@@ -107,7 +107,7 @@ def test_a_point_on_one_epipole_triangulates_to_the_other_camera_centre() -> Non
     x0 = sc.x0.copy()
     x0[1] = e0[0]
     res = triangulate(sc.P0, sc.P1, x0, sc.x1)
-    assert res.valid.all()
-    np.testing.assert_allclose(res.points[1], C1, atol=1e-6 * np.linalg.norm(C1))
+    assert res.valid[[0, 2]].all() and not res.valid[1]  # at a centre: depth undetermined
+    np.testing.assert_allclose(res.points_h[1, :3] / res.points_h[1, 3], C1, rtol=1e-6)
     assert not res.in_front[1]
     np.testing.assert_allclose(res.points[[0, 2]], sc.X[[0, 2]], rtol=1e-6)

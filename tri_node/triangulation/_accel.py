@@ -162,6 +162,9 @@ def finish(
 ) -> tuple[Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:
     """Compute the derived fields of a two-view result (see ``_result.build_two_view``).
 
+    ``facts`` is ``_result.CameraFacts.packed`` of the two cameras (25 values: the derived
+    fields' and the validity tests' constants); ``valid`` applies ``_validity.determined``.
+
     Returns ``(points_h, valid, points, reprojection_error, in_front)`` with the shapes of the
     :class:`~tri_node.triangulation.Triangulation` fields of the same names. With
     ``overwrite``, ``X`` (N, 4) itself is normalised into ``points_h`` when it is a writeable
@@ -233,8 +236,8 @@ class KernelFrame:
     ----------
     F, e0, e1, P0, P1 : ndarray
         As for :func:`polynomial` (C-contiguous float64).
-    facts : ndarray, shape (4,)
-        The cameras' packed facts, as for :func:`finish`.
+    facts : ndarray, shape (25,)
+        The cameras' packed facts (``_result.CameraFacts.packed``), as for :func:`finish`.
     x0, x1 : ndarray, shape (N, 2)
         Pixels, float64 or float32, N >= 1: rows in order with each row's two values adjacent
         (strides ``(s, itemsize)``, ``s >= 2 itemsize``); rows that are not packed, aligned

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _accel, _linear
-from ._fundamental import BASELINE_TOL, fundamental_raw
+from ._fundamental import fundamental_raw, shares_centre
 from ._lindstrom import lindstrom_columns
 from ._polynomial import Cost, conditioned_epipoles, correct_columns, prepare_fundamental
 from ._result import Triangulation, build_result, build_two_view, camera_facts
@@ -169,9 +169,18 @@ def _optimal_numpy(
 
 
 def _solve(
-    P0: Array, P1: Array, F: Array, x0: Array, x1: Array, method: str
+    P0: Array,
+    P1: Array,
+    F: Array,
+    x0: Array,
+    x1: Array,
+    method: str,
+    rtol: float = _linear.ITERATIVE_RTOL,
 ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
-    """Dispatch one method on finite rows; returns (X (N, 4), ok (N,), converged (N,))."""
+    """Dispatch one method on finite rows; returns (X (N, 4), ok (N,), converged (N,)).
+
+    ``rtol`` is the stopping tolerance of the iterative methods.
+    """
     if method in ("polynomial", "poly_abs", "lindstrom"):
         return _optimal(P0, P1, F, x0, x1, method)
     n = x0.shape[0]
@@ -184,7 +193,7 @@ def _solve(
         X = _linear.midpoint(P0, P1, x0, x1)
     else:
         solver = _linear.iterative_eigen if method == "iterative_eigen" else _linear.iterative_ls
-        X, converged = solver(P0, P1, x0, x1, max_iter=10)
+        X, converged = solver(P0, P1, x0, x1, max_iter=10, rtol=rtol)
         if not converged.all():
             # Section 5.2: the Polynomial method backs up iterations that did not converge.
             bad = np.flatnonzero(~converged)
@@ -196,7 +205,14 @@ def _solve(
 
 
 def _solve_finite(
-    A: Array, B: Array, F: Array, p0: Array, p1: Array, observations: Array, method: str
+    A: Array,
+    B: Array,
+    F: Array,
+    p0: Array,
+    p1: Array,
+    observations: Array,
+    method: str,
+    rtol: float = _linear.ITERATIVE_RTOL,
 ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """Run :func:`_solve` on the rows whose coordinates are plausible pixels; NaN for the rest.
 
@@ -205,7 +221,7 @@ def _solve_finite(
     """
     # Two reductions without a temporary; False for any NaN.
     if observations.max(initial=0.0) <= MAX_PIXEL and observations.min(initial=0.0) >= -MAX_PIXEL:
-        return _solve(A, B, F, p0, p1, method)
+        return _solve(A, B, F, p0, p1, method, rtol)
     n = p0.shape[0]
     X = np.full((n, 4), np.nan)
     ok = np.zeros(n, dtype=bool)
@@ -214,7 +230,7 @@ def _solve_finite(
         plausible = (np.abs(observations) <= MAX_PIXEL).all(axis=(0, 2))
     rows = np.flatnonzero(plausible)
     if rows.size:
-        X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method)
+        X[rows], ok[rows], converged[rows] = _solve(A, B, F, p0[rows], p1[rows], method, rtol)
     return X, ok, converged
 
 
@@ -227,7 +243,7 @@ def _pair(P0: bytes, P1: bytes) -> tuple[Array | None, Array]:
     """
     cameras = np.frombuffer(P0 + P1).reshape(2, 3, 4)
     F_raw = fundamental_raw(cameras[0], cameras[1])
-    if not np.linalg.norm(F_raw) > BASELINE_TOL:
+    if shares_centre(cameras[0], cameras[1], F_raw):
         return None, cameras
     F = prepare_fundamental(F_raw)
     F.flags.writeable = False
@@ -359,6 +375,7 @@ def triangulate(
     *,
     method: Method = "polynomial",
     sigma_px: float | None = None,
+    iterative_rtol: float | None = None,
 ) -> Triangulation:
     """Triangulate matched points seen by two cameras.
 
@@ -383,6 +400,11 @@ def triangulate(
     sigma_px : float, optional
         Isotropic image noise (pixels per axis). When given, the result carries the first-order
         covariance of each point.
+    iterative_rtol : float, optional
+        Stopping tolerance of ``"iterative_eigen"`` and ``"iterative_ls"`` (> 0, ignored by the
+        other methods): a row has converged when the ratio of its two views' weights changes by
+        at most this relative amount from one iteration to the next within the 10 iterations.
+        Default 1e-10 (a fixed point to far below pixel rounding).
 
     Returns
     -------
@@ -398,7 +420,8 @@ def triangulate(
     Notes
     -----
     Cameras that share their centre (zero baseline, pure rotation) give no depth: every row is
-    returned invalid.
+    returned invalid. So is every row whose depth the two views leave undetermined (a pixel at
+    its epipole, a point on the baseline); see :class:`Triangulation` for what ``valid`` means.
 
     Examples
     --------
@@ -429,6 +452,9 @@ def triangulate(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    rtol = _linear.ITERATIVE_RTOL if iterative_rtol is None else iterative_rtol
+    if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not 0 < rtol < np.inf:
+        raise ValueError(f"iterative_rtol must be a positive finite number, got {rtol!r}")
     A = as_camera(P0, "P0")
     B = as_camera(P1, "P1")
     p0, p1 = as_point_pair(x0, x1)
@@ -440,7 +466,7 @@ def triangulate(
         # Absurd but finite pixels (1e160) overflow in their own rows only; those rows come
         # out non-finite and so invalid, without warnings for the rest of the batch.
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            X, ok, converged = _solve_finite(A, B, F, p0, p1, observations, method)
+            X, ok, converged = _solve_finite(A, B, F, p0, p1, observations, method, rtol)
         # Rows with ok set have finite observations, which is what build_two_view needs.
         return build_two_view(
             cameras, observations, X, ok=ok, converged=converged, sigma_px=sigma_px

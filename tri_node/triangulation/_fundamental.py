@@ -7,7 +7,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._validate import as_camera
 
-#: ||F|| of two unit-norm cameras below which their centres count as coincident.
+#: ||F|| of two unit-norm cameras at or below which their centres may coincide (see
+#: :func:`shares_centre`, which then checks F against its rounding).
 BASELINE_TOL = 1e-12
 
 
@@ -33,12 +34,23 @@ def camera_centre(P: NDArray[np.float64]) -> NDArray[np.float64]:
     return centre
 
 
-def fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray[np.float64]:
-    """F with ``x1^T F x0 = 0`` from 4x4 determinants of the unit-norm cameras; not normalised."""
+#: Largest size of F, relative to the rounding scale of the determinants it is made of, at which
+#: two cameras count as sharing their centre (see :func:`shares_centre`).
+SHARED_CENTRE_TOL = 1e-12
+
+
+def _unit_cameras(
+    P0: NDArray[np.float64], P1: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Scale the two cameras to unit Frobenius norm, as :func:`fundamental_raw` uses them."""
     A = P0 / np.abs(P0).max()  # max-abs first: norms of tiny or huge entries under/overflow
     B = P1 / np.abs(P1).max()
-    A = A / np.linalg.norm(A)
-    B = B / np.linalg.norm(B)
+    return A / np.linalg.norm(A), B / np.linalg.norm(B)
+
+
+def fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray[np.float64]:
+    """F with ``x1^T F x0 = 0`` from 4x4 determinants of the unit-norm cameras; not normalised."""
+    A, B = _unit_cameras(P0, P1)
     F = np.empty((3, 3))
     for j in range(3):
         b_rows = np.delete(B, j, axis=0)
@@ -46,6 +58,50 @@ def fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray
             a_rows = np.delete(A, i, axis=0)
             F[j, i] = (-1.0) ** (i + j) * np.linalg.det(np.vstack((a_rows, b_rows)))
     return F
+
+
+def _relative_size(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> float:
+    """Largest ``|F_ij|`` over the rounding scale ``sum |cofactor| |entry|`` of its 4x4 determinant.
+
+    The determinant of a matrix ``M`` computed in floating point is off by about ``eps`` times
+    ``sum_kl |C_kl| |M_kl|`` (``C`` the cofactors), which scales like the determinant under any
+    scaling of the rows (image coordinates) or columns (world coordinates) of the cameras. The
+    ratio is therefore about ``eps`` for cameras that share their centre, whatever the frame.
+    """
+    A, B = _unit_cameras(P0, P1)
+    blocks = np.array(
+        [
+            np.vstack((np.delete(A, i, axis=0), np.delete(B, j, axis=0)))
+            for j in range(3)
+            for i in range(3)
+        ]
+    )
+    minors = np.empty((9, 4, 4, 3, 3))
+    for k in range(4):
+        for m in range(4):
+            minors[:, k, m] = np.delete(np.delete(blocks, k, axis=1), m, axis=2)
+    with np.errstate(all="ignore"):  # extreme but valid cameras: products under/overflow
+        scale = np.einsum("bkm,bkm->b", np.abs(np.linalg.det(minors)), np.abs(blocks))
+        size = np.abs(np.linalg.det(blocks))
+        ratio = np.where(scale > 0, size / scale, 0.0)
+    return float(ratio.max())
+
+
+def shares_centre(
+    P0: NDArray[np.float64], P1: NDArray[np.float64], F_raw: NDArray[np.float64] | None = None
+) -> bool:
+    """Tell whether two validated cameras share their centre (no fundamental matrix).
+
+    They do when ``||F||`` of the unit-norm cameras (``F_raw``, :func:`fundamental_raw`, computed
+    if not given) is at most :data:`BASELINE_TOL` *and* every entry of F is within
+    :data:`SHARED_CENTRE_TOL` of the rounding of its determinant (:func:`_relative_size`): a
+    small ``||F||`` alone also comes from cameras in a frame of very large or very small units,
+    which scale F by a power of the unit without bringing the centres together.
+    """
+    F = fundamental_raw(P0, P1) if F_raw is None else F_raw
+    if np.linalg.norm(F) > BASELINE_TOL:
+        return False
+    return _relative_size(P0, P1) <= SHARED_CENTRE_TOL
 
 
 def normalise_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -112,7 +168,7 @@ def fundamental_from_projections(P0: ArrayLike, P1: ArrayLike) -> NDArray[np.flo
     A = as_camera(P0, "P0")
     B = as_camera(P1, "P1")
     F = fundamental_raw(A, B)
-    if np.linalg.norm(F) <= BASELINE_TOL:
+    if shares_centre(A, B, F):
         raise ValueError(
             "P0 and P1 share their camera centre (zero baseline or pure rotation): "
             "the fundamental matrix is undefined"

@@ -509,7 +509,9 @@ def _weight_ratio(Ps: Array, X: Array) -> Array:
     return np.where(np.isfinite(ratio) & (ratio > 0), ratio, np.nan)
 
 
-def _iterate(Ps: Array, xs: Array, eigen: bool, max_iter: int) -> tuple[Array, BoolArray]:
+def _iterate(
+    Ps: Array, xs: Array, eigen: bool, max_iter: int, rtol: float
+) -> tuple[Array, BoolArray]:
     """Section 5.2 reweighting around Linear-Eigen (``eigen``) or Linear-LS; (X, converged)."""
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
         raise ValueError(f"max_iter must be a non-negative integer, got {max_iter!r}")
@@ -521,7 +523,7 @@ def _iterate(Ps: Array, xs: Array, eigen: bool, max_iter: int) -> tuple[Array, B
     for iteration in range(max_iter + 1):
         ratio = _weight_ratio(Ps, X[active])
         with np.errstate(invalid="ignore"):
-            done = np.abs(ratio - used[active]) <= ITERATIVE_RTOL * ratio
+            done = np.abs(ratio - used[active]) <= rtol * ratio
         converged[active[done]] = True
         keep = ~done & np.isfinite(ratio)  # an undefined weight stops the row, unconverged
         active, ratio = active[keep], ratio[keep]
@@ -539,7 +541,13 @@ def _iterate(Ps: Array, xs: Array, eigen: bool, max_iter: int) -> tuple[Array, B
 
 
 def iterative_eigen(
-    P0: Array, P1: Array, x0: Array, x1: Array, *, max_iter: int = 10
+    P0: Array,
+    P1: Array,
+    x0: Array,
+    x1: Array,
+    *,
+    max_iter: int = 10,
+    rtol: float = ITERATIVE_RTOL,
 ) -> tuple[Array, BoolArray]:
     """Iterative-Eigen triangulation (section 5.2): Linear-Eigen with adaptive weights.
 
@@ -548,8 +556,8 @@ def iterative_eigen(
     again. Both Linear methods are unchanged by a common factor on all equations, so the
     iteration depends on the weights only through ``rho = |w1 / w0|``; a row has converged when
     ``rho`` computed from its current solution differs from the ``rho`` that produced it by at
-    most ``ITERATIVE_RTOL * rho`` (1e-10: the solution is then a fixed point to far below pixel
-    rounding, yet well above the ~1e-15 relative rounding of ``rho`` itself).
+    most ``rtol * rho`` (by default ``ITERATIVE_RTOL``, 1e-10: the solution is then a fixed point
+    to far below pixel rounding, yet well above the ~1e-15 relative rounding of ``rho`` itself).
 
     Parameters
     ----------
@@ -559,6 +567,8 @@ def iterative_eigen(
         Finite pixels in images 0 and 1 (float64); N may be 0.
     max_iter : int, optional
         Re-weighted solves after iteration 0 (the paper uses 10).
+    rtol : float, optional
+        Largest relative change of ``rho`` that counts as converged (> 0).
 
     Returns
     -------
@@ -568,11 +578,17 @@ def iterative_eigen(
         False where the weights did not settle within ``max_iter`` iterations or a weight
         became zero or undefined (a point on a camera's principal plane or at infinity).
     """
-    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), True, max_iter)
+    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), True, max_iter, rtol)
 
 
 def iterative_ls(
-    P0: Array, P1: Array, x0: Array, x1: Array, *, max_iter: int = 10
+    P0: Array,
+    P1: Array,
+    x0: Array,
+    x1: Array,
+    *,
+    max_iter: int = 10,
+    rtol: float = ITERATIVE_RTOL,
 ) -> tuple[Array, BoolArray]:
     """Iterative-LS triangulation (section 5.2): Linear-LS with adaptive weights.
 
@@ -586,6 +602,8 @@ def iterative_ls(
         Finite pixels in images 0 and 1 (float64); N may be 0.
     max_iter : int, optional
         Re-weighted solves after iteration 0 (the paper uses 10).
+    rtol : float, optional
+        As for :func:`iterative_eigen`.
 
     Returns
     -------
@@ -595,7 +613,7 @@ def iterative_ls(
     converged : ndarray of bool, shape (N,)
         As for :func:`iterative_eigen`.
     """
-    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), False, max_iter)
+    return _iterate(np.stack((P0, P1)), np.stack((x0, x1)), False, max_iter, rtol)
 
 
 # --------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._core import triangulate
+from ._core import MAX_PIXEL, triangulate
 from ._linear import linear_eigen_views
 from ._result import Triangulation, build_result
 from ._validate import as_cameras
@@ -77,7 +77,9 @@ def triangulate_views(
         Camera matrices (V >= 2) in any common frame, each of rank 3.
     xs : array_like, shape (V, N, 2)
         Pixels ``(u, v)`` of each point in each image, any real dtype (computed in float64);
-        NaN (or any non-finite value) marks a view that did not observe the point.
+        NaN (or any non-finite value) marks a view that did not observe the point. A point with
+        an observed coordinate beyond ``MAX_PIXEL`` (1e12 px, a corrupt value) is invalid, as in
+        :func:`~tri_node.triangulation.triangulate`.
     method : {"optimal", "linear_eigen"}
         ``"optimal"`` (default) minimises the sum of squared reprojection errors over the
         observing views (for V = 2 it is the Polynomial method of
@@ -90,8 +92,10 @@ def triangulate_views(
     Returns
     -------
     Triangulation
-        Points and quality measures. Points observed in fewer than two views are invalid.
-        ``converged`` is False where Levenberg-Marquardt stopped before converging.
+        Points and quality measures. Points observed in fewer than two views, or only by
+        cameras that share one centre, are invalid, and so are points whose depth the
+        observing views leave undetermined (see :class:`~tri_node.triangulation.Triangulation`,
+        ``valid``). ``converged`` is False where Levenberg-Marquardt stopped before converging.
 
     Raises
     ------
@@ -136,6 +140,9 @@ def triangulate_views(
     n = points.shape[1]
     observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
     enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        corrupt = (observed[..., None] & (np.abs(points) > MAX_PIXEL)).any(axis=(0, 2))
+    enough &= ~corrupt
     X = np.full((n, 4), np.nan)
     converged = np.ones(n, dtype=bool)
     rows = np.flatnonzero(enough)

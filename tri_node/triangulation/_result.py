@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 from . import _accel
 from ._fundamental import camera_centre
+from ._validity import RigGeometry, determined, kernel_facts, rig_geometry, screen_matrix
 
 #: |w| / ||X|| below which a homogeneous point counts as lying at infinity.
 INFINITY_TOL = 1e-12
@@ -27,7 +28,12 @@ class Triangulation:
     points_h : ndarray, shape (N, 4)
         Homogeneous points in the cameras' frame, unit norm (rows of an invalid input are NaN).
     valid : ndarray of bool, shape (N,)
-        The point was computed from finite, non-degenerate data and is finite (not at infinity).
+        The point was computed from finite data, is finite (not at infinity) and its depth is
+        determined: it lies off the principal plane of every camera that observed it (so its
+        reprojection error is finite), off the baseline of some pair of observing cameras with
+        distinct centres (so the rays neither coincide nor meet at a camera centre) and, with
+        three or more views, off the centre of every observing camera. The tests are relative
+        to the rig's scale; see docs/triangulation.md, "When a point is valid".
     converged : ndarray of bool, shape (N,)
         False where an iterative method did not converge (those rows hold the Polynomial
         method's answer) or where a fast path had to fall back; True for closed-form methods.
@@ -157,26 +163,35 @@ class Triangulation:
 
 @dataclass(frozen=True)
 class CameraFacts:
-    """What the derived fields need from the cameras alone, each of length V."""
+    """What the derived fields and the validity tests need from the cameras alone (V cameras)."""
 
     det_sign: NDArray[np.float64]
     row3_norm: NDArray[np.float64]
     centres: NDArray[np.float64]
-    #: ``det_sign`` then ``row3_norm``, as the compiled kernel's ``finish`` takes them.
+    #: The constants of the validity tests (``_validity``) and their stacked rows.
+    geometry: RigGeometry
+    screen: NDArray[np.float64]
+    #: For two cameras: ``det_sign``, ``row3_norm`` and ``_validity.kernel_facts`` (25 values),
+    #: as the compiled kernel's ``finish`` takes them; for more, ``det_sign`` and ``row3_norm``.
     packed: NDArray[np.float64]
 
 
 @lru_cache(maxsize=64)
 def camera_facts(cameras: bytes, views: int) -> CameraFacts:
-    """Sign of det M, |P row 3| and the homogeneous centre of each camera (cached per rig)."""
+    """Sign of det M, |P row 3|, the centres and the validity tests' constants (cached per rig)."""
     Ps = np.frombuffer(cameras).reshape(views, 3, 4)
     det_sign = np.sign(np.linalg.det(Ps[:, :, :3]))
     row3_norm = np.linalg.norm(Ps[:, 2, :], axis=1)
+    centres = np.array([camera_centre(P) for P in Ps])
+    geometry = rig_geometry(Ps, centres)
+    packed = [det_sign, row3_norm] + ([kernel_facts(geometry)] if views == 2 else [])
     facts = CameraFacts(
         det_sign=det_sign,
         row3_norm=row3_norm,
-        centres=np.array([camera_centre(P) for P in Ps]),
-        packed=np.concatenate((det_sign, row3_norm)),
+        centres=centres,
+        geometry=geometry,
+        screen=screen_matrix(Ps, geometry),
+        packed=np.concatenate(packed),
     )
     for array in (facts.det_sign, facts.row3_norm, facts.centres, facts.packed):
         array.flags.writeable = False
@@ -270,7 +285,8 @@ def build_result(
     points_h : ndarray, shape (N, 4)
         Homogeneous solutions (any scale; rows where ``ok`` is False are ignored).
     ok : ndarray of bool, shape (N,)
-        Where the solver produced a usable answer.
+        Where the solver produced a usable answer; for two views, only rows that both views
+        observed (finite observations).
     converged : ndarray of bool, shape (N,), optional
         Convergence flags (all True if omitted).
     sigma_px : float, optional
@@ -279,8 +295,10 @@ def build_result(
     Returns
     -------
     Triangulation
-        ``valid`` is ``ok`` and a finite point not at infinity; invalid rows of ``points_h`` are
-        NaN.
+        ``valid`` is ``ok``, a finite point not at infinity and a determined depth
+        (``_validity.determined``); rows of ``points_h`` where ``ok`` is False or the solution
+        is not finite are NaN (a point at infinity or in a degenerate configuration keeps the
+        solver's answer).
     """
     n = points_h.shape[0]
     x, y, z, w = points_h[:, 0], points_h[:, 1], points_h[:, 2], points_h[:, 3]
@@ -293,6 +311,13 @@ def build_result(
         valid = ok & (np.abs(w) * (1.0 / INFINITY_TOL) > norm)
     if not ok.all():
         unit[~ok] = np.nan
+    if n and valid.any():
+        # Two views: a row with ``ok`` set was observed by both (every caller ensures it).
+        seen = None
+        if cameras.shape[0] > 2:
+            seen = np.isfinite(observations[..., 0]) & np.isfinite(observations[..., 1])
+        facts = camera_facts(cameras.tobytes(), cameras.shape[0])
+        valid = determined(facts.geometry, cameras, facts.screen, unit, seen, valid)
     conv = np.ones(n, dtype=bool) if converged is None else np.asarray(converged, dtype=bool)
     covariance = None
     if sigma_px is not None:

@@ -1,7 +1,8 @@
 /*
- * The derived fields of a two-view result (finish()): _result.build_result and the
- * Triangulation fields points, reprojection_error and in_front, CHUNK rows at a time (the row
- * maths, unit_row and reproject_row, are in kernel.h: records.c inlines them too).
+ * The derived fields of a two-view result (finish()): _result.build_result (its validity tests
+ * included) and the Triangulation fields points, reprojection_error and in_front, CHUNK rows
+ * at a time (the row maths, unit_row, reproject_row and valid_row, are in kernel.h: records.c
+ * inlines them too).
  */
 #include "kernel.h"
 
@@ -32,15 +33,18 @@ ROW_LOOPS static void finish_chunk(const double *restrict P0, const double *rest
         h2[i] = h[2];
         h3[i] = h[3];
     }
-    /* Stage 2: reprojection error and cheirality (Triangulation.reprojection_error, in_front). */
-    for (int i = 0; i < n; ++i)
-        code[i] |= reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0[2 * i],
-                                 x0[2 * i + 1], x1[2 * i], x1[2 * i + 1], &e[i])
-                   << 2;
+    /* Stage 2: reprojection error, cheirality (bit 2) and the validity tests (bit 3). */
+    for (int i = 0; i < n; ++i) {
+        double d0, d1;
+        int64_t front = reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], x0[2 * i],
+                                      x0[2 * i + 1], x1[2 * i], x1[2 * i + 1], &e[i], &d0, &d1);
+        int64_t determined = valid_row(facts, h0[i], h1[i], h2[i], h3[i], d0, d1);
+        code[i] |= (int)((front << 2) | (determined << 3));
+    }
     /* Stage 3: the outputs, NaN where invalid (rows are rarely invalid: a branch is cheap). */
     for (int i = 0; i < n; ++i) {
         int c = code[i];
-        int good = c & 1, is_valid = (c >> 1) & 1;
+        int good = c & 1, is_valid = (c >> 1) & (c >> 3) & 1;
         valid[i] = (uint8_t)is_valid;
         in_front[i] = (uint8_t)(is_valid & (c >> 2));
         if (good) {
@@ -107,7 +111,7 @@ PyObject *py_finish(PyObject *self, PyObject *args)
     PyObject *result = NULL;
     Py_ssize_t n = ok.len;
     if (check_len(&P0, 12, 8, "P0") && check_len(&P1, 12, 8, "P1") &&
-        check_len(&facts, 4, 8, "facts") && check_len(&x0, 2 * n, 8, "x0") &&
+        check_len(&facts, FACTS, 8, "facts") && check_len(&x0, 2 * n, 8, "x0") &&
         check_len(&x1, 2 * n, 8, "x1") && check_len(&X, 4 * n, 8, "X") &&
         check_len(&unit, 4 * n, 8, "unit") && check_len(&valid, n, 1, "valid") &&
         check_len(&points, 3 * n, 8, "points") && check_len(&error, n, 8, "error") &&

@@ -94,13 +94,23 @@ ALWAYS_INLINE int64_t unit_row(double x, double y, double z, double w, double h[
 }
 
 /*
+ * facts (CameraFacts.packed of two cameras): sign of det M of each camera, |P row 3| of each,
+ * then the constants of the validity tests (_validity.kernel_facts): the squared depth floors
+ * and rounding floors of each camera, the baseline's line matrix (4x4, row-major) and its
+ * squared tolerance.
+ */
+enum { FACT_DEPTH = 4, FACT_ROUND = 6, FACT_LINE = 8, FACT_TOL = 24, FACTS = 25 };
+
+/*
  * One row of the second stage (Triangulation.reprojection_error, in_front) for the unit row
- * X0..X3 and the pixels p0, p1: the reprojection error into *e; returns whether the point is
- * in front of both cameras (facts as for finish()).
+ * X0..X3 and the pixels p0, p1: the reprojection error into *e and the depths p3 . X of both
+ * cameras into *d0, *d1; returns whether the point is in front of both cameras (facts as for
+ * finish()).
  */
 ALWAYS_INLINE int64_t reproject_row(const double *P0, const double *P1, const double *facts,
                                     double X0, double X1, double X2, double X3, double pu0,
-                                    double pv0, double pu1, double pv1, double *e)
+                                    double pv0, double pu1, double pv1, double *e, double *d0,
+                                    double *d1)
 {
     double a0 = ((P0[0] * X0 + P0[1] * X1) + P0[2] * X2) + P0[3] * X3;
     double a1 = ((P0[4] * X0 + P0[5] * X1) + P0[6] * X2) + P0[7] * X3;
@@ -112,7 +122,31 @@ ALWAYS_INLINE int64_t reproject_row(const double *P0, const double *P1, const do
     double du1 = b0 / b2 - pu1, dv1 = b1 / b2 - pv1;
     double sq0 = du0 * du0 + dv0 * dv0, sq1 = du1 * du1 + dv1 * dv1;
     *e = sqrt((sq0 + sq1) / 2.0);
+    *d0 = a2;
+    *d1 = b2;
     return ((facts[0] * a2) * X3 > 1e-12 * facts[2]) & ((facts[1] * b2) * X3 > 1e-12 * facts[3]);
+}
+
+/*
+ * The validity tests of _validity._exact for the unit row X0..X3 with depths d0, d1: whether
+ * the point lies off the line through the two centres (gg > tol2 (gg + hh)) and off both
+ * principal planes (d^2 > floor2 |T X|^2 + round2, |T X|^2 = gg + hh).
+ */
+ALWAYS_INLINE int64_t valid_row(const double *facts, double X0, double X1, double X2, double X3,
+                                double d0, double d1)
+{
+    const double *W = facts + FACT_LINE;
+    double g0 = ((W[0] * X0 + W[1] * X1) + W[2] * X2) + W[3] * X3;
+    double g1 = ((W[4] * X0 + W[5] * X1) + W[6] * X2) + W[7] * X3;
+    double a0 = ((W[8] * X0 + W[9] * X1) + W[10] * X2) + W[11] * X3;
+    double a1 = ((W[12] * X0 + W[13] * X1) + W[14] * X2) + W[15] * X3;
+    double gg = g0 * g0 + g1 * g1;
+    double hh = a0 * a0 + a1 * a1;
+    double tt = gg + hh;
+    int64_t line = gg > facts[FACT_TOL] * tt;
+    int64_t off0 = d0 * d0 > facts[FACT_DEPTH] * tt + facts[FACT_ROUND];
+    int64_t off1 = d1 * d1 > facts[FACT_DEPTH + 1] * tt + facts[FACT_ROUND + 1];
+    return line & off0 & off1;
 }
 
 /* ---- polynomial.c ----------------------------------------------------------------------- */

@@ -50,7 +50,9 @@ static PyMethodDef methods[] = {
      "1 unusable (X NaN), 2 to be solved by the numpy root set."},
     {"finish", py_finish, METH_VARARGS,
      "finish(P0, P1, facts, x0, x1, X, ok, unit, valid, points, error, in_front[, threads]):\n"
-     "derived fields of a two-view result; facts = (sign det M0, sign det M1, |P0 row 3|, |P1 row 3|)."},
+     "derived fields of a two-view result, its validity tests included; facts: the 25 values of\n"
+     "CameraFacts.packed (sign det M, |P row 3|, the depth and rounding floors, the baseline's line\n"
+     "matrix and its squared tolerance; see kernel.h)."},
     {"normalising", py_normalising, METH_VARARGS,
      "normalising(u, v, sample) -> (k, cu, cv): _polynomial._normalising of two float64\n"
      "vectors (any stride)."},

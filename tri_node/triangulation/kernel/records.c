@@ -11,8 +11,9 @@
  * and its error), without the outputs it does not (unit vectors, validity flags) and without
  * finish_chunk's per-row branch, every row with ok set. Writes x, y, z and the error as float32
  * into rec (4 floats a row) and the float64 error into error. Returns m, or the first row that
- * is not valid, not in front of both cameras or without a finite error (rec and error are then
- * partly written). Pixels and X are by columns, as polynomial_chunk reads and writes them.
+ * is not valid (the validity tests included), not in front of both cameras or without a finite
+ * error (rec and error are then partly written). Pixels and X are by columns, as
+ * polynomial_chunk reads and writes them.
  */
 ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const double *restrict P1,
                                           const double *restrict facts,
@@ -32,12 +33,12 @@ ROW_LOOPS static int finish_records_chunk(const double *restrict P0, const doubl
         h2[i] = h[2];
         h3[i] = h[3];
     }
-    /* Stage 2: reprojection error and cheirality (finish_chunk's stage 2). */
+    /* Stage 2: reprojection error, cheirality and validity (finish_chunk's stage 2). */
     for (int i = 0; i < m; ++i) {
-        double e;
-        int64_t front = reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], cu0[i],
-                                      cv0[i], cu1[i], cv1[i], &e);
-        okay[i] &= front & FINITE(e);
+        double e, d0, d1;
+        int64_t front = reproject_row(P0, P1, facts, h0[i], h1[i], h2[i], h3[i], cu0[i], cv0[i],
+                                      cu1[i], cv1[i], &e, &d0, &d1);
+        okay[i] &= front & valid_row(facts, h0[i], h1[i], h2[i], h3[i], d0, d1) & FINITE(e);
         error[i] = e;
         rec[4 * i + 3] = (float)e;
     }
@@ -329,7 +330,7 @@ int records_arguments(PyObject *args, Py_buffer b[RECORDS_BUFFERS], records_args
     }
     Py_ssize_t n = b[6].shape[0];
     if (b[0].len != 72 || b[1].len != 24 || b[2].len != 24 || b[3].len != 96 || b[4].len != 96 ||
-        b[5].len != 32 || b[7].shape[0] != n || b[9].len != 8 * n || n == 0 ||
+        b[5].len != 8 * FACTS || b[7].shape[0] != n || b[9].len != 8 * n || n == 0 ||
         b[8].len % n != 0 || b[8].len / n < 16) {
         PyErr_SetString(PyExc_ValueError, "records: buffers of the wrong size");
         goto fail;
