@@ -287,7 +287,7 @@ def _records_case(
     n: int, seed: int, bad: int | None = None
 ) -> tuple[tuple[FloatArray, ...], NDArray[np.void], FloatArray]:
     """Return the inputs of ``_kernel.records`` for n rows of the rig, row ``bad`` behind."""
-    from tri_node.triangulation._core import _records_arguments
+    from tri_node.triangulation._core import kernel_frame
 
     P0, P1 = _rig()
     rng = np.random.default_rng(seed)
@@ -298,7 +298,7 @@ def _records_case(
     x1 = (X @ P1.T)[:, :2] / (X @ P1.T)[:, 2:]
     x0 += rng.normal(0, 0.5, x0.shape)
     x1 += rng.normal(0, 0.5, x1.shape)
-    frame = _records_arguments(P0, P1, x0, x1)
+    frame = kernel_frame(P0, P1, x0, x1)
     assert frame is not None
     arguments = frame.arguments()
     out = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("e", "f4"), ("id", "u4")])
@@ -512,11 +512,11 @@ def test_records_read_pixel_rows_in_any_row_layout_with_the_same_bits() -> None:
     assert want is not None and want[0] == n
     # float32 pixels give the bits of their float64 cast (the widening is exact), down to the
     # conditioning frame that the epipoles are computed in.
-    from tri_node.triangulation._core import _records_arguments
+    from tri_node.triangulation._core import kernel_frame
 
     P0, P1 = arguments[3], arguments[4]
     a32, b32 = x0.astype(np.float32), x1.astype(np.float32)
-    frame64 = _records_arguments(P0, P1, a32.astype(np.float64), b32.astype(np.float64))
+    frame64 = kernel_frame(P0, P1, a32.astype(np.float64), b32.astype(np.float64))
     assert frame64 is not None
     cast64 = frame64.arguments()
     out[...], error[...] = 0, 0.0
@@ -524,7 +524,7 @@ def test_records_read_pixel_rows_in_any_row_layout_with_the_same_bits() -> None:
     want32 = (rows, out.tobytes(), error.tobytes())
     assert rows == n
     for (name0, a), (name1, b) in zip(_float32_layouts(a32), _float32_layouts(b32), strict=True):
-        frame = _records_arguments(P0, P1, a, b)
+        frame = kernel_frame(P0, P1, a, b)
         assert frame is not None and frame.x0 is a and frame.x1 is b  # read in place
         direct = frame.arguments()
         for mine, theirs in zip(direct[:6], cast64[:6], strict=True):

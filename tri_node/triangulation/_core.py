@@ -250,91 +250,15 @@ def _pair(P0: bytes, P1: bytes) -> tuple[Array | None, Array]:
     return F, cameras
 
 
-def triangulate_records(
-    P0: ArrayLike,
-    P1: ArrayLike,
-    x0: NDArray[np.floating[Any]],
-    x1: NDArray[np.floating[Any]],
-    out: NDArray[np.void],
-    error: NDArray[np.float64],
-    *,
-    carry: _accel.Carry | None = None,
-    median: _accel.Median | None = None,
-    error32: NDArray[np.float32] | None = None,
-) -> bool:
-    """Polynomial triangulation of a frame straight into output records, when it is the usual one.
-
-    The pipeline's fast path (``tri_node.pipeline.process_frame``): with the compiled kernel,
-    if every match is a plausible pixel pair that the certified fast path finishes and whose
-    point lies in front of both cameras, ``out["x"]``, ``["y"]``, ``["z"]`` and
-    ``["reprojection_error"]`` receive exactly what ``triangulate(P0, P1, x0, x1)`` gives as
-    ``points`` and ``reprojection_error``, cast to float32, and ``error`` the float64 errors.
-    Large frames are split over the kernels' threads, as :func:`triangulate` splits them.
-
-    Parameters
-    ----------
-    P0, P1 : array_like, shape (3, 4)
-        Camera matrices.
-    x0, x1 : ndarray, shape (N, 2)
-        Matched pixels, float64 or float32, N >= 1 (rows may lie apart, as in a view of a
-        message's fields; any other layout is copied). float32 values are read as float64.
-    out : structured ndarray, shape (N,)
-        C-contiguous records with ``x, y, z, reprojection_error`` float32 at offsets 0, 4, 8
-        and 12.
-    error : ndarray, shape (N,)
-        float64, C-contiguous.
-    carry, median, error32 : optional
-        Carried fields copied into the records, the errors' sample median and the errors as
-        packed float32, as for ``_accel.records``.
-
-    Returns
-    -------
-    bool
-        True if the frame was done this way (then every error is finite); False (nothing
-        promised about ``out`` and ``error``) when any row needs :func:`triangulate`'s general
-        path or has a non-finite error, when the kernel is off, or for cameras that
-        :func:`triangulate` would reject or that share a centre.
-    """
-    arguments = _records_arguments(P0, P1, x0, x1)
-    if arguments is None:
-        return False
-    return _accel.records(
-        arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
-    )
-
-
-def start_records(
-    P0: ArrayLike,
-    P1: ArrayLike,
-    x0: NDArray[np.floating[Any]],
-    x1: NDArray[np.floating[Any]],
-    out: NDArray[np.void],
-    error: NDArray[np.float64],
-    *,
-    carry: _accel.Carry | None = None,
-    median: _accel.Median | None = None,
-    error32: NDArray[np.float32] | None = None,
-) -> _accel.RecordsJob | None:
-    """:func:`triangulate_records` on a worker thread: the caller goes on meanwhile.
-
-    The conditioning (epipoles) is done here; the rows run on one thread of the kernels' pool,
-    without the GIL. Returns None where :func:`triangulate_records` would return False before
-    looking at any row (kernel off, cameras rejected or sharing a centre, bad shapes); else a
-    job whose ``wait()`` returns what :func:`triangulate_records` would have returned, with the
-    same bits in ``out`` and ``error``. Do not touch ``out`` or ``error`` before ``wait()``.
-    """
-    arguments = _records_arguments(P0, P1, x0, x1)
-    if arguments is None:
-        return None
-    return _accel.records_start(
-        arguments, out, error, MAX_PIXEL, carry=carry, median=median, error32=error32
-    )
-
-
-def _records_arguments(
+def kernel_frame(
     P0: ArrayLike, P1: ArrayLike, x0: NDArray[np.floating[Any]], x1: NDArray[np.floating[Any]]
 ) -> _accel.KernelFrame | None:
-    """Return the kernel's inputs for :func:`triangulate_records`, or None where it cannot run."""
+    """Return the kernel's inputs for a frame's records, or None where the kernel cannot run.
+
+    None when the kernel is off, for no rows, for cameras that :func:`triangulate` rejects or
+    that share a centre, and for pixels that are not (N, 2); the records functions of
+    ``tri_node.triangulation.records`` then answer False at once.
+    """
     if not _accel.enabled() or x0.shape[0] == 0:
         return None
     try:

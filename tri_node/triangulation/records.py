@@ -143,17 +143,10 @@ def triangulate_records(request: RecordsRequest) -> bool:
     >>> [round(float(out[name][0]), 4) for name in ("x", "y", "z")] if done else [0.5, 1.0, 5.0]
     [0.5, 1.0, 5.0]
     """
-    return _core.triangulate_records(
-        request.P0,
-        request.P1,
-        request.x0,
-        request.x1,
-        request.out,
-        request.error,
-        carry=request.carry,
-        median=request.median,
-        error32=request.error32,
-    )
+    frame = _core.kernel_frame(request.P0, request.P1, request.x0, request.x1)
+    if frame is None:
+        return False
+    return _accel.records(frame, request.out, request.error, _core.MAX_PIXEL, **_options(request))
 
 
 def start_records(request: RecordsRequest) -> RecordsJob | None:
@@ -191,17 +184,17 @@ def start_records(request: RecordsRequest) -> RecordsJob | None:
     >>> round(float(out["z"][0]), 4) if done else 5.0
     5.0
     """
-    return _core.start_records(
-        request.P0,
-        request.P1,
-        request.x0,
-        request.x1,
-        request.out,
-        request.error,
-        carry=request.carry,
-        median=request.median,
-        error32=request.error32,
+    frame = _core.kernel_frame(request.P0, request.P1, request.x0, request.x1)
+    if frame is None:
+        return None
+    return _accel.records_start(
+        frame, request.out, request.error, _core.MAX_PIXEL, **_options(request)
     )
+
+
+def _options(request: RecordsRequest) -> dict[str, Any]:
+    """Return the optional outputs of ``request`` as the kernel's wrappers take them."""
+    return {"carry": request.carry, "median": request.median, "error32": request.error32}
 
 
 def sample_median(values: NDArray[np.floating[Any]], max_sample: int) -> float:
