@@ -2,9 +2,9 @@
 
 * A truncated or corrupt MCAP file makes ``tri_node replay`` fail with a clear message and
   status 1, leaving no output and no temporary directory (cut at twenty points, scrambled at
-  eight, and once through the real command line, checked for a traceback). A corruption that
-  still decodes (the bags carry no CRC, see the report) must give either that failure or a
-  complete, readable output.
+  eight, and once through the real command line, checked for a traceback): the bundled bags
+  carry every MCAP CRC, so no damage reads as good data (test_bag_integrity.py samples every
+  record kind).
 * SIGINT during a replay leaves either a valid bag or nothing, never a corrupt file or a
   half-written temporary directory (at the start and half-way).
 * The node exits with status 0 and no traceback on SIGINT and on SIGTERM while it is busy with
@@ -86,7 +86,7 @@ def test_a_truncated_bag_fails_cleanly(
 
 
 @pytest.mark.parametrize("where", [0.0, 0.1, 0.25, 0.4, 0.55, 0.7, 0.85, 0.97])
-def test_a_scrambled_bag_fails_cleanly_or_replays_completely(
+def test_a_scrambled_bag_fails_cleanly(
     where: float, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bag = copy_bag(SMALL, tmp_path / "in")
@@ -95,13 +95,9 @@ def test_a_scrambled_bag_fails_cleanly_or_replays_completely(
     data[start : start + 512] = np.random.default_rng(7).integers(0, 256, 512, np.uint8).tobytes()
     storage(bag).write_bytes(bytes(data))
     status, err = run_replay(bag, tmp_path / "out", capsys)
-    assert status in (0, 1)
-    if status == 1:
-        assert err.startswith("tri_node replay: error: ")
-        assert leftovers(tmp_path, "in") == []
-    else:
-        assert leftovers(tmp_path, "in") == ["out"]
-        assert assert_readable(tmp_path / "out") >= 1
+    assert status == 1
+    assert err.startswith("tri_node replay: error: ") and err.count("\n") == 1
+    assert leftovers(tmp_path, "in") == []
 
 
 def test_the_command_line_reports_a_corrupt_bag_without_a_traceback(tmp_path: Path) -> None:

@@ -35,7 +35,10 @@ from tri_node.bag.mcap_format import (
     OP_CHUNK_INDEX,
     OP_DATA_END,
     OP_FOOTER,
+    OP_HEADER,
     OP_MESSAGE,
+    OP_METADATA,
+    OP_METADATA_INDEX,
     RECORD,
     TAIL,
     U32,
@@ -43,13 +46,9 @@ from tri_node.bag.mcap_format import (
     crc32_combine,
 )
 
-__all__ = ["McapFile", "summary_crc_problem"]
+__all__ = ["McapFile"]
 
 _BY_TIME = itemgetter(0)
-
-
-class _CrcError(ReaderError):
-    """A record's bytes do not give the CRC the file stores for them."""
 
 
 @dataclass(frozen=True)
@@ -84,13 +83,12 @@ class McapFile:
         self._chunks: tuple[_ChunkEntry, ...] = ()
         self._data_end = 0  # offset of the summary (or of the footer if there is none)
         self._data_crc: int | None = None  # DataEnd's CRC (0: none written; None: not found)
+        self._metadata: dict[str, tuple[int, int]] = {}  # name -> offset, length (the last)
+        self.library = ""
         self._opened = False
 
     def _fail(self, what: str) -> ReaderError:
         return ReaderError(f"{self.path.name}: {what}; the file is corrupt")
-
-    def _fail_crc(self, what: str) -> ReaderError:
-        return _CrcError(f"{self.path.name}: {what}; the file is corrupt")
 
     def open(self) -> None:
         """Read the footer and the summary, and check the summary CRC."""
@@ -117,6 +115,8 @@ class McapFile:
                 )
             f.seek(first)
             covered = f.read(footer + FOOTER.size - 4 - first)
+            f.seek(len(MAGIC))
+            header = f.read(RECORD.size + 1024)  # profile and library: a few bytes
             # The DataEnd record ends the data section: its CRC says whether to compute one.
             self._data_crc = None
             if first - DATA_END.size >= len(MAGIC):
@@ -127,13 +127,15 @@ class McapFile:
         if stored:
             computed = zlib.crc32(covered)
             if computed != stored:
-                raise self._fail_crc(
+                raise self._fail(
                     f"the summary section (bytes {first} to {footer + FOOTER.size}) "
                     f"fails its CRC check (the footer says {stored:#010x}, the bytes give "
                     f"{computed:#010x})"
                 )
         summary = covered[: (offsets_start or footer) - first] if summary_start else b""
+        self._metadata = {}
         self._chunks = tuple(sorted(self._chunk_index(summary), key=lambda c: c.offset))
+        self.library = _library(header)
         self._data_end = first
         self._opened = True
 
@@ -154,6 +156,12 @@ class McapFile:
                         raise struct.error("bad message index offsets")
                     channels = frozenset(c for c, _ in struct.iter_unpack("<HQ", offsets))
                     yield _ChunkEntry(offset, start, end, channels)
+                elif opcode == OP_METADATA_INDEX:
+                    offset, size, name_size = struct.unpack_from("<QQI", summary, body)
+                    name = summary[body + 20 : body + 20 + name_size]
+                    if len(name) != name_size or body + 20 + name_size > position:
+                        raise struct.error("bad metadata index name")
+                    self._metadata[name.decode(errors="replace")] = (offset, size)
         except struct.error as err:
             raise self._fail(f"its summary section is malformed ({err})") from None
 
@@ -184,6 +192,23 @@ class McapFile:
                 yield from self._indexed(f, wanted)
             else:
                 yield from self._unindexed(f, wanted)
+
+    def verify(self) -> None:
+        """Read the data section once and check its records and every CRC written in it.
+
+        What :meth:`messages` checks, without keeping a message: the reader calls it to say
+        which file and record are damaged when a bag cannot be opened.
+
+        Raises
+        ------
+        ReaderError
+            As :meth:`messages`.
+        """
+        if not self._opened:
+            raise ReaderError(f"{self.path.name} is not open")
+        with self.path.open("rb") as f:
+            for _ in self._records(f, frozenset(), bool(self._chunks)):
+                pass
 
     def _records(
         self, f: BufferedReader, wanted: frozenset[int], indexed: bool
@@ -231,7 +256,7 @@ class McapFile:
             if opcode == OP_DATA_END:
                 (stored,) = U32.unpack_from(body) if length >= 4 else (0,)
                 if check and stored and stored != crc:
-                    raise self._fail_crc(
+                    raise self._fail(
                         f"the data section (bytes 0 to {position}) fails its CRC check (DataEnd "
                         f"says {stored:#010x}, the bytes give {crc:#010x})"
                     )
@@ -249,6 +274,57 @@ class McapFile:
                 if opcode == OP_MESSAGE and not indexed:
                     yield position, self._parse(head + bytes(body), wanted, position)
             position = after
+        raise self._fail(f"its data section (bytes 0 to {end}) does not end with a DataEnd record")
+
+    def metadata(self, name: str) -> tuple[int, dict[str, str]] | None:
+        """Return the offset and the key-value map of the file's last Metadata record ``name``.
+
+        Found through the summary's metadata index (None when the file has none or no record
+        of that name). The record lies in the data section, whose CRC :meth:`messages` checks
+        at its end; its fields are read here as they stand.
+
+        Parameters
+        ----------
+        name : str
+            The record's name (rosbag2 writes ``rosbag2``).
+
+        Returns
+        -------
+        tuple of (int, dict of str to str) or None
+            The record's offset (bytes) and its metadata.
+
+        Raises
+        ------
+        ReaderError
+            If the record is not where the index says, or is malformed.
+        """
+        if not self._opened:
+            raise ReaderError(f"{self.path.name} is not open")
+        if name not in self._metadata:
+            return None
+        offset, length = self._metadata[name]
+        if not len(MAGIC) <= offset <= self._data_end - length or length < RECORD.size:
+            raise self._fail(f"its metadata index puts {name!r} outside the data section")
+        with self.path.open("rb") as f:
+            f.seek(offset)
+            record = f.read(length)
+        try:
+            opcode, size = RECORD.unpack_from(record)
+            body = record[RECORD.size :]
+            (name_size,) = U32.unpack_from(body)
+            (map_size,) = U32.unpack_from(body, 4 + name_size)
+            if opcode != OP_METADATA or size != len(body) or 8 + name_size + map_size != size:
+                raise ValueError("its lengths do not match the index")
+            if body[4 : 4 + name_size] != name.encode():
+                raise ValueError("its name does not match the index")
+            items = list(_strings(body, 8 + name_size))
+        except (struct.error, ValueError) as err:  # UnicodeDecodeError is a ValueError
+            raise self._fail(
+                f"the Metadata record {name!r} at byte {offset} is malformed ({err})"
+            ) from None
+        if len(items) % 2:
+            raise self._fail(f"the Metadata record {name!r} at byte {offset} is malformed")
+        return offset, dict(zip(items[::2], items[1::2], strict=True))
 
     def _indexed(
         self, f: BufferedReader, wanted: frozenset[int]
@@ -356,7 +432,7 @@ class McapFile:
             if checked is None:
                 checked = zlib.crc32(raw)
             if checked != stored:
-                raise self._fail_crc(
+                raise self._fail(
                     f"the chunk at byte {position} (log times {start} to {end} ns) fails its CRC "
                     f"check (the chunk says {stored:#010x}, its records give {checked:#010x})"
                 )
@@ -390,26 +466,26 @@ class McapFile:
         return out
 
 
-def summary_crc_problem(path: Path) -> str | None:
-    """Return why ``path``'s summary fails its CRC check, or None if it does not.
+def _strings(data: bytes, at: int) -> Iterator[str]:
+    """Yield the MCAP strings (``uint32`` length, then UTF-8) from ``at`` to the end of ``data``."""
+    while at < len(data):
+        (size,) = U32.unpack_from(data, at)
+        text = data[at + 4 : at + 4 + size]
+        if len(text) != size:
+            raise ValueError("a string runs past the record")
+        yield text.decode()
+        at += 4 + size
 
-    For a better message when a bag does not open: None too when the file cannot be read or
-    has no footer to check.
 
-    Parameters
-    ----------
-    path : Path
-        An MCAP file.
-
-    Returns
-    -------
-    str or None
-        The one-line message :meth:`McapFile.open` raises for the mismatch.
-    """
+def _library(header: bytes) -> str:
+    """Return the ``library`` of a Header record's bytes (empty if they are not one)."""
     try:
-        McapFile(path).open()
-    except _CrcError as err:
-        return str(err)
-    except (ReaderError, OSError):
-        return None
-    return None
+        opcode, length = RECORD.unpack_from(header)
+        (profile,) = U32.unpack_from(header, RECORD.size)
+        at = RECORD.size + 4 + profile
+        (size,) = U32.unpack_from(header, at)
+        if opcode != OP_HEADER or 8 + profile + size != length or at + 4 + size > len(header):
+            return ""
+        return header[at + 4 : at + 4 + size].decode()
+    except (struct.error, UnicodeDecodeError):
+        return ""

@@ -7,6 +7,9 @@ as they were recorded (divided by ``--rate``). Topic names are published relativ
 player's namespace (the leading slash of a recorded name is dropped), so ``--ros-args -r
 __ns:=/stereo`` moves them all.
 
+The whole bag is read once, every CRC and message count checked, before anything is
+published: a bag that fails a check fails with one line and publishes nothing.
+
 Before the first message the player waits, up to ``--wait`` seconds, until every topic it
 publishes has a subscriber: DDS discovery takes a moment, and messages published before it
 completes are lost.
@@ -278,7 +281,8 @@ class BagPlayer:
     Raises
     ------
     tri_node.bag.BagError
-        If the bag cannot be read or lacks a requested topic.
+        If the bag cannot be read, fails a check (it is read through once, every CRC
+        checked, before a publisher is created) or lacks a requested topic.
     ValueError
         For a negative rate, a ``clock_hz`` that is not > 0, or a message type that is not
         installed.
@@ -309,6 +313,7 @@ class BagPlayer:
         self._rate = float(rate)
         wanted = None if topics is None else [normalize_topic(t) for t in topics]
         with BagReader(self._bag, require=wanted or ()) as reader:
+            reader.verify()  # a damaged bag fails here, before anything is published
             infos = reader.topics
             start_ns = reader.start_time
         self._topics = list(infos) if wanted is None else wanted

@@ -9,6 +9,7 @@ one pass over the file that reading the messages takes.
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, fields
@@ -30,7 +31,7 @@ from rosbags.rosbag2.reader import DirectoryReader
 from rosbags.rosbag2.storage_mcap import McapReader
 
 from tri_node.bag.errors import ReaderError
-from tri_node.bag.mcap_reader import McapFile, summary_crc_problem
+from tri_node.bag.mcap_reader import McapFile
 from tri_node.bag.messages import typestore, with_header
 
 # --------------------------------------------------------------------------------------------
@@ -218,10 +219,6 @@ def normalize_topic(name: str) -> str:
     return name.lstrip("/")
 
 
-#: What rosbags and the libraries under it raise for a bag that cannot be opened.
-_OPEN_ERRORS = (RosbagsReaderError, OSError, KeyError, TypeError, ValueError, AssertionError)
-
-
 class BagReader:
     """Read a rosbag2 directory; every failure is a :class:`ReaderError`.
 
@@ -283,21 +280,34 @@ class BagReader:
                 f"bag {self.path} has no metadata.yaml; it is not a complete rosbag2 bag (was "
                 "the recording interrupted?)"
             )
+        # Each MCAP file's magic, footer and summary (its CRC) are checked before rosbags
+        # parses them: a damaged summary is never parsed.
+        checked: dict[Path, McapFile] = {}
+        try:
+            for file_path in sorted(self.path.glob("*.mcap")):
+                file = McapFile(file_path)
+                file.open()
+                checked[file_path.resolve()] = file
+        except (ReaderError, OSError) as err:
+            raise ReaderError(f"cannot open bag {self.path}: {_describe(err)}") from err
         try:
             reader = Reader(self.path)
             reader.open()
-        except _OPEN_ERRORS as err:
-            # A file whose footer or summary fails its CRC check says so more precisely.
-            problems = map(summary_crc_problem, sorted(self.path.glob("*.mcap")))
-            crc = next((p for p in problems if p is not None), None)
-            if crc is not None:
-                raise ReaderError(f"cannot open bag {self.path}: {crc}") from err
+        except Exception as err:  # rosbags raises assorted errors (KeyError, struct.error...)
+            for file in checked.values():  # a damaged record says so more precisely
+                try:
+                    file.verify()
+                except ReaderError as damage:
+                    raise ReaderError(f"cannot open bag {self.path}: {damage}") from err
             raise ReaderError(
-                f"cannot open bag {self.path}: {_describe(err)} (the bag is incomplete or corrupt)"
+                f"cannot open bag {self.path}: {_describe(err)} (metadata.yaml or a storage "
+                "file is incomplete or corrupt)"
             ) from err
         self._reader = reader
         try:
-            self._files = _mcap_files(reader)
+            self._files = _mcap_files(reader, checked)
+            _check_metadata(self.path, self._files)
+            _check_topics(reader.connections, self._files)
         except (ReaderError, OSError) as err:
             self.close()
             raise ReaderError(f"cannot open bag {self.path}: {_describe(err)}") from err
@@ -362,6 +372,25 @@ class BagReader:
         """Log-time span of the messages (nanoseconds)."""
         return int(self._open_reader.duration) if self.message_count else 0
 
+    def verify(self) -> int:
+        """Read every message once, as :meth:`messages` does, and return how many there are.
+
+        Every CRC the storage files carry and every topic's message count are checked; nothing
+        is decoded. A player calls it before it publishes anything, so that a bag
+        that fails a check publishes nothing.
+
+        Returns
+        -------
+        int
+            The number of messages in the bag.
+
+        Raises
+        ------
+        ReaderError
+            As :meth:`messages`.
+        """
+        return sum(1 for _ in self.messages())
+
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
         """Iterate over the messages in log-time order.
 
@@ -424,17 +453,7 @@ class BagReader:
             # rosbags' match of a file's channels to the topics of metadata.yaml.
             by_channel: dict[int, Connection] = {}
             for channel in storage.connections:
-                conn = next(
-                    (
-                        c
-                        for c in connections
-                        if c.topic == channel.topic
-                        and c.msgtype == channel.msgtype
-                        and c.ext == channel.ext
-                        and (not channel.digest or not c.digest or c.digest == channel.digest)
-                    ),
-                    None,
-                )
+                conn = next((c for c in connections if _same_topic(c, channel)), None)
                 if conn is not None:
                     by_channel[channel.id] = conn
             if not by_channel:
@@ -446,8 +465,12 @@ class BagReader:
                 raise ReaderError(f"bag {self.path}: {err}") from err
 
 
-def _mcap_files(reader: Reader) -> list[tuple[McapReader, McapFile]] | None:
+def _mcap_files(
+    reader: Reader, opened: dict[Path, McapFile]
+) -> list[tuple[McapReader, McapFile]] | None:
     """Open the MCAP files of a bag that rosbags opened; None where rosbags must read.
+
+    ``opened``: files opened already, by resolved path (the bag's own ``*.mcap``).
 
     rosbags reads sqlite3 storage and messages compressed one by one (``compression_mode:
     message``); a file-compressed bag's storage files are the ones rosbags decompressed.
@@ -460,14 +483,92 @@ def _mcap_files(reader: Reader) -> list[tuple[McapReader, McapFile]] | None:
         return None
     files = []
     for storage in storages:
-        file = McapFile(Path(str(storage.path)))
-        file.open()
+        path = Path(str(storage.path))
+        file = opened.get(path.resolve())
+        if file is None:  # a file rosbags decompressed
+            file = McapFile(path)
+            file.open()
         files.append((storage, file))
     return files
 
 
+def _same_topic(conn: Connection, channel: Connection) -> bool:
+    """Return whether a storage file's channel is a topic of ``metadata.yaml`` (rosbags' match)."""
+    return (
+        conn.topic == channel.topic
+        and conn.msgtype == channel.msgtype
+        and conn.ext == channel.ext
+        and (not channel.digest or not conn.digest or conn.digest == channel.digest)
+    )
+
+
+def _check_topics(
+    connections: list[Connection], files: list[tuple[McapReader, McapFile]] | None
+) -> None:
+    """Check that each topic of ``metadata.yaml`` with messages is a channel of the storage.
+
+    A topic whose name, type, type hash or QoS in ``metadata.yaml`` matches no channel of the
+    MCAP files would read as a topic without messages; the count check of
+    :meth:`BagReader.messages` finds it only when that topic is read.
+    """
+    if files is None:
+        return
+    channels = [channel for storage, _ in files for channel in storage.connections]
+    for conn in connections:
+        if conn.msgcount and not any(_same_topic(conn, channel) for channel in channels):
+            raise ReaderError(
+                f"metadata.yaml lists {conn.msgcount} message(s) on {conn.topic} "
+                f"({conn.msgtype}), but no storage file has that topic with that type, type "
+                "hash and QoS"
+            )
+
+
+#: The ``library`` of the MCAP files tri_node writes (:data:`tri_node.bag.mcap_format.LIBRARY`).
+_TRI_NODE_LIBRARY = "tri_node "
+
+
+def _check_metadata(path: Path, files: list[tuple[McapReader, McapFile]] | None) -> None:
+    """Check ``metadata.yaml`` against the metadata that a bag tri_node wrote keeps inside.
+
+    :class:`tri_node.bag.BagWriter` writes ``metadata.yaml`` from the very metadata it puts in
+    its MCAP file's last ``rosbag2`` Metadata record (inside the data section, which its CRC
+    covers): so ``metadata.yaml``, which no CRC covers, must be that text under
+    ``rosbag2_bagfile_information:``. Only for a bag of one MCAP file whose header names
+    tri_node as its writer; rosbag2's own bags are not compared.
+    """
+    if files is None or len(files) != 1 or not files[0][1].library.startswith(_TRI_NODE_LIBRARY):
+        return
+    file = files[0][1]
+    found = file.metadata("rosbag2")
+    if found is None or "serialized_metadata" not in found[1]:
+        return
+    offset, record = found
+    inner = record["serialized_metadata"].split("\n")
+    expected = ["rosbag2_bagfile_information:", *(f"  {line}" for line in inner)]
+    text = (path / "metadata.yaml").read_bytes().decode(errors="replace")
+    lines = text.replace("\r\n", "\n").removesuffix("\n").split("\n")
+    if lines == expected:
+        return
+    line = next(
+        (k for k, (a, b) in enumerate(zip(lines, expected, strict=False)) if a != b),
+        min(len(lines), len(expected)),
+    )
+    ours = repr(lines[line]) if line < len(lines) else "the end of the file"
+    theirs = repr(expected[line]) if line < len(expected) else "the end of the record"
+    raise ReaderError(
+        f"metadata.yaml differs from the metadata stored in {file.path.name} (the rosbag2 "
+        f"Metadata record at byte {offset}) at line {line + 1}: {ours} against {theirs}; one of "
+        "them is corrupt (or metadata.yaml was edited)"
+    )
+
+
 def _describe(err: BaseException) -> str:
+    """One line saying what ``err`` is (a YAML parser's several lines: the first and where)."""
     text = str(err).strip() or type(err).__name__
+    if "\n" in text:
+        first, *rest = text.split("\n")
+        where = re.search(r"line \d+, column \d+", " ".join(rest))
+        text = first.strip() + (f" (at {where.group()})" if where else "")
     if isinstance(err, (RosbagsReaderError, ReaderError)):
         return text
     return f"{type(err).__name__}: {text}"
