@@ -1,4 +1,7 @@
-"""Brute-force two-view correction, independent of the core's formulas (test helper).
+"""Brute-force two-view correction and V-view minimum, independent of the core's formulas.
+
+Test helper. The V-view search (:func:`multiview_minimum`) is described in its own section at
+the end of the module; what follows describes the two-view correction.
 
 The problem (Hartley & Sturm 1997, eq. 2 and 3): given measured pixels ``x0 <-> x1`` and a
 fundamental matrix ``F`` (``x1^T F x0 = 0``), find the pair of corresponding epipolar lines
@@ -45,12 +48,14 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "BruteForce",
     "CostKind",
+    "ViewsMinimum",
     "brute_force_correct",
     "cost_curve",
     "cost_of",
     "epipolar_distance",
     "epipolar_residual",
     "local_minima_count",
+    "multiview_minimum",
     "reference_fundamental",
 ]
 
@@ -746,3 +751,187 @@ def rounding_allowance(
     if cost == "l2":
         return np.asarray(4.0 * np.sqrt(reference_cost) * delta + 2.0 * delta**2, dtype=np.float64)
     return np.asarray(2.0 * delta, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# V views: multi-start Nelder-Mead in inverse-depth coordinates
+# --------------------------------------------------------------------------------------------
+#
+# The cost of a point seen in V views (the sum over the observing views of the squared pixel
+# distances) is minimised without the core's formulas: no DLT, no pair of views, no
+# Gauss-Newton. Every point is written in the coordinates of one observing camera a,
+# ``(u, v, rho)``: the pixel it projects to in a and its inverse depth along that ray,
+# ``X = (rho C_a + M_a^-1 (u, v, 1), rho)`` for ``P_a = (M_a | -M_a C_a)``. These coordinates
+# are well scaled (pixels; rho relative to itself) for short baselines as for long ones, and
+# ``rho`` running through zero covers the points at infinity and behind the camera.
+#
+# 1. Candidates: for every observing view, its measured ray sampled at the inverse depths
+#    ``0`` and ``+-1 / d`` for ``d`` log-spaced from ``DEPTH_RANGE[0]`` to ``DEPTH_RANGE[1]``
+#    scene units; each view's best sample starts a search, and so do the caller's points.
+# 2. Each start runs a plain Nelder-Mead (reflect 1, expand 2, contract 1/2, shrink 1/2) for
+#    ``iterations`` steps, vectorised over every start of every row.
+#
+# The minimum reported is the cost of an actual point, so it can only err upwards (a basin no
+# start fell into), never below the true minimum.
+
+#: Depths (scene units) of the candidate samples along each measured ray.
+DEPTH_RANGE = (0.05, 1e4)
+
+
+@dataclass(frozen=True)
+class ViewsMinimum:
+    """Result of :func:`multiview_minimum`.
+
+    Attributes
+    ----------
+    cost : ndarray, shape (N,)
+        Smallest cost found (pixels^2); ``inf`` for rows seen in fewer than two views.
+    points : ndarray, shape (N, 4)
+        Homogeneous points of that cost (unit norm).
+    """
+
+    cost: FloatArray
+    points: FloatArray
+
+
+def _views_cost(
+    Ps: FloatArray, xs: FloatArray, seen: NDArray[np.bool_], X: FloatArray
+) -> FloatArray:
+    """Cost of homogeneous points X (M, 4) for rows whose pixels are xs (V, M, 2); inf if bad."""
+    y = np.einsum("vij,mj->vmi", Ps, X)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        d = y[..., :2] / y[..., 2:] - np.where(seen[..., None], xs, 0.0)
+        sq = np.where(seen, (d * d).sum(axis=2), 0.0).sum(axis=0)
+    return np.where(np.isfinite(sq), sq, np.inf)
+
+
+def _homogeneous(M_inv: FloatArray, C: FloatArray, p: FloatArray) -> FloatArray:
+    """Return ``(rho C + M^-1 (u, v, 1), rho)`` for p (..., 3), M_inv (..., 3, 3), C (..., 3)."""
+    ray = np.einsum("...ij,...j->...i", M_inv[..., :, :2], p[..., :2]) + M_inv[..., :, 2]
+    return np.concatenate((p[..., 2:3] * C + ray, p[..., 2:3]), axis=-1)
+
+
+def multiview_minimum(
+    Ps: ArrayLike,
+    xs: ArrayLike,
+    *,
+    starts: ArrayLike | None = None,
+    samples: int = 20,
+    iterations: int = 160,
+) -> ViewsMinimum:
+    """Minimise the V-view reprojection cost of each row by multi-start Nelder-Mead.
+
+    Parameters
+    ----------
+    Ps : array_like, shape (V, 3, 4)
+        Finite cameras ``(M | -M C)``, M invertible.
+    xs : array_like, shape (V, N, 2)
+        Pixels, NaN where a view did not observe the point.
+    starts : array_like, shape (S, N, 4), optional
+        Further starting points per row (homogeneous), e.g. the true points.
+    samples : int, optional
+        Depths sampled on each side of each measured ray (plus infinity).
+    iterations : int, optional
+        Nelder-Mead steps per start.
+
+    Returns
+    -------
+    ViewsMinimum
+        The smallest cost found per row and its point.
+    """
+    cams = np.asarray(Ps, dtype=np.float64)
+    pix = np.asarray(xs, dtype=np.float64)
+    V, n = pix.shape[0], pix.shape[1]
+    seen: NDArray[np.bool_] = np.asarray(np.isfinite(pix).all(axis=2), dtype=bool)
+    M_inv = np.linalg.inv(cams[:, :, :3])
+    C = -np.einsum("vij,vj->vi", M_inv, cams[:, :, 3])
+    depths = np.geomspace(DEPTH_RANGE[0], DEPTH_RANGE[1], samples)
+    rhos = np.concatenate((1.0 / depths, [0.0], -1.0 / depths))
+    # Starts: (view a, row, params), from the best sample of each observing view's ray.
+    start_view, start_row, start_p = [], [], []
+    rows = np.arange(n)
+    for a in range(V):
+        obs = np.flatnonzero(seen[a])
+        if obs.size == 0:
+            continue
+        grid = np.empty((rhos.size, obs.size, 3))
+        grid[..., :2] = pix[a, obs]
+        grid[..., 2] = rhos[:, None]
+        X = _homogeneous(M_inv[a], C[a], grid).reshape(-1, 4)
+        rep = np.tile(obs, rhos.size)
+        values = _views_cost(cams, pix[:, rep], seen[:, rep], X).reshape(rhos.size, obs.size)
+        best = np.argmin(values, axis=0)
+        start_view.append(np.full(obs.size, a))
+        start_row.append(obs)
+        start_p.append(grid[best, np.arange(obs.size)])
+    if starts is not None:
+        extra = np.asarray(starts, dtype=np.float64).reshape(-1, n, 4)
+        first = np.argmax(seen, axis=0)  # one observing view per row
+        for X in extra:
+            y = np.einsum("nij,nj->ni", cams[first], X)
+            uv = y[:, :2] / y[:, 2:]
+            ray = np.einsum("nij,nj->ni", M_inv[first][:, :, :2], uv) + M_inv[first][:, :, 2]
+            offset = X[:, :3] - X[:, 3:] * C[first]  # = ray * X4 / rho, up to scale
+            rho = X[:, 3] * np.einsum("ni,ni->n", ray, ray) / np.einsum("ni,ni->n", ray, offset)
+            start_view.append(first)
+            start_row.append(rows)
+            start_p.append(np.column_stack((uv, rho)))
+    view = np.concatenate(start_view)
+    row = np.concatenate(start_row)
+    p0 = np.concatenate(start_p)
+    keep = (seen.sum(axis=0) >= 2)[row] & np.isfinite(p0).all(axis=1)
+    view, row, p0 = view[keep], row[keep], p0[keep]
+    Mi, Ci = M_inv[view], C[view]
+    sub_x, sub_seen = pix[:, row], seen[:, row]
+
+    def f(p: FloatArray) -> FloatArray:
+        return _views_cost(cams, sub_x, sub_seen, _homogeneous(Mi, Ci, p))
+
+    m = row.size
+    step = np.zeros((m, 3, 3))
+    step[:, 0, 0] = step[:, 1, 1] = 2.0
+    step[:, 2, 2] = 0.3 * np.abs(p0[:, 2]) + 1e-6
+    simplex = np.concatenate((p0[:, None], p0[:, None] + step), axis=1)  # (m, 4, 3)
+    values = np.stack([f(simplex[:, k]) for k in range(4)], axis=1)
+    every = np.arange(m)
+    for _ in range(iterations):
+        order = np.argsort(values, axis=1)
+        simplex = np.take_along_axis(simplex, order[..., None], axis=1)
+        values = np.take_along_axis(values, order, axis=1)
+        centroid = simplex[:, :3].mean(axis=1)
+        worst = simplex[:, 3]
+        reflected = 2.0 * centroid - worst
+        fr = f(reflected)
+        expanded = 3.0 * centroid - 2.0 * worst
+        fe = f(expanded)
+        toward = np.where((fr < values[:, 3])[:, None], reflected, worst)
+        contracted = 0.5 * (centroid + toward)
+        fc = f(contracted)
+        new, fnew = worst.copy(), values[:, 3].copy()
+        better = fr < values[:, 0]
+        use_e = better & (fe < fr)
+        use_r = (better & ~use_e) | (~better & (fr < values[:, 2]))
+        use_c = ~better & ~use_r & (fc < np.minimum(fr, values[:, 3]))
+        new[use_e], fnew[use_e] = expanded[use_e], fe[use_e]
+        new[use_r], fnew[use_r] = reflected[use_r], fr[use_r]
+        new[use_c], fnew[use_c] = contracted[use_c], fc[use_c]
+        simplex[:, 3], values[:, 3] = new, fnew
+        shrink = every[~better & ~use_r & ~use_c]
+        if shrink.size:
+            best = simplex[shrink, :1]
+            simplex[shrink, 1:] = best + 0.5 * (simplex[shrink, 1:] - best)
+            for k in range(1, 4):
+                X = _homogeneous(Mi[shrink], Ci[shrink], simplex[shrink, k])
+                values[shrink, k] = _views_cost(cams, sub_x[:, shrink], sub_seen[:, shrink], X)
+    k_best = np.argmin(values, axis=1)
+    final = simplex[every, k_best]
+    final_cost = values[every, k_best]
+    cost = np.full(n, np.inf)
+    points = np.full((n, 4), np.nan)
+    order = np.lexsort((final_cost, row))  # by row, then cost
+    first_of_row = order[np.r_[True, row[order][1:] != row[order][:-1]]]
+    r = row[first_of_row]
+    cost[r] = final_cost[first_of_row]
+    X = _homogeneous(Mi[first_of_row], Ci[first_of_row], final[first_of_row])
+    points[r] = X / np.linalg.norm(X, axis=1, keepdims=True)
+    return ViewsMinimum(cost=cost, points=points)

@@ -2,7 +2,9 @@
 
 Sections: smoke and shapes, exceptions, missing observations, the V = 2 special case, accuracy
 against an independent brute-force minimiser (Nelder-Mead written here), agreement between the
-methods, points far away and at infinity, and named regressions.
+methods, points far away and at infinity, named regressions, the compiled kernel against the
+numpy code, and the global minimum of 10,000 rows against an independent multi-start search
+(``brute_force.multiview_minimum``).
 """
 
 from __future__ import annotations
@@ -11,10 +13,12 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from brute_force import multiview_minimum
 from numpy.typing import NDArray
 
 from tri_node.data import scenes
-from tri_node.triangulation import _linear, _multiview, triangulate, triangulate_views
+from tri_node.triangulation import _accel, _linear, _multiview, triangulate, triangulate_views
+from tri_node.triangulation.records import use_kernel, use_threads
 
 Array = NDArray[np.float64]
 
@@ -429,3 +433,131 @@ def test_regression_unobserved_rows_may_hold_garbage() -> None:
     a = triangulate_views(Ps, xs_missing)
     b = triangulate_views(Ps, xs_garbage)
     np.testing.assert_array_equal(a.points, b.points)
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled kernel against the numpy code
+# --------------------------------------------------------------------------------------------
+
+
+def _awkward_rows(rng: np.random.Generator, views: int) -> tuple[Array, Array]:
+    """Build a rig with every kind of row: missing, corrupt, degenerate, outlying, far."""
+    Ps, xs, _ = multi_view_scene(rng, views=views, n=400, sigma=1.0, missing=0.25)
+    xs = xs.copy()
+    xs[:, 0] = np.nan  # never seen
+    xs[1:, 1] = np.nan  # seen once
+    xs[0, 2, 0] = 2e12  # a corrupt coordinate
+    xs[:, 3] = np.stack([scenes.project(P, np.zeros((1, 3)))[0] for P in Ps])  # exact
+    centres = np.array([np.linalg.svd(P)[2][3] for P in Ps])
+    c = centres[:, :3] / centres[:, 3:]
+    on_baseline = np.vstack([c[0] + t * (c[1] - c[0]) for t in (-0.5, 0.3, 2.0)])
+    xs[:, 4:7] = np.stack([scenes.project(P, on_baseline) for P in Ps])  # degenerate rows
+    xs[:, 7] = np.stack([scenes.project(P, c[:1])[0] for P in Ps])  # a camera's own centre
+    axis = Ps[0, 2, :3]
+    far = np.hstack([np.outer(10.0 ** np.arange(3, 9), axis), np.ones((6, 1))])
+    xs[:, 8:14] = np.stack([(far @ P.T)[:, :2] / (far @ P.T)[:, 2:] for P in Ps])
+    outliers = rng.random(xs.shape[:2]) < 0.1
+    xs[outliers] = rng.uniform(0.0, 640.0, (int(outliers.sum()), 2))
+    return Ps, xs
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+@pytest.mark.parametrize("views", [2, 3, 4, 6])
+def test_kernel_and_numpy_give_the_same_rows(method: str, views: int) -> None:
+    Ps, xs = _awkward_rows(np.random.default_rng(40 + views), views)
+    with use_kernel(True):
+        fast = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+    with use_kernel(False):
+        slow = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(fast.valid, slow.valid)
+    # Where the stopping rule meets rounding on a degenerate row (a camera's own centre) the
+    # two paths may stop one step apart; on valid rows they agree.
+    np.testing.assert_array_equal(fast.converged[fast.valid], slow.converged[fast.valid])
+    assert fast.valid[15:].mean() > 0.5
+    np.testing.assert_array_equal(
+        np.isfinite(fast.points_h).all(axis=1), np.isfinite(slow.points_h).all(axis=1)
+    )
+    # On valid rows (a degenerate row's point is not determined by its data): the same minimum,
+    # the same cost to rounding, and the same point where the minimum is sharp (an RMS error
+    # within 10 px: no outlier flattens it to a few 1e-8 of the point).
+    both = fast.valid
+    c_fast = cost(Ps, xs[:, both], fast.points_h[both])
+    c_slow = cost(Ps, xs[:, both], slow.points_h[both])
+    np.testing.assert_allclose(c_fast, c_slow, rtol=1e-9, atol=1e-12)
+    seen = np.isfinite(xs[:, both]).all(axis=2).sum(axis=0)
+    sharp = c_slow <= 100.0 * seen
+    dot = np.einsum("ni,ni->n", fast.points_h[both], slow.points_h[both])
+    a, b = fast.points_h[both][sharp], (np.sign(dot)[:, None] * slow.points_h[both])[sharp]
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    v = fast.valid
+    np.testing.assert_allclose(
+        fast.reprojection_error[v], slow.reprojection_error[v], rtol=1e-9, atol=1e-9
+    )
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+def test_kernel_rows_do_not_depend_on_the_threads_or_the_batch() -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(50), views=4, n=40_000, missing=0.2)
+    with use_threads(1):
+        one = triangulate_views(Ps, xs)
+    with use_threads(3):
+        three = triangulate_views(Ps, xs)
+    np.testing.assert_array_equal(one.points_h, three.points_h)
+    # A batch conditions the pairs' epipoles on its own rows: the same points to rounding.
+    part = triangulate_views(Ps, xs[:, 137:537])
+    np.testing.assert_allclose(part.points_h, one.points_h[137:537], rtol=0, atol=1e-12)
+
+
+def test_rigs_beyond_the_kernel_use_numpy() -> None:
+    views = _accel.VIEWS_MAX + 1
+    Ps, xs, X = multi_view_scene(np.random.default_rng(51), views=views, n=30, sigma=0.0)
+    result = triangulate_views(Ps, xs)
+    np.testing.assert_allclose(result.points, X, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# Global minimum: every row against an independent multi-start search
+# --------------------------------------------------------------------------------------------
+
+
+def _rig(
+    rng: np.random.Generator, views: int, n: int, baseline: float, outliers: float
+) -> tuple[Array, Array, Array]:
+    """V cameras about 5 units from a unit ball, scattered by ``baseline``; outliers uniform."""
+    X = rng.uniform(-1.0, 1.0, (n, 3))
+    direction = rng.standard_normal(3)
+    direction /= np.linalg.norm(direction)
+    Ps = np.array(
+        [
+            look_at(5.0 * direction + baseline * rng.standard_normal(3), np.zeros(3), rng)
+            for _ in range(views)
+        ]
+    )
+    xs = np.stack([scenes.project(P, X) for P in Ps]) + rng.standard_normal((views, n, 2))
+    wild = rng.random((views, n)) < outliers
+    xs[wild] = rng.uniform(0.0, 640.0, (int(wild.sum()), 2))
+    xs[rng.random((views, n)) < 0.2] = np.nan
+    return Ps, xs, np.hstack([X, np.ones((n, 1))])
+
+
+#: Allowed excess of a row's cost over the brute force's minimum: relative, and absolute (px^2).
+GLOBAL_RTOL = 1e-9
+GLOBAL_ATOL = 1e-9
+
+
+@pytest.mark.parametrize(
+    ("views", "baseline"), [(3, 2.0), (3, 0.05), (4, 2.0), (4, 0.02)],
+    ids=["3-wide", "3-short", "4-wide", "4-short"],
+)  # fmt: skip
+def test_optimal_is_the_global_minimum_of_every_row(views: int, baseline: float) -> None:
+    # 2,500 rows per rig, 10,000 in all; 10% outlying observations, 20% missing.
+    Ps, xs, X = _rig(np.random.default_rng(60 + views), views, 2500, baseline, 0.1)
+    result = triangulate_views(Ps, xs)
+    search = multiview_minimum(Ps, xs, starts=X[None])
+    rows = np.isfinite(search.cost)
+    assert rows.sum() > 2000
+    ours = cost(Ps, xs[:, rows], result.points_h[rows])
+    excess = ours - search.cost[rows] * (1.0 + GLOBAL_RTOL) - GLOBAL_ATOL
+    assert excess.max() <= 0.0, f"{int((excess > 0).sum())} rows above the search's minimum"
+    assert result.converged[rows].mean() > 0.99

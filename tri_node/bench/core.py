@@ -47,6 +47,7 @@ from tri_node.triangulation import (
     Method,
     fundamental_from_projections,
     triangulate,
+    triangulate_views,
 )
 from tri_node.triangulation.records import use_kernel
 
@@ -56,18 +57,22 @@ __all__ = [
     "OPENCV_LINEAR",
     "OPENCV_OPTIMAL",
     "POLYNOMIAL_NUMPY",
+    "VIEW_CASES",
     "CaseResult",
     "ConventionCheck",
     "build_parser",
     "check_opencv_convention",
     "epipolar_residual",
     "format_tables",
+    "format_view_tables",
     "main",
     "opencv_correct",
     "opencv_linear",
     "opencv_optimal",
     "run_benchmark",
     "run_case",
+    "run_views_benchmark",
+    "views_scene",
 ]
 
 #: The two OpenCV reference cases, after the methods of :data:`METHODS`.
@@ -425,6 +430,116 @@ def run_benchmark(
     return results, scene
 
 
+#: ``--views V`` (V > 2): ``triangulate_views``' two methods, with the compiled kernel and
+#: with numpy only, side by side.
+VIEW_CASES: tuple[str, ...] = (
+    "optimal",
+    "optimal_numpy",
+    "linear_eigen",
+    "linear_eigen_numpy",
+)
+
+
+def views_scene(n: int, views: int, *, seed: int = 0) -> tuple[Array, Array]:
+    """Return the benchmark's scene seen by ``views`` cameras: (V, 3, 4) cameras, (V, N, 2) pixels.
+
+    Camera k sits 0.2 k m to the right of camera 0, rotated by k times the stereo rig's small
+    rotation; the points and the noise are drawn as in :func:`~tri_node.bench.common.make_scene`
+    (f = 700 px, depths 2-20 m, 1 px Gaussian noise); every camera observes every point.
+    """
+    rng = np.random.default_rng(seed)
+    scene = make_scene(n, rng=rng)
+    K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
+    Ps = []
+    for k in range(views):
+        angle = k * np.array([0.01, -0.03, 0.005])
+        R, _ = cv2.Rodrigues(angle)
+        Ps.append(K @ R @ np.hstack((np.eye(3), [[-0.2 * k], [0.0], [0.0]])))
+    cameras = np.array(Ps)
+    X = np.column_stack((scene.X, np.ones(n)))
+    y = np.einsum("vij,nj->vni", cameras, X)
+    xs = y[..., :2] / y[..., 2:] + rng.standard_normal((views, n, 2))
+    return cameras, np.ascontiguousarray(xs)
+
+
+def run_views_benchmark(
+    sizes: Sequence[int],
+    views: int,
+    *,
+    repeats: int = DEFAULT_REPEATS,
+    max_seconds: float = DEFAULT_MAX_SECONDS,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> list[CaseResult]:
+    """Time :data:`VIEW_CASES` at every size on the scene of :func:`views_scene`."""
+    sizes = sorted(sizes)
+    cameras, xs = views_scene(sizes[-1], views, seed=seed)
+
+    def runner(case: str, n: int) -> Callable[[], float]:
+        method = "optimal" if case.startswith("optimal") else "linear_eigen"
+        sub = xs[:, :n]
+
+        def run() -> float:
+            with use_kernel(not case.endswith("_numpy")):
+                result = triangulate_views(cameras, sub, method=method)  # type: ignore[arg-type]
+            return float(result.valid.mean())
+
+        return run
+
+    for case in VIEW_CASES:  # warm-up: imports and caches
+        runner(case, min(WARMUP_POINTS, sizes[0]))()
+    results: list[CaseResult] = []
+    per_point: dict[str, float] = {}
+    for n in sizes:
+        for case in VIEW_CASES:
+            predicted = per_point[case] * n if case in per_point else None
+            if predicted is not None and predicted > max_seconds:
+                note = f"skipped: one call would take ~{predicted:.0f} s > {max_seconds:g} s"
+                results.append(CaseResult(case, n, note=note))
+                continue
+            run = runner(case, n)
+            times: list[float] = []
+            valid = float("nan")
+            while len(times) < repeats and sum(times) < max_seconds:
+                elapsed, valid = _time_once(run)
+                times.append(elapsed)
+            result = CaseResult(case, n, tuple(times), valid)
+            per_point[case] = result.median_s / n
+            results.append(result)
+            if progress is not None:
+                progress(f"N={n:>9,} views={views} {case:<20} {1e3 * result.median_s:.2f} ms")
+    return results
+
+
+def format_view_tables(results: Sequence[CaseResult], *, views: int, repeats: int) -> str:
+    """Render ``--views`` results as one Markdown table per size, kernel against numpy."""
+    lines: list[str] = []
+    for n in sorted({r.n for r in results}):
+        rows = {r.case: r for r in results if r.n == n}
+        lines += [
+            f"### N = {n:,} points, {views} views (median of up to {repeats} calls)",
+            "",
+            "| method | calls | median [ms] | µs/point | points/s | valid | speed-up vs numpy |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for case, r in rows.items():
+            if not r.measured:
+                lines.append(f"| {case} | 0 | {r.note} | | | | |")
+                continue
+            numpy_case = rows.get(case if case.endswith("_numpy") else f"{case}_numpy")
+            speedup = (
+                f"{numpy_case.median_s / r.median_s:.2f}×"
+                if numpy_case is not None and numpy_case.measured
+                else "n/a"
+            )
+            lines.append(
+                f"| {case} | {len(r.times_s)} | {1e3 * r.median_s:.3f} | {r.us_per_point:.3g} "
+                f"| {r.points_per_s:,.0f} | {100 * r.valid_fraction:.1f}% | {speedup} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
 def _sizes_text(sizes: Sequence[int]) -> str:
     """Render sizes such as 1000 and 1000000 as ``1e3 1e6`` (powers of ten) for the help."""
     texts = []
@@ -476,8 +591,40 @@ def build_parser() -> argparse.ArgumentParser:
         help="cases to run (default: all): " + ", ".join(CASES),
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
+    parser.add_argument(
+        "--views",
+        type=parse_count,
+        default=2,
+        metavar="V",
+        help="cameras (default 2: every two-view method and OpenCV); V > 2 times "
+        "triangulate_views' optimal and linear_eigen methods, compiled kernel against numpy, "
+        "on V cameras 0.2 m apart",
+    )
     add_json_option(parser)
     return parser
+
+
+def _main_views(args: argparse.Namespace, sizes: Sequence[int]) -> int:
+    """Run the ``--views V`` benchmark (V > 2): tables and optional JSON; return 0."""
+    results = run_views_benchmark(
+        sizes,
+        args.views,
+        repeats=args.repeats,
+        max_seconds=args.max_seconds_per_case,
+        seed=args.seed,
+        progress=lambda line: print(f"[bench] {line}", file=sys.stderr, flush=True),
+    )
+    print(format_view_tables(results, views=args.views, repeats=args.repeats))
+    if args.json is not None:
+        payload = {
+            "settings": {"sizes": list(sizes), "views": args.views, "repeats": args.repeats},
+            "results": [
+                {"case": r.case, "n": r.n, "times_s": list(r.times_s), "note": r.note}
+                for r in results
+            ],
+        }
+        write_json(args.json, payload)
+    return 0
 
 
 def _rerun_with_thread_limits(argv: Sequence[str]) -> int:
@@ -527,6 +674,8 @@ def main(argv: Sequence[str]) -> int:
         "1 px noise\n"
     )
     sys.stdout.flush()
+    if args.views > 2:
+        return _main_views(args, sizes)
     results, scene = run_benchmark(
         sizes,
         cases=args.methods,

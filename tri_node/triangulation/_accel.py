@@ -1,11 +1,13 @@
-"""The compiled kernels of the two-view core, when they were built, and the switch for them.
+"""The compiled kernels of the core, when they were built, and the switch for them.
 
 The extension ``_kernel`` (C sources in ``kernel/``) runs, row by row, the same IEEE operations
 in the same order as the numpy code of the Polynomial method's certified fast path, the ray
 intersection and the derived fields of a two-view result, so the rows it finishes are
-bit-identical to numpy's (the tests compare both paths). Rows it cannot finish (no certificate,
-a degenerate intersection) are flagged and solved by numpy. Without a C compiler at install
-time the module is absent and numpy does everything.
+bit-identical to numpy's (the tests compare both paths). Its N-view triangulation
+(:func:`views`) runs the computation of ``_multiview.py`` row by row and agrees with numpy to
+rounding. Rows it cannot finish (no certificate, a degenerate intersection) are flagged and
+solved by numpy. Without a C compiler at install time the module is absent and numpy does
+everything.
 
 ``TRI_NODE_KERNEL=0`` in the environment, or :func:`use_kernel` (False), turns it off. Calls
 over many rows split them over threads (the GIL is released); ``TRI_NODE_THREADS=1`` keeps
@@ -197,6 +199,73 @@ def finish(
         threads_for(n),
     )
     return unit, valid, points, error, in_front
+
+
+#: Row status returned by :func:`views` (kernel.h, VIEW_*).
+VIEW_DONE, VIEW_NOT_CONVERGED, VIEW_UNUSABLE, VIEW_FALLBACK = 0, 1, 2, 3
+#: Most cameras :func:`views` takes; numpy solves larger rigs.
+VIEWS_MAX = 16
+
+
+def views(
+    Ps: Array,
+    centres: Array,
+    xs: Array,
+    F: Array,
+    E: Array,
+    pair_ok: NDArray[np.bool_],
+    *,
+    optimal: bool,
+    max_pixel: float,
+) -> tuple[Array, NDArray[np.uint8]]:
+    """Triangulate every row of ``xs`` from V views (the kernel of ``triangulate_views``).
+
+    Parameters
+    ----------
+    Ps : ndarray, shape (V, 3, 4)
+        Cameras, 2 <= V <= :data:`VIEWS_MAX`.
+    centres : ndarray, shape (V, 4)
+        Their unit centres.
+    xs : ndarray, shape (V, N, 2)
+        Pixels; a non-finite coordinate marks a view that did not observe the point.
+    F, E : ndarray, shapes (K, 3, 3) and (K, 2, 3)
+        For the K = V (V - 1) / 2 pairs ``(i, j)``, ``i < j`` in order: the prepared fundamental
+        matrix (``x_j^T F x_i = 0``) and its conditioned epipoles (any values where not
+        ``pair_ok``).
+    pair_ok : ndarray of bool, shape (K,)
+        The pair's centres are distinct.
+    optimal : bool
+        The optimal method (True) or the DLT (False).
+    max_pixel : float
+        A row with an observed coordinate beyond it is unusable.
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Unit homogeneous points (NaN where unusable or the cost is not finite; unspecified
+        where ``VIEW_FALLBACK``).
+    status : ndarray of uint8, shape (N,)
+        ``VIEW_DONE``, ``VIEW_NOT_CONVERGED``, ``VIEW_UNUSABLE`` or ``VIEW_FALLBACK`` (to be
+        solved by the numpy code).
+    """
+    assert _module is not None
+    n = xs.shape[1]
+    X = np.empty((n, 4))
+    status = np.empty(n, dtype=np.uint8)
+    _module.views(
+        _c(Ps),
+        _c(centres),
+        _c(xs),
+        _c(F),
+        _c(E),
+        np.ascontiguousarray(pair_ok, dtype=np.uint8),
+        int(bool(optimal)),
+        float(max_pixel),
+        X,
+        status,
+        threads_for(n),
+    )
+    return X, status
 
 
 def normalising(u: Pixels, v: Pixels, sample: int) -> tuple[float, float, float]:

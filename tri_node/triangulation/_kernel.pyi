@@ -82,3 +82,17 @@ def records_start(
     /,
 ) -> RecordsJob: ...
 def sample_median(values: ReadableBuffer, max_sample: int, /) -> float: ...
+def views(
+    P: ReadableBuffer,
+    C: ReadableBuffer,
+    xs: ReadableBuffer,
+    F: ReadableBuffer,
+    E: ReadableBuffer,
+    pair_ok: ReadableBuffer,
+    optimal: int,
+    max_pixel: float,
+    X: WriteableBuffer,
+    status: WriteableBuffer,
+    threads: int = 1,
+    /,
+) -> None: ...

@@ -18,13 +18,17 @@ Two methods:
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _accel
 from ._core import MAX_PIXEL, triangulate
+from ._fundamental import fundamental_raw, shares_centre
 from ._linear import linear_eigen_views
+from ._polynomial import conditioned_epipoles, prepare_fundamental
 from ._result import Triangulation, build_result
 from ._validate import as_cameras
 
@@ -55,6 +59,10 @@ _EPS = float(np.finfo(np.float64).eps)
 #: Initial damping (relative to the diagonal of the Gauss-Newton matrix) and its limit.
 MU_START = 1e-3
 MU_MAX = 1e12
+#: A point whose minimum costs more than this many square pixels per observing view (an outlier
+#: among its observations, where the cost can have several local minima) is also refined from
+#: the DLT and from the Polynomial point of every pair of observing views; the lowest wins.
+MULTI_START_COST = 100.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -138,6 +146,18 @@ def triangulate_views(
             cameras[0], cameras[1], points[0], points[1], method="polynomial", sigma_px=sigma_px
         )
     n = points.shape[1]
+    if n and _accel.enabled() and V <= _accel.VIEWS_MAX:
+        # The compiled kernel; the rows it flags are solved by the numpy code.
+        X, converged, ok, rows = _kernel_views(cameras, points, method)
+        if rows.size:
+            sub_x = points[:, rows]
+            sub_seen = np.asarray(np.isfinite(sub_x).all(axis=2), dtype=bool)
+            if method == "linear_eigen":
+                X[rows] = linear_eigen_views(cameras, sub_x, sub_seen)
+            else:
+                X[rows], converged[rows] = _optimal(cameras, sub_x, sub_seen)
+            ok[rows] = np.isfinite(X[rows]).all(axis=1)
+        return build_result(cameras, points, X, ok=ok, converged=converged, sigma_px=sigma_px)
     observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
     enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
     with np.errstate(invalid="ignore"):
@@ -168,6 +188,67 @@ def _as_observations(xs: ArrayLike, V: int) -> Array:
             f"xs must have shape (V, N, 2) with V = {V} (one image per camera), got {array.shape}"
         )
     return np.asarray(array, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled kernel
+# --------------------------------------------------------------------------------------------
+
+#: Rows (an even sample) whose observations condition the pairs' epipoles
+#: (``conditioned_epipoles`` samples 256 of those a pair's two views observed).
+EPIPOLE_ROWS = 8192
+
+
+@lru_cache(maxsize=32)
+def _rig(cameras: bytes, views: int) -> tuple[Array, Array, BoolArray]:
+    """Return unit centres (V, 4), the pairs' prepared F (K, 3, 3) and which pairs have one (K,)."""
+    Ps = np.frombuffer(cameras).reshape(views, 3, 4)
+    centres = np.array([np.linalg.svd(P)[2][3] for P in Ps])
+    pairs = [(i, j) for i in range(views) for j in range(i + 1, views)]
+    F = np.zeros((len(pairs), 3, 3))
+    has = np.zeros(len(pairs), dtype=bool)
+    for k, (i, j) in enumerate(pairs):
+        F_raw = fundamental_raw(Ps[i], Ps[j])
+        if not shares_centre(Ps[i], Ps[j], F_raw):
+            F[k], has[k] = prepare_fundamental(F_raw), True
+    for array in (centres, F, has):
+        array.flags.writeable = False
+    return centres, F, has
+
+
+def _kernel_views(
+    cameras: Array, points: Array, method: str
+) -> tuple[Array, BoolArray, BoolArray, NDArray[np.intp]]:
+    """Solve every row in the compiled kernel.
+
+    Returns the points (N, 4), ``converged`` (N,), ``ok`` (N,: a finite point of a row with two
+    plausible observations) and the rows left to the numpy code. Each pair's epipoles are
+    conditioned on (a sample of) the rows both of its views observed.
+    """
+    V, n = cameras.shape[0], points.shape[1]
+    centres, F, has = _rig(cameras.tobytes(), V)
+    E = np.zeros((F.shape[0], 2, 3))
+    if method == "optimal":
+        sample = points[:, :: -(-n // EPIPOLE_ROWS)]
+        with np.errstate(invalid="ignore"):  # NaN pixels: not seen
+            seen: BoolArray = np.asarray((np.abs(sample) <= MAX_PIXEL).all(axis=-1))
+        k = 0
+        for i in range(V):
+            for j in range(i + 1, V):
+                if has[k]:
+                    both = np.flatnonzero(seen[i] & seen[j])
+                    if both.size:
+                        a, b = sample[i, both], sample[j, both]
+                    else:  # no row uses this pair: any plausible frame will do
+                        a = b = np.zeros((1, 2))
+                    E[k] = conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+                k += 1
+    X, status = _accel.views(
+        cameras, centres, points, F, E, has, optimal=method == "optimal", max_pixel=MAX_PIXEL
+    )
+    converged = np.asarray(status != _accel.VIEW_NOT_CONVERGED, dtype=bool)
+    ok = (status <= _accel.VIEW_NOT_CONVERGED) & np.isfinite(X).all(axis=1)
+    return X, converged, ok, np.flatnonzero(status == _accel.VIEW_FALLBACK)
 
 
 # --------------------------------------------------------------------------------------------
@@ -386,5 +467,39 @@ def _optimal(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArra
     cost_poly = reprojection_cost(Ps, xs, observed, poly)
     start = np.where((cost_poly < cost_dlt)[:, None], poly, dlt)
     X, converged = refine(Ps, xs, observed, start)
-    X[~np.isfinite(reprojection_cost(Ps, xs, observed, X))] = np.nan
+    cost = reprojection_cost(Ps, xs, observed, X)
+    rows = np.flatnonzero(~(cost <= MULTI_START_COST * observed.sum(axis=0)))
+    if rows.size:
+        X[rows], converged[rows], cost[rows] = _multi_start(
+            Ps, xs[:, rows], observed[:, rows], dlt[rows], X[rows], converged[rows], cost[rows]
+        )
+    X[~np.isfinite(cost)] = np.nan
     return X, converged
+
+
+def _multi_start(
+    Ps: Array,
+    xs: Array,
+    observed: BoolArray,
+    dlt: Array,
+    X: Array,
+    converged: BoolArray,
+    cost: Array,
+) -> tuple[Array, BoolArray, Array]:
+    """Refine from the DLT and every observing pair's Polynomial point; keep the lowest cost."""
+    V = Ps.shape[0]
+    starts = [dlt]
+    for i in range(V):
+        for j in range(i + 1, V):
+            rows = np.flatnonzero(observed[i] & observed[j])
+            if rows.size:
+                poly = np.full_like(dlt, np.nan)
+                poly[rows] = _pairwise_polynomial(Ps, xs[:, rows], np.tile([i, j], (rows.size, 1)))
+                starts.append(poly)
+    X, converged, cost = X.copy(), converged.copy(), cost.copy()
+    for start in starts:
+        found, done = refine(Ps, xs, observed, start)
+        found_cost = reprojection_cost(Ps, xs, observed, found)
+        better = found_cost < cost
+        X[better], converged[better], cost[better] = found[better], done[better], found_cost[better]
+    return X, converged, cost

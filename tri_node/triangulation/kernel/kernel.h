@@ -1,5 +1,5 @@
 /*
- * Compiled per-row kernels of the two-view core (module tri_node.triangulation._kernel): what
+ * Compiled per-row kernels of the core (module tri_node.triangulation._kernel): what
  * the files of this folder share.
  *
  * The numpy code in _polynomial.py, _core.py and _result.py is the reference: every function
@@ -17,6 +17,7 @@
  *   job.c         that pass on a worker thread (records_start, RecordsJob)
  *   pool.c        the worker threads that calls split their rows over
  *   select.c      selection: medians, the sample median, Hartley normalisation
+ *   multiview.c   N-view triangulation: the DLT and the optimal method (views())
  *   module.c      buffer checks, the method table and the module's initialisation
  */
 #ifndef TRI_NODE_KERNEL_H
@@ -283,6 +284,20 @@ double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sampl
 PyObject *py_sample_median(PyObject *self, PyObject *args);
 PyObject *py_normalising(PyObject *self, PyObject *args);
 PyObject *py_frames(PyObject *self, PyObject *args);
+
+/* ---- multiview.c ------------------------------------------------------------------------ */
+
+/* Most views views() takes (the caller's numpy solves rigs of more). */
+#define VIEWS_MAX 16
+
+/*
+ * Row status written by views(): done (converged), done but Levenberg-Marquardt stopped before
+ * converging, unusable (fewer than two plausible observations: X NaN), and to be solved by the
+ * caller's numpy (a DLT without certificate, a pair the Polynomial fast path did not finish).
+ */
+enum { VIEW_DONE = 0, VIEW_NOT_CONVERGED = 1, VIEW_UNUSABLE = 2, VIEW_FALLBACK = 3 };
+
+PyObject *py_views(PyObject *self, PyObject *args);
 
 /* ---- module.c: buffer checks ------------------------------------------------------------ */
 

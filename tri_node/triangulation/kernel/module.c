@@ -75,11 +75,16 @@ static PyMethodDef methods[] = {
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},
+    {"views", py_views, METH_VARARGS,
+     "views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads]): triangulation\n"
+     "from V >= 2 views with missing observations, row by row: the DLT (optimal 0) or the\n"
+     "minimum of the summed squared reprojection errors (optimal 1). Status per row: 0 done,\n"
+     "1 not converged, 2 unusable (X NaN), 3 to be solved by the numpy code."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_kernel", "Compiled per-row kernels of the two-view core.", -1,
+    PyModuleDef_HEAD_INIT, "_kernel", "Compiled per-row kernels of the core.", -1,
     methods, NULL, NULL, NULL, NULL,
 };
 

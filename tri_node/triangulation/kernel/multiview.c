@@ -1,0 +1,785 @@
+/*
+ * Triangulation from V >= 2 views with missing observations (views()): the numpy code of
+ * _multiview.py (_optimal, refine, _widest_pairs) and _linear.py (linear_eigen_views), row by
+ * row, CHUNK rows at a time.
+ *
+ * Unlike the two-view kernels these rows are not bit-identical to numpy's: numpy's DLT works on
+ * a QR factor of the equations and sums in BLAS order. Every step is the same computation with
+ * the same tests and constants, so a row agrees with numpy's to rounding; a row that either
+ * path could only finish by another route (a DLT the Newton certificate does not accept, a pair
+ * that the Polynomial fast path does not finish) is flagged VIEW_FALLBACK and the caller solves
+ * it with numpy, and so is a row whose minimum costs more than MULTI_START_COST square pixels
+ * per observing view (an outlier among its observations), which numpy searches from more
+ * starts.
+ */
+#include "kernel.h"
+
+/* The constants of _linear.py (the DLT) and _multiview.py (Levenberg-Marquardt). */
+#define NEWTON_STEP_TOL 1e-9
+#define CERTIFY_TOL 2e-11
+#define POWER_STEPS 2
+#define EXTRA_NEWTON_STEPS 4
+#define LM_MAX_ITER 100
+#define STEP_TOL 1e-10
+#define ROUNDING 64.0
+#define POLISH_FTOL 1e-11
+#define MAX_POLISH 5
+#define MU_START 1e-3
+#define MU_MAX 1e12
+#define MULTI_START_COST 100.0
+
+typedef struct {
+    int V, optimal;
+    Py_ssize_t n;
+    double max_pixel;
+    const double *P;       /* (V, 3, 4) cameras */
+    const double *C;       /* (V, 4) unit centres */
+    const double *xs;      /* (V, N, 2) pixels */
+    const double *F;       /* (K, 3, 3) prepared fundamental matrices of the pairs */
+    const double *E;       /* (K, 2, 3) their conditioned epipoles */
+    const uint8_t *pair_ok; /* (K,) the pair has distinct centres */
+    double *X;             /* (N, 4) out */
+    uint8_t *status;       /* (N,) out */
+} views_args;
+
+/* Complete unrolling of the small loops inside row loops, so that the row loops vectorise. */
+#define UNROLL _Pragma("GCC unroll 16")
+
+/* ---- The rows, CHUNK at a time ----------------------------------------------------------- */
+
+/*
+ * A chunk's rows by columns (SIMD lanes): the pixels of each view (0 where not observed) and
+ * whether it observed the row. Stages are loops over the rows with the views outside, so that
+ * the compiler runs rows side by side.
+ */
+typedef struct {
+    double u[VIEWS_MAX][CHUNK], v[VIEWS_MAX][CHUNK];
+    int64_t seen[VIEWS_MAX][CHUNK];
+} chunk_pixels;
+
+/* Levenberg-Marquardt's rows still iterating, packed at the front (see lm_chunk). */
+typedef struct {
+    double X[4][CHUNK], cost[CHUNK], mu[CHUNK], polished[CHUNK];
+    int row[CHUNK];
+    chunk_pixels px;
+} lm_rows;
+
+/* Sum of squared pixel distances of the unit rows X over the observing views (inf if not
+ * finite), for the first n rows of px. */
+ALWAYS_INLINE void costs(const double *P, int V, const chunk_pixels *px, int n,
+                         const double (*X)[CHUNK], double *restrict out)
+{
+    for (int i = 0; i < n; ++i)
+        out[i] = 0.0;
+    for (int w = 0; w < V; ++w) {
+        const double *p = P + 12 * w;
+        for (int i = 0; i < n; ++i) {
+            double y0 = ((p[0] * X[0][i] + p[1] * X[1][i]) + p[2] * X[2][i]) + p[3] * X[3][i];
+            double y1 = ((p[4] * X[0][i] + p[5] * X[1][i]) + p[6] * X[2][i]) + p[7] * X[3][i];
+            double y2 = ((p[8] * X[0][i] + p[9] * X[1][i]) + p[10] * X[2][i]) + p[11] * X[3][i];
+            double inv_w = 1.0 / y2;
+            double du = y0 * inv_w - px->u[w][i], dv = y1 * inv_w - px->v[w][i];
+            double sq = du * du + dv * dv;
+            out[i] += px->seen[w][i] ? sq : 0.0;
+        }
+    }
+    for (int i = 0; i < n; ++i)
+        out[i] = FINITE(out[i]) ? out[i] : INFINITY;
+}
+
+/* Solve M x = b for symmetric positive definite 3x3 M by Cholesky (_multiview._solve_spd3);
+ * M by its entries m00, m10, m11, m20, m21, m22. */
+ALWAYS_INLINE int64_t solve_spd3(double m00, double m10, double m11, double m20, double m21,
+                                 double m22, const double b[3], double x[3])
+{
+    double l00 = sqrt(m00);
+    double l10 = m10 / l00, l20 = m20 / l00;
+    double d1 = m11 - l10 * l10;
+    double l11 = sqrt(d1);
+    double l21 = (m21 - l20 * l10) / l11;
+    double d2 = (m22 - l20 * l20) - l21 * l21;
+    double l22 = sqrt(d2);
+    double y0 = b[0] / l00;
+    double y1 = (b[1] - l10 * y0) / l11;
+    double y2 = ((b[2] - l20 * y0) - l21 * y1) / l22;
+    x[2] = y2 / l22;
+    x[1] = (y1 - l21 * x[2]) / l11;
+    x[0] = ((y0 - l10 * x[1]) - l20 * x[2]) / l00;
+    return (m00 > 0) & (d1 > 0) & (d2 > 0) & FINITE(x[0]) & FINITE(x[1]) & FINITE(x[2]);
+}
+
+/* Copy row `from` of the packed rows to `to` (to <= from). */
+static void lm_move(lm_rows *s, int V, int to, int from)
+{
+    UNROLL
+    for (int k = 0; k < 4; ++k)
+        s->X[k][to] = s->X[k][from];
+    s->cost[to] = s->cost[from];
+    s->mu[to] = s->mu[from];
+    s->polished[to] = s->polished[from];
+    s->row[to] = s->row[from];
+    for (int w = 0; w < V; ++w) {
+        s->px.u[w][to] = s->px.u[w][from];
+        s->px.v[w][to] = s->px.v[w][from];
+        s->px.seen[w][to] = s->px.seen[w][from];
+    }
+}
+
+/*
+ * Levenberg-Marquardt on the unit sphere (_multiview.refine) for the n packed rows of s, whose
+ * unit starts have finite cost: each step moves X in the orthonormal basis Q of its tangent
+ * space given by the Householder reflection of X, with the steps, tests and constants of
+ * refine. The Gauss-Newton matrix is Q^T (J^T J) Q with J^T J summed over the views (numpy
+ * forms J Q first: the same matrix to rounding). Rows that stop leave the packed set; their
+ * unit point goes to X[4 * row], whether they converged to conv[row] and their cost to
+ * cost_out[row].
+ */
+ALWAYS_INLINE void lm_chunk(const double *P, int V, lm_rows *s, int n, double *restrict X_out,
+                            int64_t *restrict conv, double *restrict cost_out)
+{
+    double Q[4][3][CHUNK], N[10][CHUNK], b[4][CHUNK], noise[CHUNK], T[4][CHUNK], tc[CHUNK];
+    int64_t small[CHUNK], polish[CHUNK], solved[CHUNK];
+    for (int it = 0; it < LM_MAX_ITER && n > 0; ++it) {
+        /* The tangent bases. */
+        for (int i = 0; i < n; ++i) {
+            double x0 = s->X[0][i], x1 = s->X[1][i], x2 = s->X[2][i], x3 = s->X[3][i];
+            /* The first largest |X_k| and its sign. */
+            int64_t m1 = fabs(x1) > fabs(x0);
+            double top = m1 ? fabs(x1) : fabs(x0), at = m1 ? x1 : x0;
+            int64_t m2 = fabs(x2) > top;
+            top = m2 ? fabs(x2) : top;
+            at = m2 ? x2 : at;
+            int64_t m3 = fabs(x3) > top;
+            at = m3 ? x3 : at;
+            int64_t big = m3 ? 3 : m2 ? 2 : m1 ? 1 : 0;
+            double sign = at >= 0 ? 1.0 : -1.0;
+            double h[4] = {big == 0 ? x0 + sign : x0, big == 1 ? x1 + sign : x1,
+                           big == 2 ? x2 + sign : x2, big == 3 ? x3 + sign : x3};
+            double hh = ((h[0] * h[0] + h[1] * h[1]) + h[2] * h[2]) + h[3] * h[3];
+            /* Column c of Q is column c (c < big) or c + 1 of I - 2 h h^T / hh. */
+            UNROLL
+            for (int r = 0; r < 4; ++r) {
+                double e0 = (r == 0 ? 1.0 : 0.0) - ((2.0 * h[r]) * h[0]) / hh;
+                double e1 = (r == 1 ? 1.0 : 0.0) - ((2.0 * h[r]) * h[1]) / hh;
+                double e2 = (r == 2 ? 1.0 : 0.0) - ((2.0 * h[r]) * h[2]) / hh;
+                double e3 = (r == 3 ? 1.0 : 0.0) - ((2.0 * h[r]) * h[3]) / hh;
+                Q[r][0][i] = big > 0 ? e0 : e1;
+                Q[r][1][i] = big > 1 ? e1 : e2;
+                Q[r][2][i] = big > 2 ? e2 : e3;
+            }
+        }
+        /* J^T J, J^T r and the cost's rounding estimate, summed over the views. */
+        for (int i = 0; i < n; ++i) {
+            UNROLL
+            for (int k = 0; k < 10; ++k)
+                N[k][i] = 0.0;
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                b[k][i] = 0.0;
+            noise[i] = 0.0;
+        }
+        for (int w = 0; w < V; ++w) {
+            const double *p = P + 12 * w;
+            for (int i = 0; i < n; ++i) {
+                double x0 = s->X[0][i], x1 = s->X[1][i], x2 = s->X[2][i], x3 = s->X[3][i];
+                double y0 = ((p[0] * x0 + p[1] * x1) + p[2] * x2) + p[3] * x3;
+                double y1 = ((p[4] * x0 + p[5] * x1) + p[6] * x2) + p[7] * x3;
+                double y2 = ((p[8] * x0 + p[9] * x1) + p[10] * x2) + p[11] * x3;
+                double inv_w = 1.0 / y2;
+                double pu = y0 * inv_w, pv = y1 * inv_w;
+                int64_t seen = s->px.seen[w][i];
+                double u = s->px.u[w][i], v = s->px.v[w][i];
+                double ru = seen ? pu - u : 0.0, rv = seen ? pv - v : 0.0;
+                double ju[4], jv[4];
+                UNROLL
+                for (int k = 0; k < 4; ++k) {
+                    ju[k] = seen ? (p[k] - pu * p[8 + k]) * inv_w : 0.0;
+                    jv[k] = seen ? (p[4 + k] - pv * p[8 + k]) * inv_w : 0.0;
+                }
+                int q = 0;
+                UNROLL
+                for (int k = 0; k < 4; ++k)
+                    UNROLL
+                    for (int l = k; l < 4; ++l, ++q)
+                        N[q][i] += ju[k] * ju[l] + jv[k] * jv[l];
+                UNROLL
+                for (int k = 0; k < 4; ++k)
+                    b[k][i] += ju[k] * ru + jv[k] * rv;
+                noise[i] += fabs(ru) * (fabs(u) + 1.0) + fabs(rv) * (fabs(v) + 1.0);
+            }
+        }
+        /* The undamped and damped steps and the trial points. */
+        for (int i = 0; i < n; ++i) {
+            double M[4][4];
+            int q = 0;
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                UNROLL
+                for (int l = k; l < 4; ++l, ++q)
+                    M[k][l] = M[l][k] = N[q][i];
+            double MQ[4][3], H[3][3], g[3];
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                UNROLL
+                for (int c = 0; c < 3; ++c)
+                    MQ[k][c] = ((M[k][0] * Q[0][c][i] + M[k][1] * Q[1][c][i]) +
+                                M[k][2] * Q[2][c][i]) +
+                               M[k][3] * Q[3][c][i];
+            UNROLL
+            for (int c = 0; c < 3; ++c) {
+                UNROLL
+                for (int d = 0; d <= c; ++d)
+                    H[c][d] = ((Q[0][c][i] * MQ[0][d] + Q[1][c][i] * MQ[1][d]) +
+                               Q[2][c][i] * MQ[2][d]) +
+                              Q[3][c][i] * MQ[3][d];
+                g[c] = ((Q[0][c][i] * b[0][i] + Q[1][c][i] * b[1][i]) + Q[2][c][i] * b[2][i]) +
+                       Q[3][c][i] * b[3][i];
+            }
+            double minus_g[3] = {-g[0], -g[1], -g[2]}, newton[3], damped[3];
+            int64_t spd = solve_spd3(H[0][0], H[1][0], H[1][1], H[2][0], H[2][1], H[2][2],
+                                     minus_g, newton);
+            double promise = -0.5 * ((g[0] * newton[0] + g[1] * newton[1]) + g[2] * newton[2]);
+            double length = sqrt((newton[0] * newton[0] + newton[1] * newton[1]) +
+                                 newton[2] * newton[2]);
+            double rounding = ROUNDING * EPS * noise[i];
+            noise[i] = rounding;
+            small[i] = spd & (length <= STEP_TOL);
+            int64_t pol = spd & (promise <= POLISH_FTOL * s->cost[i] + rounding);
+            polish[i] = pol;
+            double floor = ((H[0][0] + H[1][1]) + H[2][2]) * 1e-12 / 3.0, mu = s->mu[i];
+            int64_t ok = solve_spd3(H[0][0] + mu * (H[0][0] + floor), H[1][0],
+                                    H[1][1] + mu * (H[1][1] + floor), H[2][0], H[2][1],
+                                    H[2][2] + mu * (H[2][2] + floor), minus_g, damped);
+            ok |= pol;
+            solved[i] = ok;
+            double t[4];
+            UNROLL
+            for (int k = 0; k < 4; ++k) {
+                double step0 = pol ? newton[0] : damped[0];
+                double step1 = pol ? newton[1] : damped[1];
+                double step2 = pol ? newton[2] : damped[2];
+                double move = (Q[k][0][i] * step0 + Q[k][1][i] * step1) + Q[k][2][i] * step2;
+                t[k] = s->X[k][i] + (ok ? move : 0.0);
+            }
+            double inv = 1.0 / sqrt(((t[0] * t[0] + t[1] * t[1]) + t[2] * t[2]) + t[3] * t[3]);
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                T[k][i] = t[k] * inv;
+        }
+        costs(P, V, &s->px, n, (const double (*)[CHUNK])T, tc);
+        /* Accept or reject; rows that stop leave the packed set. */
+        int kept = 0;
+        for (int i = 0; i < n; ++i) {
+            double c = s->cost[i];
+            int accept = solved[i] && (polish[i] ? tc[i] <= c + noise[i] : tc[i] < c);
+            if (accept) {
+                UNROLL
+                for (int k = 0; k < 4; ++k)
+                    s->X[k][i] = T[k][i];
+                s->cost[i] = tc[i];
+            }
+            double mu = accept ? fmax(s->mu[i] * 0.3, 1e-12) : s->mu[i] * 10.0;
+            s->mu[i] = mu;
+            s->polished[i] += (double)polish[i];
+            int done = (small[i] && (accept || polish[i])) || s->polished[i] >= MAX_POLISH;
+            if (done || mu > MU_MAX || it == LM_MAX_ITER - 1) {
+                int row = s->row[i];
+                UNROLL
+                for (int k = 0; k < 4; ++k)
+                    X_out[4 * row + k] = s->X[k][i];
+                conv[row] = done;
+                cost_out[row] = s->cost[i];
+            } else {
+                if (kept != i)
+                    lm_move(s, V, kept, i);
+                ++kept;
+            }
+        }
+        n = kept;
+    }
+}
+
+/* ---- The DLT: the certified null vector of _linear._fast_null_vectors ------------------- */
+
+/* The columns other than j, ascending. */
+static const int OTHERS[4][3] = {{1, 2, 3}, {0, 2, 3}, {0, 1, 3}, {0, 1, 2}};
+
+/* The adjugate G of a symmetric 4x4 matrix S (itself symmetric), from its 2x2 minors. */
+ALWAYS_INLINE void adjugate_sym(const double S[4][4], double G[4][4])
+{
+    double top[4][4], bottom[4][4];
+    UNROLL
+    for (int j = 0; j < 4; ++j)
+        UNROLL
+        for (int k = j + 1; k < 4; ++k) {
+            top[j][k] = S[0][j] * S[1][k] - S[0][k] * S[1][j];
+            bottom[j][k] = S[2][j] * S[3][k] - S[2][k] * S[3][j];
+        }
+    UNROLL
+    for (int i = 0; i < 4; ++i) {
+        /* The minor without row i, expanded along the row it keeps from the other half. */
+        const double *o = i < 2 ? S[1 - i] : S[5 - i];
+        double (*mn)[4] = i < 2 ? bottom : top;
+        UNROLL
+        for (int j = 0; j < 4; ++j) {
+            const int c0 = OTHERS[j][0], c1 = OTHERS[j][1], c2 = OTHERS[j][2];
+            double minor = (o[c0] * mn[c1][c2] - o[c1] * mn[c0][c2]) + o[c2] * mn[c0][c1];
+            G[j][i] = ((i + j) & 1) ? -minor : minor; /* adj = cofactors transposed */
+        }
+    }
+}
+
+/*
+ * One Newton step for the Rayleigh quotient |A x|^2 on the unit sphere (_linear._newton_step)
+ * from g = A^T (A x) and theta = |A x|^2, both computed from the rows of A: x moves to its new
+ * unit value; returns whether the certificate of _linear._accept holds.
+ */
+ALWAYS_INLINE int64_t newton_step(const double S[4][4], double alpha, const double g[4],
+                                  double theta, double x[4])
+{
+    double half_beta = theta + 0.5 * alpha, h[4], M[4][4];
+    UNROLL
+    for (int i = 0; i < 4; ++i)
+        h[i] = half_beta * x[i] - g[i];
+    UNROLL
+    for (int i = 0; i < 4; ++i)
+        UNROLL
+        for (int j = i; j < 4; ++j) {
+            double entry = (S[i][j] + x[i] * h[j]) + h[i] * x[j];
+            M[i][j] = M[j][i] = i == j ? entry - theta : entry;
+        }
+    /* LDL^T. */
+    double L[4][4], d[4], inv_d[4];
+    UNROLL
+    for (int j = 0; j < 4; ++j) {
+        double dj = M[j][j];
+        UNROLL
+        for (int k = 0; k < j; ++k)
+            dj -= L[j][k] * L[j][k] * d[k];
+        d[j] = dj;
+        inv_d[j] = 1.0 / dj;
+        UNROLL
+        for (int i = j + 1; i < 4; ++i) {
+            double t = M[j][i];
+            UNROLL
+            for (int k = 0; k < j; ++k)
+                t -= L[i][k] * L[j][k] * d[k];
+            L[i][j] = t * inv_d[j];
+        }
+    }
+    double y[4], z[4];
+    UNROLL
+    for (int i = 0; i < 4; ++i) {
+        double t = theta * x[i] - g[i];
+        UNROLL
+        for (int k = 0; k < i; ++k)
+            t -= L[i][k] * y[k];
+        y[i] = t;
+    }
+    UNROLL
+    for (int i = 3; i >= 0; --i) {
+        double t = y[i] * inv_d[i];
+        UNROLL
+        for (int k = i + 1; k < 4; ++k)
+            t -= L[k][i] * z[k];
+        z[i] = t;
+    }
+    /* trace(M^-1) = sum_k |row k of L^-1|^2 / d_k. */
+    double W[4][4], trace = inv_d[0];
+    UNROLL
+    for (int i = 1; i < 4; ++i) {
+        double row_sq = 1.0;
+        UNROLL
+        for (int j = 0; j < i; ++j) {
+            double w = -L[i][j];
+            UNROLL
+            for (int k = j + 1; k < i; ++k)
+                w -= L[i][k] * W[k][j];
+            W[i][j] = w;
+            row_sq += w * w;
+        }
+        trace += row_sq * inv_d[i];
+    }
+    int64_t pd = (d[0] > 0) & (d[1] > 0) & (d[2] > 0) & (d[3] > 0);
+    double gap = pd ? 1.0 / trace : 0.0;
+    double step = sqrt(((z[0] * z[0] + z[1] * z[1]) + z[2] * z[2]) + z[3] * z[3]);
+    double t[4] = {x[0] + z[0], x[1] + z[1], x[2] + z[2], x[3] + z[3]};
+    double inv = 1.0 / sqrt(((t[0] * t[0] + t[1] * t[1]) + t[2] * t[2]) + t[3] * t[3]);
+    UNROLL
+    for (int i = 0; i < 4; ++i)
+        x[i] = t[i] * inv;
+    double sigma_sum = sqrt(gap + theta) + sqrt(theta);
+    double bound = EPS * sqrt(alpha) * sigma_sum / gap;
+    return pd & (step <= NEWTON_STEP_TOL) & (bound <= CERTIFY_TOL);
+}
+
+/* The ten entries of a symmetric 4x4 matrix, row by row from the diagonal. */
+static const int SYM[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
+
+/*
+ * The DLT (eq. 8 over the observing views) of the m rows of px, side by side: the unit null
+ * vector with X[3] >= 0 into X, and whether the Newton certificate of _linear._null_vectors
+ * accepted it (after at most 1 + EXTRA_NEWTON_STEPS steps) into certified. The start is
+ * _linear._start_vector's: adj(A) adj(A)^T is adj(A^T A), here formed from S = A^T A.
+ */
+ALWAYS_INLINE void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
+                             const int64_t *restrict enough, double (*X)[CHUNK],
+                             int64_t *restrict certified)
+{
+    double S[10][CHUNK], alpha[CHUNK], g[4][CHUNK], theta[CHUNK];
+    for (int i = 0; i < m; ++i)
+        UNROLL
+        for (int k = 0; k < 10; ++k)
+            S[k][i] = 0.0;
+    for (int w = 0; w < V; ++w) {
+        const double *p = P + 12 * w;
+        for (int i = 0; i < m; ++i) {
+            int64_t seen = px->seen[w][i];
+            double au[4], av[4];
+            UNROLL
+            for (int j = 0; j < 4; ++j) {
+                au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
+                av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
+            }
+            UNROLL
+            for (int j = 0; j < 4; ++j)
+                UNROLL
+                for (int k = j; k < 4; ++k)
+                    S[SYM[j][k]][i] += au[j] * au[k] + av[j] * av[k];
+        }
+    }
+    for (int i = 0; i < m; ++i) {
+        double Si[4][4], G[4][4];
+        UNROLL
+        for (int j = 0; j < 4; ++j)
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                Si[j][k] = S[SYM[j][k]][i];
+        alpha[i] = ((Si[0][0] + Si[1][1]) + Si[2][2]) + Si[3][3];
+        adjugate_sym(Si, G);
+        /* The column of the largest diagonal entry, then POWER_STEPS power steps. */
+        double x[4] = {G[0][0], G[1][0], G[2][0], G[3][0]}, top = G[0][0];
+        UNROLL
+        for (int j = 1; j < 4; ++j) {
+            int64_t more = G[j][j] > top;
+            top = more ? G[j][j] : top;
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                x[k] = more ? G[k][j] : x[k];
+        }
+        UNROLL
+        for (int s = 0; s <= POWER_STEPS; ++s) {
+            double inv = 1.0 / sqrt(((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]) + x[3] * x[3]);
+            double y[4];
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                y[k] = x[k] * inv;
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                x[k] = s == POWER_STEPS
+                           ? y[k]
+                           : ((G[k][0] * y[0] + G[k][1] * y[1]) + G[k][2] * y[2]) + G[k][3] * y[3];
+        }
+        UNROLL
+        for (int k = 0; k < 4; ++k)
+            X[k][i] = x[k];
+        certified[i] = !enough[i]; /* rows without a DLT take no Newton steps */
+    }
+    for (int pass = 0, todo = m; pass < 1 + EXTRA_NEWTON_STEPS && todo; ++pass) {
+        /* g = A^T (A x) and theta = |A x|^2 from the rows of A. */
+        for (int i = 0; i < m; ++i) {
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                g[k][i] = 0.0;
+            theta[i] = 0.0;
+        }
+        for (int w = 0; w < V; ++w) {
+            const double *p = P + 12 * w;
+            for (int i = 0; i < m; ++i) {
+                int64_t seen = px->seen[w][i];
+                double au[4], av[4];
+                UNROLL
+                for (int j = 0; j < 4; ++j) {
+                    au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
+                    av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
+                }
+                double ru = ((au[0] * X[0][i] + au[1] * X[1][i]) + au[2] * X[2][i]) + au[3] * X[3][i];
+                double rv = ((av[0] * X[0][i] + av[1] * X[1][i]) + av[2] * X[2][i]) + av[3] * X[3][i];
+                UNROLL
+                for (int k = 0; k < 4; ++k)
+                    g[k][i] += au[k] * ru + av[k] * rv;
+                theta[i] += ru * ru + rv * rv;
+            }
+        }
+        int64_t left = 0;
+        for (int i = 0; i < m; ++i) {
+            double Si[4][4], x[4] = {X[0][i], X[1][i], X[2][i], X[3][i]};
+            double gi[4] = {g[0][i], g[1][i], g[2][i], g[3][i]};
+            UNROLL
+            for (int j = 0; j < 4; ++j)
+                UNROLL
+                for (int k = 0; k < 4; ++k)
+                    Si[j][k] = S[SYM[j][k]][i];
+            int64_t was = certified[i];
+            int64_t ok = newton_step(Si, alpha[i], gi, theta[i], x);
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                X[k][i] = was ? X[k][i] : x[k];
+            certified[i] = was | ok;
+            left += !(was | ok);
+        }
+        todo = (int)left;
+    }
+    for (int i = 0; i < m; ++i) {
+        double sign = X[3][i] < 0 ? -1.0 : 1.0;
+        UNROLL
+        for (int k = 0; k < 4; ++k)
+            X[k][i] = enough[i] ? X[k][i] * sign : NAN;
+        certified[i] &= enough[i];
+    }
+}
+
+/* Index of the pair (i, j), i < j, of V views in the order (0, 1), (0, 2), ..., (V-2, V-1). */
+static int pair_index(int V, int i, int j)
+{
+    return i * V - i * (i + 1) / 2 + (j - i - 1);
+}
+
+/* The state of one chunk between its stages. */
+typedef struct {
+    chunk_pixels px;
+    double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
+    double dir[VIEWS_MAX][3][CHUNK];
+    int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK];
+    lm_rows lm;
+} chunk_state;
+
+/*
+ * For each row that `want`s one, the pair of observing views whose rays to its DLT point meet
+ * at the widest angle (_widest_pairs: the smallest |cos| of the angle between the directions
+ * C4 X[:3] - X4 C[:3], the first such pair in order), or the first two observing views when no
+ * pair has a finite angle; -1 for the other rows.
+ */
+ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
+                                const int64_t *restrict want)
+{
+    double best[CHUNK];
+    int64_t first[CHUNK], second[CHUNK];
+    for (int i = 0; i < m; ++i) {
+        first[i] = second[i] = -1;
+        best[i] = INFINITY;
+    }
+    for (int w = 0; w < V; ++w) {
+        const double *c = C + 4 * w;
+        for (int i = 0; i < m; ++i) {
+            double X0 = s->dlt[0][i], X1 = s->dlt[1][i], X2 = s->dlt[2][i], X3 = s->dlt[3][i];
+            double d0 = c[3] * X0 - X3 * c[0], d1 = c[3] * X1 - X3 * c[1];
+            double d2 = c[3] * X2 - X3 * c[2];
+            double inv = 1.0 / sqrt((d0 * d0 + d1 * d1) + d2 * d2);
+            s->dir[w][0][i] = d0 * inv;
+            s->dir[w][1][i] = d1 * inv;
+            s->dir[w][2][i] = d2 * inv;
+            int64_t seen = s->px.seen[w][i];
+            int64_t is_second = seen & (first[i] >= 0) & (second[i] < 0);
+            second[i] = is_second ? w : second[i];
+            first[i] = seen & (first[i] < 0) ? w : first[i];
+        }
+    }
+    for (int i = 0; i < m; ++i) {
+        int64_t f = first[i], g = second[i];
+        s->pair[i] = f * V - f * (f + 1) / 2 + (g - f - 1);
+    }
+    for (int wi = 0, k = 0; wi < V; ++wi)
+        for (int wj = wi + 1; wj < V; ++wj, ++k)
+            for (int i = 0; i < m; ++i) {
+                double cos = fabs((s->dir[wi][0][i] * s->dir[wj][0][i] +
+                                   s->dir[wi][1][i] * s->dir[wj][1][i]) +
+                                  s->dir[wi][2][i] * s->dir[wj][2][i]);
+                int64_t wider = s->px.seen[wi][i] & s->px.seen[wj][i] & FINITE(cos) &
+                                (cos < best[i]);
+                best[i] = wider ? cos : best[i];
+                s->pair[i] = wider ? k : s->pair[i];
+            }
+    for (int i = 0; i < m; ++i)
+        s->pair[i] = want[i] ? s->pair[i] : -1;
+}
+
+/* The Polynomial method on each row's pair (rows with pair[i] >= 0), pair by pair. */
+static void pairs_chunk(const views_args *a, int m, chunk_state *s)
+{
+    const int V = a->V;
+    for (int i0 = 0; i0 < V; ++i0)
+        for (int j0 = i0 + 1; j0 < V; ++j0) {
+            int k = pair_index(V, i0, j0);
+            if (!a->pair_ok[k])
+                continue; /* shared centre: no two-view point (NaN), the DLT starts */
+            double cols[4][CHUNK];
+            int rows[CHUNK], count = 0;
+            uint8_t st[CHUNK];
+            for (int i = 0; i < m; ++i) {
+                if (s->pair[i] != k)
+                    continue;
+                cols[0][count] = s->px.u[i0][i];
+                cols[1][count] = s->px.v[i0][i];
+                cols[2][count] = s->px.u[j0][i];
+                cols[3][count] = s->px.v[j0][i];
+                rows[count++] = i;
+            }
+            if (count == 0)
+                continue;
+            polynomial_chunk(a->F + 9 * k, a->E + 6 * k, a->E + 6 * k + 3, a->P + 12 * i0,
+                             a->P + 12 * j0, cols[0], cols[1], cols[2], cols[3], count, s->X,
+                             st);
+            for (int q = 0; q < count; ++q) {
+                int i = rows[q];
+                if (st[q] == ROW_FALLBACK)
+                    s->certified[i] = 0; /* numpy solves the row */
+                else if (st[q] == ROW_DONE)
+                    for (int c = 0; c < 4; ++c)
+                        s->poly[c][i] = s->X[c * CHUNK + q];
+            }
+        }
+}
+
+/*
+ * The m rows of a chunk from `start`: their pixels by columns, the DLT, and for the optimal
+ * method the pair's Polynomial point, the better start and Levenberg-Marquardt; X and status
+ * written for every row.
+ */
+ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, chunk_state *s)
+{
+    const int V = a->V;
+    const double *P = a->P;
+    int64_t count[CHUNK], corrupt[CHUNK];
+    for (int i = 0; i < m; ++i)
+        count[i] = corrupt[i] = 0;
+    for (int w = 0; w < V; ++w) {
+        const double *x = a->xs + 2 * ((Py_ssize_t)w * a->n + start);
+        for (int i = 0; i < m; ++i) {
+            double u = x[2 * i], v = x[2 * i + 1];
+            int64_t seen = FINITE(u) & FINITE(v);
+            s->px.u[w][i] = seen ? u : 0.0;
+            s->px.v[w][i] = seen ? v : 0.0;
+            s->px.seen[w][i] = seen;
+            count[i] += seen;
+            corrupt[i] |= seen & ((fabs(u) > a->max_pixel) | (fabs(v) > a->max_pixel));
+        }
+    }
+    /* The DLT, and the widest pair of each row. */
+    for (int i = 0; i < m; ++i)
+        s->enough[i] = (count[i] >= 2) & !corrupt[i];
+    dlt_chunk(P, V, &s->px, m, s->enough, s->dlt, s->certified);
+    for (int i = 0; i < m; ++i)
+        for (int k = 0; k < 4; ++k)
+            s->poly[k][i] = NAN;
+    if (a->optimal && V > 2)
+        widest_pairs(a->C, V, s, m, s->certified);
+    uint8_t *status = a->status + start;
+    double *out = a->X + 4 * start;
+    if (!a->optimal || V == 2) {
+        for (int i = 0; i < m; ++i) {
+            status[i] = !s->enough[i] ? VIEW_UNUSABLE : s->certified[i] ? VIEW_DONE : VIEW_FALLBACK;
+            for (int k = 0; k < 4; ++k)
+                out[4 * i + k] = s->dlt[k][i];
+        }
+        return;
+    }
+    pairs_chunk(a, m, s);
+    /* The better start of each row. */
+    costs(P, V, &s->px, m, (const double (*)[CHUNK])s->dlt, s->c_dlt);
+    costs(P, V, &s->px, m, (const double (*)[CHUNK])s->poly, s->c_poly);
+    lm_rows *lm = &s->lm;
+    int n = 0;
+    for (int i = 0; i < m; ++i) {
+        s->conv[i] = 0;
+        s->c_end[i] = INFINITY;
+        for (int k = 0; k < 4; ++k)
+            out[4 * i + k] = NAN;
+        if (!s->enough[i] || !s->certified[i])
+            continue;
+        int from_poly = s->c_poly[i] < s->c_dlt[i];
+        double x[4];
+        for (int k = 0; k < 4; ++k)
+            x[k] = from_poly ? s->poly[k][i] : s->dlt[k][i];
+        double inv = 1.0 / sqrt(((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]) + x[3] * x[3]);
+        for (int k = 0; k < 4; ++k)
+            lm->X[k][n] = x[k] * inv;
+        lm->mu[n] = MU_START;
+        lm->polished[n] = 0.0;
+        lm->row[n] = i;
+        for (int w = 0; w < V; ++w) {
+            lm->px.u[w][n] = s->px.u[w][i];
+            lm->px.v[w][n] = s->px.v[w][i];
+            lm->px.seen[w][n] = s->px.seen[w][i];
+        }
+        ++n;
+    }
+    costs(P, V, &lm->px, n, (const double (*)[CHUNK])lm->X, lm->cost);
+    int kept = 0;
+    for (int i = 0; i < n; ++i) /* a start of infinite cost stays NaN, not converged */
+        if (lm->cost[i] < INFINITY) {
+            if (kept != i)
+                lm_move(lm, V, kept, i);
+            ++kept;
+        }
+    lm_chunk(P, V, lm, kept, out, s->conv, s->c_end);
+    /* A row whose minimum has a large cost (an outlier) is searched from more starts: numpy. */
+    for (int i = 0; i < m; ++i) {
+        int64_t plain = s->c_end[i] <= MULTI_START_COST * (double)count[i];
+        status[i] = !s->enough[i]                  ? VIEW_UNUSABLE
+                    : !(s->certified[i] & plain) ? VIEW_FALLBACK
+                    : s->conv[i]                    ? VIEW_DONE
+                                                    : VIEW_NOT_CONVERGED;
+    }
+}
+
+static void views_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    const views_args *a = ctx;
+    chunk_state *s = malloc(sizeof *s);
+    if (s == NULL) { /* no memory: numpy solves every row */
+        for (Py_ssize_t i = lo; i < hi; ++i)
+            a->status[i] = VIEW_FALLBACK;
+        return;
+    }
+    for (Py_ssize_t start = lo; start < hi; start += CHUNK)
+        views_chunk(a, start, (int)(hi - start < CHUNK ? hi - start : CHUNK), s);
+    free(s);
+}
+
+/*
+ * views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads]): P (V, 3, 4)
+ * cameras, C (V, 4) unit centres, xs (V, N, 2) pixels (non-finite: not observed), F (K, 3, 3)
+ * and E (K, 2, 3) the prepared fundamental matrices and conditioned epipoles of the K pairs
+ * (i < j, in order), pair_ok (K uint8) whether each pair's centres are distinct; X (N, 4) and
+ * status (N uint8) receive each row's point and VIEW_* status.
+ */
+PyObject *py_views(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer P, C, xs, F, E, ok, X, status;
+    int optimal, threads = 1;
+    double max_pixel;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*idw*w*|i", &P, &C, &xs, &F, &E, &ok, &optimal,
+                          &max_pixel, &X, &status, &threads))
+        return NULL;
+    Py_buffer *all[] = {&P, &C, &xs, &F, &E, &ok, &X, &status};
+    PyObject *result = NULL;
+    Py_ssize_t V = P.len / 96, n = status.len, K = V * (V - 1) / 2;
+    if (V < 2 || V > VIEWS_MAX || P.len != 96 * V) {
+        PyErr_Format(PyExc_ValueError, "views: P must hold 2 to %d cameras (3, 4) float64",
+                     VIEWS_MAX);
+    } else if (check_len(&C, 4 * V, 8, "C") && check_len(&xs, 2 * V * n, 8, "xs") &&
+               check_len(&F, 9 * K, 8, "F") && check_len(&E, 6 * K, 8, "E") &&
+               check_len(&ok, K, 1, "pair_ok") && check_len(&X, 4 * n, 8, "X")) {
+        views_args a = {(int)V,  optimal != 0, n,      max_pixel, P.buf,  C.buf,
+                        xs.buf,  F.buf,        E.buf,  ok.buf,    X.buf,  status.buf};
+        Py_BEGIN_ALLOW_THREADS
+        parallel_rows(views_range, &a, n, threads);
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    release_all(all, sizeof all / sizeof all[0]);
+    return result;
+}
