@@ -1,7 +1,7 @@
 # Parameters of triangulation_node, with their defaults.
 #   ros2 run tri_node triangulation_node --ros-args --params-file config/params.yaml
-# Every value here can also be changed at run time (ros2 param set /triangulation_node ...);
-# invalid values are rejected with a reason. See docs/node.md for the full description.
+# Every value here but cameras can also be changed at run time (ros2 param set
+# /triangulation_node ...); invalid values are rejected with a reason. See docs/node.md for the full description.
 #
 # The key /**/triangulation_node matches a node of that name in any namespace (/stereo/... with
 # `-r __ns:=/stereo` or the launch file's namespace:=stereo, and the root namespace), and no
@@ -10,8 +10,14 @@
 # renamed with `-r __node:=NAME` needs a copy keyed /**/NAME (or /** for every node).
 /**/triangulation_node:
   ros__parameters:
-    # Triangulation method: polynomial (Hartley & Sturm's optimal, default), poly_abs,
-    # linear_eigen, linear_ls, iterative_eigen, iterative_ls, midpoint or lindstrom.
+    # Camera names, read at start-up only: camera k publishes <name>/camera_info and its
+    # pixels are the matches' u<k>, v<k>. Three or more, e.g. [cam0, cam1, cam2], triangulate
+    # each point from every camera that saw it (NaN pixels where one did not).
+    cameras: [left, right]
+    # Triangulation method. Two cameras: polynomial (Hartley & Sturm's optimal, default),
+    # poly_abs, linear_eigen, linear_ls, iterative_eigen, iterative_ls, midpoint or lindstrom.
+    # Three or more: optimal (the least squared reprojection error, the default for such a
+    # rig: write optimal here) or linear_eigen.
     method: polynomial
     # Pairing of matches with camera_info: exact (same stamp), approximate (nearest stamp
     # within sync_slop seconds) or latest (most recent camera_info, for a static rig).
@@ -19,7 +25,7 @@
     sync_slop: 0.01
     # camera_info messages kept per camera, and matches kept waiting for their camera_info.
     queue_size: 10
-    # Output frame; empty = the left camera_info's frame_id.
+    # Output frame; empty = the frame_id of the first camera's camera_info.
     frame_id: ""
     # Points above this RMS reprojection error (pixels) are invalid; 0.0 = no limit.
     max_reprojection_error: 0.0

@@ -10,7 +10,13 @@ from __future__ import annotations
 
 from msg_adapters._camera_info import projection_from_camera_info
 from msg_adapters._image import ENCODINGS, image_array
-from msg_adapters._matches import MATCH_FIELDS, Matches, create_matches, read_matches
+from msg_adapters._matches import (
+    MATCH_FIELDS,
+    Matches,
+    create_matches,
+    match_fields,
+    read_matches,
+)
 from msg_adapters._point_cloud import (
     DEFAULT_MAX_BYTES,
     POINTFIELD_DTYPES,
@@ -47,6 +53,7 @@ __all__ = [
     "create_cloud",
     "create_matches",
     "image_array",
+    "match_fields",
     "parse_cloud",
     "projection_from_camera_info",
     "read_matches",

@@ -4,7 +4,9 @@ The bag's messages are fed in log-time order to the very code the live node runs
 (:func:`tri_node.pipeline.ingest_matches`, :class:`tri_node.pipeline.FrameAssembler`,
 :func:`tri_node.pipeline.process_stream`, which gives what :func:`tri_node.pipeline.process_frame`
 gives); only the transport differs. Every option of the
-node is an option here (``--method``, ``--camera-sync``, ``--max-reprojection-error``, ...). The
+node is an option here (``--method``, ``--camera-sync``, ``--max-reprojection-error``, ...), and
+``--cameras a,b,c`` names the cameras (default: ``left, right`` when the bag has their
+camera_info topics, else every ``<name>/camera_info`` topic of the bag, sorted by name). The
 clouds go to ``/points`` in a new rosbag2 bag (MCAP, metadata version 9), stamped and framed
 as the node would publish them and logged at the log time of the message that completed the
 frame; ``--copy-inputs`` copies the input messages too.
@@ -18,17 +20,18 @@ At the end a summary is printed: frames, points, valid fraction, median reprojec
 when the bag has ``/ground_truth/points`` (aligned with the matches by ``id``), the median 3D
 and depth errors (:mod:`tri_node.bag.summary`: counts exact, medians exact up to
 ``EXACT_VALUES`` values and within a stated bound past that, in memory that does not grow
-with the bag).
+with the bag); with three or more cameras, also per number of cameras that saw the points.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, TextIO
@@ -50,8 +53,7 @@ from tri_node.bag import (
 )
 from tri_node.bag.summary import EvaluationBuilder, Summary
 from tri_node.pipeline import (
-    LEFT,
-    RIGHT,
+    DEFAULT_CAMERAS,
     SYNC_MODES,
     Frame,
     FrameAssembler,
@@ -65,9 +67,10 @@ from tri_node.pipeline import (
     process_stream,
     stamp_to_ns,
 )
-from tri_node.triangulation import METHODS
+from tri_node.triangulation import METHODS, VIEW_METHODS
 
 __all__ = [
+    "CAMERA_SUFFIX",
     "CAMERA_TOPICS",
     "GROUND_TRUTH_TOPIC",
     "MATCHES_TOPIC",
@@ -77,6 +80,7 @@ __all__ = [
     "ReplayResult",
     "Summary",
     "add_pipeline_options",
+    "bag_cameras",
     "config_from_args",
     "main",
     "replay",
@@ -85,6 +89,8 @@ __all__ = [
 #: Topics the replay reads (compared without leading slash) and writes.
 MATCHES_TOPIC = "matches"
 CAMERA_TOPICS = ("left/camera_info", "right/camera_info")
+#: A camera ``<name>`` of the bag has the topic ``<name>/camera_info``.
+CAMERA_SUFFIX = "/camera_info"
 GROUND_TRUTH_TOPIC = "ground_truth/points"
 POINTS_TOPIC = "/points"
 
@@ -126,6 +132,15 @@ def _parse_matrix(text: str) -> tuple[float, ...]:
         ) from None
 
 
+def _parse_names(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    if len(names) < 2:
+        raise argparse.ArgumentTypeError(
+            f"expected two or more comma-separated camera names, got {text!r}"
+        )
+    return names
+
+
 def add_pipeline_options(parser: argparse.ArgumentParser) -> None:
     """Add one flag per :class:`PipelineConfig` option (``method`` -> ``--method``, ...).
 
@@ -142,7 +157,19 @@ def add_pipeline_options(parser: argparse.ArgumentParser) -> None:
         default = getattr(defaults, f.name)
         kwargs: dict[str, Any] = {"dest": f.name, "default": None}
         if f.name == "method":
-            kwargs.update(choices=METHODS, help=f"triangulation method ({default})")
+            choices = tuple(dict.fromkeys((*METHODS, *VIEW_METHODS)))
+            kwargs.update(
+                choices=choices,
+                help=f"triangulation method ({default} for two cameras, optimal for more)",
+            )
+        elif f.name == "cameras":
+            kwargs.update(
+                type=_parse_names,
+                metavar="A,B[,C...]",
+                help="camera names: <name>/camera_info per camera, u<k>, v<k> in the matches "
+                "(default: left,right if the bag has them, else every <name>/camera_info topic, "
+                "sorted)",
+            )
         elif f.name == "camera_sync":
             kwargs.update(choices=SYNC_MODES, help=f"camera_info pairing ({default})")
         elif isinstance(default, bool):
@@ -207,12 +234,15 @@ class ReplayResult:
     world_units : str
         Unit of the world frame from the bag's ``custom_data`` (``tri_node.world_units``, e.g.
         ``m``); empty when the bag does not say.
+    config : PipelineConfig or None
+        The options the replay ran with (its cameras and method as resolved for the bag).
     """
 
     summary: Summary
     messages: int
     reports: tuple[Report, ...]
     world_units: str = ""
+    config: PipelineConfig | None = None
 
 
 class _Progress:
@@ -241,11 +271,54 @@ class _Progress:
         self._stream.flush()
 
 
+def bag_cameras(topics: Iterable[str], config: PipelineConfig | None = None) -> tuple[str, ...]:
+    """Return the cameras a replay of a bag with ``topics`` uses when none are named.
+
+    ``left, right`` when the bag has the camera_info of each of them not given as a parameter,
+    else the names of every ``<name>/camera_info`` topic, sorted with numbers compared as
+    numbers (``cam0, cam1, ..., cam10``), else ``left, right`` (whose topics are then missing).
+
+    Parameters
+    ----------
+    topics : iterable of str
+        The bag's topics (with or without leading slash).
+    config : PipelineConfig, optional
+        Its ``left_p`` / ``right_p`` stand for a missing left or right topic.
+
+    Returns
+    -------
+    tuple of str
+        The camera names.
+
+    Examples
+    --------
+    >>> from tri_node.bag.replay import bag_cameras
+    >>> bag_cameras(["/matches", "/left/camera_info", "/right/camera_info"])
+    ('left', 'right')
+    >>> bag_cameras(["/matches", "/cam10/camera_info", "/cam0/camera_info", "/cam2/camera_info"])
+    ('cam0', 'cam2', 'cam10')
+    """
+    names = {normalize_topic(topic) for topic in topics}
+    fixed = (PipelineConfig() if config is None else config).fixed_projections
+    if all(topic in names or P is not None for topic, P in zip(CAMERA_TOPICS, fixed, strict=False)):
+        return DEFAULT_CAMERAS
+    found = sorted(
+        (t[: -len(CAMERA_SUFFIX)] for t in names if t.endswith(CAMERA_SUFFIX)), key=_by_number
+    )
+    return tuple(found) if len(found) >= 2 else DEFAULT_CAMERAS
+
+
+def _by_number(name: str) -> tuple[str | int, ...]:
+    """Sort key putting ``cam2`` before ``cam10``: runs of digits compare as numbers."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name))
+
+
 def replay(
     in_bag: str | Path,
     out_bag: str | Path,
     *,
     config: PipelineConfig | None = None,
+    cameras: Sequence[str] | None = None,
     copy_inputs: bool = False,
     force: bool = False,
     progress: TextIO | None = None,
@@ -256,11 +329,16 @@ def replay(
     ----------
     in_bag : str or Path
         Input rosbag2 directory with ``matches`` and, unless given as ``left_p``/``right_p``,
-        ``left/camera_info`` and ``right/camera_info`` (names with or without leading slash).
+        the camera_info of every camera: ``left/camera_info`` and ``right/camera_info`` for a
+        stereo pair (names with or without leading slash).
     out_bag : str or Path
         Output bag directory, created with ``/points`` (sensor_msgs/msg/PointCloud2).
     config : PipelineConfig, optional
         The node's options; default ``PipelineConfig()``.
+    cameras : sequence of str, optional
+        The cameras (``<name>/camera_info`` each); by default those of ``config`` if it names
+        others than ``left, right``, else those :func:`bag_cameras` finds in the bag. A
+        method left to its default becomes that of the number of cameras.
     copy_inputs : bool, optional
         Copy every input message (with its topic, type and QoS) into the output too.
     force : bool, optional
@@ -278,6 +356,8 @@ def replay(
     tri_node.bag.BagError
         If the input is missing, truncated, corrupt or lacks a topic, or the output exists
         (without ``force``), is the input, or cannot be written. No output is left behind.
+    ValueError
+        If the cameras are invalid, or the method given cannot be used with that many.
     """
     cfg = PipelineConfig() if config is None else config
     in_path, out_path = Path(in_bag), Path(out_bag)
@@ -285,16 +365,31 @@ def replay(
         raise BagError(f"{out_path} exists; refusing to overwrite it (use --force)")
     if out_path.resolve() == in_path.resolve():
         raise BagError(f"the output {out_path} is the input bag; choose another path")
-    fixed = cfg.fixed_projections
-    required = [MATCHES_TOPIC] + [t for t, P in zip(CAMERA_TOPICS, fixed, strict=True) if P is None]
-    assembler: FrameAssembler[MatchesLike] = FrameAssembler(cfg)
     reports: list[Report] = []
     read = 0
-    with BagReader(in_path, require=required) as bag:
+    with BagReader(in_path, require=[MATCHES_TOPIC]) as bag:
         topics = bag.topics
+        if cameras is not None:
+            cfg = cfg.with_cameras(cameras)
+        elif cfg.cameras == DEFAULT_CAMERAS:
+            cfg = cfg.with_cameras(bag_cameras(topics, cfg))
+        camera_topics = cfg.camera_topics
+        missing = [
+            t
+            for t, P in zip(camera_topics, cfg.fixed_projections, strict=True)
+            if P is None and t not in topics
+        ]
+        if missing:
+            present = ", ".join(sorted(topics)) or "none"
+            raise BagError(
+                f"bag {in_path} lacks the topic(s) {', '.join(missing)} (topics present: "
+                f"{present}); name the cameras with --cameras"
+            )
+        camera_of = {topic: k for k, topic in enumerate(camera_topics)}
+        assembler: FrameAssembler[MatchesLike] = FrameAssembler(cfg)
         evaluation = EvaluationBuilder(compare=GROUND_TRUTH_TOPIC in topics)
         world_units = bag.custom_data.get("tri_node.world_units", "")
-        needed = {MATCHES_TOPIC, GROUND_TRUTH_TOPIC, *CAMERA_TOPICS}
+        needed = {MATCHES_TOPIC, GROUND_TRUTH_TOPIC, *camera_topics}
         wanted = list(topics) if copy_inputs else [t for t in topics if t in needed]
         total = sum(topics[t].count for t in wanted)
         bar = _Progress(total, progress or sys.stderr, enabled=progress is not None)
@@ -322,7 +417,7 @@ def replay(
                     if copy_inputs:
                         yield message.log_time, message
                     name = normalize_topic(message.topic)
-                    for item in _feed(name, message, assembler, decoder):
+                    for item in _feed(name, message, assembler, decoder, camera_of):
                         yield message.log_time, item
 
             # Each frame's kernel runs on a worker thread while the next messages are read and
@@ -369,6 +464,7 @@ def replay(
         messages=read,
         reports=tuple(reports),
         world_units=world_units,
+        config=cfg,
     )
 
 
@@ -385,6 +481,7 @@ def _feed(
     message: BagMessage,
     assembler: FrameAssembler[MatchesLike],
     decoder: StampedDecoder,
+    camera_of: dict[str, int],
 ) -> list[Report | Frame[MatchesLike] | _GroundTruth]:
     """Hand one bag message to the assembler: its reports, then its frames (or ground truth).
 
@@ -402,7 +499,8 @@ def _feed(
                 decode=lambda _data: message.decode(),  # says what is wrong, or reads it
             )
             return [*assembly.notes, *assembly.dropped, *assembly.frames]
-        if name in CAMERA_TOPICS:
+        camera = camera_of.get(name)
+        if camera is not None:
             stamp, msg = decoder.decode_stamped(message)
         elif name == GROUND_TRUTH_TOPIC:
             msg = _read_cloud(message)
@@ -424,7 +522,7 @@ def _feed(
                 f"malformed ground truth at stamp {stamp} ns: no field {', '.join(missing)}"
             )
         return [_GroundTruth(stamp, points)]
-    camera = LEFT if name == CAMERA_TOPICS[0] else RIGHT
+    assert camera is not None
     assembly = assembler.add_camera_info(camera, stamp, msg)
     return [*assembly.notes, *assembly.dropped, *assembly.frames]
 
@@ -528,6 +626,7 @@ def main(argv: Sequence[str]) -> int:
             args.in_bag,
             args.output,
             config=config,
+            cameras=args.cameras,
             copy_inputs=args.copy_inputs,
             force=args.force,
             progress=sys.stderr if show else None,
@@ -535,14 +634,19 @@ def main(argv: Sequence[str]) -> int:
     except BagError as err:
         print(f"tri_node replay: error: {err}", file=sys.stderr)
         return EXIT_BAG
+    except ValueError as err:  # cameras, or a method, that the bag's rig cannot use
+        print(f"tri_node replay: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("tri_node replay: interrupted; no output was written", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+    used = result.config or config
+    rig = "" if used.cameras == DEFAULT_CAMERAS else f"cameras={','.join(used.cameras)}, "
     print(
-        f"tri_node replay: {args.in_bag} -> {args.output} (method={config.method}, "
+        f"tri_node replay: {args.in_bag} -> {args.output} ({rig}method={used.method}, "
         f"{result.messages} messages)"
     )
     if result.world_units == "m":

@@ -4,7 +4,9 @@
 and keeps, however long the run: counts (exact), the frames still waiting for their partner
 (at most ``window`` output clouds and ``window`` ground-truth clouds), and one
 :class:`StreamingMedian` for each median of the summary (reprojection error, 3D error, depth
-error). :meth:`EvaluationBuilder.summary` turns them into a :class:`Summary`.
+error). :meth:`EvaluationBuilder.summary` turns them into a :class:`Summary`. Clouds of three or
+more cameras (with the ``views`` field) are also counted per number of cameras that saw each
+point (:class:`ViewsGroup`).
 
 A :class:`StreamingMedian` keeps its first ``exact_values`` values (default
 :data:`EXACT_VALUES`) and gives their median exactly, as ``np.median`` does. Past that it
@@ -43,6 +45,7 @@ __all__ = [
     "MedianEstimate",
     "StreamingMedian",
     "Summary",
+    "ViewsGroup",
 ]
 
 #: Values a :class:`StreamingMedian` keeps exactly before it counts them in its histogram.
@@ -292,6 +295,34 @@ class StreamingMedian:
 
 
 @dataclass(frozen=True)
+class ViewsGroup:
+    """The points seen by one number of cameras (clouds of three or more cameras).
+
+    Attributes
+    ----------
+    views : int
+        Number of cameras that saw each of these points.
+    points : int
+        Points published with that number.
+    valid : int
+        Of those, the valid ones.
+    compared : int
+        Of those, the ones compared with their ground truth.
+    median_error_3d : float
+        Their median distance to the ground truth (world units); NaN when none was compared.
+    error_3d_bound : float
+        How far that median can be from the exact one (0 when exact).
+    """
+
+    views: int
+    points: int
+    valid: int
+    compared: int = 0
+    median_error_3d: float = math.nan
+    error_3d_bound: float = 0.0
+
+
+@dataclass(frozen=True)
 class Summary:
     """What a replay (or the demo) produced.
 
@@ -321,6 +352,9 @@ class Summary:
     reprojection_error_bound, error_3d_bound, depth_error_bound : float
         How far each median can be from the exact one (its unit); 0 when it is exact (see
         :class:`StreamingMedian`).
+    by_views : tuple of ViewsGroup
+        For clouds of three or more cameras, the points by number of cameras that saw them,
+        fewest first; empty for a stereo pair.
     """
 
     frames: int
@@ -335,6 +369,7 @@ class Summary:
     reprojection_error_bound: float = 0.0
     error_3d_bound: float = 0.0
     depth_error_bound: float = 0.0
+    by_views: tuple[ViewsGroup, ...] = ()
 
     @property
     def valid_fraction(self) -> float:
@@ -374,6 +409,14 @@ class Summary:
             ]
         else:
             out.append("  ground truth                 none in the bag")
+        for group in self.by_views:
+            label = f"seen by {group.views} camera{'' if group.views == 1 else 's'}"
+            line = f"  {label:<29}{group.points} points, {group.valid} valid"
+            if group.compared:
+                e3, bound = group.median_error_3d * scale, group.error_3d_bound * scale
+                note = _note(bound, _unit_4g(e3, bound), unit)
+                line += f", median 3D error {e3:.4g} {unit}{note} ({group.compared} compared)"
+            out.append(line)
         for name, count in sorted(self.problems.items()):
             out.append(f"  problem {name:<21}{count}")
         return out
@@ -437,6 +480,8 @@ class _Truth:
 
 
 _TRUTH_FIELDS = ("x", "y", "z", "id")
+#: The output field with the number of cameras that saw each point (three or more cameras).
+_VIEWS = "views"
 
 
 class EvaluationBuilder:
@@ -481,6 +526,11 @@ class EvaluationBuilder:
         self._outputs: OrderedDict[int, list[NDArray[np.void]]] = OrderedDict()
         self._waiting_outputs = 0
         self._problems: Counter[str] = Counter()
+        self._exact_values = exact_values
+        #: Per number of cameras: points, valid points (index = views), and the 3D errors.
+        self._views_points: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        self._views_valid: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        self._views_error: dict[int, StreamingMedian] = {}
 
     def add_output(
         self,
@@ -523,6 +573,8 @@ class EvaluationBuilder:
         self._matches += int(n_matches)
         self._points += int(points.shape[0])
         self._valid += n_valid
+        if _VIEWS in names:
+            self._count_views(points[_VIEWS], valid)
         if not (self._compare and "id" in names):
             return
         stamp = int(stamp)
@@ -532,9 +584,10 @@ class EvaluationBuilder:
             return
         finite = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
         every = bool(finite.all())
-        layout = [(n, points.dtype[n].newbyteorder("=")) for n in _TRUTH_FIELDS]
+        kept = _TRUTH_FIELDS + ((_VIEWS,) if _VIEWS in names else ())
+        layout = [(n, points.dtype[n].newbyteorder("=")) for n in kept]
         columns = np.empty(points.shape[0] if every else int(np.count_nonzero(finite)), layout)
-        for name in _TRUTH_FIELDS:
+        for name in kept:
             columns[name] = points[name] if every else points[name][finite]
         self._outputs.setdefault(stamp, []).append(columns)
         self._outputs.move_to_end(stamp)
@@ -576,6 +629,17 @@ class EvaluationBuilder:
         while len(self._truth) > self._window:  # the oldest never met its output
             self._truth.popitem(last=False)
 
+    def _count_views(self, views: NDArray[Any], valid: NDArray[np.bool_]) -> None:
+        """Count the points and valid points of a cloud by number of observing cameras."""
+        counts = np.bincount(views.astype(np.intp), minlength=self._views_points.shape[0])
+        good = np.bincount(views[valid].astype(np.intp), minlength=counts.shape[0])
+        size = counts.shape[0]
+        if self._views_points.shape[0] < size:
+            self._views_points = np.pad(self._views_points, (0, size - self._views_points.shape[0]))
+            self._views_valid = np.pad(self._views_valid, (0, size - self._views_valid.shape[0]))
+        self._views_points[:size] += counts
+        self._views_valid[: good.shape[0]] += good
+
     def note(self, problem: str) -> None:
         """Count one problem (a :class:`tri_node.pipeline.Problem` value)."""
         self._problems[str(problem)] += 1
@@ -593,7 +657,12 @@ class EvaluationBuilder:
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays held: the medians' and the waiting clouds'."""
-        medians = (self._reprojection, self._error_3d, self._depth_error)
+        medians = (
+            self._reprojection,
+            self._error_3d,
+            self._depth_error,
+            *self._views_error.values(),
+        )
         outputs = sum(int(c.nbytes) for waiting in self._outputs.values() for c in waiting)
         truth = sum(t.nbytes for t in self._truth.values())
         return sum(m.nbytes for m in medians) + outputs + truth
@@ -622,7 +691,26 @@ class EvaluationBuilder:
             reprojection_error_bound=reprojection.bound,
             error_3d_bound=error_3d.bound,
             depth_error_bound=depth.bound,
+            by_views=self._groups(),
         )
+
+    def _groups(self) -> tuple[ViewsGroup, ...]:
+        groups = []
+        for k in np.flatnonzero(self._views_points):
+            views = int(k)
+            median_of = self._views_error.get(views)
+            estimate = median_of.estimate() if median_of is not None else None
+            groups.append(
+                ViewsGroup(
+                    views=views,
+                    points=int(self._views_points[views]),
+                    valid=int(self._views_valid[views]),
+                    compared=0 if estimate is None else estimate.count,
+                    median_error_3d=math.nan if estimate is None else estimate.value,
+                    error_3d_bound=0.0 if estimate is None else estimate.bound,
+                )
+            )
+        return tuple(groups)
 
     def _evaluate(self, points: NDArray[np.void], truth: _Truth) -> None:
         """Add the 3D and depth errors of the points of ``points`` found in ``truth``."""
@@ -644,5 +732,14 @@ class EvaluationBuilder:
             at = np.flatnonzero(found) if rows is None else rows[found]
             dx, dy, dz = (np.subtract(a[found], t[at], dtype=np.float64) for a, t in pairs)
         # The order of np.linalg.norm(axis=1): ((dx^2 + dy^2) + dz^2).
-        self._error_3d.add(np.sqrt(dx * dx + dy * dy + dz * dz))
+        error = np.sqrt(dx * dx + dy * dy + dz * dz)
+        self._error_3d.add(error)
         self._depth_error.add(np.abs(dz))
+        if _VIEWS in (points.dtype.names or ()):
+            views = points[_VIEWS] if rows is None and found.all() else points[_VIEWS][found]
+            for k in np.unique(views):
+                median_of = self._views_error.get(int(k))
+                if median_of is None:
+                    median_of = StreamingMedian(exact_values=self._exact_values)
+                    self._views_error[int(k)] = median_of
+                median_of.add(error[views == k])

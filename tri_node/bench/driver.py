@@ -31,7 +31,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
-from sensor_msgs.msg import PointCloud2, PointField
+from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from msg_adapters import create_matches
@@ -48,6 +48,7 @@ __all__ = [
     "Settings",
     "SizeResult",
     "bench_qos",
+    "camera_info_template",
     "frame_of",
     "matches_template",
     "own_cpu",
@@ -94,7 +95,11 @@ def bench_qos(*, reliable: bool, depth: int) -> QoSProfile:
 
 
 def matches_template(
-    x0: NDArray[np.floating], x1: NDArray[np.floating], *, frame_id: str = "bench_left"
+    x0: NDArray[np.floating],
+    x1: NDArray[np.floating],
+    *,
+    frame_id: str = "bench_left",
+    more: Sequence[NDArray[np.floating]] = (),
 ) -> bytearray:
     """Serialise a matches cloud (fields u0, v0, u1, v1 FLOAT32 and id UINT32) once.
 
@@ -104,6 +109,8 @@ def matches_template(
         Pixels in images 0 and 1.
     frame_id : str, optional
         ``header.frame_id``.
+    more : sequence of ndarray, shape (N, 2) each, optional
+        Pixels in images 2, 3, ... (fields ``u2, v2``, ...) of a rig of more cameras.
 
     Returns
     -------
@@ -113,8 +120,42 @@ def matches_template(
     extra = np.zeros(x0.shape[0], dtype=[("id", np.uint32)])
     extra["id"] = np.arange(x0.shape[0], dtype=np.uint32)
     msg = create_matches(
-        Header(frame_id=frame_id), x0, x1, extra, msg_class=PointCloud2, field_class=PointField
+        Header(frame_id=frame_id),
+        x0,
+        x1,
+        extra,
+        msg_class=PointCloud2,
+        field_class=PointField,
+        more=more,
     )
+    return _serialized(msg)
+
+
+def camera_info_template(P: NDArray[np.floating], *, frame_id: str) -> bytearray:
+    """Serialise a ``sensor_msgs/CameraInfo`` with ``p = P`` once (stamp at bytes 4-12).
+
+    Parameters
+    ----------
+    P : ndarray, shape (3, 4)
+        The camera matrix (pixels per world unit).
+    frame_id : str
+        ``header.frame_id``.
+
+    Returns
+    -------
+    bytearray
+        The CDR bytes (little endian), for :func:`stamp_message`.
+    """
+    msg = CameraInfo(header=Header(frame_id=frame_id), width=640, height=480)
+    msg.distortion_model = "plumb_bob"
+    msg.d = [0.0] * 5
+    msg.k = np.asarray(P, dtype=np.float64)[:, :3].ravel()
+    msg.r = np.eye(3).ravel()
+    msg.p = np.asarray(P, dtype=np.float64).ravel()
+    return _serialized(msg)
+
+
+def _serialized(msg: Any) -> bytearray:
     data = bytearray(serialize_message(msg))
     if data[:2] != _CDR_LE:
         raise RuntimeError(f"expected little-endian CDR, got encapsulation {bytes(data[:4])!r}")
@@ -273,9 +314,20 @@ class Driver:
         QoS reliability of both topics.
     depth : int
         QoS keep-last depth of both topics.
+    camera_infos : sequence of (str, bytearray), optional
+        Topics (relative to each process's namespace) and serialised camera_infos published,
+        restamped, before every frame's matches to the processes that take their cameras from
+        camera_info (the node and the glue), as drivers publish one with every image.
     """
 
-    def __init__(self, targets: Sequence[Target], *, reliable: bool, depth: int) -> None:
+    def __init__(
+        self,
+        targets: Sequence[Target],
+        *,
+        reliable: bool,
+        depth: int,
+        camera_infos: Sequence[tuple[str, bytearray]] = (),
+    ) -> None:
         domain = int(os.environ.get("ROS_DOMAIN_ID", "0"))
         self.context = Context()
         rclpy.init(args=[], context=self.context, domain_id=domain)
@@ -289,8 +341,14 @@ class Driver:
         self._subs: dict[Target, Any] = {}
         self._loop: Loop | None = None
         self._seq = 0
+        self._infos: dict[Target, list[tuple[Any, bytearray]]] = {}
         for target in targets:
             ns = namespace(target)
+            if target != "relay":
+                self._infos[target] = [
+                    (self.node.create_publisher(CameraInfo, f"{ns}/{topic}", qos), template)
+                    for topic, template in camera_infos
+                ]
             self._pubs[target] = self.node.create_publisher(PointCloud2, f"{ns}/matches", qos)
             self._subs[target] = self.node.create_subscription(
                 PointCloud2, f"{ns}/points", self._on_points, qos, raw=True
@@ -404,8 +462,11 @@ class Driver:
             Counts, latencies and CPU times.
         """
         publisher = self._pubs[target]
+        infos = self._infos.get(target, [])
 
         def publish(seq: int) -> None:
+            for info_publisher, info in infos:  # each camera's camera_info, then the matches
+                info_publisher.publish(stamp_message(info, seq))
             publisher.publish(stamp_message(template, seq))
 
         first = self._seq
@@ -559,6 +620,9 @@ class Settings:
         The node's triangulation method.
     seed : int
         Seed of the scene.
+    cameras : int
+        Cameras of the rig: 2 (given as parameters, only the matches travel) or more (each
+        publishing its camera_info with every frame).
     """
 
     sizes: tuple[int, ...]
@@ -569,6 +633,7 @@ class Settings:
     depth: int
     method: str
     seed: int
+    cameras: int = 2
 
 
 @dataclass(frozen=True)

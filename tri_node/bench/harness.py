@@ -102,6 +102,7 @@ def params_file(
     cameras: tuple[FloatArray, FloatArray],
     method: str,
     points_depth: int | None = None,
+    rig: Sequence[str] = (),
 ) -> Path:
     """Write the ROS params file of one process under test.
 
@@ -121,6 +122,10 @@ def params_file(
         Triangulation method of the node.
     points_depth : int, optional
         Keep-last depth of ``points``; default ``depth``.
+    rig : sequence of str, optional
+        Camera names of a rig whose cameras come from camera_info (``cameras``, and the QoS of
+        each ``<name>/camera_info`` subscription): ``cameras`` then gives no ``left_p`` /
+        ``right_p``.
 
     Returns
     -------
@@ -130,15 +135,24 @@ def params_file(
     ns = namespace(target)
     reliability = "reliable" if reliable else "best_effort"
     lines = ["/**:", "  ros__parameters:"]
-    if target in ("node", GLUE):
-        lines += [
-            f"    method: {_yaml_value(method)}",
-            f"    left_p: {_yaml_value([float(v) for v in cameras[0].ravel()])}",
-            f"    right_p: {_yaml_value([float(v) for v in cameras[1].ravel()])}",
-        ]
-    lines += ["    qos_overrides:"]
+    topics = [("matches", "subscription"), ("points", "publisher")]
     depths = {"matches": depth, "points": depth if points_depth is None else points_depth}
-    for topic, kind in (("matches", "subscription"), ("points", "publisher")):
+    if target in ("node", GLUE):
+        lines.append(f"    method: {_yaml_value(method)}")
+        if rig:
+            # Matches may wait for their camera_infos: as many as the loop has outstanding.
+            lines.append(f"    cameras: {_yaml_value(list(rig))}")
+            lines.append(f"    queue_size: {max(10, depth)}")
+            for name in rig:  # a frame's camera_infos must wait with its matches
+                topics.append((f"{name}/camera_info", "subscription"))
+                depths[f"{name}/camera_info"] = depth
+        else:
+            lines += [
+                f"    left_p: {_yaml_value([float(v) for v in cameras[0].ravel()])}",
+                f"    right_p: {_yaml_value([float(v) for v in cameras[1].ravel()])}",
+            ]
+    lines += ["    qos_overrides:"]
+    for topic, kind in topics:
         lines += [
             f"      {ns}/{topic}:",
             f"        {kind}:",
@@ -270,6 +284,7 @@ def start_children(
     method: str,
     profile_dir: Path | None = None,
     timing_dir: Path | None = None,
+    rig: Sequence[str] = (),
 ) -> Iterator[dict[Target, Child]]:
     """Start the processes under test; stop them all on exit.
 
@@ -281,7 +296,7 @@ def start_children(
         Folder for their params files and logs.
     env : dict of str to str
         Their environment (see :func:`ros_environment`).
-    reliable, depth, cameras, method
+    reliable, depth, cameras, method, rig
         As for :func:`params_file`.
     profile_dir : Path, optional
         Run them under pyinstrument; reports ``profile_<target>.txt`` here.
@@ -303,6 +318,7 @@ def start_children(
                 depth=depth,
                 cameras=cameras,
                 method=method,
+                rig=rig,
             )
             started[target] = start_child(
                 target,

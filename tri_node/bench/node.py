@@ -38,6 +38,12 @@ For each size N (matches per frame) and each process, in alternation (``--rounds
 * with ``--callback-timing``, the thread CPU time of each process's ``matches`` callback, of
   its ``publish`` and of the node's ``process_frame`` (:mod:`tri_node.bench.callbacks`).
 
+``--cameras N`` (N >= 3) measures a rig of N cameras instead: the node (and the glue) takes its
+cameras from ``cam0/camera_info`` ... ``cam{N-1}/camera_info``, which the driver publishes,
+restamped, before every frame's matches (as camera drivers publish one with every image), and
+triangulates the frames of ``u0, v0, ..., u{N-1}, v{N-1}`` with the N-view method (``optimal``
+unless ``--method`` says ``linear_eigen``); the relay gets the same matches.
+
 ``--loss-test`` instead publishes open loop at ``--rate`` Hz for ``--loss-duration`` seconds
 (10,000 matches at 30 Hz for 60 s by default) to the node with reliable QoS and the node's
 default depth, and counts the frames that never came back.
@@ -76,6 +82,7 @@ from tri_node.bench.driver import (
     Phase,
     Settings,
     SizeResult,
+    camera_info_template,
     matches_template,
     percentile_ms,
 )
@@ -100,7 +107,7 @@ from tri_node.bench.node_report import (
     json_result,
 )
 from tri_node.ros import points_qos, sensor_qos
-from tri_node.triangulation import METHODS
+from tri_node.triangulation import METHODS, VIEW_METHODS
 
 __all__ = [
     "DEFAULT_SIZES",
@@ -152,7 +159,14 @@ def run_benchmark(
         One per (size, target), sizes in increasing order.
     """
     sizes = sorted(settings.sizes)
-    scene = make_scene(sizes[-1], rng=np.random.default_rng(settings.seed))
+    rng = np.random.default_rng(settings.seed)
+    scene = make_scene(sizes[-1], rng=rng)
+    more_P, more_x = extra_cameras(scene.P0, scene.X, settings.cameras, rng=rng)
+    rig = tuple(f"cam{k}" for k in range(settings.cameras)) if settings.cameras > 2 else ()
+    infos = [
+        (f"{name}/camera_info", camera_info_template(P, frame_id=f"{name}_optical"))
+        for name, P in zip(rig, (scene.P0, scene.P1, *more_P), strict=False)
+    ]
     env = ros_environment()
     results: list[SizeResult] = []
     windows: dict[tuple[Target, int], list[tuple[int, int]]] = {}
@@ -168,12 +182,17 @@ def run_benchmark(
             method=settings.method,
             profile_dir=profile_dir,
             timing_dir=timing_dir,
+            rig=rig,
         ) as children:
-            driver = Driver(targets, reliable=settings.reliable, depth=settings.depth)
+            driver = Driver(
+                targets, reliable=settings.reliable, depth=settings.depth, camera_infos=infos
+            )
             try:
                 driver.wait_connected(children, CONNECT_TIMEOUT)
                 for n in sizes:
-                    template = matches_template(scene.x0[:n], scene.x1[:n])
+                    template = matches_template(
+                        scene.x0[:n], scene.x1[:n], more=[x[:n] for x in more_x]
+                    )
                     results += _measure_size(
                         driver, children, template, n, settings, windows, progress
                     )
@@ -190,6 +209,36 @@ def run_benchmark(
                 for r in results
             ]
     return results
+
+
+def extra_cameras(
+    P0: np.ndarray,
+    X: np.ndarray,
+    cameras: int,
+    *,
+    rng: np.random.Generator,
+    sigma_px: float = 1.0,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Cameras 2, 3, ... of a rig of ``cameras`` and their noisy pixels of the points ``X``.
+
+    Camera ``k`` has camera 0's intrinsics, its centre ``0.2 k`` m to the right and ``0.02 k``
+    m down, and is turned ``1.5 k`` degrees towards the scene; the pixels have Gaussian noise of
+    ``sigma_px`` per coordinate. Empty lists for a stereo pair.
+    """
+    K = P0[:, :3]
+    Ps, xs = [], []
+    X_h = np.column_stack((X, np.ones(X.shape[0])))
+    for k in range(2, cameras):
+        a = np.deg2rad(-1.5 * k)
+        R = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+        centre = np.array([0.2 * k, 0.02 * k, 0.0])
+        P = K @ R @ np.hstack((np.eye(3), -centre[:, None]))
+        y = X_h @ P.T
+        Ps.append(P)
+        xs.append(
+            np.ascontiguousarray(y[:, :2] / y[:, 2:] + rng.normal(0.0, sigma_px, (X.shape[0], 2)))
+        )
+    return Ps, xs
 
 
 def _measure_size(
@@ -362,7 +411,19 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="best-effort QoS on both topics instead of reliable",
     )
-    parser.add_argument("--method", choices=METHODS, default="polynomial", help="the node's method")
+    parser.add_argument(
+        "--method",
+        choices=tuple(dict.fromkeys((*METHODS, *VIEW_METHODS))),
+        help="the node's method (default polynomial, optimal with --cameras 3 or more)",
+    )
+    parser.add_argument(
+        "--cameras",
+        type=parse_count,
+        default=2,
+        metavar="N",
+        help="cameras of the rig (default 2, given as parameters); 3 or more publish a "
+        "camera_info each with every frame",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
     parser.add_argument(
         "--only", choices=(*TARGETS, GLUE), help="measure only this process (no ratio table)"
@@ -452,6 +513,18 @@ def _progress(line: str) -> None:
 def _benchmark(args: argparse.Namespace) -> int:
     """Run and print the benchmark of ``args``; return 0."""
     quick = args.quick
+    if args.cameras < 2:
+        print("tri_node bench node: --cameras must be 2 or more", file=sys.stderr)
+        return 2
+    method = args.method or ("polynomial" if args.cameras == 2 else "optimal")
+    allowed = METHODS if args.cameras == 2 else VIEW_METHODS
+    if method not in allowed:
+        print(
+            f"tri_node bench node: --method must be one of {', '.join(allowed)} with "
+            f"{args.cameras} cameras, got {method!r}",
+            file=sys.stderr,
+        )
+        return 2
     settings = Settings(
         sizes=tuple(args.sizes or (QUICK_SIZES if quick else DEFAULT_SIZES)),
         window=args.window,
@@ -459,8 +532,9 @@ def _benchmark(args: argparse.Namespace) -> int:
         rounds=args.rounds or (1 if quick else DEFAULT_ROUNDS),
         reliable=not args.best_effort,
         depth=max(10, args.window),
-        method=args.method,
+        method=method,
         seed=args.seed,
+        cameras=args.cameras,
     )
     targets: tuple[Target, ...] = (args.only,) if args.only else TARGETS
     if args.bound and not args.only:
@@ -489,7 +563,7 @@ def _loss_test(args: argparse.Namespace) -> int:
         n=args.loss_matches,
         rate_hz=args.rate,
         duration=args.loss_duration,
-        method=args.method,
+        method=args.method or "polynomial",
         seed=args.seed,
         progress=_progress,
     )

@@ -53,6 +53,11 @@ def header_lines(settings: Settings | None = None) -> list[str]:
             f"Settings: window {settings.window}, {settings.duration:g} s per throughput loop, "
             f"{settings.rounds} round(s), QoS {qos} keep-last {settings.depth} on both topics, "
             f"method {settings.method}, seed {settings.seed}"
+            + (
+                ""
+                if settings.cameras == 2
+                else f", {settings.cameras} cameras each publishing camera_info with every frame"
+            )
         )
     return lines
 

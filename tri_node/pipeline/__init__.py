@@ -8,7 +8,7 @@ dataclasses alike) or as serialised bytes, and stamps as integer nanoseconds, so
 The flow per message is::
 
     assembler = FrameAssembler(config)
-    assembly = assembler.add_camera_info(LEFT, stamp_ns, camera_info)   # or RIGHT
+    assembly = assembler.add_camera_info(LEFT, stamp_ns, camera_info)   # RIGHT, or 2, 3, ...
     assembly = ingest_matches(assembler, serialized_matches)            # or a message
     for report in assembly.notes + assembly.dropped:
         ...                                          # log report.message, throttled per problem
@@ -27,14 +27,17 @@ too many matches, ...) is a :class:`Problem`; the assembler and the ingest retur
 the fix, for a person reading the log.
 
 Modules: :mod:`~tri_node.pipeline.config` (options, problems, stamps),
-:mod:`~tri_node.pipeline.assembly` (pairing by stamp), :mod:`~tri_node.pipeline.ingest`
+:mod:`~tri_node.pipeline.assembly` (pairing by stamp), :mod:`~tri_node.pipeline.camera_info`
+(a serialised camera_info read in place), :mod:`~tri_node.pipeline.ingest`
 (matches in), :mod:`~tri_node.pipeline.process` (one frame), :mod:`~tri_node.pipeline.stream`
 (a stream of frames), :mod:`~tri_node.pipeline.output` (the output layout) and
 :mod:`~tri_node.pipeline.undistort`.
 """
 
 from .assembly import Assembly, Frame, FrameAssembler
+from .camera_info import CameraInfoView, parse_camera_info
 from .config import (
+    DEFAULT_CAMERAS,
     LEFT,
     RIGHT,
     SYNC_MODES,
@@ -44,6 +47,8 @@ from .config import (
     Problem,
     Report,
     SyncMode,
+    default_method,
+    methods_for,
     ns_to_stamp,
     projection_from_values,
     stamp_to_ns,
@@ -56,6 +61,7 @@ from .undistort import undistort_pixels
 
 __all__ = [
     "COVARIANCE_FIELDS",
+    "DEFAULT_CAMERAS",
     "LEFT",
     "MEDIAN_SAMPLE",
     "OUTPUT_FIELDS",
@@ -65,6 +71,7 @@ __all__ = [
     "SYNC_MODES",
     "Assembly",
     "Camera",
+    "CameraInfoView",
     "Decode",
     "Frame",
     "FrameAssembler",
@@ -79,9 +86,12 @@ __all__ = [
     "Report",
     "SyncMode",
     "current_stage",
+    "default_method",
     "ingest_matches",
+    "methods_for",
     "ns_to_stamp",
     "output_dtype",
+    "parse_camera_info",
     "process_frame",
     "process_stream",
     "projection_from_values",

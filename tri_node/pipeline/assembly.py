@@ -1,9 +1,11 @@
 """Frame assembly: matches paired with the camera_info messages of their stamp.
 
 :class:`FrameAssembler` keeps bounded queues of camera_info and matches messages and pairs
-them under one of the three ``camera_sync`` modes (exact, approximate, latest); each message
-added gives an :class:`Assembly`: the frames it completed, the matches it dropped and why, and
-notes about the message itself. No work is done per point.
+them under one of the three ``camera_sync`` modes (exact, approximate, latest), for the two
+cameras of a stereo rig or the V cameras of ``PipelineConfig.cameras``; each message added
+gives an :class:`Assembly`: the frames it completed, the matches it dropped and why, and notes
+about the message itself. No work is done per point, and a camera_info that repeats a matrix
+already seen is not read or checked again (the projection is cached per matrix).
 """
 
 from __future__ import annotations
@@ -17,21 +19,21 @@ from numpy.typing import NDArray
 
 from msg_adapters import AdapterError, projection_from_camera_info
 
-from .config import LEFT, RIGHT, Camera, PipelineConfig, Problem, Report
+from .config import Camera, PipelineConfig, Problem, Report
 
 __all__ = ["Assembly", "Frame", "FrameAssembler"]
 
 FloatArray = NDArray[np.float64]
 M = TypeVar("M")
 
-_CAMERAS: tuple[Camera, Camera] = (LEFT, RIGHT)
-_TOPICS = ("left/camera_info", "right/camera_info")
 _P_PARAMS = ("left_p", "right_p")
+#: Validated projection matrices an assembler remembers, by the bytes of their ``p``.
+_KNOWN_MAX = 64
 
 
 @dataclass(frozen=True, eq=False)
 class Frame(Generic[M]):
-    """Matches with the two cameras they were measured in: what a frame is processed from.
+    """Matches with the cameras they were measured in: what a frame is processed from.
 
     Attributes
     ----------
@@ -44,8 +46,11 @@ class Frame(Generic[M]):
     matches : M
         The matches payload, usually ``msg_adapters.Matches``
         (see :class:`~tri_node.pipeline.MatchesLike`).
-    camera_infos : tuple of (CameraInfo or None), length 2
-        The left and right camera_info messages used; None for a camera given as a parameter.
+    camera_infos : tuple of (CameraInfo or None), one per camera
+        The camera_info messages used; None for a camera given as a parameter.
+    more : tuple of ndarray, shape (3, 4) each
+        Cameras of images 2, 3, ... of a rig of more than two cameras (empty for a stereo
+        pair).
     """
 
     stamp_ns: int
@@ -53,7 +58,13 @@ class Frame(Generic[M]):
     P1: FloatArray
     frame_id: str
     matches: M
-    camera_infos: tuple[Any | None, Any | None]
+    camera_infos: tuple[Any | None, ...]
+    more: tuple[FloatArray, ...] = ()
+
+    @property
+    def projections(self) -> tuple[FloatArray, ...]:
+        """Every camera of the frame, image 0 first: ``(P0, P1, *more)``."""
+        return (self.P0, self.P1, *self.more)
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,13 +121,22 @@ class _Pending(Generic[M]):
     frame_id: str
 
 
-def _fixed_entries(config: PipelineConfig) -> tuple[_CameraEntry | None, _CameraEntry | None]:
+def _fixed_entries(config: PipelineConfig) -> tuple[_CameraEntry | None, ...]:
     """Return the entries of the cameras given as parameters (None for one from camera_info)."""
-    left, right = config.fixed_projections
-    return (
-        None if left is None else _CameraEntry(0, left, None),
-        None if right is None else _CameraEntry(0, right, None),
-    )
+    return tuple(None if P is None else _CameraEntry(0, P, None) for P in config.fixed_projections)
+
+
+def _p_key(raw: Any) -> bytes | None:
+    """Return the bytes of a camera_info's ``p`` as 12 float64 numbers, or None if not that."""
+    if isinstance(raw, np.ndarray):
+        if raw.dtype == np.float64 and raw.size == 12:
+            return raw.tobytes()
+        return None
+    try:
+        array = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    return array.tobytes() if array.size == 12 else None
 
 
 class FrameAssembler(Generic[M]):
@@ -128,28 +148,34 @@ class FrameAssembler(Generic[M]):
     * ``approximate``: the one with the nearest stamp, if within ``sync_slop``;
     * ``latest``: the most recent usable one, whatever its stamp (a static rig).
 
-    Matches wait (at most ``queue_size`` of them) until both cameras are there; a camera given
-    as ``left_p`` / ``right_p`` is always there. Each camera keeps its last ``queue_size``
-    camera_info messages. A waiting matches message is dropped, with a :class:`Report` in
-    :attr:`Assembly.dropped`, when the queue overflows, when both camera queues have moved past
-    its stamp (its camera_info can no longer arrive in time), or when the camera_info it pairs
-    with was rejected. Messages may arrive in any order; no work is done per point.
+    Matches wait (at most ``queue_size`` of them) until every camera is there (the two of a
+    stereo pair, or the V of ``config.cameras``); a camera given as ``left_p`` / ``right_p``
+    is always there. Each camera keeps its last ``queue_size`` camera_info messages. A waiting
+    matches message is dropped, with a :class:`Report` in :attr:`Assembly.dropped`, when the
+    queue overflows, when a camera queue has moved past its stamp (its camera_info can no
+    longer arrive in time), or when a camera_info it pairs with was rejected. Messages may
+    arrive in any order; no work is done per point. The projection of a camera_info is read
+    and checked once per matrix: one that repeats a matrix seen before (a driver publishes its
+    calibration with every image) only costs a look-up.
 
     Parameters
     ----------
     config : PipelineConfig
-        Sync mode, slop, queue size, frame_id override and fixed cameras are read from it.
+        Cameras, sync mode, slop, queue size, frame_id override and fixed cameras are read
+        from it.
     """
 
     def __init__(self, config: PipelineConfig) -> None:
         self._config = config
-        self._cameras: tuple[OrderedDict[int, _CameraEntry], OrderedDict[int, _CameraEntry]] = (
-            OrderedDict(),
-            OrderedDict(),
+        views = config.views
+        self._topics = config.camera_topics
+        self._cameras: tuple[OrderedDict[int, _CameraEntry], ...] = tuple(
+            OrderedDict() for _ in range(views)
         )
-        self._latest: list[_CameraEntry | None] = [None, None]
+        self._latest: list[_CameraEntry | None] = [None] * views
         self._pending: deque[_Pending[M]] = deque()
         self._fixed = _fixed_entries(config)
+        self._known: dict[bytes, FloatArray] = {}
 
     @property
     def config(self) -> PipelineConfig:
@@ -174,7 +200,17 @@ class FrameAssembler(Generic[M]):
         Assembly
             Frames that the new configuration completes; the matches dropped because the
             queues shrank, or whose camera_info can no longer arrive.
+
+        Raises
+        ------
+        ValueError
+            If the new configuration has other cameras (they are fixed for an assembler).
         """
+        if config.cameras != self._config.cameras:
+            raise ValueError(
+                f"the cameras of an assembler cannot change (from {list(self._config.cameras)} "
+                f"to {list(config.cameras)}); make a new FrameAssembler"
+            )
         self._config = config
         self._fixed = _fixed_entries(config)
         for store in self._cameras:
@@ -186,12 +222,13 @@ class FrameAssembler(Generic[M]):
         return self._resolve(dropped)
 
     def add_camera_info(self, camera: Camera, stamp_ns: int, info: Any) -> Assembly[M]:
-        """Add a camera_info message of the left (0) or right (1) camera.
+        """Add a camera_info message of camera ``camera`` (0 = left, 1 = right, ...).
 
         Parameters
         ----------
-        camera : {0, 1}
-            ``LEFT`` (image 0) or ``RIGHT`` (image 1).
+        camera : int
+            ``LEFT`` (image 0), ``RIGHT`` (image 1), or the index of the camera in
+            ``config.cameras``.
         stamp_ns : int
             ``header.stamp`` of the message (nanoseconds).
         info : CameraInfo
@@ -205,18 +242,22 @@ class FrameAssembler(Generic[M]):
             matches dropped because they pair with a rejected camera_info or theirs can no
             longer arrive.
         """
-        if camera not in (LEFT, RIGHT):
-            raise ValueError(f"camera must be LEFT (0) or RIGHT (1), got {camera!r}")
+        views = len(self._cameras)
+        if (
+            isinstance(camera, bool)
+            or not isinstance(camera, (int, np.integer))
+            or not 0 <= camera < views
+        ):
+            names = "LEFT (0) or RIGHT (1)" if views == 2 else f"an index 0..{views - 1}"
+            raise ValueError(f"camera must be {names}, got {camera!r}")
+        camera = int(camera)
         stamp_ns = int(stamp_ns)
-        if self._config.fixed_projections[camera] is not None:
+        if self._fixed[camera] is not None:
             return Assembly(waiting=len(self._pending))  # that camera comes from a parameter
         store = self._cameras[camera]
         note: Report | None = None
         try:
-            P: FloatArray | None = self._same_projection(camera, info)
-            if P is None:
-                P = projection_from_camera_info(info)
-                P.flags.writeable = False  # frames may share it (see _same_projection)
+            P = self._projection(camera, info)
             entry = _CameraEntry(stamp_ns, P, info)
             self._latest[camera] = entry
         except AdapterError as err:
@@ -226,12 +267,14 @@ class FrameAssembler(Generic[M]):
                 if self._config.camera_sync == "latest" and self._latest[camera] is not None
                 else "matches with this stamp are dropped"
             )
+            instead = (
+                f", or give the camera as the {_P_PARAMS[camera]} parameter" if camera < 2 else ""
+            )
             note = Report(
                 Problem.INVALID_CAMERA_INFO,
                 stamp_ns,
-                f"ignored {_TOPICS[camera]} with stamp {stamp_ns} ns: {err}; {fate}. "
-                f"Publish a calibrated camera_info (P of rank 3), or give the camera as "
-                f"the {_P_PARAMS[camera]} parameter",
+                f"ignored {self._topics[camera]} with stamp {stamp_ns} ns: {err}; {fate}. "
+                f"Publish a calibrated camera_info (P of rank 3){instead}",
             )
         store.pop(stamp_ns, None)
         store[stamp_ns] = entry
@@ -241,27 +284,41 @@ class FrameAssembler(Generic[M]):
             return _NOTHING
         return self._resolve([], notes=() if note is None else (note,))
 
-    def _same_projection(self, camera: Camera, info: Any) -> FloatArray | None:
-        """Return the last good P of ``camera`` if ``info`` holds the very same ``p`` array.
+    def _projection(self, camera: Camera, info: Any) -> FloatArray:
+        """Return the checked, read-only P of ``info``: cached per matrix, checked once.
 
-        Only for an array that views an immutable ``bytes`` object (a deserialised message's):
-        it cannot have changed, so it need not be read and checked again.
-        ``StampedDecoder`` hands out a repeated calibration with the same arrays.
+        The very same ``p`` array as the camera's last good camera_info (one that views an
+        immutable ``bytes`` object, as ``StampedDecoder`` hands out a repeated calibration)
+        is not even read; any other ``p`` is looked up by its bytes among the matrices already
+        checked, and only a new one goes through ``projection_from_camera_info``. Raises its
+        AdapterError for an unusable ``p``.
         """
-        last = self._latest[camera]
-        if last is None or last.info is None:
-            return None
         raw = getattr(info, "p", None)
+        last = self._latest[camera]
         if (
-            isinstance(raw, np.ndarray)
+            last is not None
+            and last.P is not None
+            and isinstance(raw, np.ndarray)
             and isinstance(raw.base, bytes)
+            and last.info is not None
             and raw is getattr(last.info, "p", None)
         ):
             return last.P
-        return None
+        key = _p_key(raw)
+        if key is not None:
+            known = self._known.get(key)
+            if known is not None:
+                return known
+        P = projection_from_camera_info(info)
+        P.flags.writeable = False  # frames share it
+        if key is not None:
+            if len(self._known) >= _KNOWN_MAX:
+                self._known.clear()
+            self._known[key] = P
+        return P
 
     def add_matches(self, stamp_ns: int, matches: M, *, frame_id: str = "") -> Assembly[M]:
-        """Add a matches message; it becomes a frame as soon as both cameras are known.
+        """Add a matches message; it becomes a frame as soon as every camera is known.
 
         Parameters
         ----------
@@ -271,7 +328,7 @@ class FrameAssembler(Generic[M]):
             The payload carried into the frame (usually ``msg_adapters.Matches``).
         frame_id : str, optional
             ``header.frame_id`` of the matches; used as the output frame only when neither the
-            ``frame_id`` option nor a left camera_info provides one.
+            ``frame_id`` option nor camera 0's camera_info provides one.
 
         Returns
         -------
@@ -352,33 +409,45 @@ class FrameAssembler(Generic[M]):
     def _settle(self, pending: _Pending[M]) -> Frame[M] | Report | None:
         """Return the frame of a waiting matches message, the report dropping it, or None."""
         stamp = pending.stamp_ns
-        fixed_left, fixed_right = self._fixed
-        left = self._lookup(LEFT, stamp) if fixed_left is None else fixed_left
-        right = self._lookup(RIGHT, stamp) if fixed_right is None else fixed_right
-        entries = ((LEFT, left), (RIGHT, right))
-        for camera, entry in entries:
-            if entry is not None and entry.P is None:
+        lookup = self._lookup
+        entries = [
+            lookup(camera, stamp) if fixed is None else fixed
+            for camera, fixed in enumerate(self._fixed)
+        ]
+        complete = True
+        for camera, entry in enumerate(entries):
+            if entry is None:
+                complete = False
+            elif entry.P is None:
                 return Report(
                     Problem.INVALID_CAMERA_INFO,
                     stamp,
                     f"dropped matches with stamp {stamp} ns: the "
-                    f"{_TOPICS[camera]} it pairs with (stamp {entry.stamp_ns} ns) was "
+                    f"{self._topics[camera]} it pairs with (stamp {entry.stamp_ns} ns) was "
                     f"rejected: {entry.rejected}",
                 )
-        if left is not None and right is not None:
-            return self._frame(pending, left, right)
-        if any(entry is None and self._window_passed(camera, stamp) for camera, entry in entries):
+        if complete:
+            return self._frame(pending, cast(list[_CameraEntry], entries))
+        if any(
+            entry is None and self._window_passed(camera, stamp)
+            for camera, entry in enumerate(entries)
+        ):
             return self._unmatched_report(pending, overflow=False)
         return None
 
-    def _frame(self, pending: _Pending[M], left: _CameraEntry, right: _CameraEntry) -> Frame[M]:
+    def _frame(self, pending: _Pending[M], entries: list[_CameraEntry]) -> Frame[M]:
+        first = entries[0]
         frame_id = self._config.frame_id
-        if not frame_id and left.info is not None:
-            frame_id = str(left.info.header.frame_id)
+        if not frame_id and first.info is not None:
+            frame_id = str(first.info.header.frame_id)
         if not frame_id:
             frame_id = pending.frame_id
-        P0, P1 = cast(FloatArray, left.P), cast(FloatArray, right.P)
-        return Frame(pending.stamp_ns, P0, P1, frame_id, pending.matches, (left.info, right.info))
+        P0, P1 = cast(FloatArray, first.P), cast(FloatArray, entries[1].P)
+        infos = tuple(entry.info for entry in entries)
+        if len(entries) == 2:
+            return Frame(pending.stamp_ns, P0, P1, frame_id, pending.matches, infos)
+        more = tuple(cast(FloatArray, entry.P) for entry in entries[2:])
+        return Frame(pending.stamp_ns, P0, P1, frame_id, pending.matches, infos, more)
 
     def _unmatched_report(self, pending: _Pending[M], *, overflow: bool) -> Report:
         """Report for matches that found no camera_info, naming the topics and the fix."""
@@ -387,25 +456,30 @@ class FrameAssembler(Generic[M]):
         fixed = self._config.fixed_projections
         missing = [
             camera
-            for camera in _CAMERAS
+            for camera in range(len(self._cameras))
             if fixed[camera] is None and self._lookup(camera, stamp) is None
         ]
-        topics = " and ".join(_TOPICS[camera] for camera in missing) or "camera_info"
+        topics = " and ".join(self._topics[camera] for camera in missing) or "camera_info"
         if mode == "latest":
+            instead = (
+                ", or give the cameras as the left_p and right_p parameters"
+                if len(self._cameras) == 2
+                else ""
+            )
             return Report(
                 Problem.NO_CAMERA_INFO,
                 stamp,
                 f"dropped matches with stamp {stamp} ns: no usable message received yet on "
-                f"{topics}; check that it is published and remapped, or give the cameras as "
-                f"the left_p and right_p parameters",
+                f"{topics}; check that it is published and remapped{instead}",
             )
         spans = []
         for camera in missing:
             store = self._cameras[camera]
+            topic = self._topics[camera]
             if store:
-                spans.append(f"{_TOPICS[camera]} has stamps {min(store)}..{max(store)} ns")
+                spans.append(f"{topic} has stamps {min(store)}..{max(store)} ns")
             else:
-                spans.append(f"nothing received on {_TOPICS[camera]}")
+                spans.append(f"nothing received on {topic}")
         rule = "with stamp" if mode == "exact" else f"within {self._config.sync_slop:g} s of"
         why = "queue full" if overflow else "camera_info queue has moved past it"
         return Report(

@@ -9,17 +9,19 @@ raises it as a :class:`FrameError`, with a message that names the problem and th
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 from typing import Any, Literal, cast, get_args
 
 import numpy as np
 from numpy.typing import NDArray
 
-from tri_node.triangulation import METHODS, Method
+from tri_node.triangulation import METHODS, VIEW_METHODS, Method, ViewMethod
 
 __all__ = [
+    "DEFAULT_CAMERAS",
     "LEFT",
     "RIGHT",
     "SYNC_MODES",
@@ -29,6 +31,8 @@ __all__ = [
     "Problem",
     "Report",
     "SyncMode",
+    "default_method",
+    "methods_for",
     "ns_to_stamp",
     "projection_from_values",
     "stamp_to_ns",
@@ -40,8 +44,14 @@ FloatArray = NDArray[np.float64]
 LEFT: Literal[0] = 0
 #: Index of the right camera (camera 1, image 1, topic ``right/camera_info``).
 RIGHT: Literal[1] = 1
-#: A camera index: :data:`LEFT` or :data:`RIGHT`.
-Camera = Literal[0, 1]
+#: A camera index, 0 to V - 1 for a rig of V cameras (:data:`LEFT`, :data:`RIGHT` for 0 and 1).
+Camera = int
+#: The cameras of a stereo rig: topics ``left/camera_info`` and ``right/camera_info``.
+DEFAULT_CAMERAS: tuple[str, ...] = ("left", "right")
+#: Most cameras a rig may have (the output's ``views`` field is a UINT8).
+MAX_CAMERAS = 255
+#: A camera name: one or more ROS name tokens separated by ``/`` (a relative topic prefix).
+_CAMERA_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 
 SyncMode = Literal["exact", "approximate", "latest"]
 #: How matches are paired with camera_info messages (the ``camera_sync`` parameter).
@@ -65,9 +75,10 @@ class Problem(StrEnum):
     NO_CAMERA_INFO = "no_camera_info"
     #: A camera_info had no usable projection matrix (zeros, non-finite, rank < 3).
     INVALID_CAMERA_INFO = "invalid_camera_info"
-    #: A matches cloud did not follow the schema (fields u0, v0, u1, v1, height 1).
+    #: A matches cloud did not follow the schema (fields u0, v0, u1, v1, ..., height 1).
     MALFORMED_MATCHES = "malformed_matches"
-    #: Some matches had NaN or infinite pixel coordinates (those points are invalid).
+    #: Some matches had NaN or infinite pixel coordinates (two cameras) or fewer than two
+    #: observations (more cameras); those points are invalid.
     NONFINITE_MATCHES = "nonfinite_matches"
     #: A frame had more matches than ``max_points``.
     TOO_MANY_POINTS = "too_many_points"
@@ -172,8 +183,10 @@ class PipelineConfig:
 
     Attributes
     ----------
-    method : Method
-        Triangulation method, one of ``tri_node.triangulation.METHODS``.
+    method : str
+        Triangulation method: with two cameras one of ``tri_node.triangulation.METHODS``
+        (default ``polynomial``), with more one of ``VIEW_METHODS`` (default ``optimal``);
+        empty (the default) means the default for the number of cameras.
     camera_sync : {"exact", "approximate", "latest"}
         How matches find their camera_info: same stamp, nearest stamp within ``sync_slop``, or
         the most recent camera_info whatever its stamp (a static rig).
@@ -182,16 +195,18 @@ class PipelineConfig:
     queue_size : int
         Camera_info messages kept per camera, and matches kept waiting for theirs.
     frame_id : str
-        Frame of the output cloud; empty means the left camera_info's frame (or, when the left
+        Frame of the output cloud; empty means camera 0's camera_info's frame (or, when that
         camera is a parameter, the matches' frame).
     max_reprojection_error : float
         Points whose RMS reprojection error exceeds this are invalid (pixels); 0 disables.
     min_parallax_deg : float
-        Points whose rays meet at a smaller angle are invalid (degrees); 0 disables.
+        Points whose widest pair of observing rays meets at a smaller angle are invalid
+        (degrees); 0 disables.
     keep_invalid : bool
         Publish invalid points as NaN (one point per match) instead of dropping them.
     left_p, right_p : tuple of float, length 0 or 12
-        Row-major camera matrix used instead of that camera's camera_info; empty = camera_info.
+        Row-major camera matrix of camera 0 (1) used instead of its camera_info; empty =
+        camera_info.
     undistort : bool
         Matches are raw (distorted) pixels: undistort and rectify them with each camera_info's
         K, D, R, P before triangulating.
@@ -201,9 +216,12 @@ class PipelineConfig:
         Standard deviation of the pixel noise per axis for the covariance (pixels), > 0.
     max_points : int
         Frames with more matches are dropped; 0 means unlimited.
+    cameras : tuple of str
+        Names of the cameras, V >= 2 of them: camera ``k`` publishes ``<name>/camera_info``
+        and its pixels are the matches' ``u<k>, v<k>``. Default ``("left", "right")``.
     """
 
-    method: Method = "polynomial"
+    method: Method | ViewMethod | Literal[""] = ""
     camera_sync: SyncMode = "exact"
     sync_slop: float = 0.01
     queue_size: int = 10
@@ -217,14 +235,23 @@ class PipelineConfig:
     publish_covariance: bool = False
     pixel_sigma: float = 1.0
     max_points: int = 0
-    _fixed: tuple[FloatArray | None, FloatArray | None] = field(
-        init=False, repr=False, compare=False
-    )
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    _fixed: tuple[FloatArray | None, ...] = field(init=False, repr=False, compare=False)
+    _method_defaulted: bool = field(init=False, repr=False, compare=False, default=False)
 
     def __post_init__(self) -> None:
         """Check every option; raise ValueError naming the expected and the actual value."""
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
+        cameras = _as_names("cameras", self.cameras)
+        object.__setattr__(self, "cameras", cameras)
+        if self.method == "":
+            object.__setattr__(self, "method", default_method(len(cameras)))
+            object.__setattr__(self, "_method_defaulted", True)
+        allowed = methods_for(len(cameras))
+        if self.method not in allowed:
+            rig = "two cameras" if len(cameras) == 2 else f"{len(cameras)} cameras"
+            raise ValueError(
+                f"method must be one of {', '.join(allowed)} with {rig}; got {self.method!r}"
+            )
         if self.camera_sync not in SYNC_MODES:
             raise ValueError(
                 f"camera_sync must be one of {', '.join(SYNC_MODES)}; got {self.camera_sync!r}"
@@ -243,10 +270,10 @@ class PipelineConfig:
         fixed = (
             projection_from_values(_as_number_tuple("left_p", self.left_p), "left_p"),
             projection_from_values(_as_number_tuple("right_p", self.right_p), "right_p"),
-        )
+        ) + (None,) * (len(cameras) - 2)
         if self.undistort and any(P is not None for P in fixed):
             raise ValueError(
-                "undistort needs the calibration (K, D, R, P) of both cameras from camera_info; "
+                "undistort needs the calibration (K, D, R, P) of every camera from camera_info; "
                 "clear left_p and right_p, or set undistort:=false for rectified matches"
             )
         for P in fixed:
@@ -258,9 +285,45 @@ class PipelineConfig:
         object.__setattr__(self, "right_p", _as_number_tuple("right_p", self.right_p))
 
     @property
-    def fixed_projections(self) -> tuple[FloatArray | None, FloatArray | None]:
-        """Cameras given as ``left_p`` / ``right_p``, shape (3, 4) each, or None (read-only)."""
+    def fixed_projections(self) -> tuple[FloatArray | None, ...]:
+        """Per camera, the matrix given as ``left_p`` / ``right_p`` (3, 4) or None (read-only).
+
+        One entry per camera; cameras 2, 3, ... always come from their camera_info.
+        """
         return self._fixed
+
+    @property
+    def views(self) -> int:
+        """Number of cameras V."""
+        return len(self.cameras)
+
+    @property
+    def camera_topics(self) -> tuple[str, ...]:
+        """The camera_info topic of each camera, ``<name>/camera_info`` (relative)."""
+        return _camera_topics(self.cameras)
+
+    def with_cameras(self, cameras: Sequence[str]) -> PipelineConfig:
+        """Return this configuration for other cameras.
+
+        A method left to its default becomes the default of the new number of cameras.
+
+        Parameters
+        ----------
+        cameras : sequence of str
+            The camera names (see ``cameras``).
+
+        Returns
+        -------
+        PipelineConfig
+            The same options for those cameras.
+
+        Raises
+        ------
+        ValueError
+            For invalid names, or a method given explicitly that the new rig cannot use.
+        """
+        method = "" if self._method_defaulted else self.method
+        return replace(self, cameras=tuple(cameras), method=method)
 
     @property
     def slop_ns(self) -> int:
@@ -297,13 +360,82 @@ class PipelineConfig:
         defaults = cls()
         for name, value in values.items():
             default = getattr(defaults, name)
-            if isinstance(default, tuple):
+            if name == "cameras":
+                kwargs[name] = _as_names(name, value)
+            elif isinstance(default, tuple):
                 kwargs[name] = _as_number_tuple(name, value)
             elif isinstance(default, float) and _is_int(value):
                 kwargs[name] = float(value)
             else:
                 kwargs[name] = value
         return cls(**kwargs)
+
+
+def default_method(views: int) -> str:
+    """Return the default method for ``views`` cameras: ``polynomial`` for 2, else ``optimal``.
+
+    Parameters
+    ----------
+    views : int
+        Number of cameras.
+
+    Returns
+    -------
+    str
+        The method ``PipelineConfig`` uses when none is given.
+
+    Examples
+    --------
+    >>> from tri_node.pipeline import default_method
+    >>> default_method(2), default_method(3)
+    ('polynomial', 'optimal')
+    """
+    return "polynomial" if views == 2 else "optimal"
+
+
+def methods_for(views: int) -> tuple[str, ...]:
+    """Return the methods a rig of ``views`` cameras can use.
+
+    Parameters
+    ----------
+    views : int
+        Number of cameras.
+
+    Returns
+    -------
+    tuple of str
+        ``tri_node.triangulation.METHODS`` for two cameras, ``VIEW_METHODS`` for more.
+    """
+    return METHODS if views == 2 else VIEW_METHODS
+
+
+def _camera_topics(cameras: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(f"{name}/camera_info" for name in cameras)
+
+
+def _as_names(name: str, value: object) -> tuple[str, ...]:
+    """Check a list of camera names: 2 to 255 distinct relative ROS names."""
+    items: list[object] | None = None
+    if not isinstance(value, (str, bytes)):
+        try:
+            items = list(cast(Any, value))
+        except TypeError:
+            items = None
+    if items is None:
+        raise ValueError(f"{name} must be a list of camera names, got {value!r}")
+    if not 2 <= len(items) <= MAX_CAMERAS:
+        raise ValueError(
+            f"{name} must name 2 to {MAX_CAMERAS} cameras, got {len(items)}: {items!r}"
+        )
+    for item in items:
+        if not isinstance(item, str) or _CAMERA_NAME.fullmatch(item) is None:
+            raise ValueError(
+                f"{name} must hold relative ROS names (letters, digits, _ and /, not starting "
+                f"with a digit or /), got {item!r}"
+            )
+    if len(set(items)) != len(items):
+        raise ValueError(f"{name} must hold distinct names, got {items!r}")
+    return tuple(cast(list[str], items))
 
 
 def _is_int(value: object) -> bool:

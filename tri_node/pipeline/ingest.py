@@ -16,7 +16,7 @@ from typing import Any, Protocol, cast
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters import AdapterError, parse_cloud, read_matches
+from msg_adapters import AdapterError, match_fields, parse_cloud, read_matches
 
 from .assembly import Assembly, FrameAssembler
 from .config import FrameError, Problem, Report, stamp_to_ns
@@ -45,10 +45,11 @@ class MatchesLike(Protocol):
         """Structured ndarray, shape (N,): the other fields, carried to the output."""
 
     # Optional: ``pixels``, an (N, 4) float32/float64 view of u0, v0, u1, v1 with the values
-    # of x0 and x1 (``msg_adapters.Matches.pixels``), which the fast path reads instead.
+    # of x0 and x1 (``msg_adapters.Matches.pixels``), which the fast path reads instead; and,
+    # for a rig of V > 2 cameras, ``xs``, the (V, N, 2) float64 pixels of every camera.
 
 
-def read_frame_matches(stamp_ns: int, cloud: Any) -> MatchesLike:
+def read_frame_matches(stamp_ns: int, cloud: Any, views: int = 2) -> MatchesLike:
     """Read a matches cloud, turning adapter errors into a :class:`FrameError`.
 
     Parameters
@@ -56,12 +57,16 @@ def read_frame_matches(stamp_ns: int, cloud: Any) -> MatchesLike:
     stamp_ns : int
         Stamp of the cloud (nanoseconds), for the report.
     cloud : PointCloud2
-        Matches cloud: FLOAT32/FLOAT64 fields ``u0, v0, u1, v1`` (pixels), height 1.
+        Matches cloud: FLOAT32/FLOAT64 fields ``u0, v0, u1, v1`` (pixels; ``u0, v0, ...,
+        u{V-1}, v{V-1}`` for V cameras), height 1.
+    views : int, optional
+        Number of cameras V.
 
     Returns
     -------
     MatchesLike
-        ``x0``, ``x1`` of shape (N, 2) and the other fields as ``extra``.
+        ``x0``, ``x1`` of shape (N, 2) (and ``xs``, (V, N, 2)) and the other fields as
+        ``extra``.
 
     Raises
     ------
@@ -69,13 +74,15 @@ def read_frame_matches(stamp_ns: int, cloud: Any) -> MatchesLike:
         With :attr:`Problem.MALFORMED_MATCHES` if the cloud does not follow the schema.
     """
     try:
-        return cast(MatchesLike, read_matches(cloud))
+        return cast(MatchesLike, read_matches(cloud, views=views))
     except AdapterError as err:
+        names = match_fields(views)
+        listed = ", ".join(names) if views <= 3 else f"u0, v0, ..., {names[-2]}, {names[-1]}"
         raise FrameError(
             Problem.MALFORMED_MATCHES,
             stamp_ns,
             f"dropped matches with stamp {stamp_ns} ns: {err}. The matches topic carries a "
-            f"PointCloud2 of height 1 with FLOAT32/FLOAT64 fields u0, v0, u1, v1 (pixels)",
+            f"PointCloud2 of height 1 with FLOAT32/FLOAT64 fields {listed} (pixels)",
         ) from err
 
 
@@ -174,8 +181,11 @@ def ingest_matches(
                 f"raise max_points (0 = unlimited) or send fewer matches",
             )
             return Assembly(dropped=(report,), waiting=assembler.waiting)
+    views = assembler.config.views
     try:
-        matches = read_frame_matches(stamp, msg)
+        matches = (
+            read_frame_matches(stamp, msg) if views == 2 else read_frame_matches(stamp, msg, views)
+        )
     except FrameError as err:
         return Assembly(dropped=(err.report,), waiting=assembler.waiting)
     except Exception as err:  # a reader bug: the caller counts the loss

@@ -1,7 +1,8 @@
 """The output of a frame: the point layout, :class:`FrameOutput` and :class:`FrameStats`.
 
 An output point is packed, in native byte order: ``x, y, z, reprojection_error`` (FLOAT32 at
-offsets 0, 4, 8, 12), the six covariance fields when ``publish_covariance`` is set, then the
+offsets 0, 4, 8, 12), the six covariance fields when ``publish_covariance`` is set, ``views``
+(UINT8, the number of cameras that saw the point) for a rig of three or more cameras, then the
 fields of the matches carried through (an ``id``, a score, ...).
 """
 
@@ -22,6 +23,7 @@ __all__ = [
     "COVARIANCE_FIELDS",
     "COVARIANCE_INDEX",
     "OUTPUT_FIELDS",
+    "VIEWS_FIELD",
     "FrameOutput",
     "FrameStats",
     "output_dtype",
@@ -32,6 +34,8 @@ __all__ = [
 OUTPUT_FIELDS: tuple[str, ...] = ("x", "y", "z", "reprojection_error")
 #: Covariance fields appended when ``publish_covariance`` is set (world units squared).
 COVARIANCE_FIELDS: tuple[str, ...] = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
+#: Field of the number of cameras that saw each point (UINT8), for three or more cameras.
+VIEWS_FIELD = "views"
 #: The entry (row, column) of the 3x3 covariance that each of :data:`COVARIANCE_FIELDS` holds.
 COVARIANCE_INDEX: tuple[tuple[int, int], ...] = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
@@ -52,7 +56,8 @@ class FrameStats:
     n_published : int
         Points in the output (``n_matches`` with ``keep_invalid``, else ``n_valid``).
     n_nonfinite : int
-        Matches with a NaN or infinite pixel coordinate.
+        Matches with a NaN or infinite pixel coordinate (two cameras), or seen by fewer than
+        two cameras (three or more: a NaN marks a camera that did not see the point).
     n_behind : int
         Points triangulated behind a camera (or at infinity / degenerate).
     n_high_error : int
@@ -122,7 +127,7 @@ class FrameOutput:
 
 
 def output_dtype(
-    extra: np.dtype[Any] | None = None, *, covariance: bool = False
+    extra: np.dtype[Any] | None = None, *, covariance: bool = False, views: bool = False
 ) -> tuple[np.dtype[np.void], tuple[str, ...]]:
     """Layout of an output point: packed, native byte order.
 
@@ -133,22 +138,24 @@ def output_dtype(
     covariance : bool, optional
         Include the six FLOAT32 covariance fields ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz,
         cov_zz``.
+    views : bool, optional
+        Include the UINT8 field ``views`` (a rig of three or more cameras).
 
     Returns
     -------
     dtype : numpy.dtype
         ``x, y, z, reprojection_error`` (float32, offsets 0, 4, 8, 12), the covariance fields,
-        then the carried fields in their order (converted to native byte order).
+        ``views``, then the carried fields in their order (converted to native byte order).
     dropped : tuple of str
         Carried fields left out because their name is an output field's.
     """
-    dtype, dropped, _ = output_layout(extra, covariance)
+    dtype, dropped, _ = output_layout(extra, covariance, views)
     return dtype, dropped
 
 
 @lru_cache(maxsize=64)
 def output_layout(
-    extra: np.dtype[Any] | None, covariance: bool
+    extra: np.dtype[Any] | None, covariance: bool, views: bool = False
 ) -> tuple[np.dtype[np.void], tuple[str, ...], tuple[str, ...]]:
     """:func:`output_dtype`, cached per layout, and the floating-point fields to scan for NaN.
 
@@ -159,6 +166,8 @@ def output_layout(
         key).
     covariance : bool
         Include the covariance fields.
+    views : bool, optional
+        Include the ``views`` field.
 
     Returns
     -------
@@ -181,6 +190,9 @@ def output_layout(
     """
     names = list(OUTPUT_FIELDS) + (list(COVARIANCE_FIELDS) if covariance else [])
     formats: list[Any] = [np.float32] * len(names)
+    if views:
+        names.append(VIEWS_FIELD)
+        formats.append(np.uint8)
     dropped: list[str] = []
     if extra is not None and extra.names:
         for name in extra.names:

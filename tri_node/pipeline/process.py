@@ -4,7 +4,8 @@
 and lays the result out as output points. The usual frame (Polynomial method, every point
 valid, no covariance or parallax filter) takes the fast path: one call of the core's kernel
 writes the points straight into the output records (``tri_node.triangulation.records``), the
-same bits as the general path, which runs ``triangulate`` and the filters with numpy.
+same bits as the general path, which runs ``triangulate`` and the filters with numpy. A frame of
+three or more cameras always takes the general path, with ``triangulate_views``.
 
 A frame runs in two halves, started (checks, layout, the kernel's job) and finished (the
 kernel's answer, or the general path); :class:`FrameStage` is those two halves as
@@ -20,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters import PointCloudError, SerializedCloud
-from tri_node.triangulation import Triangulation, triangulate
+from tri_node.triangulation import Triangulation, triangulate, triangulate_views
 from tri_node.triangulation.records import (
     Carry,
     Median,
@@ -34,7 +35,7 @@ from tri_node.triangulation.records import (
 )
 
 from .assembly import Frame
-from .config import LEFT, RIGHT, FrameError, PipelineConfig, Problem, Report
+from .config import FrameError, PipelineConfig, Problem, Report
 from .ingest import MatchesLike
 from .output import COVARIANCE_FIELDS, COVARIANCE_INDEX, FrameOutput, FrameStats, output_layout
 from .undistort import undistort_pixels
@@ -61,13 +62,16 @@ def process_frame(
     ``max_reprojection_error`` or below ``min_parallax_deg``; keep them as NaN or drop them.
     Everything is vectorised over the points. The usual frame (Polynomial method, every point
     valid, no covariance or parallax filter) is triangulated by one kernel call straight into
-    the output records (:func:`_fast_frame`), with the same output bit for bit.
+    the output records (:func:`_fast_frame`), with the same output bit for bit. A frame of
+    V >= 3 cameras (``frame.more``) is triangulated by ``triangulate_views(Ps, xs, method=...)``
+    (NaN pixels: a camera that did not see the point; a point needs two observations) and its
+    output has the field ``views``, the number of cameras that saw each point.
 
     Parameters
     ----------
     frame : Frame
         Cameras and matches; ``frame.matches`` must be :class:`MatchesLike` with ``x0``, ``x1``
-        of shape (N, 2) (pixels in image 0 and 1).
+        of shape (N, 2) (pixels in image 0 and 1), and ``xs`` of shape (V, N, 2) for V >= 3.
     config : PipelineConfig
         Method and filters.
     serialized : bool, optional
@@ -182,9 +186,11 @@ class _Started:
         "median",
         "scanned",
         "serialized",
+        "views",
         "wire",
         "x0",
         "x1",
+        "xs",
     )
 
     frame: Frame[Any]
@@ -208,6 +214,10 @@ class _Started:
     median: FloatArray | None
     #: The errors as float32, packed, if the kernel writes them too.
     error32: NDArray[np.float32] | None
+    #: A frame of three or more cameras: every camera's pixels (V, N, 2), float64 (undistorted
+    #: if asked), and how many cameras saw each point; None for a stereo frame.
+    xs: FloatArray | None
+    views: NDArray[np.uint8] | None
 
     def __init__(
         self,
@@ -220,6 +230,9 @@ class _Started:
     ) -> None:
         stamp = frame.stamp_ns
         matches: MatchesLike = frame.matches
+        if frame.more:
+            self._start_views(frame, config, serialized)
+            return
         pixels = None if config.undistort else getattr(matches, "pixels", None)
         x0: NDArray[np.floating[Any]]
         x1: NDArray[np.floating[Any]]
@@ -238,8 +251,8 @@ class _Started:
                 f"fewer matches",
             )
         if config.undistort:
-            x0 = undistort_pixels(x0, frame.camera_infos[LEFT], stamp_ns=stamp)
-            x1 = undistort_pixels(x1, frame.camera_infos[RIGHT], stamp_ns=stamp)
+            x0 = undistort_pixels(x0, frame.camera_infos[0], stamp_ns=stamp)
+            x1 = undistort_pixels(x1, frame.camera_infos[1], stamp_ns=stamp)
         extra = matches.extra
         extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
         dtype, dropped, scanned = output_layout(extra_dtype, config.publish_covariance)
@@ -278,6 +291,59 @@ class _Started:
         self.carried = carry is not None
         self.median = median
         self.error32 = error32
+        self.xs = None
+        self.views = None
+
+    def _start_views(self, frame: Frame[Any], config: PipelineConfig, serialized: bool) -> None:
+        """Run the first half for a frame of three or more cameras (always the general path)."""
+        stamp = frame.stamp_ns
+        matches = frame.matches
+        V = 2 + len(frame.more)
+        xs_of = getattr(matches, "xs", None)
+        xs = np.asarray(
+            xs_of if xs_of is not None else np.stack((matches.x0, matches.x1)),
+            dtype=np.float64,
+        )
+        if xs.ndim != 3 or xs.shape[0] != V or xs.shape[2] != 2:
+            raise FrameError(
+                Problem.MALFORMED_MATCHES,
+                stamp,
+                f"dropped frame with stamp {stamp} ns: the matches hold pixels of "
+                f"{xs.shape[0] if xs.ndim == 3 else 'no'} cameras (shape {xs.shape}) but the "
+                f"rig has {V}; publish u0, v0, ..., u{V - 1}, v{V - 1}",
+            )
+        n = int(xs.shape[1])
+        if config.max_points and n > config.max_points:
+            raise FrameError(
+                Problem.TOO_MANY_POINTS,
+                stamp,
+                f"dropped frame with stamp {stamp} ns: {n} matches > "
+                f"max_points={config.max_points}; raise max_points (0 = unlimited) or send "
+                f"fewer matches",
+            )
+        if config.undistort:
+            xs = np.stack(
+                [undistort_pixels(xs[k], frame.camera_infos[k], stamp_ns=stamp) for k in range(V)]
+            ).reshape(V, n, 2)
+        seen = np.isfinite(xs[..., 0]) & np.isfinite(xs[..., 1])
+        extra = matches.extra
+        extra_dtype = extra.dtype if extra is not None and extra.dtype.names else None
+        dtype, dropped, scanned = output_layout(extra_dtype, config.publish_covariance, True)
+        self.frame = frame
+        self.x0, self.x1 = xs[0], xs[1]
+        self.xs = xs
+        self.views = np.count_nonzero(seen, axis=0).astype(np.uint8)
+        self.extra = extra
+        self.extra_dtype = extra_dtype
+        self.dtype = dtype
+        self.dropped = dropped
+        self.scanned = scanned
+        self.fast = None
+        self.serialized = serialized
+        self.wire = None
+        self.carried = False
+        self.median = None
+        self.error32 = None
 
 
 def _carry(
@@ -398,21 +464,28 @@ def _finish_any(started: _Started, config: PipelineConfig) -> FrameOutput:
             out = out[rows]
         n_low_parallax = 0
     else:
-        if x0.dtype != np.float64:  # views of the message (pixels): its float64 cast
-            matches = cast(MatchesLike, frame.matches)
-            x0 = np.asarray(matches.x0, dtype=np.float64)
-            x1 = np.asarray(matches.x1, dtype=np.float64)
-        result = _triangulate_frame(frame, cast(FloatArray, x0), cast(FloatArray, x1), config)
+        views = started.views
+        if started.xs is not None:
+            result = _triangulate_views_frame(frame, started.xs, config)
+        else:
+            if x0.dtype != np.float64:  # views of the message (pixels): its float64 cast
+                matches = cast(MatchesLike, frame.matches)
+                x0 = np.asarray(matches.x0, dtype=np.float64)
+                x1 = np.asarray(matches.x1, dtype=np.float64)
+            result = _triangulate_frame(frame, cast(FloatArray, x0), cast(FloatArray, x1), config)
         points = result.points
         error = result.reprojection_error
-        # in_front implies valid, and valid implies finite input.
+        # in_front implies valid, and valid implies finite input (two observations or more).
         valid = result.in_front
         all_valid = bool(valid.all())
         if all_valid:  # the usual case: nothing to count
             n_finite, n_behind = n, 0
         else:
-            # Column by column: numpy's all(axis=1) over two columns is ten times slower.
-            finite_input = _finite_rows(x0) & _finite_rows(x1)
+            if views is not None:  # a point needs two cameras that saw it
+                finite_input = views >= 2
+            else:
+                # Column by column: numpy's all(axis=1) over two columns is ten times slower.
+                finite_input = _finite_rows(x0) & _finite_rows(x1)
             valid = valid & finite_input
             n_finite = int(np.count_nonzero(finite_input))
             n_behind = int(np.count_nonzero(finite_input & ~valid))
@@ -439,6 +512,8 @@ def _finish_any(started: _Started, config: PipelineConfig) -> FrameOutput:
             if invalid_out is not None:
                 column[invalid_out] = np.nan
         out["reprojection_error"] = error[rows]
+        if views is not None:
+            out["views"] = views[rows]
         if config.publish_covariance:
             cov = result.covariance
             for name, (i, j) in zip(COVARIANCE_FIELDS, COVARIANCE_INDEX, strict=True):
@@ -457,7 +532,9 @@ def _finish_any(started: _Started, config: PipelineConfig) -> FrameOutput:
 
     reports: list[Report] = []
     n_nonfinite = n - n_finite
-    if n_nonfinite:
+    # With three or more cameras a NaN only says that a camera did not see the point: the
+    # rows seen by fewer than two are counted, not reported.
+    if n_nonfinite and started.xs is None:
         fate = "published as NaN" if config.keep_invalid else "dropped"
         reports.append(
             Report(
@@ -625,7 +702,8 @@ def _triangulate_frame(
     """``triangulate`` for :func:`process_frame`, its ValueError turned into a FrameError."""
     sigma = config.pixel_sigma if config.publish_covariance else None
     try:
-        return triangulate(frame.P0, frame.P1, x0, x1, method=config.method, sigma_px=sigma)
+        method = cast(Any, config.method)
+        return triangulate(frame.P0, frame.P1, x0, x1, method=method, sigma_px=sigma)
     except ValueError as err:
         stamp = frame.stamp_ns
         raise FrameError(
@@ -633,6 +711,25 @@ def _triangulate_frame(
             stamp,
             f"dropped frame with stamp {stamp} ns: triangulation failed: {err}. Check the "
             f"camera matrices (two distinct centres, rank 3) and the matches' shape",
+        ) from err
+
+
+def _triangulate_views_frame(
+    frame: Frame[Any], xs: NDArray[np.float64], config: PipelineConfig
+) -> Triangulation:
+    """``triangulate_views`` for a frame of V >= 3 cameras, its ValueError a FrameError."""
+    sigma = config.pixel_sigma if config.publish_covariance else None
+    try:
+        return triangulate_views(
+            np.stack(frame.projections), xs, method=cast(Any, config.method), sigma_px=sigma
+        )
+    except ValueError as err:
+        stamp = frame.stamp_ns
+        raise FrameError(
+            Problem.TRIANGULATION_FAILED,
+            stamp,
+            f"dropped frame with stamp {stamp} ns: triangulation failed: {err}. Check the "
+            f"camera matrices (rank 3) and the matches' shape",
         ) from err
 
 

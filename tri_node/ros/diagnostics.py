@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from typing import Any
@@ -164,8 +164,8 @@ class DiagnosticsSnapshot:
         Seconds since the tracker was created.
     matches_received : int
         Matches messages received (total).
-    camera_info_received : tuple of int, length 2
-        Left and right camera_info messages received (total).
+    camera_info_received : tuple of int, one per camera
+        Camera_info messages received per camera (total): left and right for a stereo pair.
     camera_info_rejected : int
         Camera_info messages ignored for an unusable ``P`` (total).
     frames_published : int
@@ -198,13 +198,15 @@ class DiagnosticsSnapshot:
         Seconds since the last matches message (since start-up if none came).
     window_sec : float
         Length of the window (seconds).
+    cameras : tuple of str
+        The cameras' names, in the order of ``camera_info_received``.
     """
 
     level: Level
     message: str
     uptime_sec: float
     matches_received: int
-    camera_info_received: tuple[int, int]
+    camera_info_received: tuple[int, ...]
     camera_info_rejected: int
     frames_published: int
     dropped: dict[str, int]
@@ -222,6 +224,7 @@ class DiagnosticsSnapshot:
     processing_max_ms: float
     since_input_sec: float
     window_sec: float
+    cameras: tuple[str, ...] = ("left", "right")
 
     @property
     def frames_dropped(self) -> int:
@@ -237,8 +240,12 @@ class DiagnosticsSnapshot:
         items: list[tuple[str, Any]] = [
             ("uptime (s)", f"{self.uptime_sec:.1f}"),
             ("matches received", self.matches_received),
-            ("left camera_info received", self.camera_info_received[0]),
-            ("right camera_info received", self.camera_info_received[1]),
+        ]
+        items += [
+            (f"{name} camera_info received", count)
+            for name, count in zip(self.cameras, self.camera_info_received, strict=True)
+        ]
+        items += [
             ("camera_info rejected", self.camera_info_rejected),
             ("frames published", self.frames_published),
             ("frames dropped", self.frames_dropped),
@@ -283,12 +290,20 @@ class DiagnosticsTracker:
         Window length and level thresholds.
     clock : callable, optional
         Returns the current time in seconds (monotonic); ``time.monotonic`` by default.
+    cameras : sequence of str, optional
+        Names of the cameras whose camera_infos are counted (``left``, ``right`` by default).
     """
 
     def __init__(
-        self, config: DiagnosticsConfig, *, clock: Callable[[], float] = time.monotonic
+        self,
+        config: DiagnosticsConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        cameras: Sequence[str] = ("left", "right"),
     ) -> None:
         self._config = config
+        self._cameras = tuple(cameras)
+        self._camera_keys = tuple(f"camera_info{k}" for k in range(len(self._cameras)))
         self._clock = clock
         self._start = clock()
         self._resolution = config.window_sec / _BUCKETS
@@ -308,10 +323,10 @@ class DiagnosticsTracker:
         return self._config
 
     @property
-    def received(self) -> tuple[int, int, int]:
-        """Messages received so far: matches, left camera_info, right camera_info (cheap)."""
+    def received(self) -> tuple[int, ...]:
+        """Messages received so far: matches, then each camera's camera_info (cheap)."""
         totals = self._totals
-        return totals["matches"], totals["camera_info0"], totals["camera_info1"]
+        return (totals["matches"], *(totals[key] for key in self._camera_keys))
 
     # -- events --------------------------------------------------------------------------------
 
@@ -332,10 +347,12 @@ class DiagnosticsTracker:
         self._count("matches", now)
 
     def camera_info_received(self, camera: int) -> None:
-        """Count a camera_info message of the left (0) or right (1) camera."""
-        if camera not in (0, 1):
-            raise ValueError(f"camera must be 0 (left) or 1 (right), got {camera!r}")
-        self._count(f"camera_info{camera}", self._clock())
+        """Count a camera_info message of camera ``camera`` (0 = left, 1 = right, ...)."""
+        keys = self._camera_keys
+        if isinstance(camera, bool) or not isinstance(camera, int) or not 0 <= camera < len(keys):
+            names = "0 (left) or 1 (right)" if len(keys) == 2 else f"0..{len(keys) - 1}"
+            raise ValueError(f"camera must be {names}, got {camera!r}")
+        self._count(keys[camera], self._clock())
 
     def camera_info_rejected(self) -> None:
         """Count a camera_info ignored because its ``P`` is unusable."""
@@ -451,7 +468,7 @@ class DiagnosticsTracker:
             message=message,
             uptime_sec=now - self._start,
             matches_received=self._totals["matches"],
-            camera_info_received=(self._totals["camera_info0"], self._totals["camera_info1"]),
+            camera_info_received=tuple(self._totals[key] for key in self._camera_keys),
             camera_info_rejected=self._totals["camera_info_rejected"],
             frames_published=self._totals["published"],
             dropped={reason: self._dropped[reason] for reason in DROP_REASONS},
@@ -469,6 +486,7 @@ class DiagnosticsTracker:
             processing_max_ms=1e3 * max((s for s, _ in frames), default=math.nan),
             since_input_sec=since,
             window_sec=cfg.window_sec,
+            cameras=self._cameras,
         )
 
 

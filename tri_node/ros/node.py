@@ -1,8 +1,10 @@
-"""The ``triangulation_node``: stereo matches and two camera_infos in, a PointCloud2 out.
+"""The ``triangulation_node``: matches and the cameras' camera_infos in, a PointCloud2 out.
 
-Subscriptions (sensor-data QoS): ``left/camera_info`` and ``right/camera_info``
-(sensor_msgs/CameraInfo; none for a camera given as the ``left_p`` / ``right_p`` parameter),
-``matches`` (sensor_msgs/PointCloud2 with fields u0, v0, u1, v1).
+Subscriptions (sensor-data QoS): ``<name>/camera_info`` for each camera of the ``cameras``
+parameter, ``left/camera_info`` and ``right/camera_info`` by default (sensor_msgs/CameraInfo,
+taken serialised and read in place; none for a camera given as the ``left_p`` / ``right_p``
+parameter), ``matches`` (sensor_msgs/PointCloud2 with fields u0, v0, u1, v1, and so on to
+u{V-1}, v{V-1} for V cameras).
 Publications (reliable, depth 10): ``points`` (sensor_msgs/PointCloud2 with x, y, z,
 reprojection_error, optional covariance, then the matches' other fields) and, once a period,
 ``/diagnostics`` (diagnostic_msgs/DiagnosticArray: frames in and out, drops by reason, sync waits,
@@ -50,14 +52,14 @@ from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from tri_node.allocator import keep_freed_memory
 from tri_node.pipeline import (
-    LEFT,
-    RIGHT,
+    DEFAULT_CAMERAS,
     Assembly,
     Camera,
     Frame,
@@ -69,6 +71,7 @@ from tri_node.pipeline import (
     Problem,
     Report,
     ingest_matches,
+    parse_camera_info,
     process_frame,
     stamp_to_ns,
 )
@@ -106,7 +109,7 @@ USE_SIM_TIME = "use_sim_time"
 
 
 class TriangulationNode(Node):
-    """Triangulate stereo matches into a PointCloud2.
+    """Triangulate the matches of two (or more) cameras into a PointCloud2.
 
     Parameters
     ----------
@@ -141,7 +144,9 @@ class TriangulationNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self._config = declare_pipeline_parameters(self)
         self._assembler: FrameAssembler[MatchesLike] = FrameAssembler(self._config)
-        self._diagnostics = DiagnosticsTracker(declare_diagnostics_parameters(self))
+        self._diagnostics = DiagnosticsTracker(
+            declare_diagnostics_parameters(self), cameras=self._config.cameras
+        )
         self.add_post_set_parameters_callback(self._apply_parameters)
 
         overrides = QoSOverridingOptions.with_default_policies()
@@ -150,7 +155,7 @@ class TriangulationNode(Node):
         )
         # A camera given as a parameter needs no camera_info: no subscription for it (each
         # costs the executor's every turn), made or dropped as the parameters change.
-        self._camera_subs: list[Subscription | None] = [None, None]
+        self._camera_subs: list[Subscription | None] = [None] * self._config.views
         self._sync_camera_subscriptions()
         subscribe_matches(self, self._on_matches)
         # Without rclpy's default QoS event handlers (incompatible QoS / type warnings): each is
@@ -166,9 +171,11 @@ class TriangulationNode(Node):
         self._diagnostics_timer = self.create_timer(
             self._diagnostics.config.period_sec, self._publish_diagnostics
         )
+        cameras = self._config.cameras
+        rig = "" if cameras == DEFAULT_CAMERAS else f" from cameras {', '.join(cameras)}"
         self.get_logger().info(
             f"triangulating {self.resolve_topic_name('matches')} into "
-            f"{self.resolve_topic_name('points')} with method={self._config.method}, "
+            f"{self.resolve_topic_name('points')}{rig} with method={self._config.method}, "
             f"camera_sync={self._config.camera_sync}"
         )
         self._log_clock()
@@ -196,8 +203,8 @@ class TriangulationNode(Node):
         return self._diagnostics.config
 
     @property
-    def messages_received(self) -> tuple[int, int, int]:
-        """Messages received: matches, left camera_info, right camera_info (all, good or bad)."""
+    def messages_received(self) -> tuple[int, ...]:
+        """Messages received: matches, then each camera's camera_info (all, good or bad)."""
         return self._diagnostics.received
 
     def diagnostics(self) -> DiagnosticsSnapshot:
@@ -207,8 +214,13 @@ class TriangulationNode(Node):
     # -- subscriptions -------------------------------------------------------------------------
 
     def _sync_camera_subscriptions(self) -> None:
-        """Subscribe to the camera_info of each camera not given as a parameter, and only those."""
-        for camera, topic in ((LEFT, "left/camera_info"), (RIGHT, "right/camera_info")):
+        """Subscribe to the camera_info of each camera not given as a parameter, and only those.
+
+        The messages are taken serialised and read in place
+        (:func:`~tri_node.pipeline.parse_camera_info`): a driver publishes one with every
+        image, and a message object would build every field of each.
+        """
+        for camera, topic in enumerate(self._config.camera_topics):
             needed = self._config.fixed_projections[camera] is None
             sub = self._camera_subs[camera]
             if needed and sub is None:
@@ -218,17 +230,29 @@ class TriangulationNode(Node):
                     self._camera_info_callback(camera),
                     sensor_qos(),
                     qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+                    raw=True,
                 )
             elif not needed and sub is not None:
                 self.destroy_subscription(sub)
                 self._camera_subs[camera] = None
 
-    def _camera_info_callback(self, camera: Camera) -> Callable[[CameraInfo], None]:
-        def callback(msg: CameraInfo) -> None:
-            with self._surviving("camera_info"):
-                self._diagnostics.camera_info_received(camera)
-                stamp = stamp_to_ns(msg.header.stamp)
-                self._handle(self._assembler.add_camera_info(camera, stamp, msg))
+    def _camera_info_callback(self, camera: Camera) -> Callable[[bytes], None]:
+        count = self._diagnostics.camera_info_received
+        add = self._assembler.add_camera_info
+        handle = self._handle
+
+        def callback(data: bytes) -> None:
+            try:  # as _surviving, written out: this runs for every image of every camera
+                count(camera)
+                try:
+                    info: Any = parse_camera_info(data)
+                    stamp = info.stamp_ns
+                except ValueError:  # not plain CDR: rclpy reads it (or says why not)
+                    info = deserialize_message(data, CameraInfo)
+                    stamp = stamp_to_ns(info.header.stamp)
+                handle(add(camera, stamp, info))
+            except Exception as err:
+                self._unexpected("camera_info", err)
 
         return callback
 

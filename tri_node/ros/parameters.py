@@ -24,9 +24,9 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from tri_node.pipeline import SYNC_MODES, PipelineConfig
+from tri_node.pipeline import SYNC_MODES, PipelineConfig, default_method
 from tri_node.ros.diagnostics import DIAGNOSTICS_PARAMETERS, DiagnosticsConfig
-from tri_node.triangulation import METHODS
+from tri_node.triangulation import METHODS, VIEW_METHODS
 
 __all__ = [
     "PARAMETER_NAMES",
@@ -56,8 +56,16 @@ def pipeline_descriptors() -> dict[str, ParameterDescriptor]:
     """Return one descriptor per :class:`~tri_node.pipeline.PipelineConfig` option, in order."""
     return {
         "method": ParameterDescriptor(
-            description="Triangulation method; polynomial is Hartley & Sturm's optimal one",
-            additional_constraints="one of " + ", ".join(METHODS),
+            description=(
+                "Triangulation method; polynomial is Hartley & Sturm's optimal one (two "
+                "cameras), optimal the minimum reprojection error over three or more"
+            ),
+            additional_constraints=(
+                "two cameras: one of "
+                + ", ".join(METHODS)
+                + "; three or more: one of "
+                + ", ".join(VIEW_METHODS)
+            ),
         ),
         "camera_sync": ParameterDescriptor(
             description=(
@@ -125,6 +133,14 @@ def pipeline_descriptors() -> dict[str, ParameterDescriptor]:
             description="Frames with more matches are dropped with a warning; 0 = unlimited",
             integer_range=_int_range(0, 100_000_000),
         ),
+        "cameras": ParameterDescriptor(
+            description=(
+                "Camera names: camera k is <name>/camera_info and the matches' u<k>, v<k>; "
+                "read at start-up only"
+            ),
+            additional_constraints="2 to 255 distinct relative names",
+            read_only=True,
+        ),
     }
 
 
@@ -150,19 +166,23 @@ def diagnostics_descriptors() -> dict[str, ParameterDescriptor]:
     }
 
 
-def parameter_default(name: str) -> Any:
+def parameter_default(name: str, views: int = 2) -> Any:
     """Return the default of a pipeline parameter as a ROS parameter value (lists, not tuples).
 
     Parameters
     ----------
     name : str
         One of :data:`PARAMETER_NAMES`.
+    views : int, optional
+        Number of cameras (the default ``method`` depends on it).
 
     Returns
     -------
-    bool, int, float, str or list of float
+    bool, int, float, str or list of float or list of str
         The :class:`~tri_node.pipeline.PipelineConfig` default.
     """
+    if name == "method":
+        return default_method(views)
     value = getattr(PipelineConfig(), name)
     return list(value) if isinstance(value, tuple) else value
 
@@ -186,8 +206,14 @@ def declare_pipeline_parameters(node: Node) -> PipelineConfig:
         If a value given at start-up is invalid.
     """
     descriptors = pipeline_descriptors()
+    # The cameras first: the default method depends on how many there are.
+    cameras = node.declare_parameter(
+        "cameras", parameter_default("cameras"), descriptors["cameras"]
+    )
+    views = len(cameras.value or ())
     for name in PARAMETER_NAMES:
-        node.declare_parameter(name, parameter_default(name), descriptors[name])
+        if name != "cameras":
+            node.declare_parameter(name, parameter_default(name, views), descriptors[name])
     return PipelineConfig.from_mapping(pipeline_values(node))
 
 
