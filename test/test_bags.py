@@ -4,8 +4,10 @@ Sections: the bags as files (size, metadata.yaml and the MCAP storage as Jazzy w
 every CRC present and valid, readable with rosbags and with mcap + mcap-ros2-support); their
 content (topics, ground truth aligned by id, noise
 recorded); reproducibility (tri_node simulate writes the same messages again); and, for every
-bundled bag, a launch-free DDS test that feeds every message in order to an in-process
-triangulation_node and checks its clouds against triangulate() and the ground truth.
+bundled stereo bag, a launch-free DDS test that feeds every message in order to an in-process
+triangulation_node and checks its clouds against triangulate() and the ground truth. The
+bags of more than two cameras share the file and content checks; their replay is tested in
+test_simulate_multiview.py.
 """
 
 from __future__ import annotations
@@ -45,9 +47,15 @@ from tri_node.triangulation import triangulate
 
 ROOT = Path(__file__).resolve().parent.parent
 BAGS_DIR = ROOT / "bags"
-BUNDLED = sorted(p for p in BAGS_DIR.iterdir() if (p / "metadata.yaml").is_file())
-SIMULATED = sorted(simulate.BUNDLED)
+EVERY_BAG = sorted(p for p in BAGS_DIR.iterdir() if (p / "metadata.yaml").is_file())
+EVERY_NAME = [p.name for p in EVERY_BAG]
+#: The bags of more than two cameras (cam0, cam1, ...); the others are stereo (left, right).
+MULTIVIEW = sorted(simulate.BUNDLED_MULTIVIEW)
+#: The bundled stereo bags: what the node and the replay of two cameras are tested on.
+BUNDLED = [p for p in EVERY_BAG if p.name not in MULTIVIEW]
 ALL_NAMES = [p.name for p in BUNDLED]
+SIMULATIONS = simulate.BUNDLED | simulate.BUNDLED_MULTIVIEW
+ALL_SIMULATED = sorted(SIMULATIONS)
 REQUIRED_TOPICS = ("left/camera_info", "right/camera_info", "matches", "ground_truth/points")
 QOS_KEYS = {
     "history",
@@ -100,6 +108,13 @@ def check_jazzy_metadata(bag: Path) -> dict[str, Any]:
     return dict(info)
 
 
+def required_topics(bag: Path) -> tuple[str, ...]:
+    """Topics (no leading slash) every frame of a bundled bag has: one camera_info per camera."""
+    cameras = SIMULATIONS[bag.name].cameras if bag.name in SIMULATIONS else 2
+    infos = tuple(f"{name}/camera_info" for name in simulate.camera_names(cameras))
+    return (*infos, "matches", "ground_truth/points")
+
+
 def read_with_mcap(bag: Path) -> list[tuple[str, str, int, Any]]:
     """(topic, schema name, log time, decoded message) of every message, via mcap."""
     out = []
@@ -135,34 +150,36 @@ def noise_of(bag: Path) -> list[float] | None:
 
 
 def test_the_expected_bags_are_bundled() -> None:
-    assert set(ALL_NAMES) == {*SIMULATED, "middlebury_motorcycle"}
+    assert set(EVERY_NAME) == {*ALL_SIMULATED, "middlebury_motorcycle"}
+    assert MULTIVIEW and not set(MULTIVIEW) & set(ALL_NAMES)
 
 
-@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+@pytest.mark.parametrize("bag", EVERY_BAG, ids=EVERY_NAME)
 def test_bag_is_small_enough_to_commit(bag: Path) -> None:
     size = sum(f.stat().st_size for f in bag.iterdir())
     assert size < MAX_BAG_BYTES
 
 
-@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+@pytest.mark.parametrize("bag", EVERY_BAG, ids=EVERY_NAME)
 def test_metadata_is_what_jazzy_writes(bag: Path) -> None:
     info = check_jazzy_metadata(bag)
     names = {e["topic_metadata"]["name"] for e in info["topics_with_message_count"]}
-    assert names == {"/" + t for t in REQUIRED_TOPICS}
+    assert names == {"/" + t for t in required_topics(bag)}
     types = {
         e["topic_metadata"]["name"]: e["topic_metadata"]["type"]
         for e in info["topics_with_message_count"]
     }
     assert types["/matches"] == "sensor_msgs/msg/PointCloud2"
-    assert types["/left/camera_info"] == "sensor_msgs/msg/CameraInfo"
+    for topic in required_topics(bag)[:-2]:
+        assert types["/" + topic] == "sensor_msgs/msg/CameraInfo"
 
 
-@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+@pytest.mark.parametrize("bag", EVERY_BAG, ids=EVERY_NAME)
 def test_storage_is_what_jazzy_writes_with_every_crc(bag: Path) -> None:
     check_jazzy_storage(bag)
 
 
-@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+@pytest.mark.parametrize("bag", EVERY_BAG, ids=EVERY_NAME)
 def test_mcap_reader_decodes_the_same_messages_as_rosbags(bag: Path) -> None:
     via_mcap = read_with_mcap(bag)
     with BagReader(bag) as reader:
@@ -184,20 +201,21 @@ def test_mcap_reader_decodes_the_same_messages_as_rosbags(bag: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("bag", BUNDLED, ids=ALL_NAMES)
+@pytest.mark.parametrize("bag", EVERY_BAG, ids=EVERY_NAME)
 def test_every_frame_has_cameras_matches_and_aligned_ground_truth(bag: Path) -> None:
     frames = list(frames_of(bag))
     assert frames
     all_ids: list[int] = []
+    first_camera = required_topics(bag)[0]
     for frame in frames:
-        assert set(REQUIRED_TOPICS) <= set(frame)
+        assert set(required_topics(bag)) <= set(frame)
         matches = read_matches(frame["matches"])
         truth = read_points(frame["ground_truth/points"])
         ids = matches.extra["id"]
         assert len(set(ids.tolist())) == ids.size  # ids are unique within a frame
         assert np.isin(truth["id"], ids).all()  # ground truth aligned with matches by id
         assert truth.dtype["x"] == np.float64
-        assert frame["matches"].header.frame_id == frame["left/camera_info"].header.frame_id
+        assert frame["matches"].header.frame_id == frame[first_camera].header.frame_id
         # The truth is in the frame of the cameras' p: the left optical frame, or a projective one.
         points_frame = (
             simulate.PROJECTIVE_FRAME
@@ -209,9 +227,9 @@ def test_every_frame_has_cameras_matches_and_aligned_ground_truth(bag: Path) -> 
     assert len(set(all_ids)) == len(all_ids)  # and within the bag
 
 
-@pytest.mark.parametrize("name", SIMULATED)
+@pytest.mark.parametrize("name", ALL_SIMULATED)
 def test_simulated_bag_records_its_noise_and_how_to_remake_it(name: str) -> None:
-    sim = simulate.BUNDLED[name]
+    sim = SIMULATIONS[name]
     with BagReader(BAGS_DIR / name) as reader:
         custom = reader.custom_data
     assert json.loads(custom["tri_node.noise_px"]) == sim.frame_noise
@@ -223,16 +241,17 @@ def test_simulated_bag_records_its_noise_and_how_to_remake_it(name: str) -> None
 
 
 def test_simulated_ground_truth_reprojects_to_the_matches_within_the_noise() -> None:
-    for name in SIMULATED:
+    for name in ALL_SIMULATED:
         noise = noise_of(BAGS_DIR / name)
         assert noise is not None
         for frame, sigma in zip(frames_of(BAGS_DIR / name), noise, strict=True):
-            P0 = projection_from_camera_info(frame["left/camera_info"])
+            P0 = projection_from_camera_info(frame[required_topics(BAGS_DIR / name)[0]])
             matches = read_matches(frame["matches"])
             truth = read_points(frame["ground_truth/points"])
             X = np.stack([truth[n] for n in ("x", "y", "z")], axis=1)
             xh = np.hstack([X, np.ones((X.shape[0], 1))]) @ P0.T
             residual = matches.x0 - xh[:, :2] / xh[:, 2:]
+            residual = residual[np.isfinite(matches.x0).all(axis=1)]  # rows camera 0 observed
             # The matches are the projections plus N(0, sigma^2) noise per axis.
             assert 0.6 * sigma < residual.std() < 1.4 * sigma
 
@@ -309,25 +328,26 @@ def test_the_simulated_bags_do_not_depend_on_the_cpu_s_kernels(tmp_path: Path) -
         "import sys\n"
         "from tri_node.data import simulate\n"
         "for name in sys.argv[2:]:\n"
-        "    cmd = simulate.BUNDLED[name].command(name).split()[3:]\n"
+        "    sim = (simulate.BUNDLED | simulate.BUNDLED_MULTIVIEW)[name]\n"
+        "    cmd = sim.command(name).split()[3:]\n"
         "    assert simulate.main([sys.argv[1] + '/' + name, *cmd]) == 0\n"
     )
     subprocess.run(
-        [sys.executable, "-c", script, str(tmp_path), *SIMULATED],
+        [sys.executable, "-c", script, str(tmp_path), *ALL_SIMULATED],
         env=env,
         cwd=ROOT,
         check=True,
         capture_output=True,
         timeout=300,
     )
-    for name in SIMULATED:
+    for name in ALL_SIMULATED:
         assert bag_messages(tmp_path / name) == bag_messages(BAGS_DIR / name), name
 
 
-@pytest.mark.parametrize("name", SIMULATED)
+@pytest.mark.parametrize("name", ALL_SIMULATED)
 def test_regenerating_a_simulated_bag_gives_the_same_messages(name: str, tmp_path: Path) -> None:
     out = tmp_path / name
-    assert simulate.main([str(out), *simulate.BUNDLED[name].command(name).split()[3:]]) == 0
+    assert simulate.main([str(out), *SIMULATIONS[name].command(name).split()[3:]]) == 0
     assert bag_messages(out) == bag_messages(BAGS_DIR / name)
     with BagReader(out) as a, BagReader(BAGS_DIR / name) as b:
         assert a.custom_data == b.custom_data
@@ -338,7 +358,7 @@ def test_regenerating_a_simulated_bag_gives_the_same_messages(name: str, tmp_pat
 
 def test_simulate_bundled_writes_every_synthetic_bag(tmp_path: Path) -> None:
     assert simulate.main(["--bundled", str(tmp_path)]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == SIMULATED
+    assert sorted(p.name for p in tmp_path.iterdir()) == ALL_SIMULATED
 
 
 def test_simulate_seed_changes_the_noise_not_the_layout(tmp_path: Path) -> None:
@@ -485,9 +505,7 @@ def live_node() -> Iterator[tuple[Any, Any, Any]]:
         publishers = {
             topic: feeder.create_publisher(
                 message_class(
-                    POINT_CLOUD2
-                    if topic in ("matches", "ground_truth/points")
-                    else CAMERA_INFO
+                    POINT_CLOUD2 if topic in ("matches", "ground_truth/points") else CAMERA_INFO
                 ),
                 topic,
                 10,

@@ -74,7 +74,11 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
         "triangulate the matches of a recorded bag offline",
         single_threaded_blas=True,
     ),
-    Subcommand("simulate", "data.simulate", "write a synthetic stereo bag with known ground truth"),
+    Subcommand(
+        "simulate",
+        "data.simulate",
+        "write a synthetic bag of two or more cameras with ground truth",
+    ),
     Subcommand("experiments", "paper.experiments", "reproduce the experiments of Hartley & Sturm"),
     Subcommand("play", "bag.play", "play a bag into the live node"),
     Subcommand("record", "bag.record", "record the node's output to a bag"),

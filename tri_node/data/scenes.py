@@ -39,8 +39,10 @@ from numpy.typing import NDArray
 
 __all__ = [
     "PAPER_K",
+    "MultiViewScene",
     "Scene",
     "affine_normalizing_frame",
+    "arc_rig",
     "camera_centre",
     "camera_matrix",
     "configuration_1",
@@ -791,3 +793,106 @@ def affine_normalizing_frame(P0: NDArray[np.floating]) -> FloatArray:
         Invertible affine transformation of homogeneous world points.
     """
     return normalizing_frame(P0, plane=np.array([0.0, 0.0, 0.0, 1.0]))
+
+
+# --------------------------------------------------------------------------------------------
+# More than two views
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MultiViewScene:
+    """A scene seen by ``V >= 2`` cameras, each point by at least two of them.
+
+    Attributes
+    ----------
+    Ps : ndarray, shape (V, 3, 4)
+        Camera matrices ``(M | -M c)``; camera 0 is ``K (I | 0)``, the world its optical frame.
+    X : ndarray, shape (N, 3)
+        True points (world units).
+    x, x_true : ndarray, shape (V, N, 2)
+        Noisy and exact pixels; ``x`` is NaN where the view did not observe the point.
+    sigma : float
+        Pixel noise standard deviation per axis (pixels).
+    """
+
+    Ps: FloatArray
+    X: FloatArray
+    x: FloatArray
+    x_true: FloatArray
+    sigma: float
+
+
+def arc_rig(
+    rng: np.random.Generator,
+    *,
+    cameras: int = 3,
+    n: int = 50,
+    sigma: float = 1.0,
+    missing: float = 0.0,
+    distance: float = 4.0,
+    spacing_deg: float = 20.0,
+    extent: tuple[float, float, float] = (3.2, 2.0, 1.2),
+) -> MultiViewScene:
+    """Cameras on a circular arc looking at its centre, and a box of points about the centre.
+
+    Camera ``i`` sits at angle ``i * spacing_deg`` on the circle of radius ``distance`` about
+    ``(0, 0, distance)`` in the plane ``y = 0`` (camera 0 at the origin, the others towards
+    +x), its optical axis through the centre, its y axis the world's; ``K = diag(700, 700, 1)``
+    and the 700 x 700 image spans ``|u|, |v| <= 350`` px. The points are uniform in the box of
+    half-sizes ``extent`` about the centre, wider than one view. A view observes a point in
+    front of the camera and inside its image, less a fraction ``missing`` of these dropped at
+    random; a point observed by fewer than two views is replaced by a new one.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Source of the points and drops (batch by batch), then of the noise.
+    cameras : int, optional
+        Number of views ``V >= 2``, with ``(V - 1) * spacing_deg <= 180``.
+    n, sigma : int, float, optional
+        Number of points and pixel noise standard deviation per axis (pixels).
+    missing : float, optional
+        Probability in [0, 1) that a visible observation is dropped.
+    distance, spacing_deg : float, optional
+        Radius of the arc (world units) and angle between neighbouring cameras (degrees).
+    extent : tuple of float, optional
+        Half-sizes of the box along x, y and z (world units).
+
+    Returns
+    -------
+    MultiViewScene
+        Every point observed by at least two views.
+    """
+    _check_common(n, sigma)
+    for name, value in (("distance", distance), ("spacing_deg", spacing_deg)):
+        _positive(name, value)
+    for value in extent:
+        _positive("extent", value)
+    if isinstance(cameras, bool) or not isinstance(cameras, int) or cameras < 2:
+        raise ValueError(f"cameras must be an integer >= 2, got {cameras!r}")
+    if (cameras - 1) * spacing_deg > 180.0:
+        raise ValueError(f"the arc spans over 180 degrees: {(cameras - 1) * spacing_deg}")
+    if not (np.isfinite(missing) and 0.0 <= missing < 1.0):
+        raise ValueError(f"missing must be a probability in [0, 1), got {missing!r}")
+    Ps = []
+    for i in range(cameras):
+        c, s = math.cos(math.radians(i * spacing_deg)), math.sin(math.radians(i * spacing_deg))
+        R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        Ps.append(camera_matrix(PAPER_K, R, np.array([distance * s, 0.0, distance * (1.0 - c)])))
+    batches: list[tuple[FloatArray, NDArray[np.bool_]]] = []
+    while sum(len(b[0]) for b in batches) < n:
+        if len(batches) == 1000:
+            raise ValueError("the rig observes too few points in two views; widen it or the box")
+        X = rng.uniform(-1.0, 1.0, (n, 3)) * np.array(extent) + np.array([0.0, 0.0, distance])
+        w = np.stack([_dot(X, P[2, :3]) + P[2, 3] for P in Ps])  # det(K R) > 0: in front if w > 0
+        inside = np.stack([(np.abs(project(P, X)) <= 350.0).all(axis=1) for P in Ps])
+        seen = (w > 0.0) & inside & (rng.random((cameras, n)) >= missing)
+        rows = seen.sum(axis=0) >= 2
+        batches.append((X[rows], seen[:, rows]))
+    X = np.concatenate([b[0] for b in batches])[:n]
+    observed = np.concatenate([b[1] for b in batches], axis=1)[:, :n]
+    x_true = np.stack([project(P, X) for P in Ps])
+    x = x_true + sigma * rng.standard_normal((cameras, n, 2))
+    x[~observed] = np.nan
+    return MultiViewScene(_frozen(np.stack(Ps)), _frozen(X), _frozen(x), _frozen(x_true), sigma)

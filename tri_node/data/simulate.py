@@ -36,6 +36,18 @@ identity) and do not describe ``p``; only ``p`` is meant to be used (tri_node re
 else). The ground truth is stamped :data:`PROJECTIVE_FRAME`; the node's output keeps the left
 camera_info's frame unless its ``frame_id`` parameter is set (``--frame-id projective_world``).
 
+More than two cameras (``--cameras N``, the ``arc`` scene, :func:`scenes.arc_rig`): cameras
+``cam0`` ... ``cam{N-1}`` on a circular arc 20 degrees apart, looking at its centre 4 units in
+front of ``cam0``, above a box of points wider than one view; ``K`` and the image as above. The
+bag holds ``/cam{i}/camera_info`` (frame ``cam{i}_optical_frame``), ``/matches`` with fields
+``u0, v0, ..., u{N-1}, v{N-1}`` (FLOAT32, NaN where the camera did not observe the point) and
+``id``, stamped ``cam0_optical_frame``, and the ground truth in that frame. A camera observes a
+point in front of it and inside its image (``|u|, |v| <= 350`` px), less a fraction
+``--missing`` of these observations dropped at random; a point observed by fewer than two
+cameras is replaced by another, so every row has two or more. ``custom_data`` also records
+``tri_node.cameras`` and ``tri_node.missing``. ``--cameras 2`` (the default) writes the stereo
+bags described above.
+
 Everything follows from the seed: stamps start at a fixed epoch and advance by 100 ms, so two
 runs write the same messages (the bags in ``bags/`` are checked against a fresh run by the
 tests). ``tri_node simulate --bundled bags/`` rewrites all the bundled synthetic bags.
@@ -68,7 +80,9 @@ from tri_node.data.stereo import LEFT_FRAME, RIGHT_FRAME
 
 __all__ = [
     "BUNDLED",
+    "BUNDLED_MULTIVIEW",
     "FRAME_PERIOD_NS",
+    "MAX_CAMERAS",
     "NOISE_LEVELS",
     "PROJECTIVE_FRAME",
     "SCENES",
@@ -77,16 +91,19 @@ __all__ = [
     "SimulatedFrame",
     "Simulation",
     "TexturedPair",
+    "camera_names",
     "main",
     "simulate_frames",
     "textured_stereo_pair",
     "write_bag",
 ]
 
-SceneName = Literal["config1_near", "config1_far", "config2", "config1_near_projective"]
+SceneName = Literal["config1_near", "config1_far", "config2", "config1_near_projective", "arc"]
 #: The scenes ``--scene`` accepts.
 SCENES: tuple[str, ...] = get_args(SceneName)
 
+#: Most cameras ``--cameras`` accepts (their names ``cam0`` ... ``cam9`` sort as their numbers).
+MAX_CAMERAS = 10
 #: Noise levels of the bundled bags: pixel standard deviation per axis.
 NOISE_LEVELS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
 #: Stamp of the first frame: 2024-01-01T00:00:00Z in nanoseconds (fixed, for reproducibility).
@@ -129,6 +146,11 @@ class Simulation:
         Pixel noise levels (standard deviation per axis, pixels), cycled through in order.
     frames_per_level : int
         Frames drawn at each level.
+    cameras : int
+        Number of cameras, 2 to :data:`MAX_CAMERAS`; more than 2 only for the ``arc`` scene.
+    missing : float
+        Fraction of the visible observations dropped at random, in [0, 1); needs 3 or more
+        cameras (every point stays observed by two or more).
     """
 
     scene: str
@@ -136,6 +158,8 @@ class Simulation:
     points: int = 50
     noise_levels: tuple[float, ...] = NOISE_LEVELS
     frames_per_level: int = 2
+    cameras: int = 2
+    missing: float = 0.0
 
     def __post_init__(self) -> None:
         """Check the options; raise ValueError naming the expected and the actual value."""
@@ -152,6 +176,17 @@ class Simulation:
             )
         if self.frames_per_level < 1:
             raise ValueError(f"frames_per_level must be >= 1, got {self.frames_per_level!r}")
+        cameras = self.cameras
+        if isinstance(cameras, bool) or not isinstance(cameras, int):
+            raise ValueError(f"cameras must be an integer, got {cameras!r}")
+        if not 2 <= cameras <= MAX_CAMERAS:
+            raise ValueError(f"cameras must be in [2, {MAX_CAMERAS}], got {cameras}")
+        if cameras > 2 and self.scene != "arc":
+            raise ValueError(f"scene {self.scene} has two cameras; use scene arc for {cameras}")
+        if not (np.isfinite(self.missing) and 0.0 <= self.missing < 1.0):
+            raise ValueError(f"missing must be a fraction in [0, 1), got {self.missing!r}")
+        if self.missing > 0.0 and cameras < 3:
+            raise ValueError("missing needs 3 or more cameras: each point is seen by two or more")
 
     @property
     def frame_noise(self) -> list[float]:
@@ -164,6 +199,8 @@ class Simulation:
         return (
             f"tri_node simulate {out} --scene {self.scene} --seed {self.seed} "
             f"--points {self.points} --noise {noise} --frames-per-level {self.frames_per_level}"
+            + (f" --cameras {self.cameras}" if self.cameras != 2 else "")
+            + (f" --missing {self.missing:g}" if self.missing else "")
         )
 
 
@@ -174,6 +211,30 @@ BUNDLED: dict[str, Simulation] = {
     "sim_config2": Simulation("config2", seed=3),
     "sim_config1_near_projective": Simulation("config1_near_projective", seed=4),
 }
+#: The bundled bags of more than two cameras: directory name -> parameters.
+BUNDLED_MULTIVIEW: dict[str, Simulation] = {
+    "sim_arc3": Simulation("arc", seed=5, points=200, frames_per_level=1, cameras=3, missing=0.2),
+}
+
+
+def camera_names(cameras: int) -> tuple[str, ...]:
+    """Return the cameras' names, their topics' namespaces: left, right or cam0, cam1, ...
+
+    Parameters
+    ----------
+    cameras : int
+        Number of cameras (2 or more).
+
+    Returns
+    -------
+    tuple of str
+        ``("left", "right")`` for two cameras, else ``("cam0", ..., "cam{N-1}")``.
+    """
+    return ("left", "right") if cameras == 2 else tuple(f"cam{i}" for i in range(cameras))
+
+
+def _optical_frame(name: str) -> str:
+    return {"left": LEFT_FRAME, "right": RIGHT_FRAME}.get(name, f"{name}_optical_frame")
 
 
 @dataclass(frozen=True)
@@ -184,40 +245,51 @@ class SimulatedFrame:
     ----------
     stamp : int
         Stamp of every message of the frame (nanoseconds).
-    P0, P1 : ndarray, shape (3, 4)
-        Left and right camera matrices (world units to pixels), as the camera_infos' ``p``.
+    Ps : tuple of ndarray, shape (3, 4)
+        The camera matrices (world units to pixels), as the camera_infos' ``p``, camera 0 first.
     X : ndarray, shape (N, 3)
-        True points in the world frame of ``P0`` and ``P1`` (world units).
-    x0, x1 : ndarray, shape (N, 2)
-        Noisy pixels in the left and right image.
+        True points in the world frame of the cameras (world units).
+    xs : tuple of ndarray, shape (N, 2)
+        Noisy pixels in each image; NaN where the camera did not observe the point.
     ids : ndarray of uint32, shape (N,)
         Match ids, unique within the bag; ``/matches`` and ``/ground_truth/points`` share them.
     sigma : float
         Pixel noise standard deviation per axis (pixels).
-    left_frame, right_frame : str
-        ``frame_id`` of the left and right camera_info: the cameras' optical frames.
+    names : tuple of str
+        The cameras' names (:func:`camera_names`): their topics are ``/<name>/camera_info``.
+    frames : tuple of str
+        ``frame_id`` of each camera_info: the cameras' optical frames.
     points_frame : str
-        ``frame_id`` of ``X`` (the ground truth): the left optical frame, or
+        ``frame_id`` of ``X`` (the ground truth): camera 0's optical frame, or
         :data:`PROJECTIVE_FRAME`.
-    P0_metric, P1_metric : ndarray, shape (3, 4)
-        The cameras in the left camera's optical frame (before the projective change of frame;
-        the arrays ``P0``, ``P1`` themselves in a Euclidean scene): the camera_infos' ``k``
-        and ``r`` are their :func:`~tri_node.bag.messages.decompose_projection`.
+    Ps_metric : tuple of ndarray, shape (3, 4)
+        The cameras in camera 0's optical frame (before the projective change of frame; the
+        arrays of ``Ps`` themselves in a Euclidean scene): the camera_infos' ``k`` and ``r``
+        are their :func:`~tri_node.bag.messages.decompose_projection`.
+
+    ``P0``, ``P1``, ``x0``, ``x1``, ``P0_metric``, ``P1_metric``, ``left_frame`` and
+    ``right_frame`` are those of cameras 0 and 1.
     """
 
     stamp: int
-    P0: NDArray[np.float64]
-    P1: NDArray[np.float64]
+    Ps: tuple[NDArray[np.float64], ...]
     X: NDArray[np.float64]
-    x0: NDArray[np.float64]
-    x1: NDArray[np.float64]
+    xs: tuple[NDArray[np.float64], ...]
     ids: NDArray[np.uint32]
     sigma: float
-    left_frame: str
-    right_frame: str
+    names: tuple[str, ...]
+    frames: tuple[str, ...]
     points_frame: str
-    P0_metric: NDArray[np.float64]
-    P1_metric: NDArray[np.float64]
+    Ps_metric: tuple[NDArray[np.float64], ...]
+
+    P0 = property(lambda self: self.Ps[0], doc="Camera 0.")
+    P1 = property(lambda self: self.Ps[1], doc="Camera 1.")
+    x0 = property(lambda self: self.xs[0], doc="Pixels in image 0.")
+    x1 = property(lambda self: self.xs[1], doc="Pixels in image 1.")
+    P0_metric = property(lambda self: self.Ps_metric[0], doc="Camera 0 in its optical frame.")
+    P1_metric = property(lambda self: self.Ps_metric[1], doc="Camera 1 in camera 0's frame.")
+    left_frame = property(lambda self: self.frames[0], doc="Camera 0's optical frame.")
+    right_frame = property(lambda self: self.frames[1], doc="Camera 1's optical frame.")
 
 
 def _draw(rng: np.random.Generator, scene: str, n: int, sigma: float) -> scenes.Scene:
@@ -248,29 +320,37 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
     rng = np.random.default_rng(sim.seed)
     projective = sim.scene.endswith("_projective")
     H = scenes.random_projective_frame(rng) if projective else None
+    names = camera_names(sim.cameras)
+    optical = tuple(_optical_frame(name) for name in names)
     frames = []
     for k, sigma in enumerate(sim.frame_noise):
-        scene = _draw(rng, sim.scene, sim.points, sigma)
-        P0, P1, X = np.array(scene.P0), np.array(scene.P1), np.array(scene.X)
-        P0_metric, P1_metric = P0, P1
+        Ps: tuple[NDArray[np.float64], ...]
+        if sim.scene == "arc":
+            rig = scenes.arc_rig(
+                rng, cameras=sim.cameras, n=sim.points, sigma=sigma, missing=sim.missing
+            )
+            Ps, X = tuple(np.array(P) for P in rig.Ps), np.array(rig.X)
+            xs = tuple(np.array(x) for x in rig.x)
+        else:
+            scene = _draw(rng, sim.scene, sim.points, sigma)
+            Ps, X = (np.array(scene.P0), np.array(scene.P1)), np.array(scene.X)
+            xs = (np.array(scene.x0), np.array(scene.x1))
+        Ps_metric = Ps
         if H is not None:
-            P0, P1 = scenes.transform_cameras(P0, P1, H)
+            Ps = scenes.transform_cameras(Ps[0], Ps[1], H)
             X = scenes.transform_points(H, X)
         frames.append(
             SimulatedFrame(
                 stamp=START_NS + k * FRAME_PERIOD_NS,
-                P0=P0,
-                P1=P1,
+                Ps=Ps,
                 X=X,
-                x0=np.array(scene.x0),
-                x1=np.array(scene.x1),
+                xs=xs,
                 ids=(np.arange(sim.points) + k * sim.points).astype(np.uint32),
                 sigma=float(sigma),
-                left_frame=LEFT_FRAME,
-                right_frame=RIGHT_FRAME,
-                points_frame=PROJECTIVE_FRAME if projective else LEFT_FRAME,
-                P0_metric=P0_metric,
-                P1_metric=P1_metric,
+                names=names,
+                frames=optical,
+                points_frame=PROJECTIVE_FRAME if projective else optical[0],
+                Ps_metric=Ps_metric,
             )
         )
     return frames
@@ -310,36 +390,45 @@ def write_bag(sim: Simulation, out: str | Path, *, force: bool = False) -> int:
     }
     if sim.scene.endswith("_projective"):
         custom["tri_node.projective_frame"] = _PROJECTIVE_NOTE
+    if sim.scene == "arc":
+        custom["tri_node.cameras"] = str(sim.cameras)
+        custom["tri_node.missing"] = f"{sim.missing:g}"
     width, height = PAPER_IMAGE_SIZE
+    info_topics = [f"/{name}/camera_info" for name in camera_names(sim.cameras)]
+    # Camera i's camera_info logged (i + 1) ms after the stamp, before the matches (20 ms).
+    delay = {topic: (i + 1) * 1_000_000 for i, topic in enumerate(info_topics)} | LOG_DELAY_NS
+    # Coordinates of cameras 2, 3, ... ride after u1, v1 as further FLOAT32 fields, then id.
+    extra_dtype = [(f"{c}{i}", np.float32) for i in range(2, sim.cameras) for c in "uv"]
     with BagWriter(out, force=force, custom_data=custom) as bag:
-        bag.add_topic("/left/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
-        bag.add_topic("/right/camera_info", CAMERA_INFO, qos=[SENSOR_DATA_QOS])
+        for topic in info_topics:
+            bag.add_topic(topic, CAMERA_INFO, qos=[SENSOR_DATA_QOS])
         bag.add_topic("/matches", POINT_CLOUD2, qos=[RELIABLE_QOS])
         bag.add_topic("/ground_truth/points", POINT_CLOUD2, qos=[RELIABLE_QOS])
         for frame in frames:
             t = frame.stamp
-            for topic, P, metric, frame_id in (
-                ("/left/camera_info", frame.P0, frame.P0_metric, frame.left_frame),
-                ("/right/camera_info", frame.P1, frame.P1_metric, frame.right_frame),
+            for topic, P, metric, frame_id in zip(
+                info_topics, frame.Ps, frame.Ps_metric, frame.frames, strict=True
             ):
                 cal = messages.decompose_projection(metric)
                 info = messages.camera_info(
                     P, stamp=t, frame_id=frame_id, width=width, height=height, K=cal.k, R=cal.r
                 )
-                bag.write(topic, t + LOG_DELAY_NS[topic], info)
-            extra = np.zeros(frame.ids.shape[0], dtype=[("id", np.uint32)])
+                bag.write(topic, t + delay[topic], info)
+            extra = np.zeros(frame.ids.shape[0], dtype=[*extra_dtype, ("id", np.uint32)])
+            for i in range(2, sim.cameras):
+                extra[f"u{i}"], extra[f"v{i}"] = frame.xs[i].T
             extra["id"] = frame.ids
             bag.write(
                 "/matches",
-                t + LOG_DELAY_NS["/matches"],
-                messages.matches(t, frame.left_frame, frame.x0, frame.x1, extra),
+                t + delay["/matches"],
+                messages.matches(t, frame.frames[0], frame.x0, frame.x1, extra),
             )
             truth = np.zeros(frame.ids.shape[0], dtype=_GT_DTYPE)
             truth["x"], truth["y"], truth["z"] = frame.X.T
             truth["id"] = frame.ids
             bag.write(
                 "/ground_truth/points",
-                t + LOG_DELAY_NS["/ground_truth/points"],
+                t + delay["/ground_truth/points"],
                 messages.cloud(t, frame.points_frame, truth),
             )
     return len(frames)
@@ -488,11 +577,17 @@ def _parser() -> argparse.ArgumentParser:
         prog="tri_node simulate",
         description=(
             "Write a synthetic stereo bag (rosbag2, MCAP) from one of Hartley & Sturm's "
-            "section 6 configurations, with ground truth. Deterministic in --seed."
+            "section 6 configurations, or a bag of 3 to 10 cameras on an arc (--cameras), with "
+            "ground truth. Deterministic in --seed."
         ),
     )
     parser.add_argument("out", nargs="?", help="bag directory to create")
-    parser.add_argument("--scene", choices=SCENES, default="config1_near", help="the scene")
+    parser.add_argument(
+        "--scene",
+        choices=SCENES,
+        help="the scene (config1_near; arc, the only one with more than two cameras, when "
+        "--cameras is more than 2)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
     parser.add_argument("--points", type=int, default=50, help="matches per frame (50)")
     parser.add_argument(
@@ -503,6 +598,23 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--frames-per-level", type=int, default=2, help="frames at each noise level (2)"
+    )
+    parser.add_argument(
+        "--cameras",
+        type=int,
+        default=2,
+        metavar="N",
+        help=f"number of cameras, 2 to {MAX_CAMERAS} (2: /left and /right; more: /cam0 ... "
+        "on an arc, the matches with u0, v0 ... u{N-1}, v{N-1}, NaN where a camera did not "
+        "observe the point, every point observed by two or more)",
+    )
+    parser.add_argument(
+        "--missing",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="with 3 or more cameras, drop this fraction of the visible observations at "
+        "random, in [0, 1) (0)",
     )
     parser.add_argument(
         "--bundled",
@@ -533,15 +645,19 @@ def main(argv: Sequence[str]) -> int:
             parser.error("give either OUT or --bundled DIR")
         jobs: list[tuple[Simulation, Path]]
         if args.bundled is not None:
-            jobs = [(sim, Path(args.bundled) / name) for name, sim in BUNDLED.items()]
+            bundled = BUNDLED | BUNDLED_MULTIVIEW
+            jobs = [(sim, Path(args.bundled) / name) for name, sim in bundled.items()]
         else:
             try:
+                default_scene = "config1_near" if args.cameras == 2 else "arc"
                 sim = Simulation(
-                    args.scene,
+                    args.scene or default_scene,
                     seed=args.seed,
                     points=args.points,
                     noise_levels=args.noise,
                     frames_per_level=args.frames_per_level,
+                    cameras=args.cameras,
+                    missing=args.missing,
                 )
             except ValueError as err:
                 parser.error(str(err))
@@ -554,7 +670,8 @@ def main(argv: Sequence[str]) -> int:
         except BagError as err:
             print(f"tri_node simulate: {err}", file=sys.stderr)
             return 1
-        print(f"wrote {out}: {sim.scene}, {frames} frames x {sim.points} points")
+        views = f", {sim.cameras} cameras" if sim.cameras != 2 else ""
+        print(f"wrote {out}: {sim.scene}, {frames} frames x {sim.points} points{views}")
     return 0
 
 
