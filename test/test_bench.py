@@ -71,7 +71,10 @@ def test_quick_run_json_has_every_method(quick_run: tuple[str, dict[str, object]
     assert isinstance(results, list)
     assert [r["case"] for r in results] == list(bench.CASES)
     assert list(bench.CASES) == [
-        *METHODS, bench.POLYNOMIAL_NUMPY, bench.OPENCV_OPTIMAL, bench.OPENCV_LINEAR
+        *METHODS,
+        bench.POLYNOMIAL_NUMPY,
+        bench.OPENCV_OPTIMAL,
+        bench.OPENCV_LINEAR,
     ]
     for r in results:
         assert r["n"] == 200
@@ -232,3 +235,37 @@ def test_bench_frame_rejects_bad_options() -> None:
     assert bench_cli.main(["frame", "--sizes", "0"]) == 2
     assert bench_cli.main(["frame", "--evict-mb", "-1"]) == 2
     assert bench_cli.main(["frame", "--method", "best"]) == 2
+
+
+def test_bench_frame_times_the_node_camera_info_callback(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tri_node.bench import camera_info as bench_camera_info
+    from tri_node.pipeline import assembly
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(np.random.default_rng().integers(1, 101)))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    checked: list[object] = []
+    check = assembly.projection_from_camera_info
+
+    def counting(info: object) -> object:
+        checked.append(info)
+        return check(info)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(assembly, "projection_from_camera_info", counting)
+    monkeypatch.setattr(bench_camera_info, "ROUNDS", 1)
+    timing = bench_camera_info.time_camera_info(40)
+    # The repeated calibration is checked once; each new matrix once more.
+    assert len(checked) == 1 + 40
+    assert 0 < timing.repeated_us and 0 < timing.new_matrix_us and 0 < timing.rclpy_us
+    out = bench_camera_info.format_camera_info(timing)
+    rows = [line for line in out.splitlines() if re.match(r"\| [a-z]", line)][1:]  # no header
+    assert len(rows) == 3 and all(float(row.split("|")[2]) > 0 for row in rows)
+
+
+def test_bench_core_views_times_both_view_methods(capfd: pytest.CaptureFixture[str]) -> None:
+    assert bench_cli.main(["core", "--views", "3", "--sizes", "500", "--repeats", "1"]) == 0
+    out = capfd.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and "---" not in line]
+    names = " ".join(row.split("|")[1] for row in rows)
+    assert "optimal" in names and "linear_eigen" in names and "numpy" in names

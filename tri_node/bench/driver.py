@@ -621,8 +621,11 @@ class Settings:
     seed : int
         Seed of the scene.
     cameras : int
-        Cameras of the rig: 2 (given as parameters, only the matches travel) or more (each
-        publishing its camera_info with every frame).
+        Cameras of the rig: 2 (given as parameters, only the matches travel, unless
+        ``camera_info``) or more (each publishing its camera_info with every frame).
+    camera_info : bool
+        A stereo rig too takes its cameras from ``left/camera_info`` and ``right/camera_info``,
+        published with every frame.
     """
 
     sizes: tuple[int, ...]
@@ -634,6 +637,7 @@ class Settings:
     method: str
     seed: int
     cameras: int = 2
+    camera_info: bool = False
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ through, cameras fixed (``left_p`` / ``right_p``), the node's defaults otherwise
 (``--method``). Time is the calling thread's CPU time (``time.thread_time_ns``), median over
 ``--calls`` calls (default 600), run in blocks of consecutive calls of one variant that
 alternate over three rounds; glibc is told to keep freed memory, as the node does. The core's
-own share is shown too: ``triangulate`` alone on the same frames, hot.
+own share is shown too: ``triangulate`` alone on the same frames, hot. With ``--camera-info``
+it also times the node's camera_info callback (:mod:`tri_node.bench.camera_info`).
 
 Compare rows within one run: the machine is shared and the absolute numbers move between runs.
 """
@@ -217,6 +218,12 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="a smoke run: N = 100 and 1000, at most 60 calls"
     )
+    parser.add_argument(
+        "--camera-info",
+        action="store_true",
+        help="also time the node's camera_info callback: a repeated calibration and a new one "
+        "(tri_node.bench.camera_info)",
+    )
     args = parser.parse_args(list(argv))
     sizes = args.sizes or ([100, 1000] if args.quick else list(DEFAULT_SIZES))
     calls = min(args.calls, 60) if args.quick else args.calls
@@ -229,5 +236,10 @@ def main(argv: Sequence[str]) -> int:
         seed=args.seed,
     )
     print(format_results(results, evict_mb=args.evict_mb, method=args.method))
+    if args.camera_info:
+        from tri_node.bench.camera_info import format_camera_info, time_camera_info
+
+        print()
+        print(format_camera_info(time_camera_info(200 if args.quick else 2_000)))
     sys.stdout.flush()
     return 0

@@ -42,7 +42,9 @@ For each size N (matches per frame) and each process, in alternation (``--rounds
 cameras from ``cam0/camera_info`` ... ``cam{N-1}/camera_info``, which the driver publishes,
 restamped, before every frame's matches (as camera drivers publish one with every image), and
 triangulates the frames of ``u0, v0, ..., u{N-1}, v{N-1}`` with the N-view method (``optimal``
-unless ``--method`` says ``linear_eigen``); the relay gets the same matches.
+unless ``--method`` says ``linear_eigen``); the relay gets the same matches. ``--camera-info``
+does the same for a stereo rig (``left/camera_info``, ``right/camera_info``): the baseline of
+the cost of camera_info traffic.
 
 ``--loss-test`` instead publishes open loop at ``--rate`` Hz for ``--loss-duration`` seconds
 (10,000 matches at 30 Hz for 60 s by default) to the node with reliable QoS and the node's
@@ -162,9 +164,12 @@ def run_benchmark(
     rng = np.random.default_rng(settings.seed)
     scene = make_scene(sizes[-1], rng=rng)
     more_P, more_x = extra_cameras(scene.P0, scene.X, settings.cameras, rng=rng)
-    rig = tuple(f"cam{k}" for k in range(settings.cameras)) if settings.cameras > 2 else ()
+    if settings.cameras > 2:
+        rig: tuple[str, ...] = tuple(f"cam{k}" for k in range(settings.cameras))
+    else:
+        rig = ("left", "right") if settings.camera_info else ()
     infos = [
-        (f"{name}/camera_info", camera_info_template(P, frame_id=f"{name}_optical"))
+        (f"{name}/camera_info", camera_info_template(P, frame_id=f"{name}_optical_frame"))
         for name, P in zip(rig, (scene.P0, scene.P1, *more_P), strict=False)
     ]
     env = ros_environment()
@@ -424,6 +429,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="cameras of the rig (default 2, given as parameters); 3 or more publish a "
         "camera_info each with every frame",
     )
+    parser.add_argument(
+        "--camera-info",
+        action="store_true",
+        help="with 2 cameras: take them from left/camera_info and right/camera_info, published "
+        "with every frame, instead of parameters",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
     parser.add_argument(
         "--only", choices=(*TARGETS, GLUE), help="measure only this process (no ratio table)"
@@ -535,6 +546,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         method=method,
         seed=args.seed,
         cameras=args.cameras,
+        camera_info=args.camera_info,
     )
     targets: tuple[Target, ...] = (args.only,) if args.only else TARGETS
     if args.bound and not args.only:

@@ -227,7 +227,7 @@ class TriangulationNode(Node):
                 self._camera_subs[camera] = self.create_subscription(
                     CameraInfo,
                     topic,
-                    self._camera_info_callback(camera),
+                    self.camera_info_callback(camera),
                     sensor_qos(),
                     qos_overriding_options=QoSOverridingOptions.with_default_policies(),
                     raw=True,
@@ -236,7 +236,12 @@ class TriangulationNode(Node):
                 self.destroy_subscription(sub)
                 self._camera_subs[camera] = None
 
-    def _camera_info_callback(self, camera: Camera) -> Callable[[bytes], None]:
+    def camera_info_callback(self, camera: Camera) -> Callable[[bytes], None]:
+        """Return the callback the node subscribes for camera ``camera``'s camera_info.
+
+        It takes the serialised message, reads it in place and hands it to the assembler,
+        publishing the frames it completes; any failure is counted and logged, never raised.
+        """
         count = self._diagnostics.camera_info_received
         add = self._assembler.add_camera_info
         handle = self._handle
