@@ -605,26 +605,38 @@ def test_take_queued_stops_when_the_callback_says_so_or_the_handle_is_gone() -> 
     assert take_queued(gone, lambda d: True, deadline=math.inf) == 0  # type: ignore[arg-type]
 
 
-def _queue_matches(ros: RosContext, feeder: Feeder, stamps: list[int]) -> None:
-    """Publish matches at ``stamps`` (no camera_info) while nothing spins the node.
+def _queue_matches(
+    ros: RosContext, feeder: Feeder, stamps: list[int], *, cameras: bool = False
+) -> None:
+    """Publish matches at ``stamps`` (each after its camera_infos if ``cameras``) unspun.
 
-    Returns once a probe subscription of this process, spun by an executor of its own, has
-    them all, and a little later: by then they wait in the node's queue too.
+    Nothing spins the node meanwhile. Returns once a probe subscription of this process, spun
+    by an executor of its own, has them all, and a little later: by then they wait in the
+    node's queues too.
     """
     probe = Node("queue_probe", context=ros.context)
     executor = SingleThreadedExecutor(context=ros.context)
     got: list[bytes] = []
+    publishers = [feeder.left, feeder.right, feeder.matches] if cameras else [feeder.matches]
     try:
         probe.create_subscription(PointCloud2, "matches", got.append, 10, raw=True)
+        if cameras:
+            for topic in ("left/camera_info", "right/camera_info"):
+                probe.create_subscription(CameraInfo, topic, got.append, 10, raw=True)
         executor.add_node(probe)
         deadline = time.monotonic() + TIMEOUT
-        while feeder.matches.get_subscription_count() < 2 and time.monotonic() < deadline:
+        while (
+            any(p.get_subscription_count() < 2 for p in publishers)
+            and time.monotonic() < deadline
+        ):
             executor.spin_once(timeout_sec=0.01)
         for stamp in stamps:
+            if cameras:
+                feeder.send_cameras(stamp, *infos())
             feeder.matches.publish(matches_message(stamp, SCENE.x0, SCENE.x1))
-        while len(got) < len(stamps) and time.monotonic() < deadline:
+        while len(got) < len(stamps) * len(publishers) and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.01)
-        assert len(got) == len(stamps), "the probe did not receive the matches"
+        assert len(got) == len(stamps) * len(publishers), "the probe did not receive them"
         time.sleep(QUIET)
     finally:
         executor.shutdown()
@@ -658,6 +670,38 @@ def test_queued_matches_are_taken_in_one_turn_none_lost_or_reordered(
     for msg in feeder.clouds[first:]:
         assert_equals_core(cloud_array(msg))
     assert 1 <= turns[0] < len(stamps)  # the executor took one; the node the others
+
+
+def _count_every_turn(node: TriangulationNode) -> list[int]:
+    """Count the executor's calls of the node's matches and camera_info subscriptions."""
+    turns = [0]
+    for sub in node.subscriptions:
+        if sub.topic_name.endswith(("/matches", "/camera_info")):
+
+            def counted(data: bytes, callback: Any = sub.callback) -> None:
+                turns[0] += 1
+                callback(data)
+
+            sub.callback = counted
+    return turns
+
+
+def test_frames_queued_with_their_camera_infos_are_taken_in_one_turn(
+    start_node: StartNode, feeder: Feeder, ros: RosContext
+) -> None:
+    node = start_node()  # camera_sync exact: the cameras come from camera_info
+    turns = _count_every_turn(node)
+    stamps = [next_stamp() for _ in range(3)]  # 9 messages, within each topic's depth of 5
+    _queue_matches(ros, feeder, stamps, cameras=True)
+    first = len(feeder.clouds)
+    assert ros.spin_until(lambda: len(feeder.clouds) >= first + len(stamps))
+    assert [ns_of(msg) for msg in feeder.clouds[first:]] == stamps
+    for msg in feeder.clouds[first:]:
+        assert_equals_core(cloud_array(msg))
+    # The executor took one message (or two, if its wait saw several topics ready: rclpy then
+    # calls each ready subscription, and one finds its queue already taken); the node the rest.
+    assert 1 <= turns[0] <= 3 < 3 * len(stamps)
+    assert node.messages_received == (3, 3, 3)
 
 
 def test_queued_matches_wait_their_turn_while_a_frame_waits_for_its_camera_info(

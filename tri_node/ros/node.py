@@ -91,11 +91,13 @@ from tri_node.ros.parameters import (
 )
 from tri_node.ros.transport import (
     DIAGNOSTICS_TOPIC,
+    TURN_BUDGET_S,
     deserialize_matches,
     diagnostics_qos,
     points_qos,
     sensor_qos,
     subscribe_matches,
+    take_queued,
 )
 
 __all__ = ["NODE_NAME", "USE_SIM_TIME", "WARN_THROTTLE_SEC", "TriangulationNode", "main"]
@@ -156,8 +158,12 @@ class TriangulationNode(Node):
         # A camera given as a parameter needs no camera_info: no subscription for it (each
         # costs the executor's every turn), made or dropped as the parameters change.
         self._camera_subs: list[Subscription | None] = [None] * self._config.views
+        self._camera_handlers = [
+            self.camera_info_callback(camera) for camera in range(self._config.views)
+        ]
+        self._camera_takers = [_going_on(handler) for handler in self._camera_handlers]
         self._sync_camera_subscriptions()
-        subscribe_matches(self, self._on_matches)
+        self._matches_sub = subscribe_matches(self, self._on_matches, then=self._take_queued)
         # Without rclpy's default QoS event handlers (incompatible QoS / type warnings): each is
         # visited on every executor turn (~3.5 µs each), and a subscriber of /diagnostics
         # with an incompatible QoS or type reports it on its own side.
@@ -227,7 +233,7 @@ class TriangulationNode(Node):
                 self._camera_subs[camera] = self.create_subscription(
                     CameraInfo,
                     topic,
-                    self.camera_info_callback(camera),
+                    self._camera_info_turn(camera),
                     sensor_qos(),
                     qos_overriding_options=QoSOverridingOptions.with_default_policies(),
                     raw=True,
@@ -235,6 +241,46 @@ class TriangulationNode(Node):
             elif not needed and sub is not None:
                 self.destroy_subscription(sub)
                 self._camera_subs[camera] = None
+
+    def _camera_info_turn(self, camera: Camera) -> Callable[[bytes], None]:
+        """Return camera ``camera``'s subscription callback: its message, then what is queued."""
+        handler = self._camera_handlers[camera]
+
+        def on_message(data: bytes) -> None:
+            deadline = time.monotonic() + TURN_BUDGET_S
+            handler(data)
+            self._take_queued(deadline)
+
+        return on_message
+
+    def _take_queued(self, deadline: float) -> int:
+        """Take the messages queued on the node's subscriptions in this executor turn.
+
+        A frame comes as a camera_info per camera and a matches message, and each turn of
+        rclpy's executor (its wait set, the callback's task) costs several times what the node
+        does with a camera_info. So the turn that took one of them goes on with what has
+        arrived behind it: each camera's queued camera_infos, then the queued matches
+        (:func:`~tri_node.ros.transport.take_queued`, which stops at a frame that waits for
+        its cameras), again until nothing is queued, a frame waits for camera_infos not yet
+        arrived, or ``deadline`` (``time.monotonic()`` seconds) has passed. Messages of one
+        topic keep their order; across topics the order is one the executor could also have
+        taken. Returns the number of messages taken.
+        """
+        total = 0
+        waiting = bool(self._assembler.waiting)  # a frame waits for its camera_infos
+        while time.monotonic() < deadline:
+            infos = 0
+            for sub, go_on in zip(self._camera_subs, self._camera_takers, strict=True):
+                if sub is not None:
+                    infos += take_queued(sub, go_on, deadline=deadline)
+            if waiting and not infos:
+                break  # the camera_infos it waits for have not arrived: the next turn's
+            matches = take_queued(self._matches_sub, self._on_matches, deadline=deadline)
+            total += infos + matches
+            waiting = bool(self._assembler.waiting)
+            if not infos + matches or not any(self._camera_subs):
+                break  # nothing more queued (matches alone: take_queued emptied the queue)
+        return total
 
     def camera_info_callback(self, camera: Camera) -> Callable[[bytes], None]:
         """Return the callback the node subscribes for camera ``camera``'s camera_info.
@@ -411,6 +457,16 @@ class TriangulationNode(Node):
         changed = ", ".join(f"{p.name}={p.value!r}" for p in parameters)
         self.get_logger().info(f"parameters changed: {changed}")
         self._handle(self._assembler.reconfigure(self._config))
+
+
+def _going_on(handler: Callable[[bytes], None]) -> Callable[[bytes], bool]:
+    """Wrap a camera_info handler for take_queued: a camera_info never stops the turn."""
+
+    def go_on(data: bytes) -> bool:
+        handler(data)
+        return True
+
+    return go_on
 
 
 def main(args: list[str] | None = None) -> int:

@@ -84,7 +84,12 @@ def diagnostics_qos() -> QoSProfile:
     return copy.copy(DIAGNOSTICS_QOS)
 
 
-def subscribe_matches(node: Node, callback: Callable[[bytes], bool]) -> Subscription:
+def subscribe_matches(
+    node: Node,
+    callback: Callable[[bytes], bool],
+    *,
+    then: Callable[[float], object] | None = None,
+) -> Subscription:
     """Create ``node``'s ``matches`` subscription as the node has it (the bench relay too).
 
     Sensor-data QoS, overridable with the ``qos_overrides.*`` parameters, the messages taken
@@ -92,13 +97,18 @@ def subscribe_matches(node: Node, callback: Callable[[bytes], bool]) -> Subscrip
     instead of through a message object, which would copy the points and build every field's
     object first. ``callback`` returns whether the executor's turn may go on with the next
     message already queued: after the message the executor took, :func:`take_queued` takes
-    those behind it in the same turn.
+    those behind it in the same turn. With ``then``, ``then(deadline)`` is called instead
+    after the executor's message, to take what is queued on this and other subscriptions until
+    ``deadline`` (``time.monotonic()`` seconds).
     """
     subscription: Subscription | None = None
 
     def on_message(data: bytes) -> None:
         deadline = time.monotonic() + TURN_BUDGET_S
-        if callback(data) and subscription is not None:
+        going_on = callback(data)
+        if then is not None:
+            then(deadline)
+        elif going_on and subscription is not None:
             take_queued(subscription, callback, deadline=deadline)
 
     subscription = node.create_subscription(
