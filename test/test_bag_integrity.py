@@ -427,24 +427,8 @@ def damage_kind(bag: Path, kind: str, rng: random.Random) -> None:
     flip(file, rng.randrange(start, end), rng.randrange(8))
 
 
-DAMAGED_KINDS = [
-    "header",
-    "schema in chunk",
-    "channel in chunk",
-    "chunk",
-    "message in chunk",
-    "message index",
-    "metadata",
-    "data end",
-    "schema",
-    "channel",
-    "statistics",
-    "chunk index",
-    "metadata index",
-    "summary offset",
-    "footer",
-    "metadata.yaml",
-]
+#: What the commands are run on: damage to each record kind (the magic aside) and to the YAML.
+DAMAGED_KINDS = [*sorted(EXPECTED - {"magic"}), "metadata.yaml"]
 
 
 @pytest.mark.parametrize("kind", DAMAGED_KINDS)
