@@ -3,13 +3,14 @@
 Sections: smoke and shapes, exceptions, missing observations, the V = 2 special case, accuracy
 against an independent brute-force minimiser (Nelder-Mead written here), agreement between the
 methods, points far away and at infinity, named regressions, the compiled kernel against the
-numpy code, and the global minimum of 10,000 rows against an independent multi-start search
-(``brute_force.multiview_minimum``).
+numpy code (the solve and the derived fields), and the global minimum of 10,000 rows against
+an independent multi-start search (``brute_force.multiview_minimum``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +18,15 @@ from brute_force import multiview_minimum
 from numpy.typing import NDArray
 
 from tri_node.data import scenes
-from tri_node.triangulation import _accel, _linear, _multiview, triangulate, triangulate_views
+from tri_node.triangulation import (
+    _accel,
+    _linear,
+    _multiview,
+    _polynomial,
+    _result,
+    triangulate,
+    triangulate_views,
+)
 from tri_node.triangulation.records import use_kernel, use_threads
 
 Array = NDArray[np.float64]
@@ -507,6 +516,136 @@ def test_kernel_rows_do_not_depend_on_the_threads_or_the_batch() -> None:
     # A batch conditions the pairs' epipoles on its own rows: the same points to rounding.
     part = triangulate_views(Ps, xs[:, 137:537])
     np.testing.assert_allclose(part.points_h, one.points_h[137:537], rtol=0, atol=1e-12)
+
+
+def _rigs_for_derived_fields() -> list[tuple[str, Array, Array]]:
+    """Build rigs and rows for the compiled derived fields.
+
+    Awkward rows, every row seen, a shared and an infinite camera centre, rows behind cameras.
+    """
+    out = []
+    for views in (2, 3, 4, 6):
+        Ps, xs = _awkward_rows(np.random.default_rng(70 + views), views)
+        out.append((f"awkward-{views}", Ps, xs))
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(80), views=3, n=300, sigma=0.5)
+    out.append(("every-row-seen", Ps, xs))
+    shared = np.concatenate((Ps, Ps[:1] * 2.0))  # camera 3 shares camera 0's centre
+    rows = np.concatenate((xs, xs[:1]))
+    rows[1:3, :40] = np.nan  # rows seen by cameras 0 and 3 only: no baseline
+    out.append(("shared-centre", shared, rows))
+    affine = Ps.copy()
+    affine[2, 2, :3] = 0.0  # a camera whose centre is at infinity
+    affine[2, 2, 3] = 1.0
+    X = np.random.default_rng(81).uniform(-1.0, 1.0, (300, 3))
+    behind = X.copy()
+    behind[:50] = -X[:50] * 20.0  # far behind some cameras
+    for name, rig in (("behind", Ps), ("affine", affine)):
+        out.append((name, rig, np.stack([scenes.project(P, behind) for P in rig])))
+    return out
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+@pytest.mark.parametrize("case", range(8))
+def test_kernel_derived_fields_are_build_results(
+    method: str, case: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The kernel's result carries points, reprojection_error and in_front computed with the
+    # solve; build_result (the numpy code) on the same solutions gives the same fields.
+    name, Ps, xs = _rigs_for_derived_fields()[case]
+    calls: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
+    real = _multiview.build_views
+
+    def record(*args: Any, **kwargs: Any) -> _result.Triangulation:
+        calls.append((args, kwargs))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(_multiview, "build_views", record)
+    with use_kernel(True):
+        fast = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+    if method == "optimal" and Ps.shape[0] == 2:
+        assert not calls  # the two-view Polynomial method
+        return
+    ((cameras, points, X, status), kwargs) = calls[0]
+    ok = (status != _accel.VIEW_UNUSABLE) & np.isfinite(X).all(axis=1)
+    slow = _result.build_result(cameras, points, X, ok=ok, converged=kwargs["converged"])
+    assert "points" in fast.__dict__ and "parallax_deg" not in fast.__dict__, name
+    np.testing.assert_array_equal(fast.valid, slow.valid)
+    assert fast.points_h.tobytes() == slow.points_h.tobytes()
+    assert fast.points.tobytes() == slow.points.tobytes()
+    np.testing.assert_array_equal(fast.in_front, slow.in_front)
+    np.testing.assert_array_equal(fast.converged, slow.converged)
+    # The reprojections are summed in a fixed order rather than by BLAS: the same errors to
+    # rounding, 1e-12 of the row's largest pixel coordinate (about 1e-14 in these rows).
+    e_fast, e_slow = fast.reprojection_error, slow.reprojection_error
+    np.testing.assert_array_equal(np.isnan(e_fast), np.isnan(e_slow))
+    scale = np.abs(np.nan_to_num(xs, nan=0.0, posinf=0.0, neginf=0.0)).max(axis=(0, 2)) + 1.0
+    v = ~np.isnan(e_slow)
+    assert (np.abs(e_fast[v] - e_slow[v]) <= 1e-12 * (e_slow[v] + scale[v])).all(), name
+    np.testing.assert_allclose(fast.parallax_deg, slow.parallax_deg, rtol=0, atol=0)
+    if name == "behind":
+        assert 0 < slow.in_front[slow.valid].mean() < 1  # both kinds of row
+    if name == "shared-centre":
+        assert not slow.valid[:40].any() and slow.valid[40:].mean() > 0.9
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+def test_kernel_derived_fields_reject_bad_facts() -> None:
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(82), views=3, n=5, sigma=0.5)
+    facts = _result.camera_facts(Ps.tobytes(), 3).view_facts
+    X, status = np.ones((5, 4)), np.zeros(5, dtype=np.uint8)
+    with pytest.raises(ValueError, match="facts"):
+        _accel.views_finish(Ps, facts[:-1], xs, X, status)
+    with pytest.raises(ValueError, match="view facts"):
+        _accel.views_finish(Ps[:2], facts, xs[:2], X, status)
+    wrong = facts.copy()
+    wrong[_VFACT_HEAD] = 7.0  # pair (7, ...) of three cameras
+    wrong[_VFACT_HEAD + 4 * 3 + 16] = 7.0
+    with pytest.raises(ValueError, match="pair"):
+        _accel.views_finish(Ps, wrong, xs, X, status)
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+@pytest.mark.parametrize("layout", ["every-row-seen", "missing", "long", "pair-never-seen"])
+def test_kernel_epipoles_are_conditioned_on_the_rows_both_views_saw(
+    layout: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Each pair's epipoles are those of conditioned_epipoles on every row (of the even sample
+    # of EPIPOLE_ROWS) that both its views observed, however the rows are passed to it.
+    n = 20_000 if layout == "long" else 900
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(83), views=4, n=n, sigma=0.5)
+    if layout != "every-row-seen":
+        xs[np.random.default_rng(84).random(xs.shape[:2]) < 0.3] = np.nan
+    if layout == "pair-never-seen":
+        xs[2, : n // 2] = np.nan
+        xs[3, n // 2 :] = np.nan
+    seen_E = []
+    real = _accel.views
+
+    def record(*args: Any, **kwargs: Any) -> Any:
+        seen_E.append(args[4].copy())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(_accel, "views", record)
+    with use_kernel(True):
+        result = triangulate_views(Ps, xs)
+    assert result.valid.mean() > 0.5
+    sample = xs[:, :: -(-n // _multiview.EPIPOLE_ROWS)]
+    plausible = np.abs(np.nan_to_num(sample, nan=np.inf)) <= _multiview.MAX_PIXEL
+    seen = np.asarray(plausible.all(axis=2), dtype=bool)
+    F = _multiview._rig(Ps.tobytes(), 4)[1]
+    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    for k, (i, j) in enumerate(pairs):
+        rows = np.flatnonzero(seen[i] & seen[j])
+        a, b = (sample[i, rows], sample[j, rows]) if rows.size else (np.zeros((1, 2)),) * 2
+        expected = _polynomial.conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+        np.testing.assert_array_equal(seen_E[0][k], np.stack(expected))
+    if layout == "pair-never-seen":
+        assert not (seen[2] & seen[3]).any()
+
+
+#: The head of ``CameraFacts.view_facts`` (kernel.h, VFACT_HEAD).
+_VFACT_HEAD = 5
 
 
 def test_rigs_beyond_the_kernel_use_numpy() -> None:

@@ -5,9 +5,10 @@ in the same order as the numpy code of the Polynomial method's certified fast pa
 intersection and the derived fields of a two-view result, so the rows it finishes are
 bit-identical to numpy's (the tests compare both paths). Its N-view triangulation
 (:func:`views`) runs the computation of ``_multiview.py`` row by row and agrees with numpy to
-rounding. Rows it cannot finish (no certificate, a degenerate intersection) are flagged and
-solved by numpy. Without a C compiler at install time the module is absent and numpy does
-everything.
+rounding; :func:`views_finish` computes the derived fields of its result (``valid`` and
+``points`` bit for bit, the reprojection errors to rounding). Rows it cannot finish (no
+certificate, a degenerate intersection) are flagged and solved by numpy. Without a C compiler
+at install time the module is absent and numpy does everything.
 
 ``TRI_NODE_KERNEL=0`` in the environment, or :func:`use_kernel` (False), turns it off. Calls
 over many rows split them over threads (the GIL is released); ``TRI_NODE_THREADS=1`` keeps
@@ -266,6 +267,40 @@ def views(
         threads_for(n),
     )
     return X, status
+
+
+def views_finish(
+    Ps: Array, facts: Array, xs: Array, X: Array, status: NDArray[np.uint8]
+) -> tuple[Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:
+    """Compute the derived fields of an N-view result (see ``_result.build_views``).
+
+    ``facts`` is ``_result.CameraFacts.view_facts`` of the cameras ``Ps`` (V, 3, 4); ``xs``
+    (V, N, 2) the pixels, ``X`` (N, 4) the solved points and ``status`` (N,) the
+    :func:`views` status (a row is used unless it is ``VIEW_UNUSABLE`` or ``X`` is not
+    finite). Returns ``(points_h, valid, points, reprojection_error, in_front)`` with the
+    shapes of the :class:`~tri_node.triangulation.Triangulation` fields of the same names.
+    """
+    assert _module is not None
+    n = X.shape[0]
+    unit = np.empty((n, 4))
+    valid = np.empty(n, dtype=np.bool_)
+    points = np.empty((n, 3))
+    error = np.empty(n)
+    in_front = np.empty(n, dtype=np.bool_)
+    _module.views_finish(
+        _c(Ps),
+        _c(facts),
+        _c(xs),
+        _c(X),
+        np.ascontiguousarray(status, dtype=np.uint8),
+        unit,
+        valid.view(np.uint8),
+        points,
+        error,
+        in_front.view(np.uint8),
+        threads_for(n),
+    )
+    return unit, valid, points, error, in_front
 
 
 def normalising(u: Pixels, v: Pixels, sample: int) -> tuple[float, float, float]:

@@ -96,3 +96,17 @@ def views(
     threads: int = 1,
     /,
 ) -> None: ...
+def views_finish(
+    P: ReadableBuffer,
+    facts: ReadableBuffer,
+    xs: ReadableBuffer,
+    X: ReadableBuffer,
+    status: ReadableBuffer,
+    unit: WriteableBuffer,
+    valid: WriteableBuffer,
+    points: WriteableBuffer,
+    error: WriteableBuffer,
+    in_front: WriteableBuffer,
+    threads: int = 1,
+    /,
+) -> None: ...

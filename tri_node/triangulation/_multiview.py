@@ -28,8 +28,8 @@ from . import _accel
 from ._core import MAX_PIXEL, triangulate
 from ._fundamental import fundamental_raw, shares_centre
 from ._linear import linear_eigen_views
-from ._polynomial import conditioned_epipoles, prepare_fundamental
-from ._result import Triangulation, build_result
+from ._polynomial import SAMPLE, conditioned_epipoles, prepare_fundamental
+from ._result import Triangulation, build_result, build_views
 from ._validate import as_cameras
 
 Array = NDArray[np.float64]
@@ -148,7 +148,8 @@ def triangulate_views(
     n = points.shape[1]
     if n and _accel.enabled() and V <= _accel.VIEWS_MAX:
         # The compiled kernel; the rows it flags are solved by the numpy code.
-        X, converged, ok, rows = _kernel_views(cameras, points, method)
+        X, status, rows = _kernel_views(cameras, points, method)
+        converged = np.asarray(status != _accel.VIEW_NOT_CONVERGED, dtype=bool)
         if rows.size:
             sub_x = points[:, rows]
             sub_seen = np.asarray(np.isfinite(sub_x).all(axis=2), dtype=bool)
@@ -156,8 +157,7 @@ def triangulate_views(
                 X[rows] = linear_eigen_views(cameras, sub_x, sub_seen)
             else:
                 X[rows], converged[rows] = _optimal(cameras, sub_x, sub_seen)
-            ok[rows] = np.isfinite(X[rows]).all(axis=1)
-        return build_result(cameras, points, X, ok=ok, converged=converged, sigma_px=sigma_px)
+        return build_views(cameras, points, X, status, converged=converged, sigma_px=sigma_px)
     observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
     enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
     with np.errstate(invalid="ignore"):
@@ -218,12 +218,12 @@ def _rig(cameras: bytes, views: int) -> tuple[Array, Array, BoolArray]:
 
 def _kernel_views(
     cameras: Array, points: Array, method: str
-) -> tuple[Array, BoolArray, BoolArray, NDArray[np.intp]]:
+) -> tuple[Array, NDArray[np.uint8], NDArray[np.intp]]:
     """Solve every row in the compiled kernel.
 
-    Returns the points (N, 4), ``converged`` (N,), ``ok`` (N,: a finite point of a row with two
-    plausible observations) and the rows left to the numpy code. Each pair's epipoles are
-    conditioned on (a sample of) the rows both of its views observed.
+    Returns the points (N, 4), the rows' ``VIEW_*`` status (N,) and the rows left to the numpy
+    code. Each pair's epipoles are conditioned on (a sample of) the rows both of its views
+    observed.
     """
     V, n = cameras.shape[0], points.shape[1]
     centres, F, has = _rig(cameras.tobytes(), V)
@@ -231,24 +231,30 @@ def _kernel_views(
     if method == "optimal":
         sample = points[:, :: -(-n // EPIPOLE_ROWS)]
         with np.errstate(invalid="ignore"):  # NaN pixels: not seen
-            seen: BoolArray = np.asarray((np.abs(sample) <= MAX_PIXEL).all(axis=-1))
+            top = np.maximum(np.abs(sample[..., 0]), np.abs(sample[..., 1]))  # NaN stays NaN
+            seen: BoolArray = top <= MAX_PIXEL
+        # conditioned_epipoles samples at most SAMPLE rows evenly: only those are passed (it
+        # then takes them all, the same frame), as strided views when every row is seen.
+        every = bool(seen.all())
         k = 0
         for i in range(V):
             for j in range(i + 1, V):
                 if has[k]:
-                    both = np.flatnonzero(seen[i] & seen[j])
-                    if both.size:
-                        a, b = sample[i, both], sample[j, both]
-                    else:  # no row uses this pair: any plausible frame will do
+                    if every:
+                        step = -(-sample.shape[1] // SAMPLE)
+                        a, b = sample[i, ::step], sample[j, ::step]
+                    else:
+                        both = np.flatnonzero(seen[i] & seen[j])
+                        both = both[:: max(1, -(-both.size // SAMPLE))]
+                        a, b = sample[i].take(both, axis=0), sample[j].take(both, axis=0)
+                    if not a.shape[0]:  # no row uses this pair: any plausible frame will do
                         a = b = np.zeros((1, 2))
                     E[k] = conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
                 k += 1
     X, status = _accel.views(
         cameras, centres, points, F, E, has, optimal=method == "optimal", max_pixel=MAX_PIXEL
     )
-    converged = np.asarray(status != _accel.VIEW_NOT_CONVERGED, dtype=bool)
-    ok = (status <= _accel.VIEW_NOT_CONVERGED) & np.isfinite(X).all(axis=1)
-    return X, converged, ok, np.flatnonzero(status == _accel.VIEW_FALLBACK)
+    return X, status, np.flatnonzero(status == _accel.VIEW_FALLBACK)
 
 
 # --------------------------------------------------------------------------------------------

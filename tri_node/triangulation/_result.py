@@ -10,7 +10,14 @@ from numpy.typing import NDArray
 
 from . import _accel
 from ._fundamental import camera_centre
-from ._validity import RigGeometry, determined, kernel_facts, rig_geometry, screen_matrix
+from ._validity import (
+    RigGeometry,
+    determined,
+    kernel_facts,
+    rig_geometry,
+    screen_matrix,
+    view_kernel_facts,
+)
 
 #: |w| / ||X|| below which a homogeneous point counts as lying at infinity.
 INFINITY_TOL = 1e-12
@@ -174,6 +181,8 @@ class CameraFacts:
     #: For two cameras: ``det_sign``, ``row3_norm`` and ``_validity.kernel_facts`` (25 values),
     #: as the compiled kernel's ``finish`` takes them; for more, ``det_sign`` and ``row3_norm``.
     packed: NDArray[np.float64]
+    #: The constants of the compiled ``views_finish`` (``_validity.view_kernel_facts``).
+    view_facts: NDArray[np.float64]
 
 
 @lru_cache(maxsize=64)
@@ -192,6 +201,7 @@ def camera_facts(cameras: bytes, views: int) -> CameraFacts:
         geometry=geometry,
         screen=screen_matrix(Ps, geometry),
         packed=np.concatenate(packed),
+        view_facts=view_kernel_facts(geometry, det_sign, row3_norm),
     )
     for array in (facts.det_sign, facts.row3_norm, facts.centres, facts.packed):
         array.flags.writeable = False
@@ -260,9 +270,7 @@ def _check_sigma(sigma_px: object) -> None:
         value = float(sigma_px)  # type: ignore[arg-type]
         ok = value > 0 and np.isfinite(value * value)
     if not ok:
-        raise ValueError(
-            f"sigma_px must be a positive finite number of pixels, got {sigma_px!r}"
-        )
+        raise ValueError(f"sigma_px must be a positive finite number of pixels, got {sigma_px!r}")
 
 
 def build_result(
@@ -356,7 +364,13 @@ def build_two_view(
         )
     facts = camera_facts(cameras.tobytes(), 2)
     unit, valid, points, error, in_front = _accel.finish(
-        cameras[0], cameras[1], facts.packed, observations[0], observations[1], points_h, ok,
+        cameras[0],
+        cameras[1],
+        facts.packed,
+        observations[0],
+        observations[1],
+        points_h,
+        ok,
         overwrite=True,
     )
     covariance = None
@@ -371,6 +385,46 @@ def build_two_view(
         observations=observations,
     )
     # Fill the cached properties (functools.cached_property reads the instance __dict__).
+    cache = result.__dict__
+    cache["points"] = points
+    cache["reprojection_error"] = error
+    cache["in_front"] = in_front
+    return result
+
+
+def build_views(
+    cameras: NDArray[np.float64],
+    observations: NDArray[np.float64],
+    points_h: NDArray[np.float64],
+    status: NDArray[np.uint8],
+    *,
+    converged: NDArray[np.bool_],
+    sigma_px: float | None = None,
+) -> Triangulation:
+    """:func:`build_result` for the compiled N-view kernel's answer (``_accel.views``).
+
+    A row counts as ``ok`` where ``status`` is not ``VIEW_UNUSABLE`` and ``points_h`` is
+    finite (rows the kernel left to numpy hold numpy's answer by now). ``points``,
+    ``reprojection_error`` and ``in_front`` are computed in the same pass and stored in the
+    result's cache: the values :class:`Triangulation` would compute lazily, ``points`` and
+    ``valid`` bit for bit, the other two to rounding (the reprojections are summed in a fixed
+    order rather than by BLAS).
+    """
+    facts = camera_facts(cameras.tobytes(), cameras.shape[0])
+    unit, valid, points, error, in_front = _accel.views_finish(
+        cameras, facts.view_facts, observations, points_h, status
+    )
+    covariance = None
+    if sigma_px is not None:
+        covariance = _covariance_field(cameras, observations, valid, points[valid], sigma_px)
+    result = Triangulation(
+        points_h=unit,
+        valid=valid,
+        converged=converged,
+        covariance=covariance,
+        cameras=cameras,
+        observations=observations,
+    )
     cache = result.__dict__
     cache["points"] = points
     cache["reprojection_error"] = error

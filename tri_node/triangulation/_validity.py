@@ -219,6 +219,29 @@ def kernel_facts(geometry: RigGeometry) -> Array:
     return np.concatenate((geometry.depth_floor2[:2], geometry.depth_round2[:2], line, tol2))
 
 
+def view_kernel_facts(geometry: RigGeometry, det_sign: Array, row3_norm: Array) -> Array:
+    """Return the N-view derived fields' constants as the compiled ``views_finish`` reads them.
+
+    A head (V, the number K of pairs, ``frame_off``, whether the centre tests apply, their
+    squared tolerance), then ``det_sign``, ``row3_norm``, the squared depth and rounding floors
+    (V each), ``frame`` (16), per pair ``i, j``, its squared tolerance and line matrix (19 each)
+    and, for V > 2, the centre matrices (16 each); see ``kernel/kernel.h``.
+    """
+    V, K = det_sign.shape[0], geometry.pairs.shape[0]
+    head = [float(V), float(K), float(geometry.frame_off), float(V > 2), geometry.centre_tol2]
+    lines = geometry.lines.reshape(K, 16)
+    pairs = np.concatenate(
+        (geometry.pairs.astype(np.float64), geometry.line_tol2[:, None], lines), 1
+    )
+    blocks = [np.array(head), det_sign, row3_norm, geometry.depth_floor2, geometry.depth_round2]
+    blocks += [geometry.frame.ravel(), pairs.ravel()]
+    if V > 2:
+        blocks.append(geometry.centres.ravel())
+    out: Array = np.concatenate(blocks)
+    out.flags.writeable = False
+    return out
+
+
 def _components(W: Array, off: int, h: list[Array]) -> tuple[Array, Array]:
     """``gg``, ``hh``: squared norms of rows ``:off`` and ``off:`` of ``W h``, in a fixed order.
 

@@ -17,7 +17,8 @@
  *   job.c         that pass on a worker thread (records_start, RecordsJob)
  *   pool.c        the worker threads that calls split their rows over
  *   select.c      selection: medians, the sample median, Hartley normalisation
- *   multiview.c   N-view triangulation: the DLT and the optimal method (views())
+ *   multiview.c   N-view triangulation: the DLT and the optimal method (views()), and the
+ *                 derived fields of its result (views_finish())
  *   module.c      buffer checks, the method table and the module's initialisation
  */
 #ifndef TRI_NODE_KERNEL_H
@@ -298,6 +299,39 @@ PyObject *py_frames(PyObject *self, PyObject *args);
 enum { VIEW_DONE = 0, VIEW_NOT_CONVERGED = 1, VIEW_UNUSABLE = 2, VIEW_FALLBACK = 3 };
 
 PyObject *py_views(PyObject *self, PyObject *args);
+
+/*
+ * The facts views_finish() reads (_result.CameraFacts.view_facts), float64: a head of
+ * VFACT_HEAD values (V, the number K of pairs with distinct centres, how many rows of the
+ * frame are "off" rows (2 or 3), whether the centre tests apply (V > 2) and their squared
+ * tolerance), then per camera sign det M, |P row 3|, the squared depth and rounding floors
+ * (4 V), the frame (16), per pair i, j, its squared tolerance and line matrix (19 K) and, with
+ * the centre tests, each camera's centre matrix (16 V). Matrices are row-major.
+ */
+enum { VFACT_V = 0, VFACT_PAIRS = 1, VFACT_OFF = 2, VFACT_CENTRES = 3, VFACT_CENTRE_TOL = 4,
+       VFACT_HEAD = 5 };
+
+/* The facts of views_finish (_result.CameraFacts.view_facts), parsed. */
+typedef struct {
+    int V, K, off, centres;
+    double centre_tol2;
+    const double *det, *row3, *floor2, *round2, *frame, *pairs, *cmat;
+} view_facts;
+
+typedef struct {
+    const double *P, *xs, *X;
+    const uint8_t *status;
+    Py_ssize_t n;
+    view_facts f;
+    double *unit, *points, *error;
+    uint8_t *valid, *in_front;
+} vfinish_args;
+
+
+/* The rows [lo, hi) of a views_finish() call (a range_fn). */
+void vfinish_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi);
+
+PyObject *py_views_finish(PyObject *self, PyObject *args);
 
 /* ---- module.c: buffer checks ------------------------------------------------------------ */
 

@@ -41,6 +41,63 @@ void release_all(Py_buffer **buffers, size_t count)
         PyBuffer_Release(buffers[i]);
 }
 
+/* ---- views_finish (its rows are in multiview.c) ---------------------------------------- */
+
+/*
+ * views_finish(P, facts, xs, X, status, unit, valid, points, error, in_front[, threads]): the
+ * derived fields of a views() result, X (N, 4) solved (VIEW_FALLBACK rows included); a row
+ * is used where status is not VIEW_UNUSABLE and X is finite. facts: see kernel.h.
+ */
+PyObject *py_views_finish(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer P, facts, xs, X, status, unit, valid, points, error, in_front;
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*w*w*w*w*w*|i", &P, &facts, &xs, &X, &status, &unit,
+                          &valid, &points, &error, &in_front, &threads))
+        return NULL;
+    Py_buffer *all[] = {&P, &facts, &xs, &X, &status, &unit, &valid, &points, &error, &in_front};
+    PyObject *result = NULL;
+    const double *fd = facts.buf;
+    Py_ssize_t V = P.len / 96, n = status.len, K = 0, C = 0;
+    if (facts.len >= (Py_ssize_t)(VFACT_HEAD * sizeof(double))) {
+        K = (Py_ssize_t)fd[VFACT_PAIRS];
+        C = fd[VFACT_CENTRES] != 0.0 ? V : 0;
+    }
+    if (V < 2 || V > VIEWS_MAX || P.len != 96 * V || K < 0 || K > V * (V - 1) / 2 ||
+        facts.len < (Py_ssize_t)(VFACT_HEAD * sizeof(double)) || fd[VFACT_V] != (double)V) {
+        PyErr_Format(PyExc_ValueError, "views_finish: P must hold 2 to %d cameras (3, 4) "
+                     "float64 and facts their view facts", VIEWS_MAX);
+    } else if (check_len(&facts, VFACT_HEAD + 4 * V + 16 + 19 * K + 16 * C, 8, "facts") &&
+               check_len(&xs, 2 * V * n, 8, "xs") && check_len(&X, 4 * n, 8, "X") &&
+               check_len(&unit, 4 * n, 8, "unit") && check_len(&valid, n, 1, "valid") &&
+               check_len(&points, 3 * n, 8, "points") && check_len(&error, n, 8, "error") &&
+               check_len(&in_front, n, 1, "in_front")) {
+        const double *d = fd + VFACT_HEAD;
+        vfinish_args a = {P.buf, xs.buf, X.buf, status.buf, n,
+                          {(int)V, (int)K, fd[VFACT_OFF] == 3.0 ? 3 : 2, C != 0,
+                           fd[VFACT_CENTRE_TOL], d, d + V, d + 2 * V, d + 3 * V, d + 4 * V,
+                           d + 4 * V + 16, d + 4 * V + 16 + 19 * K},
+                          unit.buf, points.buf, error.buf, valid.buf, in_front.buf};
+        int bad = 0;
+        for (Py_ssize_t k = 0; k < K; ++k) {
+            double i = a.f.pairs[19 * k], j = a.f.pairs[19 * k + 1];
+            bad |= !(i >= 0 && i < j && j < (double)V);
+        }
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "views_finish: facts name a pair of no cameras");
+        } else {
+            Py_BEGIN_ALLOW_THREADS
+            parallel_rows(vfinish_range, &a, n, threads);
+            Py_END_ALLOW_THREADS
+            result = Py_None;
+            Py_INCREF(result);
+        }
+    }
+    release_all(all, sizeof all / sizeof all[0]);
+    return result;
+}
+
 /* ---- The module ------------------------------------------------------------------------- */
 
 static PyMethodDef methods[] = {
@@ -80,6 +137,10 @@ static PyMethodDef methods[] = {
      "from V >= 2 views with missing observations, row by row: the DLT (optimal 0) or the\n"
      "minimum of the summed squared reprojection errors (optimal 1). Status per row: 0 done,\n"
      "1 not converged, 2 unusable (X NaN), 3 to be solved by the numpy code."},
+    {"views_finish", py_views_finish, METH_VARARGS,
+     "views_finish(P, facts, xs, X, status, unit, valid, points, error, in_front[, threads]):\n"
+     "derived fields of a views() result (build_result and the Triangulation fields points,\n"
+     "reprojection_error, in_front); a row is used where status is not 2 and X is finite."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -11,6 +11,8 @@
  * it with numpy, and so is a row whose minimum costs more than MULTI_START_COST square pixels
  * per observing view (an outlier among its observations), which numpy searches from more
  * starts.
+ *
+ * Its derived fields (views_finish()) are in views_finish.c.
  */
 #include "kernel.h"
 
