@@ -92,6 +92,23 @@ def test_quick_run_has_a_row_per_size_and_process_with_positive_numbers(
         assert 0 <= late <= frames
 
 
+@pytest.mark.parametrize("rig", [["--camera-info"], ["--cameras", "3"]], ids=["stereo", "three"])
+def test_quick_runs_with_camera_info_every_frame_lose_nothing(
+    rig: list[str], tmp_path: Path
+) -> None:
+    stdout, report = _run(["node", "--quick", "--sizes", "100", *rig], tmp_path)
+    rows = _rows(stdout, 10)
+    assert {r[1] for r in rows} == set(harness.TARGETS), stdout
+    for row in rows:
+        fps, _, _, cpu, _, frames, lost, _ = map(_number, row[2:])
+        assert fps > 0 and cpu > 0 and frames >= 2 * bench_node.MIN_FRAMES and lost == 0
+    settings = report["settings"]
+    assert isinstance(settings, dict)
+    assert settings["cameras"] == (3 if "3" in rig else 2)
+    assert settings["method"] == ("optimal" if "3" in rig else "polynomial")
+    assert settings["camera_info"] == ("--camera-info" in rig)
+
+
 def test_quick_run_reports_the_ratio_of_node_to_relay(
     node_run: tuple[str, dict[str, object]],
 ) -> None:
