@@ -102,7 +102,7 @@ SceneName = Literal["config1_near", "config1_far", "config2", "config1_near_proj
 #: The scenes ``--scene`` accepts.
 SCENES: tuple[str, ...] = get_args(SceneName)
 
-#: Most cameras ``--cameras`` accepts (their names ``cam0`` ... ``cam9`` sort as their numbers).
+#: Most cameras ``--cameras`` accepts: 20 degrees apart on the arc, ten fill a half circle.
 MAX_CAMERAS = 10
 #: Noise levels of the bundled bags: pixel standard deviation per axis.
 NOISE_LEVELS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
