@@ -23,7 +23,7 @@ from rcl_interfaces.srv import GetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from ros_helpers import TIMEOUT, RosContext, ns_of
+from ros_helpers import RosContext, ns_of
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
 
@@ -84,7 +84,8 @@ def get_parameters(ros: RosContext, client_node: Node, node: str, names: list[st
     try:
         assert ros.spin_until(client.service_is_ready, START_TIMEOUT), f"{node} did not start"
         future = client.call_async(GetParameters.Request(names=names))
-        assert ros.spin_until(future.done, TIMEOUT), f"{node}/get_parameters did not answer"
+        # The first call of a process just started: as slow as its start on a loaded machine.
+        assert ros.spin_until(future.done, START_TIMEOUT), f"{node}/get_parameters did not answer"
         response = future.result()
         assert response is not None
         return [python_value(v) for v in response.values]
