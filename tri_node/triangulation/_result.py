@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -373,23 +374,13 @@ def build_two_view(
         ok,
         overwrite=True,
     )
-    covariance = None
-    if sigma_px is not None:
-        covariance = _covariance_field(cameras, observations, valid, points[valid], sigma_px)
-    result = Triangulation(
-        points_h=unit,
-        valid=valid,
+    return _with_fields(
+        cameras,
+        observations,
+        (unit, valid, points, error, in_front),
         converged=converged,
-        covariance=covariance,
-        cameras=cameras,
-        observations=observations,
+        sigma_px=sigma_px,
     )
-    # Fill the cached properties (functools.cached_property reads the instance __dict__).
-    cache = result.__dict__
-    cache["points"] = points
-    cache["reprojection_error"] = error
-    cache["in_front"] = in_front
-    return result
 
 
 def build_views(
@@ -414,6 +405,29 @@ def build_views(
     unit, valid, points, error, in_front = _accel.views_finish(
         cameras, facts.view_facts, observations, points_h, status
     )
+    return _with_fields(
+        cameras,
+        observations,
+        (unit, valid, points, error, in_front),
+        converged=converged,
+        sigma_px=sigma_px,
+    )
+
+
+def _with_fields(
+    cameras: NDArray[np.float64],
+    observations: NDArray[np.float64],
+    fields: tuple[NDArray[Any], ...],
+    *,
+    converged: NDArray[np.bool_],
+    sigma_px: float | None,
+) -> Triangulation:
+    """Return the result of a compiled finish: ``(unit, valid, points, error, in_front)``.
+
+    ``points``, ``reprojection_error`` and ``in_front`` go into the result's cache (the values
+    its cached properties would compute); the covariance is computed here if ``sigma_px``.
+    """
+    unit, valid, points, error, in_front = fields
     covariance = None
     if sigma_px is not None:
         covariance = _covariance_field(cameras, observations, valid, points[valid], sigma_px)
@@ -425,6 +439,7 @@ def build_views(
         cameras=cameras,
         observations=observations,
     )
+    # Fill the cached properties (functools.cached_property reads the instance __dict__).
     cache = result.__dict__
     cache["points"] = points
     cache["reprojection_error"] = error
