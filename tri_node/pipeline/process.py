@@ -242,14 +242,7 @@ class _Started:
             x0 = np.asarray(matches.x0, dtype=np.float64)
             x1 = np.asarray(matches.x1, dtype=np.float64)
         n = int(x0.shape[0]) if x0.ndim == 2 else 0
-        if config.max_points and n > config.max_points:
-            raise FrameError(
-                Problem.TOO_MANY_POINTS,
-                stamp,
-                f"dropped frame with stamp {stamp} ns: {n} matches > "
-                f"max_points={config.max_points}; raise max_points (0 = unlimited) or send "
-                f"fewer matches",
-            )
+        _check_size(n, config, stamp)
         if config.undistort:
             x0 = undistort_pixels(x0, frame.camera_infos[0], stamp_ns=stamp)
             x1 = undistort_pixels(x1, frame.camera_infos[1], stamp_ns=stamp)
@@ -313,14 +306,7 @@ class _Started:
                 f"rig has {V}; publish u0, v0, ..., u{V - 1}, v{V - 1}",
             )
         n = int(xs.shape[1])
-        if config.max_points and n > config.max_points:
-            raise FrameError(
-                Problem.TOO_MANY_POINTS,
-                stamp,
-                f"dropped frame with stamp {stamp} ns: {n} matches > "
-                f"max_points={config.max_points}; raise max_points (0 = unlimited) or send "
-                f"fewer matches",
-            )
+        _check_size(n, config, stamp)
         if config.undistort:
             xs = np.stack(
                 [undistort_pixels(xs[k], frame.camera_infos[k], stamp_ns=stamp) for k in range(V)]
@@ -344,6 +330,18 @@ class _Started:
         self.carried = False
         self.median = None
         self.error32 = None
+
+
+def _check_size(n: int, config: PipelineConfig, stamp: int) -> None:
+    """Raise the FrameError of a frame of ``n`` matches above ``config.max_points``."""
+    if config.max_points and n > config.max_points:
+        raise FrameError(
+            Problem.TOO_MANY_POINTS,
+            stamp,
+            f"dropped frame with stamp {stamp} ns: {n} matches > "
+            f"max_points={config.max_points}; raise max_points (0 = unlimited) or send "
+            f"fewer matches",
+        )
 
 
 def _carry(
