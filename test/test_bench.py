@@ -269,3 +269,21 @@ def test_bench_core_views_times_both_view_methods(capfd: pytest.CaptureFixture[s
     rows = [line for line in out.splitlines() if line.startswith("| ") and "---" not in line]
     names = " ".join(row.split("|")[1] for row in rows)
     assert "optimal" in names and "linear_eigen" in names and "numpy" in names
+
+
+def test_bench_core_views_outliers_give_one_wrong_match_to_that_share_of_points() -> None:
+    cameras, clean = bench.views_scene(4_000, 3, seed=5)
+    _, noisy = bench.views_scene(4_000, 3, seed=5, outliers=0.25)
+    moved = (np.abs(noisy - clean) > 0).any(axis=2)  # (V, N): a camera's pixel replaced
+    assert moved.sum(axis=0).max() == 1  # one camera a point at most
+    assert 0.2 < moved.any(axis=0).mean() < 0.3
+    wrong = noisy.transpose(1, 0, 2)[moved.T]
+    assert ((wrong >= 0) & (wrong <= (640.0, 480.0))).all()
+
+
+@pytest.mark.parametrize("argv", [["--outliers", "0.1"], ["--views", "3", "--outliers", "1.5"]])
+def test_bench_core_outliers_needs_views_and_a_share(
+    argv: list[str], capfd: pytest.CaptureFixture[str]
+) -> None:
+    assert bench_cli.main(["core", *argv]) == 2
+    assert "--outliers takes a share from 0 to 1" in capfd.readouterr().err

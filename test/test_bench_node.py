@@ -490,3 +490,13 @@ def test_fields_given_as_an_iterator_are_read_once_and_fully() -> None:
     from_list = read_points(_fake_cloud(fields))
     from_iter = read_points(_fake_cloud(iter(fields)))
     assert from_iter.dtype == from_list.dtype and from_iter.dtype.names == ("a", "b")
+
+
+def test_bench_node_threads_reach_the_processes_under_test(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("ROS_DOMAIN_ID", "7")
+    assert harness.ros_environment()["TRI_NODE_THREADS"] == "1"  # as every benchmark runs
+    assert harness.ros_environment(2)["TRI_NODE_THREADS"] == "2"
+    args = bench_node.build_parser().parse_args(["--threads", "2", "--cameras", "3"])
+    assert args.threads == 2

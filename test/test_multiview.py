@@ -506,6 +506,37 @@ def test_kernel_and_numpy_give_the_same_rows(method: str, views: int) -> None:
 
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+@pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
+@pytest.mark.parametrize("threads", [2, 5])
+def test_a_node_sized_frame_splits_over_threads_without_changing_a_bit(
+    method: Any, threads: int
+) -> None:
+    # Just above the method's split threshold (blocks taken by whichever thread is free:
+    # 2,000 rows for optimal, a node's frame), with missing views and outliers.
+    least = (
+        _accel.VIEWS_OPTIMAL_PARALLEL_MIN_ROWS
+        if method == "optimal"
+        else _accel.VIEWS_LINEAR_PARALLEL_MIN_ROWS
+    )
+    n = max(2_000, least + 300)
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(51), views=3, n=n, missing=0.2)
+    xs[:, ::37] += np.random.default_rng(52).normal(0.0, 40.0, xs[:, ::37].shape)
+    with use_threads(threads):
+        assert _accel.threads_for(n, least) == threads
+        assert _accel.threads_for(least - 1, least) == 1
+        split = triangulate_views(Ps, xs, method=method)
+    with use_threads(1):
+        one = triangulate_views(Ps, xs, method=method)
+    for a, b in (
+        (one.points_h, split.points_h),
+        (one.valid, split.valid),
+        (one.converged, split.converged),
+        (one.reprojection_error, split.reprojection_error),
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
 def test_kernel_rows_do_not_depend_on_the_threads_or_the_batch() -> None:
     Ps, xs, _ = multi_view_scene(np.random.default_rng(50), views=4, n=40_000, missing=0.2)
     with use_threads(1):
@@ -700,3 +731,9 @@ def test_optimal_is_the_global_minimum_of_every_row(views: int, baseline: float)
     excess = ours - search.cost[rows] * (1.0 + GLOBAL_RTOL) - GLOBAL_ATOL
     assert excess.max() <= 0.0, f"{int((excess > 0).sum())} rows above the search's minimum"
     assert result.converged[rows].mean() > 0.99
+    if _accel.built():
+        # The kernel searches the outlier rows from every start itself; numpy takes only the
+        # rows where a pair's Polynomial fast path or the DLT's certificate gives way.
+        outlying = ~(ours <= _multiview.MULTI_START_COST * np.isfinite(xs[:, rows, 0]).sum(0))
+        left = _multiview._kernel_views(Ps, xs, "optimal")[2]
+        assert outlying.sum() > 200 and left.size <= 0.3 * outlying.sum()

@@ -440,12 +440,16 @@ VIEW_CASES: tuple[str, ...] = (
 )
 
 
-def views_scene(n: int, views: int, *, seed: int = 0) -> tuple[Array, Array]:
+def views_scene(
+    n: int, views: int, *, seed: int = 0, outliers: float = 0.0
+) -> tuple[Array, Array]:
     """Return the benchmark's scene seen by ``views`` cameras: (V, 3, 4) cameras, (V, N, 2) pixels.
 
     Camera k sits 0.2 k m to the right of camera 0, rotated by k times the stereo rig's small
     rotation; the points and the noise are drawn as in :func:`~tri_node.bench.common.make_scene`
-    (f = 700 px, depths 2-20 m, 1 px Gaussian noise); every camera observes every point.
+    (f = 700 px, depths 2-20 m, 1 px Gaussian noise); every camera observes every point. In a
+    share ``outliers`` of the points one camera, drawn at random, has a wrong match instead: a
+    pixel uniform in the 640 x 480 image.
     """
     rng = np.random.default_rng(seed)
     scene = make_scene(n, rng=rng)
@@ -459,6 +463,10 @@ def views_scene(n: int, views: int, *, seed: int = 0) -> tuple[Array, Array]:
     X = np.column_stack((scene.X, np.ones(n)))
     y = np.einsum("vij,nj->vni", cameras, X)
     xs = y[..., :2] / y[..., 2:] + rng.standard_normal((views, n, 2))
+    if outliers > 0:
+        rows = np.flatnonzero(rng.random(n) < outliers)
+        wrong = rng.integers(0, views, rows.size)
+        xs[wrong, rows] = rng.uniform((0.0, 0.0), (640.0, 480.0), (rows.size, 2))
     return cameras, np.ascontiguousarray(xs)
 
 
@@ -469,11 +477,12 @@ def run_views_benchmark(
     repeats: int = DEFAULT_REPEATS,
     max_seconds: float = DEFAULT_MAX_SECONDS,
     seed: int = 0,
+    outliers: float = 0.0,
     progress: Callable[[str], None] | None = None,
 ) -> list[CaseResult]:
     """Time :data:`VIEW_CASES` at every size on the scene of :func:`views_scene`."""
     sizes = sorted(sizes)
-    cameras, xs = views_scene(sizes[-1], views, seed=seed)
+    cameras, xs = views_scene(sizes[-1], views, seed=seed, outliers=outliers)
 
     def runner(case: str, n: int) -> Callable[[], float]:
         method = "optimal" if case.startswith("optimal") else "linear_eigen"
@@ -600,6 +609,14 @@ def build_parser() -> argparse.ArgumentParser:
         "triangulate_views' optimal and linear_eigen methods, compiled kernel against numpy, "
         "on V cameras 0.2 m apart",
     )
+    parser.add_argument(
+        "--outliers",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="with --views: the share of points with one wrong match, uniform in the image "
+        "(default 0)",
+    )
     add_json_option(parser)
     return parser
 
@@ -612,12 +629,18 @@ def _main_views(args: argparse.Namespace, sizes: Sequence[int]) -> int:
         repeats=args.repeats,
         max_seconds=args.max_seconds_per_case,
         seed=args.seed,
+        outliers=args.outliers,
         progress=lambda line: print(f"[bench] {line}", file=sys.stderr, flush=True),
     )
     print(format_view_tables(results, views=args.views, repeats=args.repeats))
     if args.json is not None:
         payload = {
-            "settings": {"sizes": list(sizes), "views": args.views, "repeats": args.repeats},
+            "settings": {
+                "sizes": list(sizes),
+                "views": args.views,
+                "repeats": args.repeats,
+                "outliers": args.outliers,
+            },
             "results": [
                 {"case": r.case, "n": r.n, "times_s": list(r.times_s), "note": r.note}
                 for r in results
@@ -658,7 +681,10 @@ def main(argv: Sequence[str]) -> int:
         For a usage error (status 2) or ``--help`` (0), as argparse does.
     """
     argv = list(argv)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not 0.0 <= args.outliers <= 1.0 or (args.outliers and args.views <= 2):
+        parser.error("--outliers takes a share from 0 to 1, with --views 3 or more")
     if not threads_limited():
         return _rerun_with_thread_limits(argv)
     cv2.setNumThreads(1)
@@ -671,7 +697,9 @@ def main(argv: Sequence[str]) -> int:
         f"Python {machine.python}, numpy {machine.numpy}, OpenCV {machine.opencv}  \n"
         f"Platform: {machine.platform}  \n"
         f"Scene: seed {args.seed}, f = 700 px, 640x480, baseline 0.2 m, depth 2-20 m, "
-        "1 px noise\n"
+        "1 px noise"
+        + (f", {args.outliers:.0%} of the points with a wrong match" if args.outliers else "")
+        + "\n"
     )
     sys.stdout.flush()
     if args.views > 2:

@@ -626,6 +626,9 @@ class Settings:
     camera_info : bool
         A stereo rig too takes its cameras from ``left/camera_info`` and ``right/camera_info``,
         published with every frame.
+    threads : int
+        Threads the core's compiled kernels may use in the processes under test
+        (``TRI_NODE_THREADS``; 1 by default, as every benchmark runs).
     """
 
     sizes: tuple[int, ...]
@@ -638,6 +641,7 @@ class Settings:
     seed: int
     cameras: int = 2
     camera_info: bool = False
+    threads: int = 1
 
 
 @dataclass(frozen=True)

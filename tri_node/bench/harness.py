@@ -68,11 +68,16 @@ def namespace(target: Target) -> str:
     return f"/tri_bench_{os.getpid()}/{target}"
 
 
-def ros_environment() -> dict[str, str]:
+def ros_environment(threads: int = 1) -> dict[str, str]:
     """Return the environment for the benchmark's DDS graph, setting it in this process too.
 
     A random ``ROS_DOMAIN_ID`` (0-101) is chosen when none is set, discovery is limited to
     this machine, and the children's BLAS to one thread.
+
+    Parameters
+    ----------
+    threads : int, optional
+        ``TRI_NODE_THREADS`` of the children: the threads the core's compiled kernels may use.
 
     Returns
     -------
@@ -84,6 +89,7 @@ def ros_environment() -> dict[str, str]:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env = dict(os.environ)
     env.update({var: "1" for var in BLAS_THREAD_VARS})
+    env["TRI_NODE_THREADS"] = str(threads)
     env["PYTHONUNBUFFERED"] = "1"
     return env
 

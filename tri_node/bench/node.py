@@ -172,7 +172,7 @@ def run_benchmark(
         (f"{name}/camera_info", camera_info_template(P, frame_id=f"{name}_optical_frame"))
         for name, P in zip(rig, (scene.P0, scene.P1, *more_P), strict=False)
     ]
-    env = ros_environment()
+    env = ros_environment(settings.threads)
     results: list[SizeResult] = []
     windows: dict[tuple[Target, int], list[tuple[int, int]]] = {}
     with tempfile.TemporaryDirectory(prefix="tri_bench_node_") as tmp:
@@ -435,6 +435,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="with 2 cameras: take them from left/camera_info and right/camera_info, published "
         "with every frame, instead of parameters",
     )
+    parser.add_argument(
+        "--threads",
+        type=parse_count,
+        default=1,
+        metavar="N",
+        help="threads the core's compiled kernels may use in the processes under test "
+        "(TRI_NODE_THREADS, default 1; the node's own default is the usable cores, at most 4)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene (default 0)")
     parser.add_argument(
         "--only", choices=(*TARGETS, GLUE), help="measure only this process (no ratio table)"
@@ -547,6 +555,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         seed=args.seed,
         cameras=args.cameras,
         camera_info=args.camera_info,
+        threads=args.threads,
     )
     targets: tuple[Target, ...] = (args.only,) if args.only else TARGETS
     if args.bound and not args.only:

@@ -58,6 +58,7 @@ def header_lines(settings: Settings | None = None) -> list[str]:
                 if settings.cameras == 2
                 else f", {settings.cameras} cameras each publishing camera_info with every frame"
             )
+            + (f", kernels on {settings.threads} threads" if settings.threads != 1 else "")
         )
     return lines
 

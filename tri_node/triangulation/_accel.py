@@ -51,6 +51,11 @@ _enabled = _module is not None and os.environ.get("TRI_NODE_KERNEL", "1") != "0"
 #: can cost more than it saves: on this project's 2-vCPU virtual machine a wake-up costs tens
 #: of microseconds, see docs/BENCHMARKS.md).
 PARALLEL_MIN_ROWS = 32768
+#: The N-view kernel hands its rows out in blocks to whichever thread is free (a worker that
+#: wakes late takes fewer), and its rows cost more: it splits calls from these many rows
+#: (about 0.1 ms of one thread's work on that machine; ``tri_node bench core --views``).
+VIEWS_OPTIMAL_PARALLEL_MIN_ROWS = 512
+VIEWS_LINEAR_PARALLEL_MIN_ROWS = 8192
 
 
 def default_threads() -> int:
@@ -76,13 +81,13 @@ def _thread_limit() -> int:
 _threads = _thread_limit()
 
 
-def threads_for(n: int) -> int:
-    """Threads a kernel call over ``n`` rows uses (1 below ``PARALLEL_MIN_ROWS``).
+def threads_for(n: int, min_rows: int = PARALLEL_MIN_ROWS) -> int:
+    """Threads a kernel call over ``n`` rows uses (1 below ``min_rows``).
 
     Rows are independent and each is computed the same way whatever the split, so the result
     never depends on the number of threads.
     """
-    return _threads if n >= PARALLEL_MIN_ROWS else 1
+    return _threads if n >= min_rows else 1
 
 
 @contextmanager
@@ -264,7 +269,9 @@ def views(
         float(max_pixel),
         X,
         status,
-        threads_for(n),
+        threads_for(
+            n, VIEWS_OPTIMAL_PARALLEL_MIN_ROWS if optimal else VIEWS_LINEAR_PARALLEL_MIN_ROWS
+        ),
     )
     return X, status
 

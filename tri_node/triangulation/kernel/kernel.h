@@ -219,6 +219,13 @@ int pool_submit(task *t, int workers);
 void pool_wait(task *t);
 /* fn over [0, n) split into `threads` ranges of whole chunks (see pool.c). */
 void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads);
+/*
+ * fn over [0, n) in blocks of BLOCK_ROWS rows, each taken by whichever of `threads` threads
+ * (the caller and up to threads - 1 workers) is free first (see pool.c): for calls short
+ * enough that a worker's wake-up is a large part of them.
+ */
+#define BLOCK_ROWS (2 * CHUNK)
+void parallel_blocks(range_fn fn, void *ctx, Py_ssize_t n, int threads);
 
 /* ---- records.c: the records pass -------------------------------------------------------- */
 
@@ -299,6 +306,24 @@ PyObject *py_frames(PyObject *self, PyObject *args);
 enum { VIEW_DONE = 0, VIEW_NOT_CONVERGED = 1, VIEW_UNUSABLE = 2, VIEW_FALLBACK = 3 };
 
 PyObject *py_views(PyObject *self, PyObject *args);
+
+/*
+ * A chunk's rows by columns (SIMD lanes): the pixels of each view (0 where not observed) and
+ * whether it observed the row. Stages are loops over the rows with the views outside, so that
+ * the compiler runs rows side by side.
+ */
+typedef struct {
+    double u[VIEWS_MAX][CHUNK], v[VIEWS_MAX][CHUNK];
+    int64_t seen[VIEWS_MAX][CHUNK];
+} chunk_pixels;
+
+/*
+ * The DLT of the first m rows of px (views_dlt.c): the unit null vector with X[3] >= 0 into
+ * X (NaN for rows without `enough` observations) and whether its certificate holds into
+ * certified (ROW_LOOPS).
+ */
+void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
+               const int64_t *restrict enough, double (*X)[CHUNK], int64_t *restrict certified);
 
 /*
  * The facts views_finish() reads (_result.CameraFacts.view_facts), float64: a head of

@@ -8,19 +8,15 @@
  * the same tests and constants, so a row agrees with numpy's to rounding; a row that either
  * path could only finish by another route (a DLT the Newton certificate does not accept, a pair
  * that the Polynomial fast path does not finish) is flagged VIEW_FALLBACK and the caller solves
- * it with numpy, and so is a row whose minimum costs more than MULTI_START_COST square pixels
- * per observing view (an outlier among its observations), which numpy searches from more
- * starts.
+ * it with numpy. A row whose minimum costs more than MULTI_START_COST square pixels per
+ * observing view (an outlier among its observations) is searched from more starts here too
+ * (multi_start, _multiview._multi_start).
  *
- * Its derived fields (views_finish()) are in views_finish.c.
+ * Its DLT (dlt_chunk()) is in views_dlt.c, its derived fields (views_finish()) in views_finish.c.
  */
 #include "kernel.h"
 
-/* The constants of _linear.py (the DLT) and _multiview.py (Levenberg-Marquardt). */
-#define NEWTON_STEP_TOL 1e-9
-#define CERTIFY_TOL 2e-11
-#define POWER_STEPS 2
-#define EXTRA_NEWTON_STEPS 4
+/* The constants of _multiview.py (Levenberg-Marquardt). */
 #define LM_MAX_ITER 100
 #define STEP_TOL 1e-10
 #define ROUNDING 64.0
@@ -48,16 +44,6 @@ typedef struct {
 #define UNROLL _Pragma("GCC unroll 16")
 
 /* ---- The rows, CHUNK at a time ----------------------------------------------------------- */
-
-/*
- * A chunk's rows by columns (SIMD lanes): the pixels of each view (0 where not observed) and
- * whether it observed the row. Stages are loops over the rows with the views outside, so that
- * the compiler runs rows side by side.
- */
-typedef struct {
-    double u[VIEWS_MAX][CHUNK], v[VIEWS_MAX][CHUNK];
-    int64_t seen[VIEWS_MAX][CHUNK];
-} chunk_pixels;
 
 /* Levenberg-Marquardt's rows still iterating, packed at the front (see lm_chunk). */
 typedef struct {
@@ -301,246 +287,6 @@ ALWAYS_INLINE void lm_chunk(const double *P, int V, lm_rows *s, int n, double *r
     }
 }
 
-/* ---- The DLT: the certified null vector of _linear._fast_null_vectors ------------------- */
-
-/* The columns other than j, ascending. */
-static const int OTHERS[4][3] = {{1, 2, 3}, {0, 2, 3}, {0, 1, 3}, {0, 1, 2}};
-
-/* The adjugate G of a symmetric 4x4 matrix S (itself symmetric), from its 2x2 minors. */
-ALWAYS_INLINE void adjugate_sym(const double S[4][4], double G[4][4])
-{
-    double top[4][4], bottom[4][4];
-    UNROLL
-    for (int j = 0; j < 4; ++j)
-        UNROLL
-        for (int k = j + 1; k < 4; ++k) {
-            top[j][k] = S[0][j] * S[1][k] - S[0][k] * S[1][j];
-            bottom[j][k] = S[2][j] * S[3][k] - S[2][k] * S[3][j];
-        }
-    UNROLL
-    for (int i = 0; i < 4; ++i) {
-        /* The minor without row i, expanded along the row it keeps from the other half. */
-        const double *o = i < 2 ? S[1 - i] : S[5 - i];
-        double (*mn)[4] = i < 2 ? bottom : top;
-        UNROLL
-        for (int j = 0; j < 4; ++j) {
-            const int c0 = OTHERS[j][0], c1 = OTHERS[j][1], c2 = OTHERS[j][2];
-            double minor = (o[c0] * mn[c1][c2] - o[c1] * mn[c0][c2]) + o[c2] * mn[c0][c1];
-            G[j][i] = ((i + j) & 1) ? -minor : minor; /* adj = cofactors transposed */
-        }
-    }
-}
-
-/*
- * One Newton step for the Rayleigh quotient |A x|^2 on the unit sphere (_linear._newton_step)
- * from g = A^T (A x) and theta = |A x|^2, both computed from the rows of A: x moves to its new
- * unit value; returns whether the certificate of _linear._accept holds.
- */
-ALWAYS_INLINE int64_t newton_step(const double S[4][4], double alpha, const double g[4],
-                                  double theta, double x[4])
-{
-    double half_beta = theta + 0.5 * alpha, h[4], M[4][4];
-    UNROLL
-    for (int i = 0; i < 4; ++i)
-        h[i] = half_beta * x[i] - g[i];
-    UNROLL
-    for (int i = 0; i < 4; ++i)
-        UNROLL
-        for (int j = i; j < 4; ++j) {
-            double entry = (S[i][j] + x[i] * h[j]) + h[i] * x[j];
-            M[i][j] = M[j][i] = i == j ? entry - theta : entry;
-        }
-    /* LDL^T. */
-    double L[4][4], d[4], inv_d[4];
-    UNROLL
-    for (int j = 0; j < 4; ++j) {
-        double dj = M[j][j];
-        UNROLL
-        for (int k = 0; k < j; ++k)
-            dj -= L[j][k] * L[j][k] * d[k];
-        d[j] = dj;
-        inv_d[j] = 1.0 / dj;
-        UNROLL
-        for (int i = j + 1; i < 4; ++i) {
-            double t = M[j][i];
-            UNROLL
-            for (int k = 0; k < j; ++k)
-                t -= L[i][k] * L[j][k] * d[k];
-            L[i][j] = t * inv_d[j];
-        }
-    }
-    double y[4], z[4];
-    UNROLL
-    for (int i = 0; i < 4; ++i) {
-        double t = theta * x[i] - g[i];
-        UNROLL
-        for (int k = 0; k < i; ++k)
-            t -= L[i][k] * y[k];
-        y[i] = t;
-    }
-    UNROLL
-    for (int i = 3; i >= 0; --i) {
-        double t = y[i] * inv_d[i];
-        UNROLL
-        for (int k = i + 1; k < 4; ++k)
-            t -= L[k][i] * z[k];
-        z[i] = t;
-    }
-    /* trace(M^-1) = sum_k |row k of L^-1|^2 / d_k. */
-    double W[4][4], trace = inv_d[0];
-    UNROLL
-    for (int i = 1; i < 4; ++i) {
-        double row_sq = 1.0;
-        UNROLL
-        for (int j = 0; j < i; ++j) {
-            double w = -L[i][j];
-            UNROLL
-            for (int k = j + 1; k < i; ++k)
-                w -= L[i][k] * W[k][j];
-            W[i][j] = w;
-            row_sq += w * w;
-        }
-        trace += row_sq * inv_d[i];
-    }
-    int64_t pd = (d[0] > 0) & (d[1] > 0) & (d[2] > 0) & (d[3] > 0);
-    double gap = pd ? 1.0 / trace : 0.0;
-    double step = sqrt(((z[0] * z[0] + z[1] * z[1]) + z[2] * z[2]) + z[3] * z[3]);
-    double t[4] = {x[0] + z[0], x[1] + z[1], x[2] + z[2], x[3] + z[3]};
-    double inv = 1.0 / sqrt(((t[0] * t[0] + t[1] * t[1]) + t[2] * t[2]) + t[3] * t[3]);
-    UNROLL
-    for (int i = 0; i < 4; ++i)
-        x[i] = t[i] * inv;
-    double sigma_sum = sqrt(gap + theta) + sqrt(theta);
-    double bound = EPS * sqrt(alpha) * sigma_sum / gap;
-    return pd & (step <= NEWTON_STEP_TOL) & (bound <= CERTIFY_TOL);
-}
-
-/* The ten entries of a symmetric 4x4 matrix, row by row from the diagonal. */
-static const int SYM[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
-
-/*
- * The DLT (eq. 8 over the observing views) of the m rows of px, side by side: the unit null
- * vector with X[3] >= 0 into X, and whether the Newton certificate of _linear._null_vectors
- * accepted it (after at most 1 + EXTRA_NEWTON_STEPS steps) into certified. The start is
- * _linear._start_vector's: adj(A) adj(A)^T is adj(A^T A), here formed from S = A^T A.
- */
-ALWAYS_INLINE void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
-                             const int64_t *restrict enough, double (*X)[CHUNK],
-                             int64_t *restrict certified)
-{
-    double S[10][CHUNK], alpha[CHUNK], g[4][CHUNK], theta[CHUNK];
-    for (int i = 0; i < m; ++i)
-        UNROLL
-        for (int k = 0; k < 10; ++k)
-            S[k][i] = 0.0;
-    for (int w = 0; w < V; ++w) {
-        const double *p = P + 12 * w;
-        for (int i = 0; i < m; ++i) {
-            int64_t seen = px->seen[w][i];
-            double au[4], av[4];
-            UNROLL
-            for (int j = 0; j < 4; ++j) {
-                au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
-                av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
-            }
-            UNROLL
-            for (int j = 0; j < 4; ++j)
-                UNROLL
-                for (int k = j; k < 4; ++k)
-                    S[SYM[j][k]][i] += au[j] * au[k] + av[j] * av[k];
-        }
-    }
-    for (int i = 0; i < m; ++i) {
-        double Si[4][4], G[4][4];
-        UNROLL
-        for (int j = 0; j < 4; ++j)
-            UNROLL
-            for (int k = 0; k < 4; ++k)
-                Si[j][k] = S[SYM[j][k]][i];
-        alpha[i] = ((Si[0][0] + Si[1][1]) + Si[2][2]) + Si[3][3];
-        adjugate_sym(Si, G);
-        /* The column of the largest diagonal entry, then POWER_STEPS power steps. */
-        double x[4] = {G[0][0], G[1][0], G[2][0], G[3][0]}, top = G[0][0];
-        UNROLL
-        for (int j = 1; j < 4; ++j) {
-            int64_t more = G[j][j] > top;
-            top = more ? G[j][j] : top;
-            UNROLL
-            for (int k = 0; k < 4; ++k)
-                x[k] = more ? G[k][j] : x[k];
-        }
-        UNROLL
-        for (int s = 0; s <= POWER_STEPS; ++s) {
-            double inv = 1.0 / sqrt(((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]) + x[3] * x[3]);
-            double y[4];
-            UNROLL
-            for (int k = 0; k < 4; ++k)
-                y[k] = x[k] * inv;
-            UNROLL
-            for (int k = 0; k < 4; ++k)
-                x[k] = s == POWER_STEPS
-                           ? y[k]
-                           : ((G[k][0] * y[0] + G[k][1] * y[1]) + G[k][2] * y[2]) + G[k][3] * y[3];
-        }
-        UNROLL
-        for (int k = 0; k < 4; ++k)
-            X[k][i] = x[k];
-        certified[i] = !enough[i]; /* rows without a DLT take no Newton steps */
-    }
-    for (int pass = 0, todo = m; pass < 1 + EXTRA_NEWTON_STEPS && todo; ++pass) {
-        /* g = A^T (A x) and theta = |A x|^2 from the rows of A. */
-        for (int i = 0; i < m; ++i) {
-            UNROLL
-            for (int k = 0; k < 4; ++k)
-                g[k][i] = 0.0;
-            theta[i] = 0.0;
-        }
-        for (int w = 0; w < V; ++w) {
-            const double *p = P + 12 * w;
-            for (int i = 0; i < m; ++i) {
-                int64_t seen = px->seen[w][i];
-                double au[4], av[4];
-                UNROLL
-                for (int j = 0; j < 4; ++j) {
-                    au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
-                    av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
-                }
-                double ru = ((au[0] * X[0][i] + au[1] * X[1][i]) + au[2] * X[2][i]) + au[3] * X[3][i];
-                double rv = ((av[0] * X[0][i] + av[1] * X[1][i]) + av[2] * X[2][i]) + av[3] * X[3][i];
-                UNROLL
-                for (int k = 0; k < 4; ++k)
-                    g[k][i] += au[k] * ru + av[k] * rv;
-                theta[i] += ru * ru + rv * rv;
-            }
-        }
-        int64_t left = 0;
-        for (int i = 0; i < m; ++i) {
-            double Si[4][4], x[4] = {X[0][i], X[1][i], X[2][i], X[3][i]};
-            double gi[4] = {g[0][i], g[1][i], g[2][i], g[3][i]};
-            UNROLL
-            for (int j = 0; j < 4; ++j)
-                UNROLL
-                for (int k = 0; k < 4; ++k)
-                    Si[j][k] = S[SYM[j][k]][i];
-            int64_t was = certified[i];
-            int64_t ok = newton_step(Si, alpha[i], gi, theta[i], x);
-            UNROLL
-            for (int k = 0; k < 4; ++k)
-                X[k][i] = was ? X[k][i] : x[k];
-            certified[i] = was | ok;
-            left += !(was | ok);
-        }
-        todo = (int)left;
-    }
-    for (int i = 0; i < m; ++i) {
-        double sign = X[3][i] < 0 ? -1.0 : 1.0;
-        UNROLL
-        for (int k = 0; k < 4; ++k)
-            X[k][i] = enough[i] ? X[k][i] * sign : NAN;
-        certified[i] &= enough[i];
-    }
-}
-
 /* Index of the pair (i, j), i < j, of V views in the order (0, 1), (0, 2), ..., (V-2, V-1). */
 static int pair_index(int V, int i, int j)
 {
@@ -553,6 +299,9 @@ typedef struct {
     double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
     double dir[VIEWS_MAX][3][CHUNK];
     int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK];
+    /* Each row's start, and a further start's end point, convergence and cost (multi_start). */
+    double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
+    int64_t try_conv[CHUNK];
     lm_rows lm;
 } chunk_state;
 
@@ -644,6 +393,127 @@ static void pairs_chunk(const views_args *a, int m, chunk_state *s)
 }
 
 /*
+ * Levenberg-Marquardt for the rows rows[0..k) of the chunk from their starts (columns of
+ * start, by chunk row, any scale): each row's unit end point goes to X_end (4 a row, by chunk
+ * row), whether it converged to conv and its cost to cost; a start of infinite cost leaves
+ * NaN, not converged, infinite cost. (ROW_LOOPS: lm_chunk is vectorised in each variant.)
+ */
+ROW_LOOPS static void refine_rows(const double *P, int V, chunk_state *s, const int *rows,
+                                  int k, const double (*start)[CHUNK], double *X_end,
+                                  int64_t *conv, double *cost)
+{
+    lm_rows *lm = &s->lm;
+    int n = 0;
+    for (int q = 0; q < k; ++q) {
+        int i = rows[q];
+        conv[i] = 0;
+        cost[i] = INFINITY;
+        double x[4];
+        for (int c = 0; c < 4; ++c) {
+            X_end[4 * i + c] = NAN;
+            x[c] = start[c][i];
+        }
+        double inv = 1.0 / sqrt(((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]) + x[3] * x[3]);
+        for (int c = 0; c < 4; ++c)
+            lm->X[c][n] = x[c] * inv;
+        lm->mu[n] = MU_START;
+        lm->polished[n] = 0.0;
+        lm->row[n] = i;
+        for (int w = 0; w < V; ++w) {
+            lm->px.u[w][n] = s->px.u[w][i];
+            lm->px.v[w][n] = s->px.v[w][i];
+            lm->px.seen[w][n] = s->px.seen[w][i];
+        }
+        ++n;
+    }
+    costs(P, V, &lm->px, n, (const double (*)[CHUNK])lm->X, lm->cost);
+    int kept = 0;
+    for (int i = 0; i < n; ++i) /* a start of infinite cost stays NaN, not converged */
+        if (lm->cost[i] < INFINITY) {
+            if (kept != i)
+                lm_move(lm, V, kept, i);
+            ++kept;
+        }
+    lm_chunk(P, V, lm, kept, X_end, conv, cost);
+}
+
+/* Keep, for the rows rows[0..k), the further start's end point where its cost is lower. */
+static void keep_lower(chunk_state *s, const int *rows, int k, double *out)
+{
+    for (int q = 0; q < k; ++q) {
+        int i = rows[q];
+        if (s->try_cost[i] < s->c_end[i]) {
+            for (int c = 0; c < 4; ++c)
+                out[4 * i + c] = s->try_X[4 * i + c];
+            s->c_end[i] = s->try_cost[i];
+            s->conv[i] = s->try_conv[i];
+        }
+    }
+}
+
+/*
+ * _multiview._multi_start for the rows of the chunk whose minimum costs more than
+ * MULTI_START_COST square pixels per observing view (an outlier among their observations,
+ * where the cost can have several local minima): refined again from the DLT and from the
+ * Polynomial point of every pair of views that observed them, in that order; a lower cost
+ * replaces the row's point. A row whose pair the Polynomial fast path does not finish is
+ * left to numpy (certified cleared).
+ */
+static void multi_start(const views_args *a, chunk_state *s, int m, const int64_t *count,
+                        double *out)
+{
+    const int V = a->V;
+    int rows[CHUNK], k = 0;
+    for (int i = 0; i < m; ++i)
+        if (s->enough[i] && s->certified[i] &&
+            !(s->c_end[i] <= MULTI_START_COST * (double)count[i]))
+            rows[k++] = i;
+    if (k == 0)
+        return;
+    refine_rows(a->P, V, s, rows, k, (const double (*)[CHUNK])s->dlt, s->try_X, s->try_conv,
+                s->try_cost);
+    keep_lower(s, rows, k, out);
+    for (int i0 = 0; i0 < V; ++i0)
+        for (int j0 = i0 + 1; j0 < V; ++j0) {
+            int pk = pair_index(V, i0, j0);
+            if (!a->pair_ok[pk])
+                continue; /* shared centre: no two-view point (NaN, infinite cost) */
+            double cols[4][CHUNK];
+            int sub[CHUNK], count2 = 0;
+            uint8_t st[CHUNK];
+            for (int q = 0; q < k; ++q) {
+                int i = rows[q];
+                if (!(s->px.seen[i0][i] & s->px.seen[j0][i]))
+                    continue;
+                cols[0][count2] = s->px.u[i0][i];
+                cols[1][count2] = s->px.v[i0][i];
+                cols[2][count2] = s->px.u[j0][i];
+                cols[3][count2] = s->px.v[j0][i];
+                sub[count2++] = i;
+            }
+            if (count2 == 0)
+                continue;
+            polynomial_chunk(a->F + 9 * pk, a->E + 6 * pk, a->E + 6 * pk + 3, a->P + 12 * i0,
+                             a->P + 12 * j0, cols[0], cols[1], cols[2], cols[3], count2, s->X,
+                             st);
+            int done = 0;
+            for (int q = 0; q < count2; ++q) {
+                int i = sub[q];
+                if (st[q] == ROW_FALLBACK)
+                    s->certified[i] = 0; /* numpy solves the row */
+                else if (st[q] == ROW_DONE) {
+                    for (int c = 0; c < 4; ++c)
+                        s->start[c][i] = s->X[c * CHUNK + q];
+                    sub[done++] = i;
+                }
+            }
+            refine_rows(a->P, V, s, sub, done, (const double (*)[CHUNK])s->start, s->try_X,
+                        s->try_conv, s->try_cost);
+            keep_lower(s, sub, done, out);
+        }
+}
+
+/*
  * The m rows of a chunk from `start`: their pixels by columns, the DLT, and for the optimal
  * method the pair's Polynomial point, the better start and Levenberg-Marquardt; X and status
  * written for every row.
@@ -690,49 +560,26 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
     /* The better start of each row. */
     costs(P, V, &s->px, m, (const double (*)[CHUNK])s->dlt, s->c_dlt);
     costs(P, V, &s->px, m, (const double (*)[CHUNK])s->poly, s->c_poly);
-    lm_rows *lm = &s->lm;
-    int n = 0;
+    int rows[CHUNK], k = 0;
     for (int i = 0; i < m; ++i) {
         s->conv[i] = 0;
         s->c_end[i] = INFINITY;
-        for (int k = 0; k < 4; ++k)
-            out[4 * i + k] = NAN;
+        for (int c = 0; c < 4; ++c)
+            out[4 * i + c] = NAN;
         if (!s->enough[i] || !s->certified[i])
             continue;
         int from_poly = s->c_poly[i] < s->c_dlt[i];
-        double x[4];
-        for (int k = 0; k < 4; ++k)
-            x[k] = from_poly ? s->poly[k][i] : s->dlt[k][i];
-        double inv = 1.0 / sqrt(((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]) + x[3] * x[3]);
-        for (int k = 0; k < 4; ++k)
-            lm->X[k][n] = x[k] * inv;
-        lm->mu[n] = MU_START;
-        lm->polished[n] = 0.0;
-        lm->row[n] = i;
-        for (int w = 0; w < V; ++w) {
-            lm->px.u[w][n] = s->px.u[w][i];
-            lm->px.v[w][n] = s->px.v[w][i];
-            lm->px.seen[w][n] = s->px.seen[w][i];
-        }
-        ++n;
+        for (int c = 0; c < 4; ++c)
+            s->start[c][i] = from_poly ? s->poly[c][i] : s->dlt[c][i];
+        rows[k++] = i;
     }
-    costs(P, V, &lm->px, n, (const double (*)[CHUNK])lm->X, lm->cost);
-    int kept = 0;
-    for (int i = 0; i < n; ++i) /* a start of infinite cost stays NaN, not converged */
-        if (lm->cost[i] < INFINITY) {
-            if (kept != i)
-                lm_move(lm, V, kept, i);
-            ++kept;
-        }
-    lm_chunk(P, V, lm, kept, out, s->conv, s->c_end);
-    /* A row whose minimum has a large cost (an outlier) is searched from more starts: numpy. */
-    for (int i = 0; i < m; ++i) {
-        int64_t plain = s->c_end[i] <= MULTI_START_COST * (double)count[i];
-        status[i] = !s->enough[i]                  ? VIEW_UNUSABLE
-                    : !(s->certified[i] & plain) ? VIEW_FALLBACK
-                    : s->conv[i]                    ? VIEW_DONE
-                                                    : VIEW_NOT_CONVERGED;
-    }
+    refine_rows(P, V, s, rows, k, (const double (*)[CHUNK])s->start, out, s->conv, s->c_end);
+    multi_start(a, s, m, count, out);
+    for (int i = 0; i < m; ++i)
+        status[i] = !s->enough[i]      ? VIEW_UNUSABLE
+                    : !s->certified[i] ? VIEW_FALLBACK
+                    : s->conv[i]       ? VIEW_DONE
+                                       : VIEW_NOT_CONVERGED;
 }
 
 static void views_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
@@ -777,7 +624,7 @@ PyObject *py_views(PyObject *self, PyObject *args)
         views_args a = {(int)V,  optimal != 0, n,      max_pixel, P.buf,  C.buf,
                         xs.buf,  F.buf,        E.buf,  ok.buf,    X.buf,  status.buf};
         Py_BEGIN_ALLOW_THREADS
-        parallel_rows(views_range, &a, n, threads);
+        parallel_blocks(views_range, &a, n, threads);
         Py_END_ALLOW_THREADS
         result = Py_None;
         Py_INCREF(result);

@@ -199,3 +199,60 @@ void parallel_rows(range_fn fn, void *ctx, Py_ssize_t n, int threads)
             fn(ctx, tasks[k].lo, tasks[k].hi);
     }
 }
+
+/* The rows of a parallel_blocks call, handed out a block at a time. */
+typedef struct {
+    range_fn fn;
+    void *ctx;
+    Py_ssize_t n;
+    Py_ssize_t next; /* the first row not yet taken (atomic) */
+} shared_blocks;
+
+/* A range_fn that takes blocks until none is left (its own lo, hi are unused). */
+static void take_blocks(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    (void)lo;
+    (void)hi;
+    shared_blocks *s = ctx;
+    for (;;) {
+        Py_ssize_t start = __atomic_fetch_add(&s->next, BLOCK_ROWS, __ATOMIC_RELAXED);
+        if (start >= s->n)
+            return;
+        s->fn(s->ctx, start, start + BLOCK_ROWS < s->n ? start + BLOCK_ROWS : s->n);
+    }
+}
+
+/*
+ * fn over [0, n) in blocks of BLOCK_ROWS rows, the calling thread and up to threads - 1
+ * workers each taking the next block as they become free. Unlike parallel_rows's fixed
+ * ranges, a worker that wakes late takes fewer blocks, so the call never waits for a worker
+ * that has not started: the caller has taken its share by then (pool_wait runs a task no
+ * worker started, which then finds no block left). Rows are independent, so the result does
+ * not depend on who took which block.
+ */
+void parallel_blocks(range_fn fn, void *ctx, Py_ssize_t n, int threads)
+{
+    Py_ssize_t blocks = (n + BLOCK_ROWS - 1) / BLOCK_ROWS;
+    if (threads > MAX_THREADS)
+        threads = MAX_THREADS;
+    if (threads > blocks)
+        threads = (int)blocks;
+    if (threads <= 1) {
+        fn(ctx, 0, n);
+        return;
+    }
+    shared_blocks s = {fn, ctx, n, 0};
+    task tasks[MAX_THREADS];
+    int queued[MAX_THREADS] = {0};
+    for (int k = 1; k < threads; ++k) {
+        tasks[k].fn = take_blocks;
+        tasks[k].ctx = &s;
+        tasks[k].spin_ns = SPIN_NS;
+        tasks[k].lo = tasks[k].hi = 0;
+        queued[k] = pool_submit(&tasks[k], threads - 1);
+    }
+    take_blocks(&s, 0, 0);
+    for (int k = 1; k < threads; ++k)
+        if (queued[k])
+            pool_wait(&tasks[k]);
+}
