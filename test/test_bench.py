@@ -272,7 +272,7 @@ def test_bench_core_views_times_both_view_methods(capfd: pytest.CaptureFixture[s
 
 
 def test_bench_core_views_outliers_give_one_wrong_match_to_that_share_of_points() -> None:
-    cameras, clean = bench.views_scene(4_000, 3, seed=5)
+    _, clean = bench.views_scene(4_000, 3, seed=5)
     _, noisy = bench.views_scene(4_000, 3, seed=5, outliers=0.25)
     moved = (np.abs(noisy - clean) > 0).any(axis=2)  # (V, N): a camera's pixel replaced
     assert moved.sum(axis=0).max() == 1  # one camera a point at most

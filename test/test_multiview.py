@@ -506,6 +506,31 @@ def test_kernel_and_numpy_give_the_same_rows(method: str, views: int) -> None:
 
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+@pytest.mark.parametrize("views", [3, 5])
+def test_the_kernels_refine_takes_the_steps_of_numpys(views: int) -> None:
+    # From the DLT of rows with outliers and missing views, and from starts of infinite cost
+    # (NaN, zero): the same stops, the same cost to rounding.
+    Ps, xs, _ = _rig(np.random.default_rng(90 + views), views, 1500, 1.0, 0.1)
+    seen = np.asarray(np.isfinite(xs).all(axis=2), dtype=bool)
+    keep = seen.sum(axis=0) >= 2
+    xs, seen = xs[:, keep], seen[:, keep]
+    start = _linear.linear_eigen_views(Ps, xs, seen)
+    start[:2] = np.nan
+    start[2:4] = 0.0
+    bad = np.arange(start.shape[0]) < 4
+    slow, slow_done = _multiview.refine(Ps, xs, seen, start)
+    fast, fast_done = _accel.refine_views(Ps, xs, seen, start)
+    np.testing.assert_array_equal(fast_done, slow_done)
+    c_slow = _multiview.reprojection_cost(Ps, xs, seen, slow)
+    c_fast = _multiview.reprojection_cost(Ps, xs, seen, fast)
+    finite = np.isfinite(c_slow)
+    assert not finite[bad].any() and finite[~bad].mean() > 0.99
+    np.testing.assert_array_equal(np.isfinite(c_fast), finite)
+    np.testing.assert_allclose(c_fast[finite], c_slow[finite], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast[~finite], slow[~finite], rtol=0, atol=1e-15)  # NaN == NaN
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
 @pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
 @pytest.mark.parametrize("threads", [2, 5])
 def test_a_node_sized_frame_splits_over_threads_without_changing_a_bit(

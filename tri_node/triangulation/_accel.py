@@ -276,6 +276,47 @@ def views(
     return X, status
 
 
+def refine_views(
+    Ps: Array, xs: Array, observed: NDArray[np.bool_], X0: Array
+) -> tuple[Array, NDArray[np.bool_]]:
+    """Levenberg-Marquardt from the starts ``X0`` (the kernel of ``_multiview.refine``).
+
+    Parameters
+    ----------
+    Ps : ndarray, shape (V, 3, 4)
+        Cameras, 2 <= V <= :data:`VIEWS_MAX`.
+    xs : ndarray, shape (V, N, 2)
+        Pixels (ignored where not ``observed``).
+    observed : ndarray of bool, shape (V, N)
+        Which views saw each point.
+    X0 : ndarray, shape (N, 4)
+        Starting homogeneous points (any scale).
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Unit end points (the unit start where its cost is not finite).
+    converged : ndarray of bool, shape (N,)
+        As ``refine`` reports it.
+    """
+    assert _module is not None
+    n = X0.shape[0]
+    pixels = np.where(observed[..., None], xs, np.nan)
+    X = np.empty((n, 4))
+    converged = np.empty(n, dtype=np.uint8)
+    cost = np.empty(n)
+    _module.refine(
+        _c(Ps),
+        _c(pixels),
+        _c(X0),
+        X,
+        converged,
+        cost,
+        threads_for(n, VIEWS_OPTIMAL_PARALLEL_MIN_ROWS),
+    )
+    return X, converged.view(np.bool_)
+
+
 def views_finish(
     Ps: Array, facts: Array, xs: Array, X: Array, status: NDArray[np.uint8]
 ) -> tuple[Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:

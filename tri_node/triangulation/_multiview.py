@@ -426,6 +426,13 @@ def refine(
     return X, converged
 
 
+def _refine(Ps: Array, xs: Array, observed: BoolArray, X0: Array) -> tuple[Array, BoolArray]:
+    """:func:`refine`, in the compiled kernel when it is on (the same steps, to rounding)."""
+    if _accel.enabled() and Ps.shape[0] <= _accel.VIEWS_MAX and X0.shape[0]:
+        return _accel.refine_views(Ps, xs, observed, X0)
+    return refine(Ps, xs, observed, X0)
+
+
 def _widest_pairs(Ps: Array, observed: BoolArray, X: Array) -> NDArray[np.intp]:
     """For each point, the pair of observing views whose rays to X meet at the widest angle.
 
@@ -472,7 +479,7 @@ def _optimal(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArra
     cost_dlt = reprojection_cost(Ps, xs, observed, dlt)
     cost_poly = reprojection_cost(Ps, xs, observed, poly)
     start = np.where((cost_poly < cost_dlt)[:, None], poly, dlt)
-    X, converged = refine(Ps, xs, observed, start)
+    X, converged = _refine(Ps, xs, observed, start)
     cost = reprojection_cost(Ps, xs, observed, X)
     rows = np.flatnonzero(~(cost <= MULTI_START_COST * observed.sum(axis=0)))
     if rows.size:
@@ -504,7 +511,7 @@ def _multi_start(
                 starts.append(poly)
     X, converged, cost = X.copy(), converged.copy(), cost.copy()
     for start in starts:
-        found, done = refine(Ps, xs, observed, start)
+        found, done = _refine(Ps, xs, observed, start)
         found_cost = reprojection_cost(Ps, xs, observed, found)
         better = found_cost < cost
         X[better], converged[better], cost[better] = found[better], done[better], found_cost[better]

@@ -306,6 +306,7 @@ PyObject *py_frames(PyObject *self, PyObject *args);
 enum { VIEW_DONE = 0, VIEW_NOT_CONVERGED = 1, VIEW_UNUSABLE = 2, VIEW_FALLBACK = 3 };
 
 PyObject *py_views(PyObject *self, PyObject *args);
+PyObject *py_refine(PyObject *self, PyObject *args);
 
 /*
  * A chunk's rows by columns (SIMD lanes): the pixels of each view (0 where not observed) and

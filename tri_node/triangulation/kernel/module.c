@@ -137,6 +137,10 @@ static PyMethodDef methods[] = {
      "from V >= 2 views with missing observations, row by row: the DLT (optimal 0) or the\n"
      "minimum of the summed squared reprojection errors (optimal 1). Status per row: 0 done,\n"
      "1 not converged, 2 unusable (X NaN), 3 to be solved by the numpy code."},
+    {"refine", py_refine, METH_VARARGS,
+     "refine(P, xs, X0, X, converged, cost[, threads]): Levenberg-Marquardt from the starts X0\n"
+     "(N, 4) for the rows of xs (V, N, 2; non-finite: not observed), as _multiview.refine:\n"
+     "unit end points, whether each converged (uint8) and its cost (inf: infinite start)."},
     {"views_finish", py_views_finish, METH_VARARGS,
      "views_finish(P, facts, xs, X, status, unit, valid, points, error, in_front[, threads]):\n"
      "derived fields of a views() result (build_result and the Triangulation fields points,\n"
