@@ -423,9 +423,7 @@ def native_layout(
     return native_dtype, tuple(fields)
 
 
-def has_nan(
-    points: npt.NDArray[np.void], layout: tuple[tuple[str, int, int, int], ...]
-) -> bool:
+def has_nan(points: npt.NDArray[np.void], layout: tuple[tuple[str, int, int, int], ...]) -> bool:
     """Tell whether a float field (FLOAT32, FLOAT64) of ``points`` holds a NaN.
 
     ``layout`` is the (name, offset, code, count) of each field, as :func:`native_layout`

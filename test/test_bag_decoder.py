@@ -27,9 +27,7 @@ from tri_node.bag import (
 P = np.array([[500.0, 0.0, 320.0, 0.0], [0.0, 500.0, 240.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
 
-def _message(
-    msg: Any, *, topic: str = "/left/camera_info", little: bool = True
-) -> BagMessage:
+def _message(msg: Any, *, topic: str = "/left/camera_info", little: bool = True) -> BagMessage:
     msgtype = CAMERA_INFO if hasattr(msg, "p") else POINT_CLOUD2
     if not hasattr(msg, "header"):
         msgtype = "std_msgs/msg/String"

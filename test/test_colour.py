@@ -246,8 +246,10 @@ def stereo_images(encoding: str) -> tuple[NDArray[Any], NDArray[Any], NDArray[np
         return PAIR.left, PAIR.right, np.repeat(PAIR.left[..., None], 3, axis=2)
     # mono16: 8-bit texture in the high byte, noise in the low byte; the colour is value // 257
     rng = np.random.default_rng(2)
-    wide = [g.astype(np.uint16) * 256 + rng.integers(0, 256, g.shape, dtype=np.uint16)
-            for g in (PAIR.left, PAIR.right)]
+    wide = [
+        g.astype(np.uint16) * 256 + rng.integers(0, 256, g.shape, dtype=np.uint16)
+        for g in (PAIR.left, PAIR.right)
+    ]
     grey = (wide[0] // 257).astype(np.uint8)
     return wide[0], wide[1], np.repeat(grey[..., None], 3, axis=2)
 

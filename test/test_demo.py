@@ -291,9 +291,7 @@ def test_demo_fails_when_the_rgb_check_fails(
             return ["  frames                       1"]
 
     def run_live(**_: Any) -> demo.DemoResult:
-        return demo.DemoResult(
-            Summary(), tmp_path, None, 2.5, 1.0, rgb_points=939, rgb_equal=938
-        )
+        return demo.DemoResult(Summary(), tmp_path, None, 2.5, 1.0, rgb_points=939, rgb_equal=938)
 
     monkeypatch.setattr(demo, "run_live", run_live)
     assert demo.main(["--image-bag", str(tmp_path)]) == 1

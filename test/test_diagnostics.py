@@ -392,9 +392,7 @@ def wait_status(
         found[:] = [s for s in statuses(received, node) if predicate(s)]
         return bool(found)
 
-    assert ros.spin_until(check, timeout), [
-        (s.level, s.message) for s in statuses(received, node)
-    ]
+    assert ros.spin_until(check, timeout), [(s.level, s.message) for s in statuses(received, node)]
     return found[-1]
 
 

@@ -189,9 +189,20 @@ def kernel_variants(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Modul
     for march in ("x86-64", "x86-64-v2"):
         path = directory / f"{march}{suffix}"
         subprocess.run(
-            [compiler, "-shared", "-fPIC", *_KERNEL_FLAGS, "-pthread", f"-march={march}",
-             "-DTRI_NODE_NO_CLONES", f"-I{include}", f"-I{_KERNEL_DIR}",
-             *map(str, _KERNEL_SOURCES), "-o", str(path)],
+            [
+                compiler,
+                "-shared",
+                "-fPIC",
+                *_KERNEL_FLAGS,
+                "-pthread",
+                f"-march={march}",
+                "-DTRI_NODE_NO_CLONES",
+                f"-I{include}",
+                f"-I{_KERNEL_DIR}",
+                *map(str, _KERNEL_SOURCES),
+                "-o",
+                str(path),
+            ],
             check=True,
             capture_output=True,
             timeout=300,

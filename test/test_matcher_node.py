@@ -59,9 +59,7 @@ class Rig:
         ]
         overrides = [Parameter(k, value=v) for k, v in params.items()] + reliable
         self.ros = ros
-        self.node = ros.add(
-            FeatureMatcherNode(context=ros.context, parameter_overrides=overrides)
-        )
+        self.node = ros.add(FeatureMatcherNode(context=ros.context, parameter_overrides=overrides))
         self.feeder = ros.add(Node("matcher_feeder", context=ros.context))
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.left = self.feeder.create_publisher(Image, "left/image_rect", qos)

@@ -198,13 +198,27 @@ def test_the_layout_of_parsed_fields_is_reused_only_for_the_same_layout() -> Non
     # The same fields tuple with another point_step or byte order is another layout.
     v = views[0]
     wider = CloudView(
-        header=v.header, height=1, width=2, fields=v.fields, is_bigendian=False,
-        point_step=12, row_step=24, data=memoryview(bytes(24)), is_dense=True,
+        header=v.header,
+        height=1,
+        width=2,
+        fields=v.fields,
+        is_bigendian=False,
+        point_step=12,
+        row_step=24,
+        data=memoryview(bytes(24)),
+        is_dense=True,
     )
     assert read_points(wider).dtype.itemsize == 12
     big = CloudView(
-        header=v.header, height=1, width=2, fields=v.fields, is_bigendian=True,
-        point_step=8, row_step=16, data=memoryview(bytes(16)), is_dense=True,
+        header=v.header,
+        height=1,
+        width=2,
+        fields=v.fields,
+        is_bigendian=True,
+        point_step=8,
+        row_step=16,
+        data=memoryview(bytes(16)),
+        is_dense=True,
     )
     assert read_points(big).dtype["x"].byteorder == ">"
     assert read_points(v).dtype == a.dtype

@@ -67,8 +67,9 @@ def random_points(rng: np.random.Generator) -> NDArray[np.void]:
     k = int(rng.integers(1, 6))
     names = ["f" * int(rng.integers(1, 8)) + str(i) for i in range(k)]
     formats = [
-        np.dtype(TYPES[int(rng.integers(0, 8))]) if rng.random() < 0.8 else
-        np.dtype((TYPES[int(rng.integers(0, 8))], (int(rng.integers(2, 4)),)))
+        np.dtype(TYPES[int(rng.integers(0, 8))])
+        if rng.random() < 0.8
+        else np.dtype((TYPES[int(rng.integers(0, 8))], (int(rng.integers(2, 4)),)))
         for _ in range(k)
     ]
     packed = np.dtype(list(zip(names, formats, strict=True)))
@@ -131,15 +132,16 @@ def test_written_in_place_equals_serialising_a_copy() -> None:
     for name in dtype.names or ():
         cloud.points[name] = points[name]
     cloud.is_dense = False
-    assert bytes(cloud.data) == bytes(SerializedCloud.from_points(
-        1_700_000_000_123_456_789, "map", points
-    ).data)  # is_dense=None finds the NaN
+    assert bytes(cloud.data) == bytes(
+        SerializedCloud.from_points(1_700_000_000_123_456_789, "map", points).data
+    )  # is_dense=None finds the NaN
     assert bytes(cloud.data) == rosbags_bytes(1_700_000_000_123_456_789, "map", points, False)
 
 
 def test_gaps_are_zero_and_other_byte_orders_are_converted() -> None:
-    dtype = np.dtype({"names": ["a", "b"], "formats": ["<u2", "<f4"], "offsets": [0, 4],
-                      "itemsize": 12})
+    dtype = np.dtype(
+        {"names": ["a", "b"], "formats": ["<u2", "<f4"], "offsets": [0, 4], "itemsize": 12}
+    )
     cloud = SerializedCloud(0, "", dtype, 5)
     cloud.points["a"], cloud.points["b"] = 0xFFFF, 1.0
     raw = cloud.points.view(np.uint8).reshape(5, 12)

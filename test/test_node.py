@@ -626,8 +626,7 @@ def _queue_matches(
         executor.add_node(probe)
         deadline = time.monotonic() + TIMEOUT
         while (
-            any(p.get_subscription_count() < 2 for p in publishers)
-            and time.monotonic() < deadline
+            any(p.get_subscription_count() < 2 for p in publishers) and time.monotonic() < deadline
         ):
             executor.spin_once(timeout_sec=0.01)
         for stamp in stamps:

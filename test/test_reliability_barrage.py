@@ -305,9 +305,7 @@ def outcome(ros: RosContext) -> Outcome:
     ]
     overrides.append(Parameter("qos_overrides./points.publisher.depth", value=DEPTH))
     # Its own name: /rosout routes logs by logger name, shared with other modules' nodes.
-    node = ros.add(
-        TriangulationNode(TARGET, context=ros.context, parameter_overrides=overrides)
-    )
+    node = ros.add(TriangulationNode(TARGET, context=ros.context, parameter_overrides=overrides))
     barrage = Barrage(ros, node)
     barrage.wait_connected()
     started = time.monotonic()

@@ -39,8 +39,9 @@ def test_covariance_matches_monte_carlo() -> None:
         predicted = np.median(res.covariance[rows], axis=0)
         # Standard deviations per axis within 5 % (the sample's own error is about 0.5 %;
         # first-order theory is a few per cent off at 8 m with a 0.3 m baseline).
-        np.testing.assert_allclose(np.sqrt(np.diag(predicted)), np.sqrt(np.diag(empirical)),
-                                   rtol=0.05)
+        np.testing.assert_allclose(
+            np.sqrt(np.diag(predicted)), np.sqrt(np.diag(empirical)), rtol=0.05
+        )
         # The dominant direction (depth) agrees.
         _, v_emp = np.linalg.eigh(empirical)
         _, v_pred = np.linalg.eigh(predicted)

@@ -330,7 +330,11 @@ def _check_two_view(family: str, method: str, frame: str, seed: int, kernel: boo
         ordinary = ~batch.degenerate
         if ordinary.any():
             alone = triangulate(
-                Ps[0], Ps[1], batch.xs[0, ordinary], batch.xs[1, ordinary], method=method  # type: ignore[arg-type]
+                Ps[0],
+                Ps[1],
+                batch.xs[0, ordinary],
+                batch.xs[1, ordinary],
+                method=method,  # type: ignore[arg-type]
             )
             assert alone.valid.all()
             np.testing.assert_array_equal(res.valid[ordinary], alone.valid)

@@ -167,9 +167,7 @@ class BagRecorder:
                 infos = publishers[name]
                 msgtype = given.get(name) or str(infos[0].topic_type)
                 offered = [info.qos_profile for info in infos]
-                writer.add_topic(
-                    name, msgtype, qos=[bag_qos(p) for p in offered] or [RELIABLE_QOS]
-                )
+                writer.add_topic(name, msgtype, qos=[bag_qos(p) for p in offered] or [RELIABLE_QOS])
                 self._counts[name] = 0
                 self._subscriptions.append(
                     node.create_subscription(

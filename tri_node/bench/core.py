@@ -440,9 +440,7 @@ VIEW_CASES: tuple[str, ...] = (
 )
 
 
-def views_scene(
-    n: int, views: int, *, seed: int = 0, outliers: float = 0.0
-) -> tuple[Array, Array]:
+def views_scene(n: int, views: int, *, seed: int = 0, outliers: float = 0.0) -> tuple[Array, Array]:
     """Return the benchmark's scene seen by ``views`` cameras: (V, 3, 4) cameras, (V, N, 2) pixels.
 
     Camera k sits 0.2 k m to the right of camera 0, rotated by k times the stereo rig's small

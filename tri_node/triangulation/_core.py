@@ -160,9 +160,7 @@ def _optimal_numpy(
                 )
                 c0[bad], d0[bad], c1[bad], d1[bad], good[bad] = fix[:5]
         else:
-            c0, d0, c1, d1, good, _ = correct_columns(
-                F, u0, v0, u1, v1, cost=cost, epipoles=epi
-            )
+            c0, d0, c1, d1, good, _ = correct_columns(F, u0, v0, u1, v1, cost=cost, epipoles=epi)
         X[lo:hi] = triangulate_corrected(P0, P1, F, c0, d0, c1, d1)
         ok[lo:hi] = good
     return X, ok, converged

@@ -29,9 +29,7 @@ def _step(c: Array, quad: Array, half_lin: Array) -> Array:
         return c / (half_lin + np.copysign(root, half_lin))
 
 
-def lindstrom_correct(
-    F: Array, x0: Array, x1: Array
-) -> tuple[Array, Array, NDArray[np.bool_]]:
+def lindstrom_correct(F: Array, x0: Array, x1: Array) -> tuple[Array, Array, NDArray[np.bool_]]:
     """Correct (N, 2) matches; see :func:`lindstrom_columns`, which does the work."""
     u0, v0, u1, v1, ok = lindstrom_columns(
         F,

@@ -308,9 +308,7 @@ def correct_columns(
     # Both points on their epipoles: the point is anywhere on the baseline, no optimum to take.
     usable = finite & ~(at0 & at1)
     if usable.all() and not swap.any():
-        out = _solve(
-            F, e0, e1, uA=u0, vA=v0, uB=u1, vB=v1, exA=ex0, eyA=ey0, rhoA=rho0, cost=cost
-        )
+        out = _solve(F, e0, e1, uA=u0, vA=v0, uB=u1, vB=v1, exA=ex0, eyA=ey0, rhoA=rho0, cost=cost)
         return out[0], out[1], out[2], out[3], usable, out[4]
     n = u0.shape[0]
     cols = [np.full(n, np.nan) for _ in range(4)]
@@ -737,9 +735,7 @@ def _polymul(p: list[Array], q: list[Array]) -> list[Array]:
     return out
 
 
-def _minimise_l1(
-    quad: _Quadratic, c: Array, d: Array, f: Array
-) -> tuple[Array, NDArray[np.bool_]]:
+def _minimise_l1(quad: _Quadratic, c: Array, d: Array, f: Array) -> tuple[Array, NDArray[np.bool_]]:
     """Global minimiser of the Poly-Abs cost: degree-8 roots, the kinks and the asymptote.
 
     Stationary points satisfy ``A^3 = (Q/2)^2 (1 + f^2 t^2)^3`` (the paper's squared condition,

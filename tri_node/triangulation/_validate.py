@@ -121,9 +121,7 @@ def as_points(x: ArrayLike, name: str = "x") -> NDArray[np.float64]:
     return points
 
 
-def as_point_pair(
-    x0: ArrayLike, x1: ArrayLike
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def as_point_pair(x0: ArrayLike, x1: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Validate two matched point arrays of equal length, shape (N, 2) each."""
     p0 = as_points(x0, "x0")
     p1 = as_points(x1, "x1")
