@@ -355,40 +355,54 @@ ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
         s->pair[i] = want[i] ? s->pair[i] : -1;
 }
 
+/*
+ * The Polynomial method on the pair (i0, j0) (pair k) for the chunk rows rows[0..count): each
+ * finished row's point goes to dest (by chunk row); a row that the fast path does not finish
+ * is left to numpy (certified cleared). rows keeps the finished rows; returns their number.
+ */
+static int pair_polynomial(const views_args *a, chunk_state *s, int i0, int j0, int k, int *rows,
+                           int count, double (*dest)[CHUNK])
+{
+    if (count == 0)
+        return 0;
+    double cols[4][CHUNK];
+    uint8_t st[CHUNK];
+    for (int q = 0; q < count; ++q) {
+        int i = rows[q];
+        cols[0][q] = s->px.u[i0][i];
+        cols[1][q] = s->px.v[i0][i];
+        cols[2][q] = s->px.u[j0][i];
+        cols[3][q] = s->px.v[j0][i];
+    }
+    polynomial_chunk(a->F + 9 * k, a->E + 6 * k, a->E + 6 * k + 3, a->P + 12 * i0,
+                     a->P + 12 * j0, cols[0], cols[1], cols[2], cols[3], count, s->X, st);
+    int done = 0;
+    for (int q = 0; q < count; ++q) {
+        int i = rows[q];
+        if (st[q] == ROW_FALLBACK) {
+            s->certified[i] = 0; /* numpy solves the row */
+        } else if (st[q] == ROW_DONE) {
+            for (int c = 0; c < 4; ++c)
+                dest[c][i] = s->X[c * CHUNK + q];
+            rows[done++] = i;
+        }
+    }
+    return done;
+}
+
 /* The Polynomial method on each row's pair (rows with pair[i] >= 0), pair by pair. */
 static void pairs_chunk(const views_args *a, int m, chunk_state *s)
 {
     const int V = a->V;
     for (int i0 = 0; i0 < V; ++i0)
         for (int j0 = i0 + 1; j0 < V; ++j0) {
-            int k = pair_index(V, i0, j0);
+            int k = pair_index(V, i0, j0), rows[CHUNK], count = 0;
             if (!a->pair_ok[k])
                 continue; /* shared centre: no two-view point (NaN), the DLT starts */
-            double cols[4][CHUNK];
-            int rows[CHUNK], count = 0;
-            uint8_t st[CHUNK];
-            for (int i = 0; i < m; ++i) {
-                if (s->pair[i] != k)
-                    continue;
-                cols[0][count] = s->px.u[i0][i];
-                cols[1][count] = s->px.v[i0][i];
-                cols[2][count] = s->px.u[j0][i];
-                cols[3][count] = s->px.v[j0][i];
-                rows[count++] = i;
-            }
-            if (count == 0)
-                continue;
-            polynomial_chunk(a->F + 9 * k, a->E + 6 * k, a->E + 6 * k + 3, a->P + 12 * i0,
-                             a->P + 12 * j0, cols[0], cols[1], cols[2], cols[3], count, s->X,
-                             st);
-            for (int q = 0; q < count; ++q) {
-                int i = rows[q];
-                if (st[q] == ROW_FALLBACK)
-                    s->certified[i] = 0; /* numpy solves the row */
-                else if (st[q] == ROW_DONE)
-                    for (int c = 0; c < 4; ++c)
-                        s->poly[c][i] = s->X[c * CHUNK + q];
-            }
+            for (int i = 0; i < m; ++i)
+                if (s->pair[i] == k)
+                    rows[count++] = i;
+            pair_polynomial(a, s, i0, j0, k, rows, count, s->poly);
         }
 }
 
@@ -475,42 +489,42 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const int64_
     keep_lower(s, rows, k, out);
     for (int i0 = 0; i0 < V; ++i0)
         for (int j0 = i0 + 1; j0 < V; ++j0) {
-            int pk = pair_index(V, i0, j0);
+            int pk = pair_index(V, i0, j0), sub[CHUNK], count2 = 0;
             if (!a->pair_ok[pk])
                 continue; /* shared centre: no two-view point (NaN, infinite cost) */
-            double cols[4][CHUNK];
-            int sub[CHUNK], count2 = 0;
-            uint8_t st[CHUNK];
-            for (int q = 0; q < k; ++q) {
-                int i = rows[q];
-                if (!(s->px.seen[i0][i] & s->px.seen[j0][i]))
-                    continue;
-                cols[0][count2] = s->px.u[i0][i];
-                cols[1][count2] = s->px.v[i0][i];
-                cols[2][count2] = s->px.u[j0][i];
-                cols[3][count2] = s->px.v[j0][i];
-                sub[count2++] = i;
-            }
-            if (count2 == 0)
-                continue;
-            polynomial_chunk(a->F + 9 * pk, a->E + 6 * pk, a->E + 6 * pk + 3, a->P + 12 * i0,
-                             a->P + 12 * j0, cols[0], cols[1], cols[2], cols[3], count2, s->X,
-                             st);
-            int done = 0;
-            for (int q = 0; q < count2; ++q) {
-                int i = sub[q];
-                if (st[q] == ROW_FALLBACK)
-                    s->certified[i] = 0; /* numpy solves the row */
-                else if (st[q] == ROW_DONE) {
-                    for (int c = 0; c < 4; ++c)
-                        s->start[c][i] = s->X[c * CHUNK + q];
-                    sub[done++] = i;
-                }
-            }
+            for (int q = 0; q < k; ++q)
+                if (s->px.seen[i0][rows[q]] & s->px.seen[j0][rows[q]])
+                    sub[count2++] = rows[q];
+            int done = pair_polynomial(a, s, i0, j0, pk, sub, count2, s->start);
             refine_rows(a->P, V, s, sub, done, (const double (*)[CHUNK])s->start, s->try_X,
                         s->try_conv, s->try_cost);
             keep_lower(s, sub, done, out);
         }
+}
+
+/*
+ * The pixels of rows [first, first + m) of xs (V, n, 2) into px by columns (0 where not
+ * observed: a non-finite coordinate), with each row's number of observing views (count) and
+ * whether one of them has a coordinate beyond max_pixel (corrupt).
+ */
+ALWAYS_INLINE void load_pixels(const double *xs, Py_ssize_t n, int V, Py_ssize_t first, int m,
+                               double max_pixel, chunk_pixels *px, int64_t *restrict count,
+                               int64_t *restrict corrupt)
+{
+    for (int i = 0; i < m; ++i)
+        count[i] = corrupt[i] = 0;
+    for (int w = 0; w < V; ++w) {
+        const double *x = xs + 2 * ((Py_ssize_t)w * n + first);
+        for (int i = 0; i < m; ++i) {
+            double u = x[2 * i], v = x[2 * i + 1];
+            int64_t seen = FINITE(u) & FINITE(v);
+            px->u[w][i] = seen ? u : 0.0;
+            px->v[w][i] = seen ? v : 0.0;
+            px->seen[w][i] = seen;
+            count[i] += seen;
+            corrupt[i] |= seen & ((fabs(u) > max_pixel) | (fabs(v) > max_pixel));
+        }
+    }
 }
 
 /*
@@ -523,20 +537,7 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
     const int V = a->V;
     const double *P = a->P;
     int64_t count[CHUNK], corrupt[CHUNK];
-    for (int i = 0; i < m; ++i)
-        count[i] = corrupt[i] = 0;
-    for (int w = 0; w < V; ++w) {
-        const double *x = a->xs + 2 * ((Py_ssize_t)w * a->n + start);
-        for (int i = 0; i < m; ++i) {
-            double u = x[2 * i], v = x[2 * i + 1];
-            int64_t seen = FINITE(u) & FINITE(v);
-            s->px.u[w][i] = seen ? u : 0.0;
-            s->px.v[w][i] = seen ? v : 0.0;
-            s->px.seen[w][i] = seen;
-            count[i] += seen;
-            corrupt[i] |= seen & ((fabs(u) > a->max_pixel) | (fabs(v) > a->max_pixel));
-        }
-    }
+    load_pixels(a->xs, a->n, V, start, m, a->max_pixel, &s->px, count, corrupt);
     /* The DLT, and the widest pair of each row. */
     for (int i = 0; i < m; ++i)
         s->enough[i] = (count[i] >= 2) & !corrupt[i];
@@ -654,17 +655,8 @@ static void refine_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
     }
     for (Py_ssize_t first = lo; first < hi; first += CHUNK) {
         int m = (int)(hi - first < CHUNK ? hi - first : CHUNK), rows[CHUNK];
-        int64_t conv[CHUNK];
-        for (int w = 0; w < a->V; ++w) {
-            const double *x = a->xs + 2 * ((Py_ssize_t)w * a->n + first);
-            for (int i = 0; i < m; ++i) {
-                double u = x[2 * i], v = x[2 * i + 1];
-                int64_t seen = FINITE(u) & FINITE(v);
-                s->px.u[w][i] = seen ? u : 0.0;
-                s->px.v[w][i] = seen ? v : 0.0;
-                s->px.seen[w][i] = seen;
-            }
-        }
+        int64_t conv[CHUNK], count[CHUNK], corrupt[CHUNK];
+        load_pixels(a->xs, a->n, a->V, first, m, INFINITY, &s->px, count, corrupt);
         for (int i = 0; i < m; ++i) {
             rows[i] = i;
             for (int c = 0; c < 4; ++c)
