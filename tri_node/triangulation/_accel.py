@@ -52,8 +52,9 @@ _enabled = _module is not None and os.environ.get("TRI_NODE_KERNEL", "1") != "0"
 #: of microseconds, see docs/BENCHMARKS.md).
 PARALLEL_MIN_ROWS = 32768
 #: The N-view kernel hands its rows out in blocks to whichever thread is free (a worker that
-#: wakes late takes fewer), and its rows cost more: it splits calls from these many rows
-#: (about 0.1 ms of one thread's work on that machine; ``tri_node bench core --views``).
+#: wakes late takes fewer), and its rows cost more: ``optimal`` splits calls from 512 rows
+#: (about 0.1 ms of one thread's work on that machine), the DLT from 8,192 (at 2,000 rows two
+#: threads made the node slower: ``tri_node bench node --cameras 3 --threads 2``).
 VIEWS_OPTIMAL_PARALLEL_MIN_ROWS = 512
 VIEWS_LINEAR_PARALLEL_MIN_ROWS = 8192
 
