@@ -956,7 +956,8 @@ def test_fast_path_gives_the_general_paths_output_bit_for_bit(
     assert bytes(general_wire.serialized.data) == expected
     assert fast_wire.points.tobytes() == fast.points.tobytes()
     assert (fast_wire.stats, fast_wire.is_dense) == (fast.stats, fast.is_dense)
-    in_place = calls[-1] and fast.points.shape[0] == 300
+    # In place unless the fast path's records lost rows to a filter (then one copy).
+    in_place = not calls[-1] or fast.points.shape[0] == 300
     assert np.shares_memory(fast_wire.points, fast_wire.serialized.data) == in_place
     assert fast.serialized is None  # only when asked for
 
@@ -1093,10 +1094,10 @@ def test_process_stream_without_the_kernel_is_process_frame() -> None:
         ((tag, result),) = list(process_stream([("only", f)], config))
         assert tag == "only"
         assert _outputs_equal(result, process_frame(f, config))
-        # Serialised without the kernel: the general path's records copied into the message.
+        # Serialised without the kernel: the general path writes its records in the message.
         ((_, wired),) = list(process_stream([("only", f)], config, serialized=True))
         assert wired.serialized is not None
-        assert not np.shares_memory(wired.points, wired.serialized.data)
+        assert np.shares_memory(wired.points, wired.serialized.data)
         assert wired.serialized.points.tobytes() == result.points.tobytes()
 
 

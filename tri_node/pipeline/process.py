@@ -318,7 +318,7 @@ class _Started:
         self.frame = frame
         self.x0, self.x1 = xs[0], xs[1]
         self.xs = xs
-        self.views = np.count_nonzero(seen, axis=0).astype(np.uint8)
+        self.views = seen.sum(axis=0, dtype=np.uint8)  # at most MAX_CAMERAS = 255
         self.extra = extra
         self.extra_dtype = extra_dtype
         self.dtype = dtype
@@ -501,8 +501,13 @@ def _finish_any(started: _Started, config: PipelineConfig) -> FrameOutput:
         # Rows of the core's arrays that are published: all of them, or only the valid ones.
         rows = slice(None) if config.keep_invalid or all_valid else valid
         m = n if isinstance(rows, slice) else int(np.count_nonzero(valid))
-        # Every byte of ``out`` is written below (the layout is packed), so no zero-fill.
-        out = np.empty(m, dtype=dtype)
+        # Every byte of ``out`` is written below (the layout is packed), so no zero-fill; a
+        # serialised output is written in its message.
+        if started.serialized:
+            started.wire = _wire_for(frame, dtype, m)
+            out = started.wire.points
+        else:
+            out = np.empty(m, dtype=dtype)
         invalid_out = None if all_valid or not config.keep_invalid else ~valid
         for k, name in enumerate(("x", "y", "z")):
             column = out[name]
@@ -591,9 +596,9 @@ def _finish_any(started: _Started, config: PipelineConfig) -> FrameOutput:
     wire = None
     if started.serialized:
         wire = started.wire
-        if wire is not None and out is wire.points:  # written in place by the fast path
+        if wire is not None and out is wire.points:  # written in place
             wire.is_dense = is_dense
-        else:  # the general path's records, or the fast path's minus dropped rows: one copy
+        else:  # the fast path's records minus dropped rows: one copy
             wire = _wire_for(frame, dtype, out, is_dense=is_dense)
     return FrameOutput(
         stamp_ns=stamp,
