@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -78,14 +79,26 @@ def python_value(value: ParameterValue) -> Any:
     return getattr(value, kinds[value.type])
 
 
+#: A request to a service just discovered is asked again after this many seconds: the server can
+#: see the request before its response writer has matched the client's reader, and Fast DDS
+#: then drops the response after waiting 100 ms (ros2/rmw_fastrtps#390); GetParameters is safe
+#: to repeat.
+RETRY_AFTER = 5.0
+
+
 def get_parameters(ros: RosContext, client_node: Node, node: str, names: list[str]) -> list[Any]:
     """Read ``names`` from the node ``node`` (fully qualified) through its parameter service."""
     client = client_node.create_client(GetParameters, f"{node}/get_parameters")
     try:
         assert ros.spin_until(client.service_is_ready, START_TIMEOUT), f"{node} did not start"
-        future = client.call_async(GetParameters.Request(names=names))
         # The first call of a process just started: as slow as its start on a loaded machine.
-        assert ros.spin_until(future.done, START_TIMEOUT), f"{node}/get_parameters did not answer"
+        deadline = time.monotonic() + START_TIMEOUT
+        while True:
+            future = client.call_async(GetParameters.Request(names=names))
+            if ros.spin_until(future.done, RETRY_AFTER):
+                break
+            client.remove_pending_request(future)
+            assert time.monotonic() < deadline, f"{node}/get_parameters did not answer"
         response = future.result()
         assert response is not None
         return [python_value(v) for v in response.values]
@@ -282,6 +295,16 @@ def test_play_with_clock_drives_a_node_on_sim_time(ros: RosContext) -> None:
             on_clock,
             QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT),
         )
+        # The node takes no ground truth: the player, which waits for a subscriber on every
+        # topic it plays, then waits for this process, whose /clock subscription it discovers
+        # with it (else a loaded machine can end the 0.7 s bag before the two have matched).
+        truth: list[PointCloud2] = []
+        collector.create_subscription(
+            PointCloud2,
+            "ground_truth/points",
+            truth.append,
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT),
+        )
         # The node's points publisher must know our subscription before the bag plays.
         assert ros.spin_until(lambda: points.get_publisher_count() > 0, START_TIMEOUT)
         assert ros.spin_until(
@@ -296,6 +319,7 @@ def test_play_with_clock_drives_a_node_on_sim_time(ros: RosContext) -> None:
             [
                 *(sys.executable, "-m", "tri_node", "play", str(SIM), "--clock"),
                 *("--topics", "left/camera_info", "right/camera_info", "matches"),
+                "ground_truth/points",
                 *("--wait", "30"),
             ],
             cwd=ROOT,

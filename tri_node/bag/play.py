@@ -10,9 +10,9 @@ __ns:=/stereo`` moves them all.
 The whole bag is read once, every CRC and message count checked, before anything is
 published: a bag that fails a check fails with one line and publishes nothing.
 
-Before the first message the player waits, up to ``--wait`` seconds, until every topic it
-publishes has a subscriber: DDS discovery takes a moment, and messages published before it
-completes are lost.
+Before the first message the player waits, up to ``--wait`` seconds, until every topic of the
+bag it plays has a subscriber (``/clock`` is not waited for): DDS discovery takes a moment, and
+messages published before it completes are lost.
 
 With ``--clock [HZ]`` it also publishes the bag's time on ``/clock`` (``rosgraph_msgs/Clock``,
 ``HZ`` = 40 messages per wall second by default, keep last 1, best effort: what ``ros2 bag play
