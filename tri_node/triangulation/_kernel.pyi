@@ -96,6 +96,16 @@ def views(
     threads: int = 1,
     /,
 ) -> None: ...
+def refine(
+    P: ReadableBuffer,
+    xs: ReadableBuffer,
+    X0: ReadableBuffer,
+    X: WriteableBuffer,
+    converged: WriteableBuffer,
+    cost: WriteableBuffer,
+    threads: int = 1,
+    /,
+) -> None: ...
 def views_finish(
     P: ReadableBuffer,
     facts: ReadableBuffer,
