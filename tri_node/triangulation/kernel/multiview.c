@@ -126,7 +126,7 @@ ALWAYS_INLINE void lm_chunk(const double *P, int V, lm_rows *s, int n, double *r
                             int64_t *restrict conv, double *restrict cost_out)
 {
     double Q[4][3][CHUNK], N[10][CHUNK], b[4][CHUNK], noise[CHUNK], T[4][CHUNK], tc[CHUNK];
-    int64_t small[CHUNK], polish[CHUNK], solved[CHUNK];
+    int64_t small[CHUNK], polish[CHUNK], solved[CHUNK], finished[CHUNK], stop[CHUNK];
     for (int it = 0; it < LM_MAX_ITER && n > 0; ++it) {
         /* The tangent bases. */
         for (int i = 0; i < n; ++i) {
@@ -255,27 +255,35 @@ ALWAYS_INLINE void lm_chunk(const double *P, int V, lm_rows *s, int n, double *r
                 T[k][i] = t[k] * inv;
         }
         costs(P, V, &s->px, n, (const double (*)[CHUNK])T, tc);
-        /* Accept or reject; rows that stop leave the packed set. */
-        int kept = 0;
+        /* Accept or reject, row by row (vectorised). */
+        int64_t any_stop = it == LM_MAX_ITER - 1;
         for (int i = 0; i < n; ++i) {
             double c = s->cost[i];
-            int accept = solved[i] && (polish[i] ? tc[i] <= c + noise[i] : tc[i] < c);
-            if (accept) {
-                UNROLL
-                for (int k = 0; k < 4; ++k)
-                    s->X[k][i] = T[k][i];
-                s->cost[i] = tc[i];
-            }
-            double mu = accept ? fmax(s->mu[i] * 0.3, 1e-12) : s->mu[i] * 10.0;
+            int64_t accept = solved[i] & (polish[i] ? tc[i] <= c + noise[i] : tc[i] < c);
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                s->X[k][i] = accept ? T[k][i] : s->X[k][i];
+            s->cost[i] = accept ? tc[i] : c;
+            double down = s->mu[i] * 0.3; /* fmax(down, 1e-12): mu is never NaN */
+            double mu = accept ? (down > 1e-12 ? down : 1e-12) : s->mu[i] * 10.0;
             s->mu[i] = mu;
             s->polished[i] += (double)polish[i];
-            int done = (small[i] && (accept || polish[i])) || s->polished[i] >= MAX_POLISH;
-            if (done || mu > MU_MAX || it == LM_MAX_ITER - 1) {
+            int64_t done = (small[i] & (accept | polish[i])) | (s->polished[i] >= MAX_POLISH);
+            finished[i] = done;
+            stop[i] = done | (mu > MU_MAX);
+            any_stop |= stop[i];
+        }
+        if (!any_stop)
+            continue;
+        /* The rows that stop leave the packed set. */
+        int kept = 0;
+        for (int i = 0; i < n; ++i) {
+            if (stop[i] || it == LM_MAX_ITER - 1) {
                 int row = s->row[i];
                 UNROLL
                 for (int k = 0; k < 4; ++k)
                     X_out[4 * row + k] = s->X[k][i];
-                conv[row] = done;
+                conv[row] = finished[i];
                 cost_out[row] = s->cost[i];
             } else {
                 if (kept != i)
@@ -422,14 +430,10 @@ ROW_LOOPS static void refine_rows(const double *P, int V, chunk_state *s, const 
         int i = rows[q];
         conv[i] = 0;
         cost[i] = INFINITY;
-        double x[4];
         for (int c = 0; c < 4; ++c) {
             X_end[4 * i + c] = NAN;
-            x[c] = start[c][i];
+            lm->X[c][n] = start[c][i];
         }
-        double inv = 1.0 / sqrt(((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]) + x[3] * x[3]);
-        for (int c = 0; c < 4; ++c)
-            lm->X[c][n] = x[c] * inv;
         lm->mu[n] = MU_START;
         lm->polished[n] = 0.0;
         lm->row[n] = i;
@@ -439,6 +443,14 @@ ROW_LOOPS static void refine_rows(const double *P, int V, chunk_state *s, const 
             lm->px.seen[w][n] = s->px.seen[w][i];
         }
         ++n;
+    }
+    for (int i = 0; i < n; ++i) { /* the unit starts */
+        double x0 = lm->X[0][i], x1 = lm->X[1][i], x2 = lm->X[2][i], x3 = lm->X[3][i];
+        double inv = 1.0 / sqrt(((x0 * x0 + x1 * x1) + x2 * x2) + x3 * x3);
+        lm->X[0][i] = x0 * inv;
+        lm->X[1][i] = x1 * inv;
+        lm->X[2][i] = x2 * inv;
+        lm->X[3][i] = x3 * inv;
     }
     costs(P, V, &lm->px, n, (const double (*)[CHUNK])lm->X, lm->cost);
     int kept = 0;
