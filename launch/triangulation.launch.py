@@ -3,7 +3,7 @@
     ros2 launch tri_node triangulation.launch.py
     ros2 launch tri_node triangulation.launch.py namespace:=stereo params_file:=/path/params.yaml
     ros2 launch tri_node triangulation.launch.py use_sim_time:=true   # with ros2 bag play --clock
-    ros2 launch tri_node triangulation.launch.py params_file:=rig.yaml   # cameras: [cam0, cam1, cam2]
+    ros2 launch tri_node triangulation.launch.py params_file:=rig.yaml   # 3 or more cameras: below
 
 A rig of three or more cameras is named by the ``cameras`` string array of the parameters file
 (see docs/node.md, "Three or more cameras"): a file is where ROS 2 takes array parameters.
