@@ -345,6 +345,8 @@ def test_linear_eigen_views_is_the_svd_of_the_stacked_equations(
     seen = np.asarray(np.isfinite(xs).all(axis=2), dtype=bool)
     rows = np.flatnonzero(seen.sum(axis=0) >= 2)
     X = _linear.linear_eigen_views(Ps, xs[:, rows], seen[:, rows])
+    by_svd = _linear.linear_eigen_views(Ps, xs[:, rows], seen[:, rows], svd=True)
+    assert np.all(by_svd[:, 3] >= 0)
     for i, k in enumerate(rows):
         A = np.vstack(
             [
@@ -354,6 +356,7 @@ def test_linear_eigen_views_is_the_svd_of_the_stacked_equations(
         )
         null = np.linalg.svd(A)[2][3]
         assert min(np.linalg.norm(X[i] - null), np.linalg.norm(X[i] + null)) < 1e-9
+        assert min(np.linalg.norm(by_svd[i] - null), np.linalg.norm(by_svd[i] + null)) < 1e-12
 
 
 # --------------------------------------------------------------------------------------------

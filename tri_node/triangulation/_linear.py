@@ -326,15 +326,19 @@ def _null_vectors(
     weights: Array | None = None,
     observed: BoolArray | None = None,
     start: Array | None = None,
+    *,
+    svd: bool = False,
 ) -> Array:
     """Linear-Eigen solutions ``(N, 4)`` of the (weighted) equations, sign fixed to ``w >= 0``.
 
     ``start`` (N, 4), optional, warm-starts the Newton polish (see :func:`_fast_null_vectors`).
+    With ``svd`` every row goes to ``np.linalg.svd``: for a few rows the compiled kernel could
+    not certify, where the polish would fail again and its fixed cost (~2 ms a call) dominates.
     """
     n = xs.shape[1]
     out = np.empty((n, 4))
-    fallback = []
-    for start_row in range(0, n, CHUNK):
+    fallback = [np.arange(n)] if svd else []  # rows for the SVD
+    for start_row in () if svd else range(0, n, CHUNK):
         stop = min(start_row + CHUNK, n)
         wts = None if weights is None else weights[:, start_row:stop]
         obs = None if observed is None else observed[:, start_row:stop]
@@ -386,7 +390,7 @@ def linear_eigen(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
     return _null_vectors(np.stack((P0, P1)), np.stack((x0, x1)))
 
 
-def linear_eigen_views(Ps: Array, xs: Array, observed: BoolArray) -> Array:
+def linear_eigen_views(Ps: Array, xs: Array, observed: BoolArray, *, svd: bool = False) -> Array:
     """Linear-Eigen triangulation (DLT) over the views that observed each point.
 
     Parameters
@@ -398,6 +402,10 @@ def linear_eigen_views(Ps: Array, xs: Array, observed: BoolArray) -> Array:
     observed : ndarray of bool, shape (V, N)
         Which views saw each point; observed rows must be finite.
 
+    svd : bool, optional
+        Solve every point by ``np.linalg.svd`` instead of the certified polish (the same
+        vectors to rounding where the polish certifies them; cheaper for a few points).
+
     Returns
     -------
     X : ndarray, shape (N, 4)
@@ -407,7 +415,7 @@ def linear_eigen_views(Ps: Array, xs: Array, observed: BoolArray) -> Array:
     X = np.full((xs.shape[1], 4), np.nan)
     rows = np.flatnonzero(observed.sum(axis=0) >= 2)
     if rows.size:
-        X[rows] = _null_vectors(Ps, xs[:, rows], observed=observed[:, rows])
+        X[rows] = _null_vectors(Ps, xs[:, rows], observed=observed[:, rows], svd=svd)
     return X
 
 

@@ -153,10 +153,12 @@ def triangulate_views(
         if rows.size:
             sub_x = points[:, rows]
             sub_seen = np.asarray(np.isfinite(sub_x).all(axis=2), dtype=bool)
+            # A few rows, most of them a DLT the kernel could not certify: numpy's polish
+            # would fail on them too, so their DLT is an SVD.
             if method == "linear_eigen":
-                X[rows] = linear_eigen_views(cameras, sub_x, sub_seen)
+                X[rows] = linear_eigen_views(cameras, sub_x, sub_seen, svd=True)
             else:
-                X[rows], converged[rows] = _optimal(cameras, sub_x, sub_seen)
+                X[rows], converged[rows] = _optimal(cameras, sub_x, sub_seen, svd=True)
         return build_views(cameras, points, X, status, converged=converged, sigma_px=sigma_px)
     observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
     enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
@@ -471,9 +473,14 @@ def _pairwise_polynomial(Ps: Array, xs: Array, pairs: NDArray[np.intp]) -> Array
     return X
 
 
-def _optimal(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArray]:
-    """Minimum-reprojection-error points for V > 2; every point has >= 2 observations."""
-    dlt = linear_eigen_views(Ps, xs, observed)
+def _optimal(
+    Ps: Array, xs: Array, observed: BoolArray, *, svd: bool = False
+) -> tuple[Array, BoolArray]:
+    """Minimum-reprojection-error points for V > 2; every point has >= 2 observations.
+
+    ``svd``: the DLT start by ``np.linalg.svd`` (see :func:`linear_eigen_views`).
+    """
+    dlt = linear_eigen_views(Ps, xs, observed, svd=svd)
     pairs = _widest_pairs(Ps, observed, dlt)
     poly = _pairwise_polynomial(Ps, xs, pairs)
     cost_dlt = reprojection_cost(Ps, xs, observed, dlt)
