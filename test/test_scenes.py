@@ -7,7 +7,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from tri_node.data import scenes
+from tri_node.data import exact, scenes
 
 GENERATORS: dict[str, Callable[..., scenes.Scene]] = {
     "configuration_1": scenes.configuration_1,
@@ -154,17 +154,17 @@ def test_the_deterministic_helpers_match_numpy() -> None:
     """_dot, _norm, _cube_root and _inverse: numpy's answers to rounding, on any CPU."""
     rng = np.random.default_rng(7)
     A, B = rng.standard_normal((40, 4)), rng.standard_normal((4, 3))
-    np.testing.assert_allclose(scenes._dot(A, B), A @ B, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(scenes._dot(A, B[:, 0]), A @ B[:, 0], rtol=0, atol=1e-14)
-    np.testing.assert_allclose(scenes._norm(A), np.linalg.norm(A, axis=1), rtol=1e-15)
+    np.testing.assert_allclose(exact.dot(A, B), A @ B, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(exact.dot(A, B[:, 0]), A @ B[:, 0], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(exact.norm(A), np.linalg.norm(A, axis=1), rtol=1e-15)
     u = np.concatenate([[0.0, 2.0**-53, 0.5, 1.0 - 2.0**-53], rng.random(10_000)])
-    root = scenes._cube_root(u)
+    root = exact.cube_root(u)
     assert root[0] == 0.0
     np.testing.assert_allclose(root, np.cbrt(u), rtol=4 * np.finfo(float).eps, atol=0)
     H = scenes.random_projective_frame(rng)
-    np.testing.assert_allclose(scenes._inverse(H) @ H, np.eye(4), atol=1e-13)
+    np.testing.assert_allclose(exact.inverse(H) @ H, np.eye(4), atol=1e-13)
     with pytest.raises(np.linalg.LinAlgError):
-        scenes._inverse(np.zeros((4, 4)))
+        exact.inverse(np.zeros((4, 4)))
 
 
 def test_random_projective_frame_is_well_conditioned() -> None:

@@ -18,12 +18,9 @@ at infinity) and helpers that move the cameras into another projective or affine
 
 Only numpy is used. Every number of a scene comes out the same, bit for bit, on every machine
 for a given seed (the bundled bags are regenerated from these scenes and compared byte for byte):
-the arithmetic is IEEE-754 additions, products, quotients and square roots in a fixed order
-(:func:`_dot`, :func:`_norm`, :func:`_cube_root`, :func:`_inverse`), and the few transcendental
-functions of a scalar (a rotation's sine and cosine, a log-uniform scale) go through Python's
-``math`` module. numpy would hand matrix products, inverses and vector norms to BLAS and LAPACK,
-whose kernels OpenBLAS picks per CPU, and runs ``power`` with Intel's SVML on CPUs with AVX-512:
-both give other last bits on another machine.
+matrix products, norms, cube roots and inverses go through :mod:`tri_node.data.exact` (fixed-order
+IEEE-754 operations, not BLAS, LAPACK or SVML), and the few transcendental functions of a scalar
+(a rotation's sine and cosine, a log-uniform scale) through Python's ``math`` module.
 
 Pixel coordinates are ``(u, v)`` with the principal point wherever ``K``
 puts it (``K = diag(700, 700, 1)``, i.e. the principal point at ``(0, 0)``, unless noted).
@@ -36,6 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from tri_node.data import exact
 
 __all__ = [
     "PAPER_K",
@@ -64,90 +63,6 @@ FloatArray = NDArray[np.float64]
 #: The calibration of the paper's section 6: focal length 700 px, principal point at (0, 0).
 PAPER_K: FloatArray = np.diag([700.0, 700.0, 1.0])
 PAPER_K.setflags(write=False)
-
-
-def _frozen(a: NDArray[np.floating] | FloatArray) -> FloatArray:
-    out = np.array(a, dtype=np.float64, copy=True)
-    out.setflags(write=False)
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# Arithmetic with the same bits on every machine
-# --------------------------------------------------------------------------------------------
-
-
-def _dot(A: NDArray[np.floating], B: NDArray[np.floating]) -> FloatArray:
-    """Multiply (N, K) ``A`` by (K, M) or (K,) ``B``, summing in the order k = 0, 1, ...
-
-    Elementwise products and sums only, so the result does not depend on the BLAS kernel the
-    CPU selects (``@`` on float64 matrices calls BLAS, whose kernels differ per CPU in their
-    order of summation and use of fused multiply-adds).
-    """
-    A = np.asarray(A, dtype=np.float64)
-    B = np.asarray(B, dtype=np.float64)
-    vector = B.ndim == 1
-    B2 = B[:, None] if vector else B
-    if A.ndim != 2 or A.shape[1] != B2.shape[0]:
-        raise ValueError(f"cannot multiply shapes {A.shape} and {B.shape}")
-    out = A[:, :1] * B2[:1, :]
-    for k in range(1, A.shape[1]):
-        out = out + A[:, k : k + 1] * B2[k : k + 1, :]
-    return np.asarray(out[:, 0] if vector else out, dtype=np.float64)
-
-
-def _norm(v: NDArray[np.floating]) -> FloatArray:
-    """Euclidean norm along the last axis, the squares summed in index order (not BLAS's nrm2)."""
-    v = np.asarray(v, dtype=np.float64)
-    total = v[..., 0] * v[..., 0]
-    for k in range(1, v.shape[-1]):
-        total = total + v[..., k] * v[..., k]
-    return np.asarray(np.sqrt(total), dtype=np.float64)
-
-
-def _cube_root(u: NDArray[np.floating]) -> FloatArray:
-    """Cube root of numbers in [0, 1), within 3 ulps and the same bits on every machine.
-
-    ``u ** (1 / 3)`` is numpy's ``power``, which runs SVML on CPUs with AVX-512 and the C
-    library elsewhere. Here: Newton's iteration ``y <- y - (y^3 - u) / (3 y^2)`` from
-    ``2^ceil(e / 3)`` (``u = m 2^e``, ``1/2 <= m < 1``), at most twice the root, from where
-    eight steps converge in double precision.
-    """
-    u = np.asarray(u, dtype=np.float64)
-    _, e = np.frexp(u)
-    y = np.ldexp(1.0, -((-e) // 3))  # 2 ** ceil(e / 3), exact
-    for _ in range(8):
-        y = y - (y * y * y - u) / (3.0 * (y * y))
-    return np.asarray(np.where(u > 0.0, y, 0.0), dtype=np.float64)
-
-
-def _inverse(H: NDArray[np.floating]) -> FloatArray:
-    """Inverse of a square matrix by Gauss-Jordan elimination with partial pivoting.
-
-    Row operations on numpy arrays in a fixed order, so the same bits on every machine
-    (``numpy.linalg.inv`` runs LAPACK on OpenBLAS's per-CPU kernels).
-
-    Raises
-    ------
-    numpy.linalg.LinAlgError
-        If a pivot is zero (the matrix is singular).
-    """
-    H = np.asarray(H, dtype=np.float64)
-    n = H.shape[0]
-    if H.shape != (n, n):
-        raise ValueError(f"need a square matrix, got shape {H.shape}")
-    aug = np.hstack([H, np.eye(n)])
-    for col in range(n):
-        pivot = col + int(np.argmax(np.abs(aug[col:, col])))
-        if aug[pivot, col] == 0.0:
-            raise np.linalg.LinAlgError("singular matrix")
-        if pivot != col:
-            aug[[col, pivot]] = aug[[pivot, col]]
-        aug[col] = aug[col] / aug[col, col]
-        for row in range(n):
-            if row != col:
-                aug[row] = aug[row] - aug[row, col] * aug[col]
-    return np.asarray(aug[:, n:], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -213,13 +128,13 @@ def rotation_about_axis(axis: NDArray[np.floating], angle_rad: float) -> FloatAr
     a = np.asarray(axis, dtype=np.float64)
     if a.shape != (3,):
         raise ValueError(f"axis must have shape (3,), got {a.shape}")
-    norm = float(_norm(a))
+    norm = float(exact.norm(a))
     if not np.isfinite(norm) or norm == 0.0:
         raise ValueError(f"axis must be finite and non-zero, got {a.tolist()}")
     k = a / norm
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     angle = float(angle_rad)
-    R = np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * _dot(kx, kx)
+    R = np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * exact.dot(kx, kx)
     return np.asarray(R, dtype=np.float64)
 
 
@@ -237,7 +152,7 @@ def random_rotation(rng: np.random.Generator) -> FloatArray:
         Orthonormal matrix with determinant +1.
     """
     q = rng.standard_normal(4)
-    w, x, y, z = q / _norm(q)
+    w, x, y, z = q / exact.norm(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -266,9 +181,9 @@ def camera_matrix(
     P : ndarray, shape (3, 4)
         Camera matrix (world homogeneous coordinates to homogeneous pixels).
     """
-    M = _dot(K, R)
+    M = exact.dot(K, R)
     c = np.asarray(centre, dtype=np.float64).reshape(3)
-    return np.hstack([M, (-_dot(M, c))[:, None]])
+    return np.hstack([M, (-exact.dot(M, c))[:, None]])
 
 
 def camera_centre(P: NDArray[np.floating]) -> FloatArray:
@@ -306,7 +221,7 @@ def project(P: NDArray[np.floating], X: NDArray[np.floating]) -> FloatArray:
     X = np.asarray(X, dtype=np.float64)
     if X.shape[-1] == 3:
         X = np.hstack([X, np.ones((X.shape[0], 1))])
-    xh = _dot(X, np.asarray(P, dtype=np.float64).T)
+    xh = exact.dot(X, np.asarray(P, dtype=np.float64).T)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.asarray(xh[:, :2] / xh[:, 2:3], dtype=np.float64)
 
@@ -329,15 +244,15 @@ def depths(P: NDArray[np.floating], X: NDArray[np.floating]) -> FloatArray:
     """
     P = np.asarray(P, dtype=np.float64)
     X = np.asarray(X, dtype=np.float64)
-    w = _dot(X, P[2, :3]) + P[2, 3]
+    w = exact.dot(X, P[2, :3]) + P[2, 3]
     M = P[:, :3]
-    return np.asarray(np.sign(np.linalg.det(M)) * w / _norm(M[2]), dtype=np.float64)
+    return np.asarray(np.sign(np.linalg.det(M)) * w / exact.norm(M[2]), dtype=np.float64)
 
 
 def _uniform_ball(rng: np.random.Generator, n: int, radius: float) -> FloatArray:
     v = rng.standard_normal((n, 3))
-    v /= _norm(v)[:, None]
-    r = radius * _cube_root(rng.random(n))
+    v /= exact.norm(v)[:, None]
+    r = radius * exact.cube_root(rng.random(n))
     return np.asarray(v * r[:, None], dtype=np.float64)
 
 
@@ -362,13 +277,13 @@ def _make_scene(
     x0 = x0_true + sigma * rng.standard_normal((n, 2))
     x1 = x1_true + sigma * rng.standard_normal((n, 2))
     return Scene(
-        P0=_frozen(P0),
-        P1=_frozen(P1),
-        X=_frozen(X),
-        x0=_frozen(x0),
-        x1=_frozen(x1),
-        x0_true=_frozen(x0_true),
-        x1_true=_frozen(x1_true),
+        P0=exact.frozen(P0),
+        P1=exact.frozen(P1),
+        X=exact.frozen(X),
+        x0=exact.frozen(x0),
+        x1=exact.frozen(x1),
+        x0_true=exact.frozen(x0_true),
+        x1_true=exact.frozen(x1_true),
         sigma=float(sigma),
     )
 
@@ -548,20 +463,20 @@ def random_pose(
     cams = []
     for _ in range(2):
         d = rng.standard_normal(3)
-        d /= _norm(d)
+        d /= exact.norm(d)
         centre = d * rng.uniform(lo, hi)
         # Look-at rotation: third row = optical axis pointing from the centre to the origin.
         z = -d
         helper = np.eye(3)[int(np.argmin(np.abs(z)))]
         x = np.cross(helper, z)
-        x /= _norm(x)
+        x /= exact.norm(x)
         y = np.cross(z, x)
         R_look = np.vstack([x, y, z])
         roll = rotation_about_axis(np.array([0.0, 0.0, 1.0]), rng.uniform(-np.pi, np.pi))
         off_axis = rotation_about_axis(
             np.array([*rng.standard_normal(2), 0.0]), tilt * np.sqrt(rng.random())
         )
-        cams.append(camera_matrix(Kmat, _dot(_dot(off_axis, roll), R_look), centre))
+        cams.append(camera_matrix(Kmat, exact.dot(exact.dot(off_axis, roll), R_look), centre))
     X = _uniform_ball(rng, n, radius)
     for P in cams:
         if n and np.min(depths(P, X)) <= 0:  # pragma: no cover - excluded by the bounds above
@@ -671,17 +586,17 @@ def random_projective_frame(
     if not np.isfinite(translation) or translation < 0:
         raise ValueError(f"translation must be finite and >= 0, got {translation!r}")
     s = np.array([math.exp(x) for x in rng.uniform(math.log(lo), math.log(hi), 3)])
-    A = _dot(_dot(random_rotation(rng), np.diag(s)), random_rotation(rng))
+    A = exact.dot(exact.dot(random_rotation(rng), np.diag(s)), random_rotation(rng))
     t = translation * rng.standard_normal(3)
     perspective = np.eye(4)
     perspective[:3, :3] = A
     if not affine:
         v = rng.standard_normal(3)
-        perspective[3, :3] = v / (_norm(v) * plane_distance)
+        perspective[3, :3] = v / (exact.norm(v) * plane_distance)
     shift = np.eye(4)
     shift[:3, 3] = t
     # Translating after the perspective part keeps det(H) = det(A) away from zero.
-    return _dot(shift, perspective)
+    return exact.dot(shift, perspective)
 
 
 def transform_points(H: NDArray[np.floating], X: NDArray[np.floating]) -> FloatArray:
@@ -704,7 +619,7 @@ def transform_points(H: NDArray[np.floating], X: NDArray[np.floating]) -> FloatA
     X = np.asarray(X, dtype=np.float64)
     if H.shape != (4, 4) or X.ndim != 2 or X.shape[1] != 3:
         raise ValueError(f"need H (4, 4) and X (N, 3), got {H.shape} and {X.shape}")
-    Xh = _dot(np.hstack([X, np.ones((X.shape[0], 1))]), H.T)
+    Xh = exact.dot(np.hstack([X, np.ones((X.shape[0], 1))]), H.T)
     return np.asarray(Xh[:, :3] / Xh[:, 3:], dtype=np.float64)
 
 
@@ -731,8 +646,8 @@ def transform_cameras(
     H = np.asarray(H, dtype=np.float64)
     if H.shape != (4, 4):
         raise ValueError(f"H must have shape (4, 4), got {H.shape}")
-    H_inv = _inverse(H)
-    return _dot(P0, H_inv), _dot(P1, H_inv)
+    H_inv = exact.inverse(H)
+    return exact.dot(P0, H_inv), exact.dot(P1, H_inv)
 
 
 def normalizing_frame(
@@ -885,7 +800,9 @@ def arc_rig(
         if len(batches) == 1000:
             raise ValueError("the rig observes too few points in two views; widen it or the box")
         X = rng.uniform(-1.0, 1.0, (n, 3)) * np.array(extent) + np.array([0.0, 0.0, distance])
-        w = np.stack([_dot(X, P[2, :3]) + P[2, 3] for P in Ps])  # det(K R) > 0: in front if w > 0
+        w = np.stack(
+            [exact.dot(X, P[2, :3]) + P[2, 3] for P in Ps]
+        )  # det(K R) > 0: in front if w > 0
         inside = np.stack([(np.abs(project(P, X)) <= 350.0).all(axis=1) for P in Ps])
         seen = (w > 0.0) & inside & (rng.random((cameras, n)) >= missing)
         rows = seen.sum(axis=0) >= 2
@@ -895,4 +812,6 @@ def arc_rig(
     x_true = np.stack([project(P, X) for P in Ps])
     x = x_true + sigma * rng.standard_normal((cameras, n, 2))
     x[~observed] = np.nan
-    return MultiViewScene(_frozen(np.stack(Ps)), _frozen(X), _frozen(x), _frozen(x_true), sigma)
+    return MultiViewScene(
+        exact.frozen(np.stack(Ps)), exact.frozen(X), exact.frozen(x), exact.frozen(x_true), sigma
+    )

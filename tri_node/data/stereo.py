@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tri_node.bag.messages import camera_info_fields
-from tri_node.data import scenes
+from tri_node.data import exact, scenes
 
 __all__ = [
     "DEMO_BASELINE_M",
@@ -46,11 +46,6 @@ DEMO_BASELINE_M = 0.3
 LEFT_FRAME = "left_camera_optical_frame"
 #: frame_id of the right camera's optical frame (its camera_info and image).
 RIGHT_FRAME = "right_camera_optical_frame"
-
-
-def _frozen(a: FloatArray) -> FloatArray:
-    a.setflags(write=False)
-    return a
 
 
 def demo_scene(rng: np.random.Generator, *, n: int = 500, sigma: float = 0.5) -> scenes.Scene:
@@ -103,11 +98,11 @@ def demo_scene(rng: np.random.Generator, *, n: int = 500, sigma: float = 0.5) ->
     return scenes.Scene(
         P0=scene.P0,
         P1=scene.P1,
-        X=_frozen(scene.X[keep]),
-        x0=_frozen(scene.x0[keep]),
-        x1=_frozen(scene.x1[keep]),
-        x0_true=_frozen(scene.x0_true[keep]),
-        x1_true=_frozen(scene.x1_true[keep]),
+        X=exact.frozen(scene.X[keep]),
+        x0=exact.frozen(scene.x0[keep]),
+        x1=exact.frozen(scene.x1[keep]),
+        x0_true=exact.frozen(scene.x0_true[keep]),
+        x1_true=exact.frozen(scene.x1_true[keep]),
         sigma=float(sigma),
     )
 
