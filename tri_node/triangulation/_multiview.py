@@ -28,7 +28,13 @@ from . import _accel
 from ._core import MAX_PIXEL, triangulate
 from ._fundamental import fundamental_raw, shares_centre
 from ._linear import linear_eigen_views
-from ._polynomial import SAMPLE, conditioned_epipoles, prepare_fundamental
+from ._polynomial import (
+    SAMPLE,
+    conditioned_epipoles,
+    epipoles_in_frames,
+    image_frame,
+    prepare_fundamental,
+)
 from ._result import Triangulation, build_result, build_views
 from ._validate import as_cameras
 
@@ -238,20 +244,22 @@ def _kernel_views(
         # conditioned_epipoles samples at most SAMPLE rows evenly: only those are passed (it
         # then takes them all, the same frame), as strided views when every row is seen.
         every = bool(seen.all())
+        if every:  # then each view's frame serves all its pairs
+            step = -(-sample.shape[1] // SAMPLE)
+            frames = [image_frame(x[::step, 0], x[::step, 1]) for x in sample]
         k = 0
         for i in range(V):
             for j in range(i + 1, V):
                 if has[k]:
                     if every:
-                        step = -(-sample.shape[1] // SAMPLE)
-                        a, b = sample[i, ::step], sample[j, ::step]
+                        E[k] = epipoles_in_frames(F[k], frames[i], frames[j])
                     else:
                         both = np.flatnonzero(seen[i] & seen[j])
                         both = both[:: max(1, -(-both.size // SAMPLE))]
                         a, b = sample[i].take(both, axis=0), sample[j].take(both, axis=0)
-                    if not a.shape[0]:  # no row uses this pair: any plausible frame will do
-                        a = b = np.zeros((1, 2))
-                    E[k] = conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+                        if not a.shape[0]:  # no row uses this pair: any plausible frame will do
+                            a = b = np.zeros((1, 2))
+                        E[k] = conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
                 k += 1
     X, status = _accel.views(
         cameras, centres, points, F, E, has, optimal=method == "optimal", max_pixel=MAX_PIXEL

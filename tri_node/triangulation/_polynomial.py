@@ -229,6 +229,24 @@ def conditioned_epipoles(
     return _epipoles_in_frame(F.tobytes(), frame0, frame1)
 
 
+def image_frame(u: Vector, v: Vector) -> tuple[float, float, float]:
+    """Return the frame ``(k, cu, cv)`` in which :func:`conditioned_epipoles` puts one image.
+
+    Rigs of more views share an image's frame among its pairs (see
+    :func:`epipoles_in_frames`); the same numbers as ``conditioned_epipoles`` computes.
+    """
+    return _quantised(
+        *_normalising(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
+    )
+
+
+def epipoles_in_frames(
+    F: Array, frame0: tuple[float, float, float], frame1: tuple[float, float, float]
+) -> tuple[Array, Array]:
+    """Return :func:`conditioned_epipoles` of ``F`` from its images' :func:`image_frame`."""
+    return _epipoles_in_frame(F.tobytes(), frame0, frame1)
+
+
 def _quantised(k: float, cu: float, cv: float) -> tuple[float, float, float]:
     """Snap a normalising similarity ``(k, cu, cv)`` to a coarse grid.
 
