@@ -306,7 +306,7 @@ typedef struct {
     chunk_pixels px;
     double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
     double dir[VIEWS_MAX][3][CHUNK];
-    int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK];
+    int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK], from_poly[CHUNK];
     /* Each row's start, and a further start's end point, convergence and cost (multi_start). */
     double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
     int64_t try_conv[CHUNK];
@@ -496,17 +496,27 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const int64_
             rows[k++] = i;
     if (k == 0)
         return;
-    refine_rows(a->P, V, s, rows, k, (const double (*)[CHUNK])s->dlt, s->try_X, s->try_conv,
-                s->try_cost);
-    keep_lower(s, rows, k, out);
+    /* A start that the row's first refinement had already (the DLT, or its pair's Polynomial
+     * point, the same bits) would end where that one did: it is skipped. */
+    int sub[CHUNK] = {0}, count2 = 0;
+    for (int q = 0; q < k; ++q)
+        if (s->from_poly[rows[q]])
+            sub[count2++] = rows[q];
+    refine_rows(a->P, V, s, sub, count2, (const double (*)[CHUNK])s->dlt, s->try_X,
+                s->try_conv, s->try_cost);
+    keep_lower(s, sub, count2, out);
     for (int i0 = 0; i0 < V; ++i0)
         for (int j0 = i0 + 1; j0 < V; ++j0) {
-            int pk = pair_index(V, i0, j0), sub[CHUNK], count2 = 0;
+            int pk = pair_index(V, i0, j0);
             if (!a->pair_ok[pk])
                 continue; /* shared centre: no two-view point (NaN, infinite cost) */
-            for (int q = 0; q < k; ++q)
-                if (s->px.seen[i0][rows[q]] & s->px.seen[j0][rows[q]])
-                    sub[count2++] = rows[q];
+            count2 = 0;
+            for (int q = 0; q < k; ++q) {
+                int i = rows[q];
+                int64_t had = s->from_poly[i] & (s->pair[i] == pk);
+                if (s->px.seen[i0][i] & s->px.seen[j0][i] & !had)
+                    sub[count2++] = i;
+            }
             int done = pair_polynomial(a, s, i0, j0, pk, sub, count2, s->start);
             refine_rows(a->P, V, s, sub, done, (const double (*)[CHUNK])s->start, s->try_X,
                         s->try_conv, s->try_cost);
@@ -581,7 +591,8 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
             out[4 * i + c] = NAN;
         if (!s->enough[i] || !s->certified[i])
             continue;
-        int from_poly = s->c_poly[i] < s->c_dlt[i];
+        int64_t from_poly = s->c_poly[i] < s->c_dlt[i];
+        s->from_poly[i] = from_poly;
         for (int c = 0; c < 4; ++c)
             s->start[c][i] = from_poly ? s->poly[c][i] : s->dlt[c][i];
         rows[k++] = i;
