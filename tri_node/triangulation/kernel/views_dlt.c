@@ -128,6 +128,68 @@ ALWAYS_INLINE int64_t newton_step(const double S[4][4], double alpha, const doub
 /* The ten entries of a symmetric 4x4 matrix, row by row from the diagonal. */
 static const int SYM[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
 
+/* The rows still uncertified after the first Newton step, packed (dlt_chunk). */
+typedef struct {
+    chunk_pixels px;
+    double S[10][CHUNK], alpha[CHUNK], X[4][CHUNK];
+    int64_t certified[CHUNK];
+    int row[CHUNK];
+} dlt_rows;
+
+/*
+ * One Newton step on each of the m rows of px that is not yet certified (the others keep X):
+ * g = A^T (A x) and theta = |A x|^2 from the rows of A, then newton_step; returns how many
+ * rows are still uncertified.
+ */
+ALWAYS_INLINE int newton_pass(const double *P, int V, const chunk_pixels *px, int m,
+                              const double (*S)[CHUNK], const double *alpha, double (*X)[CHUNK],
+                              int64_t *restrict certified)
+{
+    double g[4][CHUNK], theta[CHUNK];
+    for (int i = 0; i < m; ++i) {
+        UNROLL
+        for (int k = 0; k < 4; ++k)
+            g[k][i] = 0.0;
+        theta[i] = 0.0;
+    }
+    for (int w = 0; w < V; ++w) {
+        const double *p = P + 12 * w;
+        for (int i = 0; i < m; ++i) {
+            int64_t seen = px->seen[w][i];
+            double au[4], av[4];
+            UNROLL
+            for (int j = 0; j < 4; ++j) {
+                au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
+                av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
+            }
+            double ru = ((au[0] * X[0][i] + au[1] * X[1][i]) + au[2] * X[2][i]) + au[3] * X[3][i];
+            double rv = ((av[0] * X[0][i] + av[1] * X[1][i]) + av[2] * X[2][i]) + av[3] * X[3][i];
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                g[k][i] += au[k] * ru + av[k] * rv;
+            theta[i] += ru * ru + rv * rv;
+        }
+    }
+    int64_t left = 0;
+    for (int i = 0; i < m; ++i) {
+        double Si[4][4], x[4] = {X[0][i], X[1][i], X[2][i], X[3][i]};
+        double gi[4] = {g[0][i], g[1][i], g[2][i], g[3][i]};
+        UNROLL
+        for (int j = 0; j < 4; ++j)
+            UNROLL
+            for (int k = 0; k < 4; ++k)
+                Si[j][k] = S[SYM[j][k]][i];
+        int64_t was = certified[i];
+        int64_t ok = newton_step(Si, alpha[i], gi, theta[i], x);
+        UNROLL
+        for (int k = 0; k < 4; ++k)
+            X[k][i] = was ? X[k][i] : x[k];
+        certified[i] = was | ok;
+        left += !(was | ok);
+    }
+    return (int)left;
+}
+
 /*
  * The DLT (eq. 8 over the observing views) of the m rows of px, side by side: the unit null
  * vector with X[3] >= 0 into X, and whether the Newton certificate of _linear._null_vectors
@@ -138,7 +200,7 @@ ROW_LOOPS void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
                              const int64_t *restrict enough, double (*X)[CHUNK],
                              int64_t *restrict certified)
 {
-    double S[10][CHUNK], alpha[CHUNK], g[4][CHUNK], theta[CHUNK];
+    double S[10][CHUNK], alpha[CHUNK];
     for (int i = 0; i < m; ++i)
         UNROLL
         for (int k = 0; k < 10; ++k)
@@ -197,50 +259,40 @@ ROW_LOOPS void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
             X[k][i] = x[k];
         certified[i] = !enough[i]; /* rows without a DLT take no Newton steps */
     }
-    for (int pass = 0, todo = m; pass < 1 + EXTRA_NEWTON_STEPS && todo; ++pass) {
-        /* g = A^T (A x) and theta = |A x|^2 from the rows of A. */
+    /* The first Newton step on every row, the further ones on the rows still uncertified,
+     * packed: a chunk of certified rows does not repeat whole passes for a few. */
+    if (newton_pass(P, V, px, m, (const double (*)[CHUNK])S, alpha, X, certified)) {
+        dlt_rows left, *r = &left;
+        int n = 0;
         for (int i = 0; i < m; ++i) {
+            if (certified[i])
+                continue;
+            UNROLL
+            for (int k = 0; k < 10; ++k)
+                r->S[k][n] = S[k][i];
             UNROLL
             for (int k = 0; k < 4; ++k)
-                g[k][i] = 0.0;
-            theta[i] = 0.0;
-        }
-        for (int w = 0; w < V; ++w) {
-            const double *p = P + 12 * w;
-            for (int i = 0; i < m; ++i) {
-                int64_t seen = px->seen[w][i];
-                double au[4], av[4];
-                UNROLL
-                for (int j = 0; j < 4; ++j) {
-                    au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
-                    av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
-                }
-                double ru = ((au[0] * X[0][i] + au[1] * X[1][i]) + au[2] * X[2][i]) + au[3] * X[3][i];
-                double rv = ((av[0] * X[0][i] + av[1] * X[1][i]) + av[2] * X[2][i]) + av[3] * X[3][i];
-                UNROLL
-                for (int k = 0; k < 4; ++k)
-                    g[k][i] += au[k] * ru + av[k] * rv;
-                theta[i] += ru * ru + rv * rv;
+                r->X[k][n] = X[k][i];
+            r->alpha[n] = alpha[i];
+            r->certified[n] = 0;
+            for (int w = 0; w < V; ++w) {
+                r->px.u[w][n] = px->u[w][i];
+                r->px.v[w][n] = px->v[w][i];
+                r->px.seen[w][n] = px->seen[w][i];
             }
+            r->row[n++] = i;
         }
-        int64_t left = 0;
-        for (int i = 0; i < m; ++i) {
-            double Si[4][4], x[4] = {X[0][i], X[1][i], X[2][i], X[3][i]};
-            double gi[4] = {g[0][i], g[1][i], g[2][i], g[3][i]};
-            UNROLL
-            for (int j = 0; j < 4; ++j)
-                UNROLL
-                for (int k = 0; k < 4; ++k)
-                    Si[j][k] = S[SYM[j][k]][i];
-            int64_t was = certified[i];
-            int64_t ok = newton_step(Si, alpha[i], gi, theta[i], x);
+        for (int pass = 0; pass < EXTRA_NEWTON_STEPS; ++pass)
+            if (!newton_pass(P, V, &r->px, n, (const double (*)[CHUNK])r->S, r->alpha, r->X,
+                             r->certified))
+                break;
+        for (int q = 0; q < n; ++q) {
+            int i = r->row[q];
             UNROLL
             for (int k = 0; k < 4; ++k)
-                X[k][i] = was ? X[k][i] : x[k];
-            certified[i] = was | ok;
-            left += !(was | ok);
+                X[k][i] = r->X[k][q];
+            certified[i] = r->certified[q];
         }
-        todo = (int)left;
     }
     for (int i = 0; i < m; ++i) {
         double sign = X[3][i] < 0 ? -1.0 : 1.0;
