@@ -463,14 +463,16 @@ ROW_LOOPS static void refine_rows(const double *P, int V, chunk_state *s, const 
     lm_chunk(P, V, lm, kept, X_end, conv, cost);
 }
 
-/* Keep, for the rows rows[0..k), the further start's end point where its cost is lower. */
-static void keep_lower(chunk_state *s, const int *rows, int k, double *out)
+/* Keep, for the rows rows[0..k), the further start's end point where its cost is lower (into
+ * row global[i] of X). */
+static void keep_lower(chunk_state *s, const int *rows, int k, const Py_ssize_t *global,
+                       double *X)
 {
     for (int q = 0; q < k; ++q) {
         int i = rows[q];
         if (s->try_cost[i] < s->c_end[i]) {
             for (int c = 0; c < 4; ++c)
-                out[4 * i + c] = s->try_X[4 * i + c];
+                X[4 * global[i] + c] = s->try_X[4 * i + c];
             s->c_end[i] = s->try_cost[i];
             s->conv[i] = s->try_conv[i];
         }
@@ -478,24 +480,19 @@ static void keep_lower(chunk_state *s, const int *rows, int k, double *out)
 }
 
 /*
- * _multiview._multi_start for the rows of the chunk whose minimum costs more than
- * MULTI_START_COST square pixels per observing view (an outlier among their observations,
+ * _multiview._multi_start for the m rows of s (all of them have a minimum that costs more than
+ * MULTI_START_COST square pixels per observing view: an outlier among their observations,
  * where the cost can have several local minima): refined again from the DLT and from the
  * Polynomial point of every pair of views that observed them, in that order; a lower cost
- * replaces the row's point. A row whose pair the Polynomial fast path does not finish is
- * left to numpy (certified cleared).
+ * replaces the row's point (row global[i] of a->X). A row whose pair the Polynomial fast path
+ * does not finish is left to numpy (certified cleared).
  */
-static void multi_start(const views_args *a, chunk_state *s, int m, const int64_t *count,
-                        double *out)
+static void multi_start(const views_args *a, chunk_state *s, int m, const Py_ssize_t *global)
 {
     const int V = a->V;
-    int rows[CHUNK], k = 0;
+    int rows[CHUNK], k = m;
     for (int i = 0; i < m; ++i)
-        if (s->enough[i] && s->certified[i] &&
-            !(s->c_end[i] <= MULTI_START_COST * (double)count[i]))
-            rows[k++] = i;
-    if (k == 0)
-        return;
+        rows[i] = i;
     /* A start that the row's first refinement had already (the DLT, or its pair's Polynomial
      * point, the same bits) would end where that one did: it is skipped. */
     int sub[CHUNK] = {0}, count2 = 0;
@@ -504,7 +501,7 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const int64_
             sub[count2++] = rows[q];
     refine_rows(a->P, V, s, sub, count2, (const double (*)[CHUNK])s->dlt, s->try_X,
                 s->try_conv, s->try_cost);
-    keep_lower(s, sub, count2, out);
+    keep_lower(s, sub, count2, global, a->X);
     for (int i0 = 0; i0 < V; ++i0)
         for (int j0 = i0 + 1; j0 < V; ++j0) {
             int pk = pair_index(V, i0, j0);
@@ -520,8 +517,62 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const int64_
             int done = pair_polynomial(a, s, i0, j0, pk, sub, count2, s->start);
             refine_rows(a->P, V, s, sub, done, (const double (*)[CHUNK])s->start, s->try_X,
                         s->try_conv, s->try_cost);
-            keep_lower(s, sub, done, out);
+            keep_lower(s, sub, done, global, a->X);
         }
+}
+
+/* The rows of a range that the multi-start takes, gathered from its chunks (queue_outliers). */
+typedef struct {
+    chunk_state s;
+    Py_ssize_t global[CHUNK];
+    int n;
+} outlier_rows;
+
+/* The multi-start for the gathered rows, and their status. */
+static void flush_outliers(const views_args *a, outlier_rows *o)
+{
+    if (o->n == 0)
+        return;
+    multi_start(a, &o->s, o->n, o->global);
+    for (int q = 0; q < o->n; ++q)
+        a->status[o->global[q]] = !o->s.certified[q] ? VIEW_FALLBACK
+                                  : o->s.conv[q]     ? VIEW_DONE
+                                                     : VIEW_NOT_CONVERGED;
+    o->n = 0;
+}
+
+/*
+ * Gather the rows of a chunk (its first row is row `first` of the frame) whose minimum costs
+ * more than MULTI_START_COST square pixels per observing view, and run the multi-start once
+ * CHUNK rows are gathered: a chunk holds few of them, and its rows side by side run as
+ * vectors only when there are enough.
+ */
+static void queue_outliers(const views_args *a, const chunk_state *s, int m,
+                           const int64_t *count, Py_ssize_t first, outlier_rows *o)
+{
+    const int V = a->V;
+    for (int i = 0; i < m; ++i) {
+        if (!(s->enough[i] && s->certified[i] &&
+              !(s->c_end[i] <= MULTI_START_COST * (double)count[i])))
+            continue;
+        chunk_state *t = &o->s;
+        int q = o->n;
+        for (int w = 0; w < V; ++w) {
+            t->px.u[w][q] = s->px.u[w][i];
+            t->px.v[w][q] = s->px.v[w][i];
+            t->px.seen[w][q] = s->px.seen[w][i];
+        }
+        for (int c = 0; c < 4; ++c)
+            t->dlt[c][q] = s->dlt[c][i];
+        t->pair[q] = s->pair[i];
+        t->from_poly[q] = s->from_poly[i];
+        t->c_end[q] = s->c_end[i];
+        t->conv[q] = s->conv[i];
+        t->certified[q] = 1;
+        o->global[q] = first + i;
+        if (++o->n == CHUNK)
+            flush_outliers(a, o);
+    }
 }
 
 /*
@@ -554,7 +605,8 @@ ALWAYS_INLINE void load_pixels(const double *xs, Py_ssize_t n, int V, Py_ssize_t
  * method the pair's Polynomial point, the better start and Levenberg-Marquardt; X and status
  * written for every row.
  */
-ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, chunk_state *s)
+ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, chunk_state *s,
+                                  outlier_rows *o)
 {
     const int V = a->V;
     const double *P = a->P;
@@ -598,26 +650,31 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
         rows[k++] = i;
     }
     refine_rows(P, V, s, rows, k, (const double (*)[CHUNK])s->start, out, s->conv, s->c_end);
-    multi_start(a, s, m, count, out);
     for (int i = 0; i < m; ++i)
         status[i] = !s->enough[i]      ? VIEW_UNUSABLE
                     : !s->certified[i] ? VIEW_FALLBACK
                     : s->conv[i]       ? VIEW_DONE
                                        : VIEW_NOT_CONVERGED;
+    queue_outliers(a, s, m, count, start, o); /* their status again after the multi-start */
 }
 
 static void views_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
     const views_args *a = ctx;
-    chunk_state *s = malloc(sizeof *s);
-    if (s == NULL) { /* no memory: numpy solves every row */
+    struct {
+        chunk_state s;
+        outlier_rows o;
+    } *w = malloc(sizeof *w);
+    if (w == NULL) { /* no memory: numpy solves every row */
         for (Py_ssize_t i = lo; i < hi; ++i)
             a->status[i] = VIEW_FALLBACK;
         return;
     }
+    w->o.n = 0;
     for (Py_ssize_t start = lo; start < hi; start += CHUNK)
-        views_chunk(a, start, (int)(hi - start < CHUNK ? hi - start : CHUNK), s);
-    free(s);
+        views_chunk(a, start, (int)(hi - start < CHUNK ? hi - start : CHUNK), &w->s, &w->o);
+    flush_outliers(a, &w->o);
+    free(w);
 }
 
 /*
