@@ -739,6 +739,27 @@ def _rig(
     return Ps, xs, np.hstack([X, np.ones((n, 1))])
 
 
+@pytest.mark.skipif(not _accel.built(), reason="the compiled kernel is not built")
+def test_rows_whose_dlt_the_kernel_does_not_certify_are_solved_from_an_svd_as_numpy_would() -> None:
+    # A short baseline: rows with a wrong match where the DLT's two smallest singular values
+    # come close, so that its certificate does not hold.
+    Ps, xs, _ = _rig(np.random.default_rng(64), 4, 2500, 0.02, 0.1)
+    rows = _multiview._kernel_views(Ps, xs, "linear_eigen")[2]
+    assert rows.size >= 10
+    sub = np.ascontiguousarray(xs[:, rows])
+    seen = np.asarray(np.isfinite(sub).all(axis=2), dtype=bool)
+    dlt = _linear.linear_eigen_views(Ps, sub, seen, svd=True)
+    left = _multiview._kernel_views(Ps, sub, "optimal", dlt)[2]
+    assert left.size <= rows.size // 2  # the kernel finishes most of them from the SVD's DLT
+    ours, ours_converged = _multiview._uncertified(Ps, sub, seen)
+    numpy_X, numpy_converged = _multiview._optimal(Ps, sub, seen, svd=True)
+    np.testing.assert_array_equal(ours_converged, numpy_converged)
+    c_ours, c_numpy = cost(Ps, sub, ours), cost(Ps, sub, numpy_X)
+    np.testing.assert_array_equal(np.isfinite(c_ours), np.isfinite(c_numpy))
+    finite = np.isfinite(c_ours)
+    np.testing.assert_allclose(c_ours[finite], c_numpy[finite], rtol=1e-12, atol=1e-12)
+
+
 #: Allowed excess of a row's cost over the brute force's minimum: relative, and absolute (px^2).
 GLOBAL_RTOL = 1e-9
 GLOBAL_ATOL = 1e-9

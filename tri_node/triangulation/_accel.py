@@ -224,6 +224,7 @@ def views(
     *,
     optimal: bool,
     max_pixel: float,
+    dlt: Array | None = None,
 ) -> tuple[Array, NDArray[np.uint8]]:
     """Triangulate every row of ``xs`` from V views (the kernel of ``triangulate_views``).
 
@@ -245,6 +246,10 @@ def views(
         The optimal method (True) or the DLT (False).
     max_pixel : float
         A row with an observed coordinate beyond it is unusable.
+    dlt : ndarray, shape (N, 4), optional
+        The rows' DLT points, unit with ``X[3] >= 0``, taken instead of the kernel's own
+        certified ones (an SVD's, for rows the certificate did not accept); a non-finite row
+        is ``VIEW_FALLBACK``. Only with ``optimal``.
 
     Returns
     -------
@@ -273,6 +278,7 @@ def views(
         threads_for(
             n, VIEWS_OPTIMAL_PARALLEL_MIN_ROWS if optimal else VIEWS_LINEAR_PARALLEL_MIN_ROWS
         ),
+        None if dlt is None else _c(dlt),
     )
     return X, status
 

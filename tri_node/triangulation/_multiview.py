@@ -159,12 +159,12 @@ def triangulate_views(
         if rows.size:
             sub_x = points[:, rows]
             sub_seen = np.asarray(np.isfinite(sub_x).all(axis=2), dtype=bool)
-            # A few rows, most of them a DLT the kernel could not certify: numpy's polish
-            # would fail on them too, so their DLT is an SVD.
+            # A few rows whose DLT the kernel could not certify: numpy's polish would fail on
+            # them too, so their DLT is an SVD's (and the kernel does the rest).
             if method == "linear_eigen":
                 X[rows] = linear_eigen_views(cameras, sub_x, sub_seen, svd=True)
             else:
-                X[rows], converged[rows] = _optimal(cameras, sub_x, sub_seen, svd=True)
+                X[rows], converged[rows] = _uncertified(cameras, sub_x, sub_seen)
         return build_views(cameras, points, X, status, converged=converged, sigma_px=sigma_px)
     observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
     enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
@@ -225,9 +225,9 @@ def _rig(cameras: bytes, views: int) -> tuple[Array, Array, BoolArray]:
 
 
 def _kernel_views(
-    cameras: Array, points: Array, method: str
+    cameras: Array, points: Array, method: str, dlt: Array | None = None
 ) -> tuple[Array, NDArray[np.uint8], NDArray[np.intp]]:
-    """Solve every row in the compiled kernel.
+    """Solve every row in the compiled kernel (from the given DLT points, if ``dlt``).
 
     Returns the points (N, 4), the rows' ``VIEW_*`` status (N,) and the rows left to the numpy
     code. Each pair's epipoles are conditioned on (a sample of) the rows both of its views
@@ -262,9 +262,32 @@ def _kernel_views(
                         E[k] = conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
                 k += 1
     X, status = _accel.views(
-        cameras, centres, points, F, E, has, optimal=method == "optimal", max_pixel=MAX_PIXEL
+        cameras,
+        centres,
+        points,
+        F,
+        E,
+        has,
+        optimal=method == "optimal",
+        max_pixel=MAX_PIXEL,
+        dlt=dlt,
     )
     return X, status, np.flatnonzero(status == _accel.VIEW_FALLBACK)
+
+
+def _uncertified(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArray]:
+    """:func:`_optimal` of rows whose DLT the kernel did not certify: the kernel's, from an SVD.
+
+    Rows the kernel still leaves (a pair the Polynomial fast path does not finish, a DLT that
+    is not finite) are solved by numpy.
+    """
+    X, status, rows = _kernel_views(
+        Ps, xs, "optimal", linear_eigen_views(Ps, xs, observed, svd=True)
+    )
+    converged = np.asarray(status != _accel.VIEW_NOT_CONVERGED, dtype=bool)
+    if rows.size:
+        X[rows], converged[rows] = _optimal(Ps, xs[:, rows], observed[:, rows], svd=True)
+    return X, converged
 
 
 # --------------------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ typedef struct {
     const double *F;       /* (K, 3, 3) prepared fundamental matrices of the pairs */
     const double *E;       /* (K, 2, 3) their conditioned epipoles */
     const uint8_t *pair_ok; /* (K,) the pair has distinct centres */
+    const double *dlt;     /* (N, 4) the rows' DLT points, given (or NULL: computed here) */
     double *X;             /* (N, 4) out */
     uint8_t *status;       /* (N,) out */
 } views_args;
@@ -615,7 +616,19 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
     /* The DLT, and the widest pair of each row. */
     for (int i = 0; i < m; ++i)
         s->enough[i] = (count[i] >= 2) & !corrupt[i];
-    dlt_chunk(P, V, &s->px, m, s->enough, s->dlt, s->certified);
+    if (a->dlt == NULL) {
+        dlt_chunk(P, V, &s->px, m, s->enough, s->dlt, s->certified);
+    } else { /* given (an SVD's, for the rows whose DLT the certificate did not accept) */
+        const double *d = a->dlt + 4 * start;
+        for (int i = 0; i < m; ++i) {
+            int64_t finite = 1;
+            for (int c = 0; c < 4; ++c) {
+                s->dlt[c][i] = d[4 * i + c];
+                finite &= FINITE(d[4 * i + c]);
+            }
+            s->certified[i] = s->enough[i] & finite;
+        }
+    }
     for (int i = 0; i < m; ++i)
         for (int k = 0; k < 4; ++k)
             s->poly[k][i] = NAN;
@@ -687,13 +700,13 @@ static void views_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 PyObject *py_views(PyObject *self, PyObject *args)
 {
     (void)self;
-    Py_buffer P, C, xs, F, E, ok, X, status;
+    Py_buffer P, C, xs, F, E, ok, X, status, dlt = {0};
     int optimal, threads = 1;
     double max_pixel;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*idw*w*|i", &P, &C, &xs, &F, &E, &ok, &optimal,
-                          &max_pixel, &X, &status, &threads))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*idw*w*|iz*", &P, &C, &xs, &F, &E, &ok, &optimal,
+                          &max_pixel, &X, &status, &threads, &dlt))
         return NULL;
-    Py_buffer *all[] = {&P, &C, &xs, &F, &E, &ok, &X, &status};
+    Py_buffer *all[] = {&P, &C, &xs, &F, &E, &ok, &X, &status, &dlt};
     PyObject *result = NULL;
     Py_ssize_t V = P.len / 96, n = status.len, K = V * (V - 1) / 2;
     if (V < 2 || V > VIEWS_MAX || P.len != 96 * V) {
@@ -701,9 +714,10 @@ PyObject *py_views(PyObject *self, PyObject *args)
                      VIEWS_MAX);
     } else if (check_len(&C, 4 * V, 8, "C") && check_len(&xs, 2 * V * n, 8, "xs") &&
                check_len(&F, 9 * K, 8, "F") && check_len(&E, 6 * K, 8, "E") &&
-               check_len(&ok, K, 1, "pair_ok") && check_len(&X, 4 * n, 8, "X")) {
-        views_args a = {(int)V,  optimal != 0, n,      max_pixel, P.buf,  C.buf,
-                        xs.buf,  F.buf,        E.buf,  ok.buf,    X.buf,  status.buf};
+               check_len(&ok, K, 1, "pair_ok") && check_len(&X, 4 * n, 8, "X") &&
+               (dlt.buf == NULL || check_len(&dlt, 4 * n, 8, "dlt"))) {
+        views_args a = {(int)V, optimal != 0, n,       max_pixel, P.buf, C.buf,  xs.buf,
+                        F.buf,  E.buf,        ok.buf,  dlt.buf,   X.buf, status.buf};
         Py_BEGIN_ALLOW_THREADS
         parallel_blocks(views_range, &a, n, threads);
         Py_END_ALLOW_THREADS
