@@ -94,6 +94,7 @@ def views(
     X: WriteableBuffer,
     status: WriteableBuffer,
     threads: int = 1,
+    dlt: ReadableBuffer | None = None,
     /,
 ) -> None: ...
 def refine(
