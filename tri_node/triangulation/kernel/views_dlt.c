@@ -128,6 +128,19 @@ ALWAYS_INLINE int64_t newton_step(const double S[4][4], double alpha, const doub
 /* The ten entries of a symmetric 4x4 matrix, row by row from the diagonal. */
 static const int SYM[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
 
+/* The two rows of eq. 8 of view w (camera p) for row i of px: u p3 - p1 and v p3 - p2 (0 where
+ * the view did not observe the row). */
+ALWAYS_INLINE void equations(const double *p, const chunk_pixels *px, int w, int i,
+                             double au[4], double av[4])
+{
+    int64_t seen = px->seen[w][i];
+    UNROLL
+    for (int j = 0; j < 4; ++j) {
+        au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
+        av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
+    }
+}
+
 /* The rows still uncertified after the first Newton step, packed (dlt_chunk). */
 typedef struct {
     chunk_pixels px;
@@ -155,13 +168,8 @@ ALWAYS_INLINE int newton_pass(const double *P, int V, const chunk_pixels *px, in
     for (int w = 0; w < V; ++w) {
         const double *p = P + 12 * w;
         for (int i = 0; i < m; ++i) {
-            int64_t seen = px->seen[w][i];
             double au[4], av[4];
-            UNROLL
-            for (int j = 0; j < 4; ++j) {
-                au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
-                av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
-            }
+            equations(p, px, w, i, au, av);
             double ru = ((au[0] * X[0][i] + au[1] * X[1][i]) + au[2] * X[2][i]) + au[3] * X[3][i];
             double rv = ((av[0] * X[0][i] + av[1] * X[1][i]) + av[2] * X[2][i]) + av[3] * X[3][i];
             UNROLL
@@ -208,13 +216,8 @@ ROW_LOOPS void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
     for (int w = 0; w < V; ++w) {
         const double *p = P + 12 * w;
         for (int i = 0; i < m; ++i) {
-            int64_t seen = px->seen[w][i];
             double au[4], av[4];
-            UNROLL
-            for (int j = 0; j < 4; ++j) {
-                au[j] = seen ? px->u[w][i] * p[8 + j] - p[j] : 0.0;
-                av[j] = seen ? px->v[w][i] * p[8 + j] - p[4 + j] : 0.0;
-            }
+            equations(p, px, w, i, au, av);
             UNROLL
             for (int j = 0; j < 4; ++j)
                 UNROLL
