@@ -318,6 +318,16 @@ typedef struct {
     int64_t seen[VIEWS_MAX][CHUNK];
 } chunk_pixels;
 
+/* Copy row `from` of the pixels a (V views) to row `to` of b. */
+static inline void copy_pixel_row(chunk_pixels *b, int to, const chunk_pixels *a, int from, int V)
+{
+    for (int w = 0; w < V; ++w) {
+        b->u[w][to] = a->u[w][from];
+        b->v[w][to] = a->v[w][from];
+        b->seen[w][to] = a->seen[w][from];
+    }
+}
+
 /*
  * The DLT of the first m rows of px (views_dlt.c): the unit null vector with X[3] >= 0 into
  * X (NaN for rows without `enough` observations) and whether its certificate holds into

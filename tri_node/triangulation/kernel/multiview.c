@@ -107,11 +107,7 @@ static void lm_move(lm_rows *s, int V, int to, int from)
     s->mu[to] = s->mu[from];
     s->polished[to] = s->polished[from];
     s->row[to] = s->row[from];
-    for (int w = 0; w < V; ++w) {
-        s->px.u[w][to] = s->px.u[w][from];
-        s->px.v[w][to] = s->px.v[w][from];
-        s->px.seen[w][to] = s->px.seen[w][from];
-    }
+    copy_pixel_row(&s->px, to, &s->px, from, V);
 }
 
 /*
@@ -438,11 +434,7 @@ ROW_LOOPS static void refine_rows(const double *P, int V, chunk_state *s, const 
         lm->mu[n] = MU_START;
         lm->polished[n] = 0.0;
         lm->row[n] = i;
-        for (int w = 0; w < V; ++w) {
-            lm->px.u[w][n] = s->px.u[w][i];
-            lm->px.v[w][n] = s->px.v[w][i];
-            lm->px.seen[w][n] = s->px.seen[w][i];
-        }
+        copy_pixel_row(&lm->px, n, &s->px, i, V);
         ++n;
     }
     for (int i = 0; i < n; ++i) { /* the unit starts */
@@ -558,11 +550,7 @@ static void queue_outliers(const views_args *a, const chunk_state *s, int m,
             continue;
         chunk_state *t = &o->s;
         int q = o->n;
-        for (int w = 0; w < V; ++w) {
-            t->px.u[w][q] = s->px.u[w][i];
-            t->px.v[w][q] = s->px.v[w][i];
-            t->px.seen[w][q] = s->px.seen[w][i];
-        }
+        copy_pixel_row(&t->px, q, &s->px, i, V);
         for (int c = 0; c < 4; ++c)
             t->dlt[c][q] = s->dlt[c][i];
         t->pair[q] = s->pair[i];

@@ -278,11 +278,7 @@ ROW_LOOPS void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
                 r->X[k][n] = X[k][i];
             r->alpha[n] = alpha[i];
             r->certified[n] = 0;
-            for (int w = 0; w < V; ++w) {
-                r->px.u[w][n] = px->u[w][i];
-                r->px.v[w][n] = px->v[w][i];
-                r->px.seen[w][n] = px->seen[w][i];
-            }
+            copy_pixel_row(&r->px, n, px, i, V);
             r->row[n++] = i;
         }
         for (int pass = 0; pass < EXTRA_NEWTON_STEPS; ++pass)
