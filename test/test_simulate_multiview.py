@@ -189,6 +189,24 @@ def test_a_point_behind_a_camera_is_not_observed_by_it() -> None:
     np.testing.assert_array_equal(~np.isnan(rig.x[..., 0]), visible(rig.Ps, rig.X))
 
 
+def test_more_than_ten_cameras_share_the_half_circle(tmp_path: Path) -> None:
+    # 20 degrees apart up to ten; 16 cameras (the compiled kernel's most) 12 degrees apart, the
+    # last facing the first; 20 more than the kernel takes (numpy solves them).
+    assert simulate.arc_spacing_deg(10) == 20.0 and simulate.arc_spacing_deg(16) == 12.0
+    for cameras in (16, 20):
+        (tmp_path / str(cameras)).mkdir()
+        bag = write(tmp_path / str(cameras), "--cameras", str(cameras), "--points", "30")
+        for _, Ps, xs, X, _ in views_of(bag):
+            assert Ps.shape == (cameras, 3, 4)
+            centres = np.array([scenes.camera_centre(P) for P in Ps])
+            np.testing.assert_allclose(centres[-1], [0.0, 0.0, 8.0], atol=1e-12)
+            seen = ~np.isnan(xs[..., 0])
+            assert (seen.sum(axis=0) >= 2).all()
+            np.testing.assert_array_equal(seen, visible(Ps, X))
+            result = triangulate_views(Ps, xs)
+            assert result.valid.all()
+
+
 def test_the_rig_is_deterministic_in_the_seed() -> None:
     a = scenes.arc_rig(np.random.default_rng(2), cameras=4, n=30, missing=0.1)
     b = scenes.arc_rig(np.random.default_rng(2), cameras=4, n=30, missing=0.1)
@@ -235,8 +253,8 @@ def test_an_arc_of_two_cameras_is_a_left_right_pair(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--cameras", "1"], "cameras must be in [2, 10]"),
-        (["--cameras", "11"], "cameras must be in [2, 10]"),
+        (["--cameras", "1"], "cameras must be in [2, 32]"),
+        (["--cameras", "33"], "cameras must be in [2, 32]"),
         (["--cameras", "3", "--scene", "config2"], "scene config2 has two cameras"),
         (["--missing", "0.2"], "missing needs 3 or more cameras"),
         (["--cameras", "3", "--missing", "1"], "missing must be a fraction in [0, 1)"),

@@ -37,8 +37,9 @@ else). The ground truth is stamped :data:`PROJECTIVE_FRAME`; the node's output k
 camera_info's frame unless its ``frame_id`` parameter is set (``--frame-id projective_world``).
 
 More than two cameras (``--cameras N``, the ``arc`` scene, :func:`scenes.arc_rig`): cameras
-``cam0`` ... ``cam{N-1}`` on a circular arc 20 degrees apart, looking at its centre 4 units in
-front of ``cam0``, above a box of points wider than one view; ``K`` and the image as above. The
+``cam0`` ... ``cam{N-1}`` on a circular arc 20 degrees apart (more than ten share the half circle
+evenly: :func:`arc_spacing_deg`), looking at its centre 4 units in front of ``cam0``, above a box
+of points wider than one view; ``K`` and the image as above. The
 bag holds ``/cam{i}/camera_info`` (frame ``cam{i}_optical_frame``), ``/matches`` with fields
 ``u0, v0, ..., u{N-1}, v{N-1}`` (FLOAT32, NaN where the camera did not observe the point) and
 ``id``, stamped ``cam0_optical_frame``, and the ground truth in that frame. A camera observes a
@@ -79,6 +80,7 @@ from tri_node.data import scenes
 from tri_node.data.stereo import LEFT_FRAME, RIGHT_FRAME
 
 __all__ = [
+    "ARC_SPACING_DEG",
     "BUNDLED",
     "BUNDLED_MULTIVIEW",
     "FRAME_PERIOD_NS",
@@ -91,6 +93,7 @@ __all__ = [
     "SimulatedFrame",
     "Simulation",
     "TexturedPair",
+    "arc_spacing_deg",
     "camera_names",
     "main",
     "simulate_frames",
@@ -102,8 +105,10 @@ SceneName = Literal["config1_near", "config1_far", "config2", "config1_near_proj
 #: The scenes ``--scene`` accepts.
 SCENES: tuple[str, ...] = get_args(SceneName)
 
-#: Most cameras ``--cameras`` accepts: 20 degrees apart on the arc, ten fill a half circle.
-MAX_CAMERAS = 10
+#: Most cameras ``--cameras`` accepts (the compiled N-view kernel takes 16; numpy the rest).
+MAX_CAMERAS = 32
+#: Angle between neighbouring cameras of the arc; ten of them fill a half circle.
+ARC_SPACING_DEG = 20.0
 #: Noise levels of the bundled bags: pixel standard deviation per axis.
 NOISE_LEVELS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
 #: Stamp of the first frame: 2024-01-01T00:00:00Z in nanoseconds (fixed, for reproducibility).
@@ -217,6 +222,14 @@ BUNDLED_MULTIVIEW: dict[str, Simulation] = {
 }
 
 
+def arc_spacing_deg(cameras: int) -> float:
+    """Return the angle between neighbouring cameras of an arc of ``cameras``.
+
+    :data:`ARC_SPACING_DEG` up to ten cameras; more share the half circle evenly.
+    """
+    return min(ARC_SPACING_DEG, 180.0 / (cameras - 1))
+
+
 def camera_names(cameras: int) -> tuple[str, ...]:
     """Return the cameras' names, their topics' namespaces: left, right or cam0, cam1, ...
 
@@ -327,7 +340,12 @@ def simulate_frames(sim: Simulation) -> list[SimulatedFrame]:
         Ps: tuple[NDArray[np.float64], ...]
         if sim.scene == "arc":
             rig = scenes.arc_rig(
-                rng, cameras=sim.cameras, n=sim.points, sigma=sigma, missing=sim.missing
+                rng,
+                cameras=sim.cameras,
+                n=sim.points,
+                sigma=sigma,
+                missing=sim.missing,
+                spacing_deg=arc_spacing_deg(sim.cameras),
             )
             Ps, X = tuple(np.array(P) for P in rig.Ps), np.array(rig.X)
             xs = tuple(np.array(x) for x in rig.x)
@@ -577,8 +595,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="tri_node simulate",
         description=(
             "Write a synthetic stereo bag (rosbag2, MCAP) from one of Hartley & Sturm's "
-            "section 6 configurations, or a bag of 3 to 10 cameras on an arc (--cameras), with "
-            "ground truth. Deterministic in --seed."
+            f"section 6 configurations, or a bag of 3 to {MAX_CAMERAS} cameras on an arc "
+            "(--cameras), with ground truth. Deterministic in --seed."
         ),
     )
     parser.add_argument("out", nargs="?", help="bag directory to create")
