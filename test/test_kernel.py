@@ -12,6 +12,7 @@ kernel.
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import math
 import os
 import platform
@@ -32,7 +33,8 @@ from numpy.typing import NDArray
 
 from tri_node.allocator import keep_freed_memory
 from tri_node.triangulation import _accel, _polynomial, triangulate
-from tri_node.triangulation._core import _pair
+from tri_node.triangulation._core import _pair, intersect_corrected
+from tri_node.triangulation._lindstrom import lindstrom_columns
 
 FloatArray = NDArray[np.float64]
 
@@ -92,19 +94,25 @@ def _assert_same(
     np.testing.assert_array_equal(np.isnan(got["error"]), np.isnan(ref["error"]))
 
 
+#: The two-view methods the kernel runs: the Polynomial method's fast path and Lindstrom's.
+KERNEL_METHODS = ("polynomial", "lindstrom")
+
+
+@pytest.mark.parametrize("method", KERNEL_METHODS)
 @pytest.mark.parametrize("family", FAMILIES)
-def test_bit_identical_to_numpy_on_every_family(family: str) -> None:
+def test_bit_identical_to_numpy_on_every_family(family: str, method: str) -> None:
     blocks = [b for b in case_blocks() if b.family == family]
     for block in blocks:
-        _assert_same(block.P0, block.P1, block.x0, block.x1)
+        _assert_same(block.P0, block.P1, block.x0, block.x1, method=method)
 
 
-def test_bit_identical_with_covariance_and_in_one_large_batch() -> None:
+@pytest.mark.parametrize("method", KERNEL_METHODS)
+def test_bit_identical_with_covariance_and_in_one_large_batch(method: str) -> None:
     blocks = [b for b in case_blocks() if b.family == "c1_near"][:5]
     b = blocks[0]
     x0 = np.concatenate([blk.x0 for blk in blocks])
     x1 = np.concatenate([blk.x1 for blk in blocks])
-    _assert_same(b.P0, b.P1, x0, x1, sigma_px=1.5)
+    _assert_same(b.P0, b.P1, x0, x1, sigma_px=1.5, method=method)
 
 
 def _rig() -> tuple[FloatArray, FloatArray]:
@@ -126,7 +134,8 @@ def _epipoles_px(P0: FloatArray, P1: FloatArray) -> tuple[FloatArray, FloatArray
     return e0[:2] / e0[2], e1[:2] / e1[2]
 
 
-def test_bit_identical_on_the_hard_rows() -> None:
+@pytest.mark.parametrize("method", KERNEL_METHODS)
+def test_bit_identical_on_the_hard_rows(method: str) -> None:
     """Compare on the rows where the fast path is most likely to be wrong.
 
     Epipole neighbourhoods (both orientations), points exactly on the epipoles, outliers, t at
@@ -134,8 +143,8 @@ def test_bit_identical_on_the_hard_rows() -> None:
     """
     P0, P1, x0, x1 = _hard_rows()
     for size in (x0.shape[0], 1, 2, 127, 128, 129, 257, 999):
-        _assert_same(P0, P1, x0[:size], x1[:size])
-    _assert_same(P0, P1, x0[:0], x1[:0])
+        _assert_same(P0, P1, x0[:size], x1[:size], method=method)
+    _assert_same(P0, P1, x0[:0], x1[:0], method=method)
 
 
 def _hard_rows() -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -236,15 +245,16 @@ def test_every_compiled_variant_gives_the_same_bits(
             assert (rows, out.tobytes(), error.tobytes()) == reference, (march, n)
     cases = [_hard_rows()] + [(b.P0, b.P1, b.x0, b.x1) for b in case_blocks()[::7]]
     fields = ("points_h", "valid", "converged", "in_front", "reprojection_error")
-    for P0, P1, x0, x1 in cases:
-        r = triangulate(P0, P1, x0, x1)
+    for (P0, P1, x0, x1), method in itertools.product(cases, KERNEL_METHODS):
+        r = triangulate(P0, P1, x0, x1, method=method)  # type: ignore[arg-type]
         reference_fields = [getattr(r, f) for f in fields]
         for march, module in kernel_variants.items():
             monkeypatch.setattr(_accel, "_module", module)
-            r = triangulate(P0, P1, x0, x1)
+            r = triangulate(P0, P1, x0, x1, method=method)  # type: ignore[arg-type]
             monkeypatch.undo()
             for name, want in zip(fields, reference_fields, strict=True):
-                np.testing.assert_array_equal(getattr(r, name), want, err_msg=f"{march} {name}")
+                message = f"{march} {method} {name}"
+                np.testing.assert_array_equal(getattr(r, name), want, err_msg=message)
 
 
 def test_the_three_row_outcomes_happen_and_fallback_rows_match_numpy() -> None:
@@ -270,8 +280,27 @@ def test_the_three_row_outcomes_happen_and_fallback_rows_match_numpy() -> None:
     _assert_same(P0, P1, x0, x1)
 
 
+def test_lindstrom_hands_on_the_rows_numpy_hands_on_and_no_others() -> None:
+    # numpy gives the Polynomial method the rows Lindstrom's two iterations leave not
+    # stationary and the linear method those whose corrected x0 is on its epipole; the kernel
+    # flags exactly those rows and finishes every other one.
+    P0, P1, x0, x1 = _hard_rows()
+    usable = np.isfinite(x0).all(axis=1) & np.isfinite(x1).all(axis=1)
+    usable &= (np.abs(x0) <= 1e12).all(axis=1) & (np.abs(x1) <= 1e12).all(axis=1)
+    x0, x1 = x0[usable], x1[usable]
+    F, _ = _pair(P0.tobytes(), P1.tobytes())
+    assert F is not None
+    _, status = _accel.lindstrom(F, P0, P1, x0, x1)
+    columns = (np.ascontiguousarray(c) for c in (x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1]))
+    *corrected, stationary = lindstrom_columns(F, *columns)
+    _, on_epipole = intersect_corrected(P0, P1, F, *corrected)
+    assert (~stationary).sum() > 50 and (stationary & on_epipole).sum() > 50
+    np.testing.assert_array_equal(status == _accel.FALLBACK, ~stationary | on_epipole)
+
+
+@pytest.mark.parametrize("method", KERNEL_METHODS)
 @pytest.mark.parametrize("threads", [2, 3, 5])
-def test_threads_do_not_change_a_bit(threads: int) -> None:
+def test_threads_do_not_change_a_bit(threads: int, method: str) -> None:
     P0, P1 = _rig()
     rng = np.random.default_rng(11)
     n = _accel.PARALLEL_MIN_ROWS + 1001
@@ -282,7 +311,7 @@ def test_threads_do_not_change_a_bit(threads: int) -> None:
     for count in (1, threads):
         with _accel.use_threads(count):
             assert _accel.threads_for(n) == count
-            r = triangulate(P0, P1, x0, x1)
+            r = triangulate(P0, P1, x0, x1, method=method)  # type: ignore[arg-type]
             out[count] = (r.points_h, r.points, r.reprojection_error, r.in_front, r.valid)
     for a, b in zip(out[1], out[threads], strict=True):
         np.testing.assert_array_equal(a, b)
@@ -715,6 +744,10 @@ def test_kernel_rejects_buffers_of_the_wrong_size() -> None:
         _kernel.frames(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.int32), 256)
     with pytest.raises(TypeError):
         _kernel.polynomial(F, e, e, P0, P1, x, x, X)  # missing status
+    with pytest.raises(ValueError, match="X: expected"):
+        _kernel.lindstrom(F, P0, P1, x, x, X, np.empty(4, dtype=np.uint8))
+    with pytest.raises(ValueError, match="x1: expected"):
+        _kernel.lindstrom(F, P0, P1, x, x[:3], np.empty((4, 4)), np.empty(4, np.uint8))
 
 
 def test_keep_freed_memory_applies_on_linux() -> None:

@@ -475,7 +475,7 @@ def _awkward_rows(rng: np.random.Generator, views: int) -> tuple[Array, Array]:
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
 @pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
-@pytest.mark.parametrize("views", [2, 3, 4, 6])
+@pytest.mark.parametrize("views", [2, 3, 4, 6, 20, _accel.VIEWS_MAX])
 def test_kernel_and_numpy_give_the_same_rows(method: str, views: int) -> None:
     Ps, xs = _awkward_rows(np.random.default_rng(40 + views), views)
     with use_kernel(True):
@@ -701,6 +701,47 @@ def test_kernel_epipoles_are_conditioned_on_the_rows_both_views_saw(
         np.testing.assert_array_equal(seen_E[0][k], np.stack(expected))
     if layout == "pair-never-seen":
         assert not (seen[2] & seen[3]).any()
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+@pytest.mark.parametrize("rows", [0, 1, 255, 257, 3000])
+def test_pair_frames_are_numpys_frames_of_the_rows_both_views_saw(rows: int) -> None:
+    # The kernel's frames of every pair against numpy's medians (the kernel off) of an even
+    # sample of at most SAMPLE of the rows both views saw; (0, 0) for a pair that shares none.
+    rng = np.random.default_rng(rows)
+    views = 5
+    xs = rng.uniform(-50.0, 700.0, (views, rows, 2))
+    seen = rng.random((views, rows)) < 0.7
+    seen[3, : rows // 2] = False
+    seen[4, rows // 2 :] = False  # views 3 and 4 share no row
+    frames = _accel.pair_frames(xs, seen, _polynomial.SAMPLE)
+    pairs = [(i, j) for i in range(views) for j in range(i + 1, views)]
+    assert frames.shape == (len(pairs), 2, 3)
+    with use_kernel(False):
+        for k, (i, j) in enumerate(pairs):
+            both = np.flatnonzero(seen[i] & seen[j])
+            both = both[:: max(1, -(-both.size // _polynomial.SAMPLE))]
+            a, b = (xs[i, both], xs[j, both]) if both.size else (np.zeros((1, 2)),) * 2
+            expected = [_polynomial.image_frame(x[:, 0], x[:, 1]) for x in (a, b)]
+            np.testing.assert_array_equal(frames[k], expected, err_msg=str((i, j)))
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+def test_pair_frames_rejects_buffers_of_the_wrong_size() -> None:
+    from tri_node.triangulation import _kernel
+
+    xs, seen, out = np.zeros((3, 10, 2)), np.ones((3, 10), np.uint8), np.empty((3, 2, 3))
+    _kernel.pair_frames(xs, seen, 3, 256, out)  # the right sizes
+    with pytest.raises(ValueError, match="V >= 2"):
+        _kernel.pair_frames(xs, seen, 1, 256, out)
+    with pytest.raises(ValueError, match="sample >= 1"):
+        _kernel.pair_frames(xs, seen, 3, 0, out)
+    with pytest.raises(ValueError, match="xs: expected"):
+        _kernel.pair_frames(np.zeros((3, 9, 2)), seen, 3, 256, out)
+    with pytest.raises(ValueError, match="frames: expected"):
+        _kernel.pair_frames(xs, seen, 3, 256, out[:2])
+    with pytest.raises(ValueError, match="V >= 2"):  # seen not V x S
+        _kernel.pair_frames(xs, np.ones(29, np.uint8), 3, 256, out)
 
 
 #: The head of ``CameraFacts.view_facts`` (kernel.h, VFACT_HEAD).

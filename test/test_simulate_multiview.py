@@ -190,10 +190,10 @@ def test_a_point_behind_a_camera_is_not_observed_by_it() -> None:
 
 
 def test_more_than_ten_cameras_share_the_half_circle(tmp_path: Path) -> None:
-    # 20 degrees apart up to ten; 16 cameras (the compiled kernel's most) 12 degrees apart, the
-    # last facing the first; 20 more than the kernel takes (numpy solves them).
+    # 20 degrees apart up to ten; 16 cameras 12 degrees apart, the last facing the first; and
+    # the most simulate writes.
     assert simulate.arc_spacing_deg(10) == 20.0 and simulate.arc_spacing_deg(16) == 12.0
-    for cameras in (16, 20):
+    for cameras in (16, simulate.MAX_CAMERAS):
         (tmp_path / str(cameras)).mkdir()
         bag = write(tmp_path / str(cameras), "--cameras", str(cameras), "--points", "30")
         for _, Ps, xs, X, _ in views_of(bag):

@@ -1,9 +1,9 @@
 """The compiled kernels of the core, when they were built, and the switch for them.
 
 The extension ``_kernel`` (C sources in ``kernel/``) runs, row by row, the same IEEE operations
-in the same order as the numpy code of the Polynomial method's certified fast path, the ray
-intersection and the derived fields of a two-view result, so the rows it finishes are
-bit-identical to numpy's (the tests compare both paths). Its N-view triangulation
+in the same order as the numpy code of the Polynomial method's certified fast path, Lindstrom's
+two iterations, the ray intersection and the derived fields of a two-view result, so the rows it
+finishes are bit-identical to numpy's (the tests compare both paths). Its N-view triangulation
 (:func:`views`) runs the computation of ``_multiview.py`` row by row and agrees with numpy to
 rounding; :func:`views_finish` computes the derived fields of its result (``valid`` and
 ``points`` bit for bit, the reprojection errors to rounding). Rows it cannot finish (no
@@ -158,6 +158,36 @@ def polynomial(
     return X, status
 
 
+def lindstrom(
+    F: Array, P0: Array, P1: Array, x0: Array, x1: Array
+) -> tuple[Array, NDArray[np.uint8]]:
+    """Lindstrom's two iterations, their stationarity test and the ray intersection.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3)
+        Prepared fundamental matrix (``x1^T F x0 = 0``, unit norm).
+    P0, P1 : ndarray, shape (3, 4)
+        Cameras.
+    x0, x1 : ndarray, shape (N, 2)
+        Finite pixels.
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Homogeneous points (not normalised) where status is ``DONE``, unspecified where
+        ``FALLBACK`` (a row not stationary after two iterations, or x0 on its epipole: the
+        numpy code solves those).
+    status : ndarray of uint8, shape (N,)
+    """
+    assert _module is not None
+    n = x0.shape[0]
+    X = np.empty((n, 4))
+    status = np.empty(n, dtype=np.uint8)
+    _module.lindstrom(_c(F), _c(P0), _c(P1), _c(x0), _c(x1), X, status, threads_for(n))
+    return X, status
+
+
 def finish(
     P0: Array,
     P1: Array,
@@ -211,7 +241,7 @@ def finish(
 #: Row status returned by :func:`views` (kernel.h, VIEW_*).
 VIEW_DONE, VIEW_NOT_CONVERGED, VIEW_UNUSABLE, VIEW_FALLBACK = 0, 1, 2, 3
 #: Most cameras :func:`views` takes; numpy solves larger rigs.
-VIEWS_MAX = 16
+VIEWS_MAX = 32
 
 
 def views(
@@ -379,6 +409,31 @@ def frames(
     assert _module is not None
     f0, f1 = _module.frames(u0, v0, u1, v1, sample)
     return f0, f1
+
+
+def pair_frames(xs: Array, seen: NDArray[np.bool_], sample: int) -> Array:
+    """:func:`frames` of every pair of views, each from the rows both of its views saw.
+
+    Parameters
+    ----------
+    xs : ndarray, shape (V, S, 2)
+        Pixels of V views (float64).
+    seen : ndarray of bool, shape (V, S)
+        Which view saw which row (its pixels plausible).
+    sample : int
+        Rows (an even sample of those both views saw) that a pair's frames are taken from at
+        most; a pair that shares no row gets the frames of the pixel (0, 0).
+
+    Returns
+    -------
+    ndarray, shape (K, 2, 3)
+        The frames ``(k, cu, cv)`` of both images of each pair (i, j), i < j, in order.
+    """
+    assert _module is not None
+    V = xs.shape[0]
+    out = np.empty((V * (V - 1) // 2, 2, 3))
+    _module.pair_frames(_c(xs), np.ascontiguousarray(seen, dtype=np.uint8), V, int(sample), out)
+    return out
 
 
 #: Carried fields for :func:`records`: the (N, S) uint8 input records and the (K, 3) int64 plan.

@@ -115,17 +115,22 @@ def _optimal(
     """Corrected-then-intersected methods; returns (X, ok, converged)."""
     # One conditioning frame for the whole call, so the result does not depend on BLOCK.
     epi = conditioned_epipoles(F, x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
-    if method != "polynomial" or not _accel.enabled():
+    if method == "poly_abs" or not _accel.enabled():
         return _optimal_numpy(P0, P1, F, x0, x1, method, epi)
     # The compiled fast path gives numpy's rows bit for bit; numpy solves the rows it flags.
-    X, status = _accel.polynomial(F, epi[0], epi[1], P0, P1, x0, x1)
+    if method == "polynomial":
+        X, status = _accel.polynomial(F, epi[0], epi[1], P0, P1, x0, x1)
+    else:
+        X, status = _accel.lindstrom(F, P0, P1, x0, x1)
     converged = np.ones(x0.shape[0], dtype=bool)
     if not status.any():  # every row done on the fast path (the usual case)
         return X, converged.copy(), converged
     ok = np.asarray(status != _accel.UNUSABLE, dtype=bool)
     rows = np.flatnonzero(status == _accel.FALLBACK)
     if rows.size:
-        X[rows], ok[rows], _ = _optimal_numpy(P0, P1, F, x0[rows], x1[rows], method, epi)
+        X[rows], ok[rows], converged[rows] = _optimal_numpy(
+            P0, P1, F, x0[rows], x1[rows], method, epi
+        )
     return X, ok, converged
 
 

@@ -15,6 +15,17 @@ def polynomial(
     threads: int = 1,
     /,
 ) -> None: ...
+def lindstrom(
+    F: ReadableBuffer,
+    P0: ReadableBuffer,
+    P1: ReadableBuffer,
+    x0: ReadableBuffer,
+    x1: ReadableBuffer,
+    X: WriteableBuffer,
+    status: WriteableBuffer,
+    threads: int = 1,
+    /,
+) -> None: ...
 def finish(
     P0: ReadableBuffer,
     P1: ReadableBuffer,
@@ -37,6 +48,14 @@ def normalising(
 def frames(
     u0: ReadableBuffer, v0: ReadableBuffer, u1: ReadableBuffer, v1: ReadableBuffer, sample: int, /
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]: ...
+def pair_frames(
+    xs: ReadableBuffer,
+    seen: ReadableBuffer,
+    V: int,
+    sample: int,
+    frames: WriteableBuffer,
+    /,
+) -> None: ...
 def records(
     F: ReadableBuffer,
     e0: ReadableBuffer,

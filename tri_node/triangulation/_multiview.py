@@ -30,7 +30,6 @@ from ._fundamental import fundamental_raw, shares_centre
 from ._linear import linear_eigen_views
 from ._polynomial import (
     SAMPLE,
-    conditioned_epipoles,
     epipoles_in_frames,
     image_frame,
     prepare_fundamental,
@@ -241,26 +240,18 @@ def _kernel_views(
         with np.errstate(invalid="ignore"):  # NaN pixels: not seen
             top = np.maximum(np.abs(sample[..., 0]), np.abs(sample[..., 1]))  # NaN stays NaN
             seen: BoolArray = top <= MAX_PIXEL
-        # conditioned_epipoles samples at most SAMPLE rows evenly: only those are passed (it
-        # then takes them all, the same frame), as strided views when every row is seen.
-        every = bool(seen.all())
-        if every:  # then each view's frame serves all its pairs
+        # conditioned_epipoles samples at most SAMPLE rows evenly: the frames are those of
+        # such a sample of the rows both views of a pair saw (of every row when every row is
+        # seen: then each view's frame serves all its pairs).
+        if seen.all():
             step = -(-sample.shape[1] // SAMPLE)
-            frames = [image_frame(x[::step, 0], x[::step, 1]) for x in sample]
-        k = 0
-        for i in range(V):
-            for j in range(i + 1, V):
-                if has[k]:
-                    if every:
-                        E[k] = epipoles_in_frames(F[k], frames[i], frames[j])
-                    else:
-                        both = np.flatnonzero(seen[i] & seen[j])
-                        both = both[:: max(1, -(-both.size // SAMPLE))]
-                        a, b = sample[i].take(both, axis=0), sample[j].take(both, axis=0)
-                        if not a.shape[0]:  # no row uses this pair: any plausible frame will do
-                            a = b = np.zeros((1, 2))
-                        E[k] = conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
-                k += 1
+            views = [image_frame(x[::step, 0], x[::step, 1]) for x in sample]
+            pairs = [(views[i], views[j]) for i in range(V) for j in range(i + 1, V)]
+        else:
+            frames = _accel.pair_frames(sample, seen, SAMPLE).tolist()
+            pairs = [(tuple(f0), tuple(f1)) for f0, f1 in frames]
+        for k in np.flatnonzero(has):
+            E[k] = epipoles_in_frames(F[k], *pairs[k])
     X, status = _accel.views(
         cameras,
         centres,

@@ -264,7 +264,9 @@ def _quantised(k: float, cu: float, cv: float) -> tuple[float, float, float]:
     return kq, round(cu / grid) * grid, round(cv / grid) * grid
 
 
-@lru_cache(maxsize=256)
+# Room for every pair of a 32-camera rig (496) a few frames over: a least-recently-used cache
+# smaller than the pairs a frame asks for misses on every one of them.
+@lru_cache(maxsize=2048)
 def _epipoles_in_frame(
     F: bytes, frame0: tuple[float, float, float], frame1: tuple[float, float, float]
 ) -> tuple[Array, Array]:

@@ -2,9 +2,9 @@
  * Compiled per-row kernels of the core (module tri_node.triangulation._kernel): what
  * the files of this folder share.
  *
- * The numpy code in _polynomial.py, _core.py and _result.py is the reference: every function
- * here performs, row by row, the same IEEE operations in the same order as the numpy
- * expressions it replaces (no fused multiply-add: the module is built with
+ * The numpy code in _polynomial.py, _lindstrom.py, _core.py and _result.py is the reference:
+ * every function here performs, row by row, the same IEEE operations in the same order as the
+ * numpy expressions it replaces (no fused multiply-add: the module is built with
  * -ffp-contract=off), so a row it finishes is bit-identical to the numpy answer. Rows it
  * cannot finish on the certified fast path are flagged and the caller gives them to numpy.
  *
@@ -12,11 +12,13 @@
  * their shapes, these files check their byte lengths. The GIL is released while rows run.
  *
  *   polynomial.c  the Polynomial method's certified fast path and the ray intersection
+ *   lindstrom.c   Lindstrom's two iterations (the same intersection)
  *   finish.c      the derived fields of a two-view result
  *   records.c     both in one pass, written into output records
  *   job.c         that pass on a worker thread (records_start, RecordsJob)
  *   pool.c        the worker threads that calls split their rows over
- *   select.c      selection: medians, the sample median, Hartley normalisation
+ *   select.c      selection: medians, the sample median, Hartley normalisation (and of
+ *                 every pair of an N-view rig, pair_frames())
  *   multiview.c   N-view triangulation: the DLT and the optimal method (views()), and the
  *                 derived fields of its result (views_finish())
  *   module.c      buffer checks, the method table and the module's initialisation
@@ -154,6 +156,47 @@ ALWAYS_INLINE int64_t valid_row(const double *facts, double X0, double X1, doubl
 /* ---- polynomial.c ----------------------------------------------------------------------- */
 
 /*
+ * The ray intersection of corrected pixels (_core.intersect_corrected) for the n rows of a
+ * chunk, pixels and points by columns: row i's point into X[i], X[CHUNK + i], X[2 * CHUNK + i],
+ * X[3 * CHUNK + i]; done[i] is cleared where the construction fixes no point (x0 on its
+ * epipole), which the caller leaves to numpy (polynomial.c and lindstrom.c).
+ */
+ALWAYS_INLINE void intersect_rows(const double *restrict F, const double *restrict P0,
+                                  const double *restrict P1, const double *restrict cu0,
+                                  const double *restrict cv0, const double *restrict cu1,
+                                  const double *restrict cv1, int n, double *restrict X,
+                                  int64_t *restrict done)
+{
+    for (int i = 0; i < n; ++i) {
+        double u0 = cu0[i], v0 = cv0[i], u1 = cu1[i], v1 = cv1[i];
+        double lx = (F[0] * u0 + F[1] * v0) + F[2];
+        double ly = (F[3] * u0 + F[4] * v0) + F[5];
+        double k3 = lx * v1 - ly * u1;
+        /* Planes of the ray of x0 (p, q) and of the perpendicular through x1 (r). */
+        double p0 = u0 * P0[8] - P0[0], p1 = u0 * P0[9] - P0[1];
+        double p2 = u0 * P0[10] - P0[2], p3 = u0 * P0[11] - P0[3];
+        double q0 = v0 * P0[8] - P0[4], q1 = v0 * P0[9] - P0[5];
+        double q2 = v0 * P0[10] - P0[6], q3 = v0 * P0[11] - P0[7];
+        double r0 = k3 * P1[8] + (ly * P1[0] - lx * P1[4]);
+        double r1 = k3 * P1[9] + (ly * P1[1] - lx * P1[5]);
+        double r2 = k3 * P1[10] + (ly * P1[2] - lx * P1[6]);
+        double r3 = k3 * P1[11] + (ly * P1[3] - lx * P1[7]);
+        double m01 = p0 * q1 - p1 * q0;
+        double m02 = p0 * q2 - p2 * q0;
+        double m03 = p0 * q3 - p3 * q0;
+        double m12 = p1 * q2 - p2 * q1;
+        double m13 = p1 * q3 - p3 * q1;
+        double m23 = p2 * q3 - p3 * q2;
+        int64_t nondegenerate = lx * lx + ly * ly > 1e-24 * ((u0 * u0 + v0 * v0) + 1.0);
+        X[i] = (r1 * m23 - r2 * m13) + r3 * m12;
+        X[CHUNK + i] = (r2 * m03 - r0 * m23) - r3 * m02;
+        X[2 * CHUNK + i] = (r0 * m13 - r1 * m03) + r3 * m01;
+        X[3 * CHUNK + i] = (r1 * m02 - r0 * m12) - r2 * m01;
+        done[i] = done[i] & nondegenerate;
+    }
+}
+
+/*
  * The certified fast path and the ray intersection for the n <= CHUNK rows of a chunk, pixels
  * and points by columns (ROW_LOOPS: one variant per x86-64 level).
  */
@@ -165,6 +208,31 @@ void polynomial_chunk(const double *restrict F, const double *restrict e0,
                       uint8_t *restrict status);
 
 PyObject *py_polynomial(PyObject *self, PyObject *args);
+
+/* The rows of a two-view call (polynomial(), lindstrom()): pixels (N, 2), points (N, 4). */
+typedef struct {
+    const double *F, *e0, *e1, *P0, *P1, *x0, *x1; /* e0, e1: the Polynomial method's only */
+    double *X;
+    uint8_t *status;
+    int lindstrom; /* lindstrom_chunk instead of polynomial_chunk */
+} pair_args;
+
+/* Run them CHUNK at a time over up to `threads` threads (call without the GIL). */
+void pair_rows(pair_args *a, Py_ssize_t n, int threads);
+
+/* ---- lindstrom.c ------------------------------------------------------------------------ */
+
+/*
+ * Lindstrom's two iterations, their stationarity test and the ray intersection for the n <=
+ * CHUNK rows of a chunk (ROW_LOOPS); status ROW_DONE or ROW_FALLBACK.
+ */
+void lindstrom_chunk(const double *restrict F, const double *restrict P0,
+                     const double *restrict P1, const double *restrict cu0,
+                     const double *restrict cv0, const double *restrict cu1,
+                     const double *restrict cv1, int n, double *restrict X,
+                     uint8_t *restrict status);
+
+PyObject *py_lindstrom(PyObject *self, PyObject *args);
 
 /* ---- finish.c --------------------------------------------------------------------------- */
 
@@ -292,11 +360,12 @@ double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sampl
 PyObject *py_sample_median(PyObject *self, PyObject *args);
 PyObject *py_normalising(PyObject *self, PyObject *args);
 PyObject *py_frames(PyObject *self, PyObject *args);
+PyObject *py_pair_frames(PyObject *self, PyObject *args);
 
 /* ---- multiview.c ------------------------------------------------------------------------ */
 
 /* Most views views() takes (the caller's numpy solves rigs of more). */
-#define VIEWS_MAX 16
+#define VIEWS_MAX 32
 
 /*
  * Row status written by views(): done (converged), done but Levenberg-Marquardt stopped before
@@ -328,13 +397,23 @@ static inline void copy_pixel_row(chunk_pixels *b, int to, const chunk_pixels *a
     }
 }
 
+/* The rows of a chunk's DLT still uncertified after its first Newton step, packed. */
+typedef struct {
+    chunk_pixels px;
+    double S[10][CHUNK], alpha[CHUNK], X[4][CHUNK];
+    int64_t certified[CHUNK];
+    int row[CHUNK];
+} dlt_rows;
+
 /*
  * The DLT of the first m rows of px (views_dlt.c): the unit null vector with X[3] >= 0 into
  * X (NaN for rows without `enough` observations) and whether its certificate holds into
- * certified (ROW_LOOPS).
+ * certified (ROW_LOOPS); left is scratch space (about 100 kB with VIEWS_MAX views: not on a
+ * thread's stack).
  */
 void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
-               const int64_t *restrict enough, double (*X)[CHUNK], int64_t *restrict certified);
+               const int64_t *restrict enough, double (*X)[CHUNK], int64_t *restrict certified,
+               dlt_rows *left);
 
 /*
  * The facts views_finish() reads (_result.CameraFacts.view_facts), float64: a head of

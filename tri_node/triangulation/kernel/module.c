@@ -105,6 +105,10 @@ static PyMethodDef methods[] = {
      "polynomial(F, e0, e1, P0, P1, x0, x1, X, status[, threads]): certified fast path of the\n"
      "Polynomial method and the ray intersection, row by row. Status per row: 0 done (X written),\n"
      "1 unusable (X NaN), 2 to be solved by the numpy root set."},
+    {"lindstrom", py_lindstrom, METH_VARARGS,
+     "lindstrom(F, P0, P1, x0, x1, X, status[, threads]): Lindstrom's two iterations, their\n"
+     "stationarity test and the ray intersection, row by row. Status per row: 0 done (X written),\n"
+     "2 to be solved by the numpy code (not stationary, or x0 on its epipole)."},
     {"finish", py_finish, METH_VARARGS,
      "finish(P0, P1, facts, x0, x1, X, ok, unit, valid, points, error, in_front[, threads]):\n"
      "derived fields of a two-view result, its validity tests included; facts: the 25 values of\n"
@@ -132,6 +136,10 @@ static PyMethodDef methods[] = {
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},
+    {"pair_frames", py_pair_frames, METH_VARARGS,
+     "pair_frames(xs, seen, V, sample, frames): the quantised frames of both images of every\n"
+     "pair of the V views of xs ((V, S, 2) float64), each from (a sample of at most `sample` of)\n"
+     "the rows both views saw (seen (V, S) uint8), into frames ((K, 2, 3) float64)."},
     {"views", py_views, METH_VARARGS,
      "views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads]): triangulation\n"
      "from V >= 2 views with missing observations, row by row: the DLT (optimal 0) or the\n"

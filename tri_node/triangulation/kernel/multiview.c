@@ -308,6 +308,7 @@ typedef struct {
     double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
     int64_t try_conv[CHUNK];
     lm_rows lm;
+    dlt_rows dlt_left; /* dlt_chunk's scratch */
 } chunk_state;
 
 /*
@@ -605,7 +606,7 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
     for (int i = 0; i < m; ++i)
         s->enough[i] = (count[i] >= 2) & !corrupt[i];
     if (a->dlt == NULL) {
-        dlt_chunk(P, V, &s->px, m, s->enough, s->dlt, s->certified);
+        dlt_chunk(P, V, &s->px, m, s->enough, s->dlt, s->certified, &s->dlt_left);
     } else { /* given (an SVD's, for the rows whose DLT the certificate did not accept) */
         const double *d = a->dlt + 4 * start;
         for (int i = 0; i < m; ++i) {

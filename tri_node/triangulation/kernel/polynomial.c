@@ -256,34 +256,8 @@ polynomial_rows(const double *restrict F, const double *restrict e0, const doubl
         swap[i] = fast[i];
     }
 
-    /* Stage 4: ray intersection (intersect_corrected). */
-    for (int i = 0; i < n; ++i) {
-        double u0 = uA[i], v0 = vA[i], u1 = uB[i], v1 = vB[i];
-        double lx = (F[0] * u0 + F[1] * v0) + F[2];
-        double ly = (F[3] * u0 + F[4] * v0) + F[5];
-        double k3 = lx * v1 - ly * u1;
-        /* Planes of the ray of x0 (p, q) and of the perpendicular through x1 (r). */
-        double p0 = u0 * P0[8] - P0[0], p1 = u0 * P0[9] - P0[1];
-        double p2 = u0 * P0[10] - P0[2], p3 = u0 * P0[11] - P0[3];
-        double q0 = v0 * P0[8] - P0[4], q1 = v0 * P0[9] - P0[5];
-        double q2 = v0 * P0[10] - P0[6], q3 = v0 * P0[11] - P0[7];
-        double r0 = k3 * P1[8] + (ly * P1[0] - lx * P1[4]);
-        double r1 = k3 * P1[9] + (ly * P1[1] - lx * P1[5]);
-        double r2 = k3 * P1[10] + (ly * P1[2] - lx * P1[6]);
-        double r3 = k3 * P1[11] + (ly * P1[3] - lx * P1[7]);
-        double m01 = p0 * q1 - p1 * q0;
-        double m02 = p0 * q2 - p2 * q0;
-        double m03 = p0 * q3 - p3 * q0;
-        double m12 = p1 * q2 - p2 * q1;
-        double m13 = p1 * q3 - p3 * q1;
-        double m23 = p2 * q3 - p3 * q2;
-        int64_t nondegenerate = lx * lx + ly * ly > 1e-24 * ((u0 * u0 + v0 * v0) + 1.0);
-        X[i] = (r1 * m23 - r2 * m13) + r3 * m12;
-        X[CHUNK + i] = (r2 * m03 - r0 * m23) - r3 * m02;
-        X[2 * CHUNK + i] = (r0 * m13 - r1 * m03) + r3 * m01;
-        X[3 * CHUNK + i] = (r1 * m02 - r0 * m12) - r2 * m01;
-        swap[i] = swap[i] & nondegenerate; /* done */
-    }
+    /* Stage 4: ray intersection (intersect_corrected); swap: whether the row is done. */
+    intersect_rows(F, P0, P1, uA, vA, uB, vB, n, X, swap);
     for (int i = 0; i < n; ++i) {
         /* ROW_UNUSABLE = 1, ROW_DONE = 0, ROW_FALLBACK = 2. */
         int64_t bad = unusable[i];
@@ -319,15 +293,10 @@ ROW_LOOPS void polynomial_chunk(const double *restrict F, const double *restrict
         polynomial_rows(F, e0, e1, P0, P1, cu0, cv0, cu1, cv1, n, X, status, 0);
 }
 
-typedef struct {
-    const double *F, *e0, *e1, *P0, *P1, *x0, *x1;
-    double *X;
-    uint8_t *status;
-} polynomial_args;
-
-static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+/* The rows [lo, hi) of a two-view call, CHUNK at a time: pixels gathered into columns. */
+static void pair_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
-    const polynomial_args *a = ctx;
+    const pair_args *a = ctx;
     double cols[4 * CHUNK], px[4][CHUNK];
     for (Py_ssize_t start = lo; start < hi; start += CHUNK) {
         int m = (int)(hi - start < CHUNK ? hi - start : CHUNK);
@@ -338,13 +307,22 @@ static void polynomial_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
             px[2][i] = x1[2 * i];
             px[3][i] = x1[2 * i + 1];
         }
-        polynomial_chunk(a->F, a->e0, a->e1, a->P0, a->P1, px[0], px[1], px[2], px[3], m, cols,
-                         a->status + start);
+        if (a->lindstrom)
+            lindstrom_chunk(a->F, a->P0, a->P1, px[0], px[1], px[2], px[3], m, cols,
+                            a->status + start);
+        else
+            polynomial_chunk(a->F, a->e0, a->e1, a->P0, a->P1, px[0], px[1], px[2], px[3], m,
+                             cols, a->status + start);
         double *X = a->X + 4 * start;
         for (int i = 0; i < m; ++i)
             for (int k = 0; k < 4; ++k)
                 X[4 * i + k] = cols[k * CHUNK + i];
     }
+}
+
+void pair_rows(pair_args *a, Py_ssize_t n, int threads)
+{
+    parallel_rows(pair_range, a, n, threads);
 }
 
 /*
@@ -366,10 +344,10 @@ PyObject *py_polynomial(PyObject *self, PyObject *args)
         check_len(&P0, 12, 8, "P0") && check_len(&P1, 12, 8, "P1") &&
         check_len(&x0, 2 * n, 8, "x0") && check_len(&x1, 2 * n, 8, "x1") &&
         check_len(&X, 4 * n, 8, "X")) {
-        polynomial_args a = {F.buf, e0.buf, e1.buf, P0.buf, P1.buf, x0.buf, x1.buf, X.buf,
-                             status.buf};
+        pair_args a = {F.buf, e0.buf, e1.buf, P0.buf, P1.buf, x0.buf, x1.buf, X.buf,
+                       status.buf, 0};
         Py_BEGIN_ALLOW_THREADS
-        parallel_rows(polynomial_range, &a, n, threads);
+        pair_rows(&a, n, threads);
         Py_END_ALLOW_THREADS
         result = Py_None;
         Py_INCREF(result);

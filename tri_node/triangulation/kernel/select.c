@@ -1,7 +1,8 @@
 /*
  * Selection without sorting: the k-th smallest value and np.median of float64 values, used for
  * the sample median of a frame's reprojection errors (sample_median(), records()) and for the
- * Hartley normalisation of a batch of pixels (normalising(), frames()).
+ * Hartley normalisation of a batch of pixels (normalising(), frames(); pair_frames() for every
+ * pair of views of an N-view rig).
  */
 #include "kernel.h"
 
@@ -159,31 +160,13 @@ static double vector_at(const Py_buffer *b, Py_ssize_t i)
 }
 
 /*
- * _polynomial._normalising of the vectors u, v (n values each, any stride): (k, cu, cv) into
- * out. Returns -1 (with MemoryError set, the GIL held) if the sample cannot be allocated.
+ * _polynomial._normalising of the `count` finite pixels (us[i], vs[i]), the sample already
+ * taken: (k, cu, cv) into out; ds is scratch for `count` values.
  */
-static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample, double out[3])
+static void normalise_sample(const double *us, const double *vs, double *ds, Py_ssize_t count,
+                             double out[3])
 {
-    Py_ssize_t n = ub->shape[0];
-    Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
-    Py_ssize_t m = (n + step - 1) / step;
-    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
-    if (!buf) {
-        PyErr_NoMemory();
-        return -1;
-    }
     double k = 1.0, cu = 0.0, cv = 0.0;
-    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
-    Py_ssize_t count = 0;
-    Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t i = 0; i < n; i += step) {
-        double u = vector_at(ub, i), v = vector_at(vb, i);
-        if (isfinite(u) && isfinite(v)) {
-            us[count] = u;
-            vs[count] = v;
-            ++count;
-        }
-    }
     if (count > 0) {
         /* Select in a copy: us and vs stay paired for the spread. */
         double mu, mv;
@@ -204,11 +187,39 @@ static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample
             }
         }
     }
-    Py_END_ALLOW_THREADS
-    PyMem_Free(buf);
     out[0] = k;
     out[1] = cu;
     out[2] = cv;
+}
+
+/*
+ * _polynomial._normalising of the vectors u, v (n values each, any stride): (k, cu, cv) into
+ * out. Returns -1 (with MemoryError set, the GIL held) if the sample cannot be allocated.
+ */
+static int normalise(const Py_buffer *ub, const Py_buffer *vb, Py_ssize_t sample, double out[3])
+{
+    Py_ssize_t n = ub->shape[0];
+    Py_ssize_t step = n > sample ? (n + sample - 1) / sample : 1;
+    Py_ssize_t m = (n + step - 1) / step;
+    double *buf = PyMem_Malloc((size_t)(3 * (m > 0 ? m : 1)) * sizeof(double));
+    if (!buf) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
+    Py_ssize_t count = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i += step) {
+        double u = vector_at(ub, i), v = vector_at(vb, i);
+        if (isfinite(u) && isfinite(v)) {
+            us[count] = u;
+            vs[count] = v;
+            ++count;
+        }
+    }
+    normalise_sample(us, vs, ds, count, out);
+    Py_END_ALLOW_THREADS
+    PyMem_Free(buf);
     return 0;
 }
 
@@ -289,5 +300,74 @@ PyObject *py_frames(PyObject *self, PyObject *args)
 done:
     for (int i = 0; i < got; ++i)
         PyBuffer_Release(&bufs[i]);
+    return result;
+}
+
+/*
+ * pair_frames(xs, seen, V, sample, frames): for each pair (i, j), i < j, of the V views of xs
+ * ((V, S, 2) float64) in order, the quantised frames of both images from the rows both views
+ * saw (seen: (V, S) uint8), as _multiview._kernel_views takes them: every ceil(count /
+ * sample)-th such row, or the one pixel (0, 0) where there is none; into frames ((K, 2, 3)
+ * float64, K = V (V - 1) / 2).
+ */
+PyObject *py_pair_frames(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer xs, seen, frames;
+    Py_ssize_t V, sample;
+    if (!PyArg_ParseTuple(args, "y*y*nnw*", &xs, &seen, &V, &sample, &frames))
+        return NULL;
+    Py_buffer *all[] = {&xs, &seen, &frames};
+    PyObject *result = NULL;
+    Py_ssize_t S = V >= 2 ? seen.len / V : 0;
+    Py_ssize_t m = S < sample ? (S > 0 ? S : 1) : sample; /* values a pair's sample holds */
+    double *buf = NULL;
+    if (V < 2 || sample < 1 || seen.len != S * V) {
+        PyErr_SetString(PyExc_ValueError, "pair_frames: V >= 2 views of S rows and sample >= 1");
+    } else if (check_len(&xs, 2 * V * S, 8, "xs") &&
+               check_len(&frames, 6 * (V * (V - 1) / 2), 8, "frames")) {
+        buf = PyMem_Malloc((size_t)(5 * m) * sizeof(double) +
+                           (size_t)(S > 0 ? S : 1) * sizeof(Py_ssize_t));
+        if (!buf)
+            PyErr_NoMemory();
+    }
+    if (buf) {
+        const double *x = xs.buf;
+        const uint8_t *o = seen.buf;
+        double *out = frames.buf;
+        double *ua = buf, *va = buf + m, *ub = buf + 2 * m, *vb = buf + 3 * m, *ds = buf + 4 * m;
+        Py_ssize_t *both = (Py_ssize_t *)(buf + 5 * m);
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < V; ++i)
+            for (Py_ssize_t j = i + 1; j < V; ++j, out += 6) {
+                Py_ssize_t count = 0, taken = 0;
+                const uint8_t *oi = o + i * S, *oj = o + j * S;
+                for (Py_ssize_t r = 0; r < S; ++r) { /* branch-free: seen is unpredictable */
+                    both[count] = r;
+                    count += oi[r] & oj[r];
+                }
+                Py_ssize_t step = count > sample ? (count + sample - 1) / sample : 1;
+                for (Py_ssize_t q = 0; q < count; q += step, ++taken) {
+                    const double *a = x + 2 * (i * S + both[q]), *b = x + 2 * (j * S + both[q]);
+                    ua[taken] = a[0];
+                    va[taken] = a[1];
+                    ub[taken] = b[0];
+                    vb[taken] = b[1];
+                }
+                if (taken == 0) { /* no row uses this pair: any plausible frame will do */
+                    ua[0] = va[0] = ub[0] = vb[0] = 0.0;
+                    taken = 1;
+                }
+                normalise_sample(ua, va, ds, taken, out);
+                normalise_sample(ub, vb, ds, taken, out + 3);
+                quantise(out);
+                quantise(out + 3);
+            }
+        Py_END_ALLOW_THREADS
+        PyMem_Free(buf);
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    release_all(all, sizeof all / sizeof all[0]);
     return result;
 }

@@ -141,14 +141,6 @@ ALWAYS_INLINE void equations(const double *p, const chunk_pixels *px, int w, int
     }
 }
 
-/* The rows still uncertified after the first Newton step, packed (dlt_chunk). */
-typedef struct {
-    chunk_pixels px;
-    double S[10][CHUNK], alpha[CHUNK], X[4][CHUNK];
-    int64_t certified[CHUNK];
-    int row[CHUNK];
-} dlt_rows;
-
 /*
  * One Newton step on each of the m rows of px that is not yet certified (the others keep X):
  * g = A^T (A x) and theta = |A x|^2 from the rows of A, then newton_step; returns how many
@@ -206,7 +198,7 @@ ALWAYS_INLINE int newton_pass(const double *P, int V, const chunk_pixels *px, in
  */
 ROW_LOOPS void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
                              const int64_t *restrict enough, double (*X)[CHUNK],
-                             int64_t *restrict certified)
+                             int64_t *restrict certified, dlt_rows *left)
 {
     double S[10][CHUNK], alpha[CHUNK];
     for (int i = 0; i < m; ++i)
@@ -265,7 +257,7 @@ ROW_LOOPS void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
     /* The first Newton step on every row, the further ones on the rows still uncertified,
      * packed: a chunk of certified rows does not repeat whole passes for a few. */
     if (newton_pass(P, V, px, m, (const double (*)[CHUNK])S, alpha, X, certified)) {
-        dlt_rows left, *r = &left;
+        dlt_rows *r = left;
         int n = 0;
         for (int i = 0; i < m; ++i) {
             if (certified[i])
