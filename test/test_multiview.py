@@ -18,6 +18,7 @@ from brute_force import multiview_minimum
 from numpy.typing import NDArray
 
 from tri_node.data import scenes
+from tri_node.pipeline.config import MAX_CAMERAS
 from tri_node.triangulation import (
     _accel,
     _linear,
@@ -475,7 +476,7 @@ def _awkward_rows(rng: np.random.Generator, views: int) -> tuple[Array, Array]:
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
 @pytest.mark.parametrize("method", ["optimal", "linear_eigen"])
-@pytest.mark.parametrize("views", [2, 3, 4, 6, 20, _accel.VIEWS_MAX])
+@pytest.mark.parametrize("views", [2, 3, 4, 6, 20, 33])
 def test_kernel_and_numpy_give_the_same_rows(method: str, views: int) -> None:
     Ps, xs = _awkward_rows(np.random.default_rng(40 + views), views)
     with use_kernel(True):
@@ -727,6 +728,26 @@ def test_pair_frames_are_numpys_frames_of_the_rows_both_views_saw(rows: int) -> 
 
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+def test_pair_frames_split_over_threads_are_the_same() -> None:
+    # 30 views: 435 pairs, enough to split; every pair starts a thread's range somewhere.
+    rng = np.random.default_rng(30)
+    xs = rng.uniform(-50.0, 700.0, (30, 900, 2))
+    seen = rng.random((30, 900)) < 0.6
+    assert 30 * 29 // 2 >= _accel.PAIR_FRAMES_PARALLEL_MIN_PAIRS
+    with use_threads(1):
+        one = _accel.pair_frames(xs, seen, _polynomial.SAMPLE)
+    for threads in (2, 3, 8):
+        with use_threads(threads):
+            np.testing.assert_array_equal(_accel.pair_frames(xs, seen, _polynomial.SAMPLE), one)
+    with use_kernel(False):  # and they are numpy's, for the first and last pairs
+        for k, (i, j) in ((0, (0, 1)), (434, (28, 29))):
+            both = np.flatnonzero(seen[i] & seen[j])
+            both = both[:: max(1, -(-both.size // _polynomial.SAMPLE))]
+            expected = [_polynomial.image_frame(xs[v, both, 0], xs[v, both, 1]) for v in (i, j)]
+            np.testing.assert_array_equal(one[k], expected)
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
 def test_pair_frames_rejects_buffers_of_the_wrong_size() -> None:
     from tri_node.triangulation import _kernel
 
@@ -753,6 +774,27 @@ def test_rigs_beyond_the_kernel_use_numpy() -> None:
     Ps, xs, X = multi_view_scene(np.random.default_rng(51), views=views, n=30, sigma=0.0)
     result = triangulate_views(Ps, xs)
     np.testing.assert_allclose(result.points, X, atol=1e-9)
+
+
+@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
+def test_the_kernel_takes_rigs_of_as_many_cameras_as_the_node() -> None:
+    # Its buffers are sized by the rig: the node's most cameras, with missing views, solved in
+    # the kernel (no row left to numpy) and agreeing with numpy.
+    views = _accel.VIEWS_MAX
+    assert views == MAX_CAMERAS
+    Ps, xs, _ = multi_view_scene(np.random.default_rng(52), views=views, n=24, missing=0.25)
+    for method in ("optimal", "linear_eigen"):
+        assert _multiview._kernel_views(Ps, xs, method)[2].size == 0
+        with use_kernel(True):
+            fast = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+        with use_kernel(False):
+            slow = triangulate_views(Ps, xs, method=method)  # type: ignore[arg-type]
+        assert fast.valid.all()
+        np.testing.assert_array_equal(fast.valid, slow.valid)
+        np.testing.assert_allclose(
+            cost(Ps, xs, fast.points_h), cost(Ps, xs, slow.points_h), rtol=1e-9, atol=1e-12
+        )
+        np.testing.assert_allclose(fast.points, slow.points, rtol=1e-9, atol=1e-9)
 
 
 # --------------------------------------------------------------------------------------------

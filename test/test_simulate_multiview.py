@@ -253,8 +253,8 @@ def test_an_arc_of_two_cameras_is_a_left_right_pair(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--cameras", "1"], "cameras must be in [2, 32]"),
-        (["--cameras", "33"], "cameras must be in [2, 32]"),
+        (["--cameras", "1"], "cameras must be in [2, 255]"),
+        (["--cameras", "256"], "cameras must be in [2, 255]"),
         (["--cameras", "3", "--scene", "config2"], "scene config2 has two cameras"),
         (["--missing", "0.2"], "missing needs 3 or more cameras"),
         (["--cameras", "3", "--missing", "1"], "missing must be a fraction in [0, 1)"),

@@ -105,8 +105,9 @@ SceneName = Literal["config1_near", "config1_far", "config2", "config1_near_proj
 #: The scenes ``--scene`` accepts.
 SCENES: tuple[str, ...] = get_args(SceneName)
 
-#: Most cameras ``--cameras`` accepts (the compiled N-view kernel takes 16; numpy the rest).
-MAX_CAMERAS = 32
+#: Most cameras ``--cameras`` accepts: beyond ten the arc's spacing narrows to fit them in a half
+#: circle (:func:`arc_spacing_deg`).
+MAX_CAMERAS = 255
 #: Angle between neighbouring cameras of the arc; ten of them fill a half circle.
 ARC_SPACING_DEG = 20.0
 #: Noise levels of the bundled bags: pixel standard deviation per axis.

@@ -59,6 +59,11 @@ VIEWS_OPTIMAL_PARALLEL_MIN_ROWS = 512
 VIEWS_LINEAR_PARALLEL_MIN_ROWS = 8192
 
 
+#: Calls of :func:`pair_frames` for at least this many pairs of views (rigs of 23 cameras or
+#: more; a few microseconds a pair) split them over threads.
+PAIR_FRAMES_PARALLEL_MIN_PAIRS = 256
+
+
 def default_threads() -> int:
     """Threads the kernels use when ``TRI_NODE_THREADS`` is not set: the usable cores, at most 4."""
     try:
@@ -240,8 +245,9 @@ def finish(
 
 #: Row status returned by :func:`views` (kernel.h, VIEW_*).
 VIEW_DONE, VIEW_NOT_CONVERGED, VIEW_UNUSABLE, VIEW_FALLBACK = 0, 1, 2, 3
-#: Most cameras :func:`views` takes; numpy solves larger rigs.
-VIEWS_MAX = 32
+#: Most cameras :func:`views` takes (kernel.h), as many as the pipeline takes; numpy solves
+#: larger rigs.
+VIEWS_MAX = 255
 
 
 def views(
@@ -431,8 +437,11 @@ def pair_frames(xs: Array, seen: NDArray[np.bool_], sample: int) -> Array:
     """
     assert _module is not None
     V = xs.shape[0]
-    out = np.empty((V * (V - 1) // 2, 2, 3))
-    _module.pair_frames(_c(xs), np.ascontiguousarray(seen, dtype=np.uint8), V, int(sample), out)
+    K = V * (V - 1) // 2
+    out = np.empty((K, 2, 3))
+    seen8 = np.ascontiguousarray(seen, dtype=np.uint8)
+    threads = threads_for(K, PAIR_FRAMES_PARALLEL_MIN_PAIRS)
+    _module.pair_frames(_c(xs), seen8, V, int(sample), out, threads)
     return out
 
 

@@ -48,15 +48,23 @@ def _unit_cameras(
     return A / np.linalg.norm(A), B / np.linalg.norm(B)
 
 
+#: The two rows of a camera other than row i, for i = 0, 1, 2.
+_OTHER_ROWS = np.array([[1, 2], [0, 2], [0, 1]])
+#: The sign of each entry of F, (-1)^(i + j).
+_SIGNS = np.array([[1.0, -1.0, 1.0], [-1.0, 1.0, -1.0], [1.0, -1.0, 1.0]])
+
+
 def fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray[np.float64]:
-    """F with ``x1^T F x0 = 0`` from 4x4 determinants of the unit-norm cameras; not normalised."""
+    """F with ``x1^T F x0 = 0`` from 4x4 determinants of the unit-norm cameras; not normalised.
+
+    ``F[j, i]`` is ``(-1)^(i + j)`` times the determinant of the rows of camera 0 other than i
+    above the rows of camera 1 other than j (the nine determinants in one batch).
+    """
     A, B = _unit_cameras(P0, P1)
-    F = np.empty((3, 3))
-    for j in range(3):
-        b_rows = np.delete(B, j, axis=0)
-        for i in range(3):
-            a_rows = np.delete(A, i, axis=0)
-            F[j, i] = (-1.0) ** (i + j) * np.linalg.det(np.vstack((a_rows, b_rows)))
+    blocks = np.empty((3, 3, 4, 4))  # [j, i]
+    blocks[:, :, :2] = A[_OTHER_ROWS][None, :]
+    blocks[:, :, 2:] = B[_OTHER_ROWS][:, None]
+    F: NDArray[np.float64] = _SIGNS * np.linalg.det(blocks)
     return F
 
 

@@ -54,6 +54,7 @@ def pair_frames(
     V: int,
     sample: int,
     frames: WriteableBuffer,
+    threads: int = ...,
     /,
 ) -> None: ...
 def records(

@@ -30,7 +30,7 @@ from ._fundamental import fundamental_raw, shares_centre
 from ._linear import linear_eigen_views
 from ._polynomial import (
     SAMPLE,
-    epipoles_in_frames,
+    epipole_table,
     image_frame,
     prepare_fundamental,
 )
@@ -223,6 +223,37 @@ def _rig(cameras: bytes, views: int) -> tuple[Array, Array, BoolArray]:
     return centres, F, has
 
 
+@lru_cache(maxsize=8)
+def _epipoles(cameras: bytes, views: int, frames: bytes) -> Array:
+    """Return the pairs' conditioned epipoles (K, 2, 3) from their images' frames (K, 2, 3).
+
+    Zero for pairs that share a centre. Cached per rig and frames (quantised: a stream of one
+    rig's frames finds its epipoles here), and computed for every pair at once when not.
+    """
+    _, F, has = _rig(cameras, views)
+    E = np.zeros((F.shape[0], 2, 3))
+    E[has] = epipole_table(F[has], np.frombuffer(frames).reshape(-1, 2, 3)[has])
+    E.flags.writeable = False
+    return E
+
+
+@lru_cache(maxsize=8)
+def _epipoles_of_images(
+    cameras: bytes, views: int, frames: tuple[tuple[float, float, float], ...]
+) -> Array:
+    """:func:`_epipoles` where each image's frame (V of them) serves all its pairs."""
+    pairs = np.stack(np.triu_indices(views, 1), axis=1)  # (i, j), i < j, in order
+    return _epipoles(cameras, views, np.array(frames)[pairs].tobytes())
+
+
+@lru_cache(maxsize=8)
+def _no_epipoles(pairs: int) -> Array:
+    """Return zeros (K, 2, 3): the epipoles the DLT of ``linear_eigen`` does not read."""
+    E = np.zeros((pairs, 2, 3))
+    E.flags.writeable = False
+    return E
+
+
 def _kernel_views(
     cameras: Array, points: Array, method: str, dlt: Array | None = None
 ) -> tuple[Array, NDArray[np.uint8], NDArray[np.intp]]:
@@ -233,8 +264,8 @@ def _kernel_views(
     observed.
     """
     V, n = cameras.shape[0], points.shape[1]
-    centres, F, has = _rig(cameras.tobytes(), V)
-    E = np.zeros((F.shape[0], 2, 3))
+    rig = cameras.tobytes()
+    centres, F, has = _rig(rig, V)
     if method == "optimal":
         sample = points[:, :: -(-n // EPIPOLE_ROWS)]
         with np.errstate(invalid="ignore"):  # NaN pixels: not seen
@@ -245,13 +276,13 @@ def _kernel_views(
         # seen: then each view's frame serves all its pairs).
         if seen.all():
             step = -(-sample.shape[1] // SAMPLE)
-            views = [image_frame(x[::step, 0], x[::step, 1]) for x in sample]
-            pairs = [(views[i], views[j]) for i in range(V) for j in range(i + 1, V)]
+            E = _epipoles_of_images(
+                rig, V, tuple(image_frame(x[::step, 0], x[::step, 1]) for x in sample)
+            )
         else:
-            frames = _accel.pair_frames(sample, seen, SAMPLE).tolist()
-            pairs = [(tuple(f0), tuple(f1)) for f0, f1 in frames]
-        for k in np.flatnonzero(has):
-            E[k] = epipoles_in_frames(F[k], *pairs[k])
+            E = _epipoles(rig, V, _accel.pair_frames(sample, seen, SAMPLE).tobytes())
+    else:
+        E = _no_epipoles(F.shape[0])
     X, status = _accel.views(
         cameras,
         centres,

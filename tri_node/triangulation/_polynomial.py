@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _accel
-from ._fundamental import epipoles, normalise_fundamental
+from ._fundamental import normalise_fundamental
 from ._validate import as_fundamental, as_point_pair
 
 Array = NDArray[np.float64]
@@ -232,19 +232,41 @@ def conditioned_epipoles(
 def image_frame(u: Vector, v: Vector) -> tuple[float, float, float]:
     """Return the frame ``(k, cu, cv)`` in which :func:`conditioned_epipoles` puts one image.
 
-    Rigs of more views share an image's frame among its pairs (see
-    :func:`epipoles_in_frames`); the same numbers as ``conditioned_epipoles`` computes.
+    Rigs of more views share an image's frame among its pairs (see :func:`epipole_table`); the
+    same numbers as ``conditioned_epipoles`` computes.
     """
     return _quantised(
         *_normalising(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
     )
 
 
-def epipoles_in_frames(
-    F: Array, frame0: tuple[float, float, float], frame1: tuple[float, float, float]
-) -> tuple[Array, Array]:
-    """Return :func:`conditioned_epipoles` of ``F`` from its images' :func:`image_frame`."""
-    return _epipoles_in_frame(F.tobytes(), frame0, frame1)
+def epipole_table(F: Array, frames: Array) -> Array:
+    """Return :func:`conditioned_epipoles` of many pairs from their images' :func:`image_frame`.
+
+    Parameters
+    ----------
+    F : ndarray, shape (K, 3, 3)
+        Fundamental matrices.
+    frames : ndarray, shape (K, 2, 3)
+        The frames ``(k, cu, cv)`` of both images of each pair.
+
+    Returns
+    -------
+    ndarray, shape (K, 2, 3)
+        The unit epipoles ``e0`` and ``e1`` of each pair: the same numbers, pair by pair, as a
+        call for that pair alone (a rig's pairs in one batch of 3 x 3 products and SVDs).
+    """
+    # With T = [[k, 0, -k cu], [0, k, -k cv], [0, 0, 1]]: Fn = T1^-T F T0^-1.
+    inv = np.zeros((F.shape[0], 2, 3, 3))
+    inv[..., 0, 0] = inv[..., 1, 1] = 1.0 / frames[..., 0]
+    inv[..., 0, 2] = frames[..., 1]
+    inv[..., 1, 2] = frames[..., 2]
+    inv[..., 2, 2] = 1.0
+    inv0, inv1 = inv[:, 0], inv[:, 1]
+    U, _, Vt = np.linalg.svd(inv1.transpose(0, 2, 1) @ F @ inv0)  # epipoles() of each Fn
+    E = np.stack(((inv0 @ Vt[:, 2, :, None])[..., 0], (inv1 @ U[:, :, 2, None])[..., 0]), axis=1)
+    E /= np.linalg.norm(E, axis=2, keepdims=True)
+    return E
 
 
 def _quantised(k: float, cu: float, cv: float) -> tuple[float, float, float]:
@@ -271,20 +293,9 @@ def _epipoles_in_frame(
     F: bytes, frame0: tuple[float, float, float], frame1: tuple[float, float, float]
 ) -> tuple[Array, Array]:
     """Find the unit epipoles of ``F`` (bytes of a (3, 3) float64) in the frames ``(k, cu, cv)``."""
-    Fm = np.frombuffer(F).reshape(3, 3)
-    (k0, cu0, cv0), (k1, cu1, cv1) = frame0, frame1
-    # With T = [[k, 0, -k cu], [0, k, -k cv], [0, 0, 1]]: Fn = T1^-T F T0^-1.
-    inv0 = np.array([[1.0 / k0, 0.0, cu0], [0.0, 1.0 / k0, cv0], [0.0, 0.0, 1.0]])
-    inv1 = np.array([[1.0 / k1, 0.0, cu1], [0.0, 1.0 / k1, cv1], [0.0, 0.0, 1.0]])
-    Fn = inv1.T @ Fm @ inv0
-    n0, n1 = epipoles(Fn)
-    e0 = inv0 @ n0
-    e1 = inv1 @ n1
-    e0 /= np.linalg.norm(e0)
-    e1 /= np.linalg.norm(e1)
-    e0.flags.writeable = False
-    e1.flags.writeable = False
-    return e0, e1
+    E = epipole_table(np.frombuffer(F).reshape(1, 3, 3), np.array([[frame0, frame1]]))
+    E.flags.writeable = False
+    return E[0, 0], E[0, 1]
 
 
 def correct_columns(

@@ -364,8 +364,9 @@ PyObject *py_pair_frames(PyObject *self, PyObject *args);
 
 /* ---- multiview.c ------------------------------------------------------------------------ */
 
-/* Most views views() takes (the caller's numpy solves rigs of more). */
-#define VIEWS_MAX 32
+/* Most views views() takes, as many cameras as the pipeline takes (the caller's numpy solves
+ * rigs of more). Its buffers are sized by each call's V, not by VIEWS_MAX. */
+#define VIEWS_MAX 255
 
 /*
  * Row status written by views(): done (converged), done but Levenberg-Marquardt stopped before
@@ -378,14 +379,32 @@ PyObject *py_views(PyObject *self, PyObject *args);
 PyObject *py_refine(PyObject *self, PyObject *args);
 
 /*
- * A chunk's rows by columns (SIMD lanes): the pixels of each view (0 where not observed) and
- * whether it observed the row. Stages are loops over the rows with the views outside, so that
- * the compiler runs rows side by side.
+ * A chunk's rows by columns (SIMD lanes): the pixels of each of the rig's V views (0 where not
+ * observed) and whether it observed the row, u[w][i] for view w and row i. Stages are loops
+ * over the rows with the views outside, so that the compiler runs rows side by side. The
+ * columns lie in a block of pixels_bytes(V) bytes that pixels_place() lays them over.
  */
 typedef struct {
-    double u[VIEWS_MAX][CHUNK], v[VIEWS_MAX][CHUNK];
-    int64_t seen[VIEWS_MAX][CHUNK];
+    double (*u)[CHUNK], (*v)[CHUNK];
+    int64_t (*seen)[CHUNK];
 } chunk_pixels;
+
+/* Bytes of the columns of V views' pixels. */
+static inline size_t pixels_bytes(int V)
+{
+    return (size_t)V * (2 * sizeof(double[CHUNK]) + sizeof(int64_t[CHUNK]));
+}
+
+/* Lay px's columns of V views over the pixels_bytes(V) bytes at block (aligned for doubles);
+ * returns the byte after them. */
+static inline char *pixels_place(chunk_pixels *px, int V, char *block)
+{
+    px->u = (double (*)[CHUNK])block;
+    size_t size = (size_t)V * sizeof(double[CHUNK]);
+    px->v = (double (*)[CHUNK])(block + size);
+    px->seen = (int64_t (*)[CHUNK])(block + 2 * size);
+    return block + pixels_bytes(V);
+}
 
 /* Copy row `from` of the pixels a (V views) to row `to` of b. */
 static inline void copy_pixel_row(chunk_pixels *b, int to, const chunk_pixels *a, int from, int V)
@@ -408,8 +427,7 @@ typedef struct {
 /*
  * The DLT of the first m rows of px (views_dlt.c): the unit null vector with X[3] >= 0 into
  * X (NaN for rows without `enough` observations) and whether its certificate holds into
- * certified (ROW_LOOPS); left is scratch space (about 100 kB with VIEWS_MAX views: not on a
- * thread's stack).
+ * certified (ROW_LOOPS); left is scratch space, its pixels placed for V views.
  */
 void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
                const int64_t *restrict enough, double (*X)[CHUNK], int64_t *restrict certified,

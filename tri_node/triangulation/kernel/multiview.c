@@ -302,7 +302,7 @@ static int pair_index(int V, int i, int j)
 typedef struct {
     chunk_pixels px;
     double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
-    double dir[VIEWS_MAX][3][CHUNK];
+    double (*dir)[3][CHUNK]; /* (V, 3, CHUNK): the rows' directions from each centre */
     int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK], from_poly[CHUNK];
     /* Each row's start, and a further start's end point, convergence and cost (multi_start). */
     double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
@@ -310,6 +310,28 @@ typedef struct {
     lm_rows lm;
     dlt_rows dlt_left; /* dlt_chunk's scratch */
 } chunk_state;
+
+/* Bytes of a chunk state's columns for V views: the pixels of px, lm.px and dlt_left.px, and
+ * dir (a multiple of 64). */
+static size_t state_bytes(int V)
+{
+    return 3 * pixels_bytes(V) + (size_t)V * sizeof(double[3][CHUNK]);
+}
+
+/* n rounded up to a multiple of 64 bytes: the columns start on a cache line. */
+static size_t line_round(size_t n)
+{
+    return (n + 63) & ~(size_t)63;
+}
+
+/* Lay the columns of s for V views over the state_bytes(V) bytes at block (64-byte aligned). */
+static void state_place(chunk_state *s, int V, char *block)
+{
+    block = pixels_place(&s->px, V, block);
+    block = pixels_place(&s->lm.px, V, block);
+    block = pixels_place(&s->dlt_left.px, V, block);
+    s->dir = (double (*)[3][CHUNK])block;
+}
 
 /*
  * For each row that `want`s one, the pair of observing views whose rays to its DLT point meet
@@ -322,6 +344,7 @@ ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
 {
     double best[CHUNK];
     int64_t first[CHUNK], second[CHUNK];
+    double (*restrict dir)[3][CHUNK] = s->dir; /* apart from the rest of s */
     for (int i = 0; i < m; ++i) {
         first[i] = second[i] = -1;
         best[i] = INFINITY;
@@ -333,9 +356,9 @@ ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
             double d0 = c[3] * X0 - X3 * c[0], d1 = c[3] * X1 - X3 * c[1];
             double d2 = c[3] * X2 - X3 * c[2];
             double inv = 1.0 / sqrt((d0 * d0 + d1 * d1) + d2 * d2);
-            s->dir[w][0][i] = d0 * inv;
-            s->dir[w][1][i] = d1 * inv;
-            s->dir[w][2][i] = d2 * inv;
+            dir[w][0][i] = d0 * inv;
+            dir[w][1][i] = d1 * inv;
+            dir[w][2][i] = d2 * inv;
             int64_t seen = s->px.seen[w][i];
             int64_t is_second = seen & (first[i] >= 0) & (second[i] < 0);
             second[i] = is_second ? w : second[i];
@@ -349,9 +372,9 @@ ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
     for (int wi = 0, k = 0; wi < V; ++wi)
         for (int wj = wi + 1; wj < V; ++wj, ++k)
             for (int i = 0; i < m; ++i) {
-                double cos = fabs((s->dir[wi][0][i] * s->dir[wj][0][i] +
-                                   s->dir[wi][1][i] * s->dir[wj][1][i]) +
-                                  s->dir[wi][2][i] * s->dir[wj][2][i]);
+                double cos = fabs((dir[wi][0][i] * dir[wj][0][i] +
+                                   dir[wi][1][i] * dir[wj][1][i]) +
+                                  dir[wi][2][i] * dir[wj][2][i]);
                 int64_t wider = s->px.seen[wi][i] & s->px.seen[wj][i] & FINITE(cos) &
                                 (cos < best[i]);
                 best[i] = wider ? cos : best[i];
@@ -396,20 +419,38 @@ static int pair_polynomial(const views_args *a, chunk_state *s, int i0, int j0, 
     return done;
 }
 
-/* The Polynomial method on each row's pair (rows with pair[i] >= 0), pair by pair. */
+/*
+ * The Polynomial method on each row's pair (rows with pair[i] >= 0), pair by pair in their
+ * order, each pair's rows in theirs. Only the pairs the chunk's rows name are visited: a rig of
+ * many cameras has far more pairs than a chunk has rows.
+ */
 static void pairs_chunk(const views_args *a, int m, chunk_state *s)
 {
     const int V = a->V;
-    for (int i0 = 0; i0 < V; ++i0)
-        for (int j0 = i0 + 1; j0 < V; ++j0) {
-            int k = pair_index(V, i0, j0), rows[CHUNK], count = 0;
-            if (!a->pair_ok[k])
-                continue; /* shared centre: no two-view point (NaN), the DLT starts */
-            for (int i = 0; i < m; ++i)
-                if (s->pair[i] == k)
-                    rows[count++] = i;
-            pair_polynomial(a, s, i0, j0, k, rows, count, s->poly);
-        }
+    int64_t named[CHUNK];
+    int count = 0;
+    for (int i = 0; i < m; ++i) { /* the pairs named, ascending (an insertion sort) */
+        int64_t k = s->pair[i];
+        int q = count;
+        while (q > 0 && named[q - 1] > k)
+            --q;
+        if (k < 0 || (q > 0 && named[q - 1] == k))
+            continue;
+        memmove(named + q + 1, named + q, (size_t)(count - q) * sizeof named[0]);
+        named[q] = k;
+        ++count;
+    }
+    for (int q = 0; q < count; ++q) {
+        int k = (int)named[q], rows[CHUNK], n = 0, i0 = 0, rest = k;
+        if (!a->pair_ok[k])
+            continue; /* shared centre: no two-view point (NaN), the DLT starts */
+        while (rest >= V - 1 - i0) /* pair k is (i0, j0) */
+            rest -= V - 1 - i0++;
+        for (int i = 0; i < m; ++i)
+            if (s->pair[i] == k)
+                rows[n++] = i;
+        pair_polynomial(a, s, i0, i0 + 1 + rest, k, rows, n, s->poly);
+    }
 }
 
 /*
@@ -578,12 +619,15 @@ ALWAYS_INLINE void load_pixels(const double *xs, Py_ssize_t n, int V, Py_ssize_t
         count[i] = corrupt[i] = 0;
     for (int w = 0; w < V; ++w) {
         const double *x = xs + 2 * ((Py_ssize_t)w * n + first);
-        for (int i = 0; i < m; ++i) {
+        /* restrict: a view's columns overlap neither each other nor xs (the loop vectorises) */
+        double *restrict u_w = px->u[w], *restrict v_w = px->v[w];
+        int64_t *restrict seen_w = px->seen[w];
+        for (Py_ssize_t i = 0; i < m; ++i) { /* 2 i cannot wrap: a plain stride, no gather */
             double u = x[2 * i], v = x[2 * i + 1];
             int64_t seen = FINITE(u) & FINITE(v);
-            px->u[w][i] = seen ? u : 0.0;
-            px->v[w][i] = seen ? v : 0.0;
-            px->seen[w][i] = seen;
+            u_w[i] = seen ? u : 0.0;
+            v_w[i] = seen ? v : 0.0;
+            seen_w[i] = seen;
             count[i] += seen;
             corrupt[i] |= seen & ((fabs(u) > max_pixel) | (fabs(v) > max_pixel));
         }
@@ -663,15 +707,20 @@ ROW_LOOPS static void views_chunk(const views_args *a, Py_ssize_t start, int m, 
 static void views_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
     const views_args *a = ctx;
-    struct {
+    struct range_state {
         chunk_state s;
         outlier_rows o;
-    } *w = malloc(sizeof *w);
-    if (w == NULL) { /* no memory: numpy solves every row */
+    } *w;
+    size_t head = line_round(sizeof *w), columns = state_bytes(a->V);
+    char *block = aligned_alloc(64, head + 2 * columns);
+    if (block == NULL) { /* no memory: numpy solves every row */
         for (Py_ssize_t i = lo; i < hi; ++i)
             a->status[i] = VIEW_FALLBACK;
         return;
     }
+    w = (struct range_state *)block;
+    state_place(&w->s, a->V, block + head);
+    state_place(&w->o.s, a->V, block + head + columns);
     w->o.n = 0;
     for (Py_ssize_t start = lo; start < hi; start += CHUNK)
         views_chunk(a, start, (int)(hi - start < CHUNK ? hi - start : CHUNK), &w->s, &w->o);
@@ -731,11 +780,13 @@ typedef struct {
 static void refine_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 {
     refine_args *a = ctx;
-    chunk_state *s = malloc(sizeof *s);
+    size_t head = line_round(sizeof(chunk_state));
+    chunk_state *s = aligned_alloc(64, head + state_bytes(a->V));
     if (s == NULL) {
         __atomic_store_n(&a->no_memory, 1, __ATOMIC_RELAXED);
         return;
     }
+    state_place(s, a->V, (char *)s + head);
     for (Py_ssize_t first = lo; first < hi; first += CHUNK) {
         int m = (int)(hi - first < CHUNK ? hi - first : CHUNK), rows[CHUNK];
         int64_t conv[CHUNK], count[CHUNK], corrupt[CHUNK];

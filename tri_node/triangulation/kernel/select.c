@@ -303,70 +303,98 @@ done:
     return result;
 }
 
+/* The arguments of pair_frames() (its pairs split over threads by pair_frames_range). */
+typedef struct {
+    const double *x;  /* (V, S, 2) pixels */
+    const uint8_t *o; /* (V, S) seen */
+    Py_ssize_t V, S, sample, m;
+    double *frames; /* (K, 2, 3) out */
+    int no_memory;
+} pair_frames_args;
+
+/* The frames of the pairs [lo, hi) (in the order (0, 1), (0, 2), ..., (V-2, V-1)). */
+static void pair_frames_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
+{
+    pair_frames_args *a = ctx;
+    const Py_ssize_t V = a->V, S = a->S, m = a->m;
+    double *buf = malloc((size_t)(5 * m) * sizeof(double) +
+                         (size_t)(S > 0 ? S : 1) * sizeof(Py_ssize_t));
+    if (!buf) {
+        __atomic_store_n(&a->no_memory, 1, __ATOMIC_RELAXED);
+        return;
+    }
+    double *ua = buf, *va = buf + m, *ub = buf + 2 * m, *vb = buf + 3 * m, *ds = buf + 4 * m;
+    Py_ssize_t *both = (Py_ssize_t *)(buf + 5 * m);
+    Py_ssize_t i = 0, rest = lo;
+    while (rest >= V - 1 - i) /* pair lo is (i, i + 1 + rest) */
+        rest -= V - 1 - i++;
+    Py_ssize_t j = i + 1 + rest;
+    for (Py_ssize_t k = lo; k < hi; ++k) {
+        double *out = a->frames + 6 * k;
+        Py_ssize_t count = 0, taken = 0;
+        const uint8_t *oi = a->o + i * S, *oj = a->o + j * S;
+        for (Py_ssize_t r = 0; r < S; ++r) { /* branch-free: seen is unpredictable */
+            both[count] = r;
+            count += oi[r] & oj[r];
+        }
+        Py_ssize_t step = count > a->sample ? (count + a->sample - 1) / a->sample : 1;
+        for (Py_ssize_t q = 0; q < count; q += step, ++taken) {
+            const double *p = a->x + 2 * (i * S + both[q]), *pj = a->x + 2 * (j * S + both[q]);
+            ua[taken] = p[0];
+            va[taken] = p[1];
+            ub[taken] = pj[0];
+            vb[taken] = pj[1];
+        }
+        if (taken == 0) { /* no row uses this pair: any plausible frame will do */
+            ua[0] = va[0] = ub[0] = vb[0] = 0.0;
+            taken = 1;
+        }
+        normalise_sample(ua, va, ds, taken, out);
+        normalise_sample(ub, vb, ds, taken, out + 3);
+        quantise(out);
+        quantise(out + 3);
+        if (++j == V) {
+            ++i;
+            j = i + 1;
+        }
+    }
+    free(buf);
+}
+
 /*
- * pair_frames(xs, seen, V, sample, frames): for each pair (i, j), i < j, of the V views of xs
- * ((V, S, 2) float64) in order, the quantised frames of both images from the rows both views
- * saw (seen: (V, S) uint8), as _multiview._kernel_views takes them: every ceil(count /
- * sample)-th such row, or the one pixel (0, 0) where there is none; into frames ((K, 2, 3)
- * float64, K = V (V - 1) / 2).
+ * pair_frames(xs, seen, V, sample, frames[, threads]): for each pair (i, j), i < j, of the V
+ * views of xs ((V, S, 2) float64) in order, the quantised frames of both images from the rows
+ * both views saw (seen: (V, S) uint8), as _multiview._kernel_views takes them: every
+ * ceil(count / sample)-th such row, or the one pixel (0, 0) where there is none; into frames
+ * ((K, 2, 3) float64, K = V (V - 1) / 2), the pairs split over up to `threads` threads.
  */
 PyObject *py_pair_frames(PyObject *self, PyObject *args)
 {
     (void)self;
     Py_buffer xs, seen, frames;
     Py_ssize_t V, sample;
-    if (!PyArg_ParseTuple(args, "y*y*nnw*", &xs, &seen, &V, &sample, &frames))
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "y*y*nnw*|i", &xs, &seen, &V, &sample, &frames, &threads))
         return NULL;
     Py_buffer *all[] = {&xs, &seen, &frames};
     PyObject *result = NULL;
     Py_ssize_t S = V >= 2 ? seen.len / V : 0;
-    Py_ssize_t m = S < sample ? (S > 0 ? S : 1) : sample; /* values a pair's sample holds */
-    double *buf = NULL;
     if (V < 2 || sample < 1 || seen.len != S * V) {
         PyErr_SetString(PyExc_ValueError, "pair_frames: V >= 2 views of S rows and sample >= 1");
     } else if (check_len(&xs, 2 * V * S, 8, "xs") &&
                check_len(&frames, 6 * (V * (V - 1) / 2), 8, "frames")) {
-        buf = PyMem_Malloc((size_t)(5 * m) * sizeof(double) +
-                           (size_t)(S > 0 ? S : 1) * sizeof(Py_ssize_t));
-        if (!buf)
-            PyErr_NoMemory();
-    }
-    if (buf) {
-        const double *x = xs.buf;
-        const uint8_t *o = seen.buf;
-        double *out = frames.buf;
-        double *ua = buf, *va = buf + m, *ub = buf + 2 * m, *vb = buf + 3 * m, *ds = buf + 4 * m;
-        Py_ssize_t *both = (Py_ssize_t *)(buf + 5 * m);
+        pair_frames_args a = {xs.buf, seen.buf, V, S, sample,
+                              S < sample ? (S > 0 ? S : 1) : sample, /* values a sample holds */
+                              frames.buf, 0};
         Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t i = 0; i < V; ++i)
-            for (Py_ssize_t j = i + 1; j < V; ++j, out += 6) {
-                Py_ssize_t count = 0, taken = 0;
-                const uint8_t *oi = o + i * S, *oj = o + j * S;
-                for (Py_ssize_t r = 0; r < S; ++r) { /* branch-free: seen is unpredictable */
-                    both[count] = r;
-                    count += oi[r] & oj[r];
-                }
-                Py_ssize_t step = count > sample ? (count + sample - 1) / sample : 1;
-                for (Py_ssize_t q = 0; q < count; q += step, ++taken) {
-                    const double *a = x + 2 * (i * S + both[q]), *b = x + 2 * (j * S + both[q]);
-                    ua[taken] = a[0];
-                    va[taken] = a[1];
-                    ub[taken] = b[0];
-                    vb[taken] = b[1];
-                }
-                if (taken == 0) { /* no row uses this pair: any plausible frame will do */
-                    ua[0] = va[0] = ub[0] = vb[0] = 0.0;
-                    taken = 1;
-                }
-                normalise_sample(ua, va, ds, taken, out);
-                normalise_sample(ub, vb, ds, taken, out + 3);
-                quantise(out);
-                quantise(out + 3);
-            }
+        parallel_rows(pair_frames_range, &a, V * (V - 1) / 2, threads);
         Py_END_ALLOW_THREADS
-        PyMem_Free(buf);
-        result = Py_None;
-        Py_INCREF(result);
+        if (a.no_memory) {
+            PyErr_NoMemory();
+        } else {
+            result = Py_None;
+            Py_INCREF(result);
+        }
     }
     release_all(all, sizeof all / sizeof all[0]);
     return result;

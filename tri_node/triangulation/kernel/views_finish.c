@@ -33,7 +33,7 @@ ROW_LOOPS static void vfinish_chunk(const vfinish_args *a, Py_ssize_t start, int
 {
     const view_facts *f = &a->f;
     double h[4][CHUNK], tt[CHUNK], acc[CHUNK], count[CHUNK];
-    int64_t good[CHUNK], pass[CHUNK], front[CHUNK], base[CHUNK], seen[VIEWS_MAX][CHUNK];
+    int64_t good[CHUNK], pass[CHUNK], front[CHUNK], base[CHUNK], seen[CHUNK];
     for (int i = 0; i < m; ++i) {
         const double *x = a->X + 4 * (start + i);
         double r[4];
@@ -67,24 +67,33 @@ ROW_LOOPS static void vfinish_chunk(const vfinish_args *a, Py_ssize_t start, int
             count[i] += s ? 1.0 : 0.0;
             front[i] &= !s | ((det * y2) * h[3][i] > row3);
             pass[i] &= !s | (y2 * y2 > floor2 * tt[i] + round2);
-            seen[w][i] = s;
+            seen[i] = s;
         }
         if (f->centres)
             for (int i = 0; i < m; ++i) {
                 double gg, hh;
                 components(f->cmat + 16 * w, 3, h, i, &gg, &hh);
-                pass[i] &= !seen[w][i] | (gg > f->centre_tol2 * (gg + hh));
+                pass[i] &= !seen[i] | (gg > f->centre_tol2 * (gg + hh));
             }
     }
+    /* A baseline: a pair of observing views whose line the point is off. The pairs in order
+     * until every row has one (a rig of many cameras has far more pairs than it needs). */
     for (int k = 0; k < f->K; ++k) {
         const double *pk = f->pairs + 19 * k;
-        const int64_t *si = seen[(int)pk[0]], *sj = seen[(int)pk[1]];
+        const double *xi = a->xs + 2 * ((Py_ssize_t)pk[0] * a->n + start);
+        const double *xj = a->xs + 2 * ((Py_ssize_t)pk[1] * a->n + start);
         const double tol2 = pk[2];
-        for (int i = 0; i < m; ++i) {
+        int64_t all = 1;
+        for (Py_ssize_t i = 0; i < m; ++i) { /* 2 i cannot wrap: a plain stride, no gather */
             double gg, hh;
             components(pk + 3, 2, h, i, &gg, &hh);
-            base[i] |= si[i] & sj[i] & (gg > tol2 * (gg + hh));
+            int64_t both = FINITE(xi[2 * i]) & FINITE(xi[2 * i + 1]) & FINITE(xj[2 * i]) &
+                           FINITE(xj[2 * i + 1]);
+            base[i] |= both & (gg > tol2 * (gg + hh));
+            all &= base[i];
         }
+        if (all)
+            break;
     }
     double *restrict unit = a->unit + 4 * start, *restrict points = a->points + 3 * start;
     double *restrict error = a->error + start;
