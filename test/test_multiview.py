@@ -849,23 +849,30 @@ GLOBAL_ATOL = 1e-9
 
 
 @pytest.mark.parametrize(
-    ("views", "baseline"), [(3, 2.0), (3, 0.05), (4, 2.0), (4, 0.02)],
-    ids=["3-wide", "3-short", "4-wide", "4-short"],
+    ("views", "baseline", "n"),
+    [(3, 2.0, 2500), (3, 0.05, 2500), (4, 2.0, 2500), (4, 0.02, 2500), (8, 2.0, 1500),
+     (12, 0.05, 1000)],
+    ids=["3-wide", "3-short", "4-wide", "4-short", "8-wide", "12-short"],
 )  # fmt: skip
-def test_optimal_is_the_global_minimum_of_every_row(views: int, baseline: float) -> None:
-    # 2,500 rows per rig, 10,000 in all; 10% outlying observations, 20% missing.
-    Ps, xs, X = _rig(np.random.default_rng(60 + views), views, 2500, baseline, 0.1)
+def test_optimal_is_the_global_minimum_of_every_row(views: int, baseline: float, n: int) -> None:
+    # 2,500 rows per rig of 3 and 4 cameras, 10,000 in all; 10% outlying observations, 20%
+    # missing. On 8 and 12 cameras most outlying rows are seen by more than
+    # MULTI_START_ALL_PAIRS views: searched from each view's widest pair, not from every pair.
+    Ps, xs, X = _rig(np.random.default_rng(60 + views), views, n, baseline, 0.1)
     result = triangulate_views(Ps, xs)
     search = multiview_minimum(Ps, xs, starts=X[None])
     rows = np.isfinite(search.cost)
-    assert rows.sum() > 2000
+    assert rows.sum() > 0.8 * n
     ours = cost(Ps, xs[:, rows], result.points_h[rows])
     excess = ours - search.cost[rows] * (1.0 + GLOBAL_RTOL) - GLOBAL_ATOL
     assert excess.max() <= 0.0, f"{int((excess > 0).sum())} rows above the search's minimum"
     assert result.converged[rows].mean() > 0.99
-    if _accel.built():
+    seen = np.isfinite(xs[:, rows, 0]).sum(0)
+    outlying = ~(ours <= _multiview.MULTI_START_COST * seen)
+    if views > _multiview.MULTI_START_ALL_PAIRS:
+        assert (outlying & (seen > _multiview.MULTI_START_ALL_PAIRS)).sum() > 0.2 * n
+    elif _accel.built():
         # The kernel searches the outlier rows from every start itself; numpy takes only the
         # rows where a pair's Polynomial fast path or the DLT's certificate gives way.
-        outlying = ~(ours <= _multiview.MULTI_START_COST * np.isfinite(xs[:, rows, 0]).sum(0))
         left = _multiview._kernel_views(Ps, xs, "optimal")[2]
         assert outlying.sum() > 200 and left.size <= 0.3 * outlying.sum()

@@ -68,6 +68,10 @@ MU_MAX = 1e12
 #: among its observations, where the cost can have several local minima) is also refined from
 #: the DLT and from the Polynomial point of every pair of observing views; the lowest wins.
 MULTI_START_COST = 100.0
+#: Up to this many observing views; a point seen by more is refined from the Polynomial point of
+#: each observing view's widest pair instead (a start a view, not one a pair: a wrong match
+#: spoils the pairs of its own view only, and a rig of 64 cameras has 2,016 pairs).
+MULTI_START_ALL_PAIRS = 6
 
 
 # --------------------------------------------------------------------------------------------
@@ -550,6 +554,27 @@ def _optimal(
     return X, converged
 
 
+def _widest_partners(Ps: Array, observed: BoolArray, X: Array) -> NDArray[np.intp]:
+    """Return each observing view's widest partner for each point, shape (V, N).
+
+    The partner is the observing view whose ray to X meets the view's own at the widest angle
+    (the first such view; -1 where no angle is finite). The directions and their products are
+    summed and scaled in the kernel's order.
+    """
+    V = observed.shape[0]
+    centres = np.array([np.linalg.svd(P)[2][3] for P in Ps])
+    d = centres[:, None, 3:4] * X[None, :, :3] - X[None, :, 3:4] * centres[:, None, :3]
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.sqrt((x * x + y * y) + z * z)
+        x, y, z = x * inv, y * inv, z * inv
+        cos = np.abs((x[:, None] * x[None] + y[:, None] * y[None]) + z[:, None] * z[None])
+    both = observed[:, None] & observed[None, :] & ~np.eye(V, dtype=bool)[..., None]
+    cos = np.where(both & np.isfinite(cos), cos, np.inf)
+    partner = np.argmin(cos, axis=1)  # the first smallest
+    return np.where(np.isfinite(np.min(cos, axis=1)), partner, -1)
+
+
 def _multi_start(
     Ps: Array,
     xs: Array,
@@ -559,12 +584,22 @@ def _multi_start(
     converged: BoolArray,
     cost: Array,
 ) -> tuple[Array, BoolArray, Array]:
-    """Refine from the DLT and every observing pair's Polynomial point; keep the lowest cost."""
+    """Refine from the DLT and observing pairs' Polynomial points; keep the lowest cost.
+
+    The pairs: every pair of observing views for a point seen by at most
+    :data:`MULTI_START_ALL_PAIRS` views, else the pairs of each observing view and its widest
+    partner (:func:`_widest_partners` at the DLT).
+    """
     V = Ps.shape[0]
+    every = observed.sum(axis=0) <= MULTI_START_ALL_PAIRS
+    partner = _widest_partners(Ps, observed, dlt) if not every.all() else None
     starts = [dlt]
     for i in range(V):
         for j in range(i + 1, V):
-            rows = np.flatnonzero(observed[i] & observed[j])
+            use = observed[i] & observed[j]
+            if partner is not None:
+                use &= every | (partner[i] == j) | (partner[j] == i)
+            rows = np.flatnonzero(use)
             if rows.size:
                 poly = np.full_like(dlt, np.nan)
                 poly[rows] = _pairwise_polynomial(Ps, xs[:, rows], np.tile([i, j], (rows.size, 1)))

@@ -186,9 +186,29 @@ class CameraFacts:
     view_facts: NDArray[np.float64]
 
 
-@lru_cache(maxsize=64)
 def camera_facts(cameras: bytes, views: int) -> CameraFacts:
-    """Sign of det M, |P row 3|, the centres and the validity tests' constants (cached per rig)."""
+    """Sign of det M, |P row 3|, the centres and the validity tests' constants (cached per rig).
+
+    Rigs of three or more cameras have a cache of their own: the numpy code of a large rig
+    solves some of its rows pair by pair, and those pairs must not push the rig out.
+    """
+    return _rig_facts(cameras, views) if views > 2 else _pair_facts(cameras)
+
+
+@lru_cache(maxsize=1024)
+def _pair_facts(cameras: bytes) -> CameraFacts:
+    """:func:`camera_facts` of two cameras."""
+    return _camera_facts(cameras, 2)
+
+
+@lru_cache(maxsize=16)
+def _rig_facts(cameras: bytes, views: int) -> CameraFacts:
+    """:func:`camera_facts` of three or more cameras."""
+    return _camera_facts(cameras, views)
+
+
+def _camera_facts(cameras: bytes, views: int) -> CameraFacts:
+    """Compute :func:`camera_facts`."""
     Ps = np.frombuffer(cameras).reshape(views, 3, 4)
     det_sign = np.sign(np.linalg.det(Ps[:, :, :3]))
     row3_norm = np.linalg.norm(Ps[:, 2, :], axis=1)

@@ -25,6 +25,7 @@
 #define MU_START 1e-3
 #define MU_MAX 1e12
 #define MULTI_START_COST 100.0
+#define MULTI_START_ALL_PAIRS 6
 
 typedef struct {
     int V, optimal;
@@ -303,6 +304,7 @@ typedef struct {
     chunk_pixels px;
     double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
     double (*dir)[3][CHUNK]; /* (V, 3, CHUNK): the rows' directions from each centre */
+    int16_t (*partner)[CHUNK]; /* (V, CHUNK): each view's widest partner (multi_start) */
     int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK], from_poly[CHUNK];
     /* Each row's start, and a further start's end point, convergence and cost (multi_start). */
     double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
@@ -311,11 +313,11 @@ typedef struct {
     dlt_rows dlt_left; /* dlt_chunk's scratch */
 } chunk_state;
 
-/* Bytes of a chunk state's columns for V views: the pixels of px, lm.px and dlt_left.px, and
- * dir (a multiple of 64). */
+/* Bytes of a chunk state's columns for V views: the pixels of px, lm.px and dlt_left.px, dir
+ * and partner (a multiple of 64). */
 static size_t state_bytes(int V)
 {
-    return 3 * pixels_bytes(V) + (size_t)V * sizeof(double[3][CHUNK]);
+    return 3 * pixels_bytes(V) + (size_t)V * (sizeof(double[3][CHUNK]) + sizeof(int16_t[CHUNK]));
 }
 
 /* n rounded up to a multiple of 64 bytes: the columns start on a cache line. */
@@ -331,6 +333,19 @@ static void state_place(chunk_state *s, int V, char *block)
     block = pixels_place(&s->lm.px, V, block);
     block = pixels_place(&s->dlt_left.px, V, block);
     s->dir = (double (*)[3][CHUNK])block;
+    s->partner = (int16_t (*)[CHUNK])(block + (size_t)V * sizeof(double[3][CHUNK]));
+}
+
+/* The unit direction C4 X[:3] - X4 C[:3] from the centre c to the point X (homogeneous). */
+ALWAYS_INLINE void ray_direction(const double *c, double X0, double X1, double X2, double X3,
+                                 double d[3])
+{
+    double d0 = c[3] * X0 - X3 * c[0], d1 = c[3] * X1 - X3 * c[1];
+    double d2 = c[3] * X2 - X3 * c[2];
+    double inv = 1.0 / sqrt((d0 * d0 + d1 * d1) + d2 * d2);
+    d[0] = d0 * inv;
+    d[1] = d1 * inv;
+    d[2] = d2 * inv;
 }
 
 /*
@@ -352,13 +367,11 @@ ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
     for (int w = 0; w < V; ++w) {
         const double *c = C + 4 * w;
         for (int i = 0; i < m; ++i) {
-            double X0 = s->dlt[0][i], X1 = s->dlt[1][i], X2 = s->dlt[2][i], X3 = s->dlt[3][i];
-            double d0 = c[3] * X0 - X3 * c[0], d1 = c[3] * X1 - X3 * c[1];
-            double d2 = c[3] * X2 - X3 * c[2];
-            double inv = 1.0 / sqrt((d0 * d0 + d1 * d1) + d2 * d2);
-            dir[w][0][i] = d0 * inv;
-            dir[w][1][i] = d1 * inv;
-            dir[w][2][i] = d2 * inv;
+            double d[3];
+            ray_direction(c, s->dlt[0][i], s->dlt[1][i], s->dlt[2][i], s->dlt[3][i], d);
+            dir[w][0][i] = d[0];
+            dir[w][1][i] = d[1];
+            dir[w][2][i] = d[2];
             int64_t seen = s->px.seen[w][i];
             int64_t is_second = seen & (first[i] >= 0) & (second[i] < 0);
             second[i] = is_second ? w : second[i];
@@ -382,6 +395,44 @@ ALWAYS_INLINE void widest_pairs(const double *C, int V, chunk_state *s, int m,
             }
     for (int i = 0; i < m; ++i)
         s->pair[i] = want[i] ? s->pair[i] : -1;
+}
+
+/*
+ * For the m rows of s, each observing view's widest partner at the row's DLT point: the first
+ * observing view whose ray meets its own at the smallest finite |cos| (_multiview.
+ * _widest_partners), into s->partner[w][i]; -1 where there is none.
+ */
+static void widest_partners(const double *C, int V, chunk_state *s, int m)
+{
+    double (*restrict dir)[3][CHUNK] = s->dir;
+    int16_t (*restrict partner)[CHUNK] = s->partner;
+    for (int w = 0; w < V; ++w)
+        for (int i = 0; i < m; ++i) {
+            double d[3];
+            ray_direction(C + 4 * w, s->dlt[0][i], s->dlt[1][i], s->dlt[2][i], s->dlt[3][i], d);
+            dir[w][0][i] = d[0];
+            dir[w][1][i] = d[1];
+            dir[w][2][i] = d[2];
+        }
+    for (int w = 0; w < V; ++w) {
+        double best[CHUNK];
+        for (int i = 0; i < m; ++i) {
+            best[i] = INFINITY;
+            partner[w][i] = -1;
+        }
+        for (int v = 0; v < V; ++v) {
+            if (v == w)
+                continue;
+            for (int i = 0; i < m; ++i) {
+                double cos = fabs((dir[w][0][i] * dir[v][0][i] + dir[w][1][i] * dir[v][1][i]) +
+                                  dir[w][2][i] * dir[v][2][i]);
+                int64_t wider = s->px.seen[w][i] & s->px.seen[v][i] & FINITE(cos) &
+                                (cos < best[i]);
+                best[i] = wider ? cos : best[i];
+                partner[w][i] = wider ? (int16_t)v : partner[w][i];
+            }
+        }
+    }
 }
 
 /*
@@ -518,9 +569,10 @@ static void keep_lower(chunk_state *s, const int *rows, int k, const Py_ssize_t 
  * _multiview._multi_start for the m rows of s (all of them have a minimum that costs more than
  * MULTI_START_COST square pixels per observing view: an outlier among their observations,
  * where the cost can have several local minima): refined again from the DLT and from the
- * Polynomial point of every pair of views that observed them, in that order; a lower cost
- * replaces the row's point (row global[i] of a->X). A row whose pair the Polynomial fast path
- * does not finish is left to numpy (certified cleared).
+ * Polynomial point of every pair of views that observed them (of each observing view and its
+ * widest partner, for a row seen by more than MULTI_START_ALL_PAIRS views), in that order; a
+ * lower cost replaces the row's point (row global[i] of a->X). A row whose pair the Polynomial
+ * fast path does not finish is left to numpy (certified cleared).
  */
 static void multi_start(const views_args *a, chunk_state *s, int m, const Py_ssize_t *global)
 {
@@ -537,6 +589,18 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const Py_ssi
     refine_rows(a->P, V, s, sub, count2, (const double (*)[CHUNK])s->dlt, s->try_X,
                 s->try_conv, s->try_cost);
     keep_lower(s, sub, count2, global, a->X);
+    int64_t views[CHUNK], every[CHUNK], all_every = 1;
+    for (int i = 0; i < m; ++i)
+        views[i] = 0;
+    for (int w = 0; w < V; ++w)
+        for (int i = 0; i < m; ++i)
+            views[i] += s->px.seen[w][i];
+    for (int i = 0; i < m; ++i) {
+        every[i] = views[i] <= MULTI_START_ALL_PAIRS;
+        all_every &= every[i];
+    }
+    if (!all_every)
+        widest_partners(a->C, V, s, m);
     for (int i0 = 0; i0 < V; ++i0)
         for (int j0 = i0 + 1; j0 < V; ++j0) {
             int pk = pair_index(V, i0, j0);
@@ -546,7 +610,8 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const Py_ssi
             for (int q = 0; q < k; ++q) {
                 int i = rows[q];
                 int64_t had = s->from_poly[i] & (s->pair[i] == pk);
-                if (s->px.seen[i0][i] & s->px.seen[j0][i] & !had)
+                int chosen = every[i] || s->partner[i0][i] == j0 || s->partner[j0][i] == i0;
+                if (s->px.seen[i0][i] & s->px.seen[j0][i] & !had & chosen)
                     sub[count2++] = i;
             }
             int done = pair_polynomial(a, s, i0, j0, pk, sub, count2, s->start);
