@@ -19,8 +19,10 @@
  *   pool.c        the worker threads that calls split their rows over
  *   select.c      selection: medians, the sample median, Hartley normalisation (and of
  *                 every pair of an N-view rig, pair_frames())
- *   multiview.c   N-view triangulation: the DLT and the optimal method (views()), and the
- *                 derived fields of its result (views_finish())
+ *   multiview.c   N-view triangulation: the DLT and the optimal method (views()), its DLT in
+ *                 views_dlt.c, the derived fields of its result in views_finish.c
+ *                 (views_finish()), its Levenberg-Marquardt from given starts in
+ *                 views_refine.c (refine())
  *   module.c      buffer checks, the method table and the module's initialisation
  */
 #ifndef TRI_NODE_KERNEL_H
@@ -432,6 +434,86 @@ typedef struct {
 void dlt_chunk(const double *P, int V, const chunk_pixels *px, int m,
                const int64_t *restrict enough, double (*X)[CHUNK], int64_t *restrict certified,
                dlt_rows *left);
+
+/* Levenberg-Marquardt's rows still iterating, packed at the front (see lm_chunk). */
+typedef struct {
+    double X[4][CHUNK], cost[CHUNK], mu[CHUNK], polished[CHUNK];
+    int row[CHUNK];
+    chunk_pixels px;
+} lm_rows;
+
+/* The state of one chunk between its stages. */
+typedef struct {
+    chunk_pixels px;
+    double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
+    double (*dir)[3][CHUNK]; /* (V, 3, CHUNK): the rows' directions from each centre */
+    int16_t (*partner)[CHUNK]; /* (V, CHUNK): each view's widest partner (multi_start) */
+    int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK], from_poly[CHUNK];
+    /* Each row's start, and a further start's end point, convergence and cost (multi_start). */
+    double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
+    int64_t try_conv[CHUNK];
+    lm_rows lm;
+    dlt_rows dlt_left; /* dlt_chunk's scratch */
+} chunk_state;
+
+/* Bytes of a chunk state's columns for V views: the pixels of px, lm.px and dlt_left.px, dir
+ * and partner (a multiple of 64). */
+static inline size_t state_bytes(int V)
+{
+    return 3 * pixels_bytes(V) + (size_t)V * (sizeof(double[3][CHUNK]) + sizeof(int16_t[CHUNK]));
+}
+
+/* n rounded up to a multiple of 64 bytes: the columns start on a cache line. */
+static inline size_t line_round(size_t n)
+{
+    return (n + 63) & ~(size_t)63;
+}
+
+/* Lay the columns of s for V views over the state_bytes(V) bytes at block (64-byte aligned). */
+static inline void state_place(chunk_state *s, int V, char *block)
+{
+    block = pixels_place(&s->px, V, block);
+    block = pixels_place(&s->lm.px, V, block);
+    block = pixels_place(&s->dlt_left.px, V, block);
+    s->dir = (double (*)[3][CHUNK])block;
+    s->partner = (int16_t (*)[CHUNK])(block + (size_t)V * sizeof(double[3][CHUNK]));
+}
+
+/*
+ * The pixels of rows [first, first + m) of xs (V, n, 2) into px by columns (0 where not
+ * observed: a non-finite coordinate), with each row's number of observing views (count) and
+ * whether one of them has a coordinate beyond max_pixel (corrupt).
+ */
+ALWAYS_INLINE void load_pixels(const double *xs, Py_ssize_t n, int V, Py_ssize_t first, int m,
+                               double max_pixel, chunk_pixels *px, int64_t *restrict count,
+                               int64_t *restrict corrupt)
+{
+    for (int i = 0; i < m; ++i)
+        count[i] = corrupt[i] = 0;
+    for (int w = 0; w < V; ++w) {
+        const double *x = xs + 2 * ((Py_ssize_t)w * n + first);
+        /* restrict: a view's columns overlap neither each other nor xs (the loop vectorises) */
+        double *restrict u_w = px->u[w], *restrict v_w = px->v[w];
+        int64_t *restrict seen_w = px->seen[w];
+        for (Py_ssize_t i = 0; i < m; ++i) { /* 2 i cannot wrap: a plain stride, no gather */
+            double u = x[2 * i], v = x[2 * i + 1];
+            int64_t seen = FINITE(u) & FINITE(v);
+            u_w[i] = seen ? u : 0.0;
+            v_w[i] = seen ? v : 0.0;
+            seen_w[i] = seen;
+            count[i] += seen;
+            corrupt[i] |= seen & ((fabs(u) > max_pixel) | (fabs(v) > max_pixel));
+        }
+    }
+}
+
+/*
+ * Levenberg-Marquardt for the rows rows[0..k) of the chunk s from their starts (multiview.c;
+ * columns of start, by chunk row, any scale): each row's unit end point into X_end (4 a row,
+ * by chunk row), whether it converged into conv and its cost into cost (ROW_LOOPS).
+ */
+void refine_rows(const double *P, int V, chunk_state *s, const int *rows, int k,
+                 const double (*start)[CHUNK], double *X_end, int64_t *conv, double *cost);
 
 /*
  * The facts views_finish() reads (_result.CameraFacts.view_facts), float64: a head of

@@ -12,7 +12,8 @@
  * observing view (an outlier among its observations) is searched from more starts here too
  * (multi_start, _multiview._multi_start).
  *
- * Its DLT (dlt_chunk()) is in views_dlt.c, its derived fields (views_finish()) in views_finish.c.
+ * Its DLT (dlt_chunk()) is in views_dlt.c, its derived fields (views_finish()) in views_finish.c,
+ * the entry point refine() (refine_rows() from given starts) in views_refine.c.
  */
 #include "kernel.h"
 
@@ -46,13 +47,6 @@ typedef struct {
 #define UNROLL _Pragma("GCC unroll 16")
 
 /* ---- The rows, CHUNK at a time ----------------------------------------------------------- */
-
-/* Levenberg-Marquardt's rows still iterating, packed at the front (see lm_chunk). */
-typedef struct {
-    double X[4][CHUNK], cost[CHUNK], mu[CHUNK], polished[CHUNK];
-    int row[CHUNK];
-    chunk_pixels px;
-} lm_rows;
 
 /* Sum of squared pixel distances of the unit rows X over the observing views (inf if not
  * finite), for the first n rows of px. */
@@ -299,43 +293,6 @@ static int pair_index(int V, int i, int j)
     return i * V - i * (i + 1) / 2 + (j - i - 1);
 }
 
-/* The state of one chunk between its stages. */
-typedef struct {
-    chunk_pixels px;
-    double dlt[4][CHUNK], poly[4][CHUNK], c_dlt[CHUNK], c_poly[CHUNK], c_end[CHUNK], X[4 * CHUNK];
-    double (*dir)[3][CHUNK]; /* (V, 3, CHUNK): the rows' directions from each centre */
-    int16_t (*partner)[CHUNK]; /* (V, CHUNK): each view's widest partner (multi_start) */
-    int64_t enough[CHUNK], certified[CHUNK], pair[CHUNK], conv[CHUNK], from_poly[CHUNK];
-    /* Each row's start, and a further start's end point, convergence and cost (multi_start). */
-    double start[4][CHUNK], try_X[4 * CHUNK], try_cost[CHUNK];
-    int64_t try_conv[CHUNK];
-    lm_rows lm;
-    dlt_rows dlt_left; /* dlt_chunk's scratch */
-} chunk_state;
-
-/* Bytes of a chunk state's columns for V views: the pixels of px, lm.px and dlt_left.px, dir
- * and partner (a multiple of 64). */
-static size_t state_bytes(int V)
-{
-    return 3 * pixels_bytes(V) + (size_t)V * (sizeof(double[3][CHUNK]) + sizeof(int16_t[CHUNK]));
-}
-
-/* n rounded up to a multiple of 64 bytes: the columns start on a cache line. */
-static size_t line_round(size_t n)
-{
-    return (n + 63) & ~(size_t)63;
-}
-
-/* Lay the columns of s for V views over the state_bytes(V) bytes at block (64-byte aligned). */
-static void state_place(chunk_state *s, int V, char *block)
-{
-    block = pixels_place(&s->px, V, block);
-    block = pixels_place(&s->lm.px, V, block);
-    block = pixels_place(&s->dlt_left.px, V, block);
-    s->dir = (double (*)[3][CHUNK])block;
-    s->partner = (int16_t (*)[CHUNK])(block + (size_t)V * sizeof(double[3][CHUNK]));
-}
-
 /* The unit direction C4 X[:3] - X4 C[:3] from the centre c to the point X (homogeneous). */
 ALWAYS_INLINE void ray_direction(const double *c, double X0, double X1, double X2, double X3,
                                  double d[3])
@@ -510,9 +467,9 @@ static void pairs_chunk(const views_args *a, int m, chunk_state *s)
  * row), whether it converged to conv and its cost to cost; a start of infinite cost leaves
  * NaN, not converged, infinite cost. (ROW_LOOPS: lm_chunk is vectorised in each variant.)
  */
-ROW_LOOPS static void refine_rows(const double *P, int V, chunk_state *s, const int *rows,
-                                  int k, const double (*start)[CHUNK], double *X_end,
-                                  int64_t *conv, double *cost)
+ROW_LOOPS void refine_rows(const double *P, int V, chunk_state *s, const int *rows, int k,
+                           const double (*start)[CHUNK], double *X_end, int64_t *conv,
+                           double *cost)
 {
     lm_rows *lm = &s->lm;
     int n = 0;
@@ -672,34 +629,6 @@ static void queue_outliers(const views_args *a, const chunk_state *s, int m,
 }
 
 /*
- * The pixels of rows [first, first + m) of xs (V, n, 2) into px by columns (0 where not
- * observed: a non-finite coordinate), with each row's number of observing views (count) and
- * whether one of them has a coordinate beyond max_pixel (corrupt).
- */
-ALWAYS_INLINE void load_pixels(const double *xs, Py_ssize_t n, int V, Py_ssize_t first, int m,
-                               double max_pixel, chunk_pixels *px, int64_t *restrict count,
-                               int64_t *restrict corrupt)
-{
-    for (int i = 0; i < m; ++i)
-        count[i] = corrupt[i] = 0;
-    for (int w = 0; w < V; ++w) {
-        const double *x = xs + 2 * ((Py_ssize_t)w * n + first);
-        /* restrict: a view's columns overlap neither each other nor xs (the loop vectorises) */
-        double *restrict u_w = px->u[w], *restrict v_w = px->v[w];
-        int64_t *restrict seen_w = px->seen[w];
-        for (Py_ssize_t i = 0; i < m; ++i) { /* 2 i cannot wrap: a plain stride, no gather */
-            double u = x[2 * i], v = x[2 * i + 1];
-            int64_t seen = FINITE(u) & FINITE(v);
-            u_w[i] = seen ? u : 0.0;
-            v_w[i] = seen ? v : 0.0;
-            seen_w[i] = seen;
-            count[i] += seen;
-            corrupt[i] |= seen & ((fabs(u) > max_pixel) | (fabs(v) > max_pixel));
-        }
-    }
-}
-
-/*
  * The m rows of a chunk from `start`: their pixels by columns, the DLT, and for the optimal
  * method the pair's Polynomial point, the better start and Levenberg-Marquardt; X and status
  * written for every row.
@@ -826,89 +755,6 @@ PyObject *py_views(PyObject *self, PyObject *args)
         Py_END_ALLOW_THREADS
         result = Py_None;
         Py_INCREF(result);
-    }
-    release_all(all, sizeof all / sizeof all[0]);
-    return result;
-}
-
-/* ---- refine(): Levenberg-Marquardt from given starts ------------------------------------ */
-
-typedef struct {
-    int V;
-    Py_ssize_t n;
-    const double *P, *xs, *X0; /* (V, 3, 4), (V, N, 2) (non-finite: not observed), (N, 4) */
-    double *X, *cost;          /* (N, 4), (N,) out */
-    uint8_t *conv;             /* (N,) out */
-    int no_memory;
-} refine_args;
-
-static void refine_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
-{
-    refine_args *a = ctx;
-    size_t head = line_round(sizeof(chunk_state));
-    chunk_state *s = aligned_alloc(64, head + state_bytes(a->V));
-    if (s == NULL) {
-        __atomic_store_n(&a->no_memory, 1, __ATOMIC_RELAXED);
-        return;
-    }
-    state_place(s, a->V, (char *)s + head);
-    for (Py_ssize_t first = lo; first < hi; first += CHUNK) {
-        int m = (int)(hi - first < CHUNK ? hi - first : CHUNK), rows[CHUNK];
-        int64_t conv[CHUNK], count[CHUNK], corrupt[CHUNK];
-        load_pixels(a->xs, a->n, a->V, first, m, INFINITY, &s->px, count, corrupt);
-        for (int i = 0; i < m; ++i) {
-            rows[i] = i;
-            for (int c = 0; c < 4; ++c)
-                s->start[c][i] = a->X0[4 * (first + i) + c];
-        }
-        double *X = a->X + 4 * first, *cost = a->cost + first;
-        refine_rows(a->P, a->V, s, rows, m, (const double (*)[CHUNK])s->start, X, conv, cost);
-        for (int i = 0; i < m; ++i) {
-            a->conv[first + i] = (uint8_t)conv[i];
-            if (cost[i] < INFINITY)
-                continue;
-            /* A start of infinite cost is returned as it came, unit (refine's contract). */
-            const double *x0 = s->start[0] + i;
-            double t[4] = {x0[0], x0[CHUNK], x0[2 * CHUNK], x0[3 * CHUNK]};
-            double inv = 1.0 / sqrt(((t[0] * t[0] + t[1] * t[1]) + t[2] * t[2]) + t[3] * t[3]);
-            for (int c = 0; c < 4; ++c)
-                X[4 * i + c] = t[c] * inv;
-        }
-    }
-    free(s);
-}
-
-/*
- * refine(P, xs, X0, X, converged, cost[, threads]): _multiview.refine for the N rows of xs
- * (V, N, 2), non-finite pixels marking views that did not observe a row, from the starts X0
- * (N, 4): the unit end points into X (N, 4), whether each converged (N uint8) and its cost
- * (N float64, inf where the start's cost is not finite).
- */
-PyObject *py_refine(PyObject *self, PyObject *args)
-{
-    (void)self;
-    Py_buffer P, xs, X0, X, conv, cost;
-    int threads = 1;
-    if (!PyArg_ParseTuple(args, "y*y*y*w*w*w*|i", &P, &xs, &X0, &X, &conv, &cost, &threads))
-        return NULL;
-    Py_buffer *all[] = {&P, &xs, &X0, &X, &conv, &cost};
-    PyObject *result = NULL;
-    Py_ssize_t V = P.len / 96, n = conv.len;
-    if (V < 2 || V > VIEWS_MAX || P.len != 96 * V) {
-        PyErr_Format(PyExc_ValueError, "refine: P must hold 2 to %d cameras (3, 4) float64",
-                     VIEWS_MAX);
-    } else if (check_len(&xs, 2 * V * n, 8, "xs") && check_len(&X0, 4 * n, 8, "X0") &&
-               check_len(&X, 4 * n, 8, "X") && check_len(&cost, n, 8, "cost")) {
-        refine_args a = {(int)V, n, P.buf, xs.buf, X0.buf, X.buf, cost.buf, conv.buf, 0};
-        Py_BEGIN_ALLOW_THREADS
-        parallel_blocks(refine_range, &a, n, threads);
-        Py_END_ALLOW_THREADS
-        if (a.no_memory) {
-            PyErr_NoMemory();
-        } else {
-            result = Py_None;
-            Py_INCREF(result);
-        }
     }
     release_all(all, sizeof all / sizeof all[0]);
     return result;
