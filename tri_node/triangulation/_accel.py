@@ -248,6 +248,8 @@ VIEW_DONE, VIEW_NOT_CONVERGED, VIEW_UNUSABLE, VIEW_FALLBACK = 0, 1, 2, 3
 #: Most cameras :func:`views` takes (kernel.h), as many as the pipeline takes; numpy solves
 #: larger rigs.
 VIEWS_MAX = 255
+#: Room for at least this many further starts that :func:`views` leaves to the caller.
+VIEWS_LEFT_MIN = 1024
 
 
 def views(
@@ -261,7 +263,7 @@ def views(
     optimal: bool,
     max_pixel: float,
     dlt: Array | None = None,
-) -> tuple[Array, NDArray[np.uint8]]:
+) -> tuple[Array, NDArray[np.uint8], NDArray[np.int64]]:
     """Triangulate every row of ``xs`` from V views (the kernel of ``triangulate_views``).
 
     Parameters
@@ -295,11 +297,18 @@ def views(
     status : ndarray of uint8, shape (N,)
         ``VIEW_DONE``, ``VIEW_NOT_CONVERGED``, ``VIEW_UNUSABLE`` or ``VIEW_FALLBACK`` (to be
         solved by the numpy code).
+    left : ndarray of int64, shape (L, 2)
+        ``(row, pair)`` of each further start of the outlier multi-start whose Polynomial point
+        the fast path did not finish (``optimal`` only): the caller refines those rows from it
+        too. A row whose starts did not fit in the :data:`VIEWS_LEFT_MIN` (or N) rows of room
+        is ``VIEW_FALLBACK`` instead.
     """
     assert _module is not None
     n = xs.shape[1]
     X = np.empty((n, 4))
     status = np.empty(n, dtype=np.uint8)
+    left = np.empty((max(n, VIEWS_LEFT_MIN), 2), dtype=np.int64)
+    left_n = np.zeros(1, dtype=np.int64)
     _module.views(
         _c(Ps),
         _c(centres),
@@ -315,8 +324,10 @@ def views(
             n, VIEWS_OPTIMAL_PARALLEL_MIN_ROWS if optimal else VIEWS_LINEAR_PARALLEL_MIN_ROWS
         ),
         None if dlt is None else _c(dlt),
+        left,
+        left_n,
     )
-    return X, status
+    return X, status, left[: min(int(left_n[0]), left.shape[0])]
 
 
 def refine_views(

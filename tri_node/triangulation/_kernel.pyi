@@ -115,6 +115,8 @@ def views(
     status: WriteableBuffer,
     threads: int = 1,
     dlt: ReadableBuffer | None = None,
+    left: WriteableBuffer = ...,
+    left_n: WriteableBuffer = ...,
     /,
 ) -> None: ...
 def refine(

@@ -287,7 +287,7 @@ def _kernel_views(
             E = _epipoles(rig, V, _accel.pair_frames(sample, seen, SAMPLE).tobytes())
     else:
         E = _no_epipoles(F.shape[0])
-    X, status = _accel.views(
+    X, status, left = _accel.views(
         cameras,
         centres,
         points,
@@ -298,7 +298,33 @@ def _kernel_views(
         max_pixel=MAX_PIXEL,
         dlt=dlt,
     )
+    if left.shape[0]:
+        _further_starts(cameras, points, X, status, left)
     return X, status, np.flatnonzero(status == _accel.VIEW_FALLBACK)
+
+
+def _further_starts(
+    Ps: Array, xs: Array, X: Array, status: NDArray[np.uint8], left: NDArray[np.int64]
+) -> None:
+    """Refine rows from the further starts the kernel left them, in place of X and status.
+
+    ``left`` holds ``(row, pair)``: the multi-start's start from that pair's Polynomial point,
+    which the fast path did not finish. The full root set finds it (:func:`triangulate`), the
+    kernel refines from it, and a lower cost replaces the row's point, as in
+    :func:`_multi_start`. Rows left whole to numpy (``VIEW_FALLBACK``) are skipped.
+    """
+    left = left[status[left[:, 0]] != _accel.VIEW_FALLBACK]
+    first, second = np.triu_indices(Ps.shape[0], 1)
+    for k in np.unique(left[:, 1]):
+        rows = left[left[:, 1] == k, 0]
+        i, j = int(first[k]), int(second[k])
+        start = triangulate(Ps[i], Ps[j], xs[i, rows], xs[j, rows], method="polynomial").points_h
+        sub = xs[:, rows]
+        seen = np.asarray(np.isfinite(sub).all(axis=2), dtype=bool)
+        found, done = _refine(Ps, sub, seen, start)
+        better = reprojection_cost(Ps, sub, seen, found) < reprojection_cost(Ps, sub, seen, X[rows])
+        X[rows[better]] = found[better]
+        status[rows[better]] = np.where(done[better], _accel.VIEW_DONE, _accel.VIEW_NOT_CONVERGED)
 
 
 def _uncertified(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArray]:

@@ -141,10 +141,11 @@ static PyMethodDef methods[] = {
      "of every pair of the V views of xs ((V, S, 2) float64), each from (a sample of at most\n"
      "`sample` of) the rows both views saw (seen (V, S) uint8), into frames ((K, 2, 3) float64)."},
     {"views", py_views, METH_VARARGS,
-     "views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads]): triangulation\n"
-     "from V >= 2 views with missing observations, row by row: the DLT (optimal 0) or the\n"
-     "minimum of the summed squared reprojection errors (optimal 1). Status per row: 0 done,\n"
-     "1 not converged, 2 unusable (X NaN), 3 to be solved by the numpy code."},
+     "views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads[, dlt[, left,\n"
+     "left_n]]]): triangulation from V >= 2 views with missing observations, row by row: the\n"
+     "DLT (optimal 0) or the minimum of the summed squared reprojection errors (optimal 1).\n"
+     "Status per row: 0 done, 1 not converged, 2 unusable (X NaN), 3 to be solved by the numpy\n"
+     "code; left (L, 2) int64 and left_n: the (row, pair) further starts left to the caller."},
     {"refine", py_refine, METH_VARARGS,
      "refine(P, xs, X0, X, converged, cost[, threads]): Levenberg-Marquardt from the starts X0\n"
      "(N, 4) for the rows of xs (V, N, 2; non-finite: not observed), as _multiview.refine:\n"

@@ -41,6 +41,9 @@ typedef struct {
     const double *dlt;     /* (N, 4) the rows' DLT points, given (or NULL: computed here) */
     double *X;             /* (N, 4) out */
     uint8_t *status;       /* (N,) out */
+    int64_t *left;         /* (left_cap, 2) out: further starts left to the caller, or NULL */
+    Py_ssize_t left_cap;
+    int64_t *left_n;       /* how many were left (may exceed left_cap: those rows are flagged) */
 } views_args;
 
 /* Complete unrolling of the small loops inside row loops, so that the row loops vectorise. */
@@ -393,12 +396,30 @@ static void widest_partners(const double *C, int V, chunk_state *s, int m)
 }
 
 /*
+ * Leave the further start of row `row` from pair k to the caller (the Polynomial fast path did
+ * not finish it): (row, k) into a->left; whether there was room.
+ */
+static int leave_start(const views_args *a, Py_ssize_t row, int k)
+{
+    if (a->left == NULL)
+        return 0;
+    Py_ssize_t slot = (Py_ssize_t)__atomic_fetch_add(a->left_n, 1, __ATOMIC_RELAXED);
+    if (slot >= a->left_cap)
+        return 0;
+    a->left[2 * slot] = row;
+    a->left[2 * slot + 1] = k;
+    return 1;
+}
+
+/*
  * The Polynomial method on the pair (i0, j0) (pair k) for the chunk rows rows[0..count): each
- * finished row's point goes to dest (by chunk row); a row that the fast path does not finish
- * is left to numpy (certified cleared). rows keeps the finished rows; returns their number.
+ * finished row's point goes to dest (by chunk row). A row that the fast path does not finish
+ * is left to numpy (certified cleared), or, for a further start (global: the rows' numbers in
+ * the call), only that start is left to the caller (leave_start). rows keeps the finished
+ * rows; returns their number.
  */
 static int pair_polynomial(const views_args *a, chunk_state *s, int i0, int j0, int k, int *rows,
-                           int count, double (*dest)[CHUNK])
+                           int count, double (*dest)[CHUNK], const Py_ssize_t *global)
 {
     if (count == 0)
         return 0;
@@ -417,7 +438,8 @@ static int pair_polynomial(const views_args *a, chunk_state *s, int i0, int j0, 
     for (int q = 0; q < count; ++q) {
         int i = rows[q];
         if (st[q] == ROW_FALLBACK) {
-            s->certified[i] = 0; /* numpy solves the row */
+            if (global == NULL || !leave_start(a, global[i], k))
+                s->certified[i] = 0; /* numpy solves the row */
         } else if (st[q] == ROW_DONE) {
             for (int c = 0; c < 4; ++c)
                 dest[c][i] = s->X[c * CHUNK + q];
@@ -457,7 +479,7 @@ static void pairs_chunk(const views_args *a, int m, chunk_state *s)
         for (int i = 0; i < m; ++i)
             if (s->pair[i] == k)
                 rows[n++] = i;
-        pair_polynomial(a, s, i0, i0 + 1 + rest, k, rows, n, s->poly);
+        pair_polynomial(a, s, i0, i0 + 1 + rest, k, rows, n, s->poly, NULL);
     }
 }
 
@@ -528,8 +550,9 @@ static void keep_lower(chunk_state *s, const int *rows, int k, const Py_ssize_t 
  * where the cost can have several local minima): refined again from the DLT and from the
  * Polynomial point of every pair of views that observed them (of each observing view and its
  * widest partner, for a row seen by more than MULTI_START_ALL_PAIRS views), in that order; a
- * lower cost replaces the row's point (row global[i] of a->X). A row whose pair the Polynomial
- * fast path does not finish is left to numpy (certified cleared).
+ * lower cost replaces the row's point (row global[i] of a->X). A start that the Polynomial fast
+ * path does not finish is left to the caller (leave_start), or, without room, the row to numpy
+ * (certified cleared).
  */
 static void multi_start(const views_args *a, chunk_state *s, int m, const Py_ssize_t *global)
 {
@@ -571,7 +594,7 @@ static void multi_start(const views_args *a, chunk_state *s, int m, const Py_ssi
                 if (s->px.seen[i0][i] & s->px.seen[j0][i] & !had & chosen)
                     sub[count2++] = i;
             }
-            int done = pair_polynomial(a, s, i0, j0, pk, sub, count2, s->start);
+            int done = pair_polynomial(a, s, i0, j0, pk, sub, count2, s->start, global);
             refine_rows(a->P, V, s, sub, done, (const double (*)[CHUNK])s->start, s->try_X,
                         s->try_conv, s->try_cost);
             keep_lower(s, sub, done, global, a->X);
@@ -723,22 +746,25 @@ static void views_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
 }
 
 /*
- * views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads]): P (V, 3, 4)
- * cameras, C (V, 4) unit centres, xs (V, N, 2) pixels (non-finite: not observed), F (K, 3, 3)
- * and E (K, 2, 3) the prepared fundamental matrices and conditioned epipoles of the K pairs
- * (i < j, in order), pair_ok (K uint8) whether each pair's centres are distinct; X (N, 4) and
- * status (N uint8) receive each row's point and VIEW_* status.
+ * views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads[, dlt[, left,
+ * left_n]]]): P (V, 3, 4) cameras, C (V, 4) unit centres, xs (V, N, 2) pixels (non-finite: not
+ * observed), F (K, 3, 3) and E (K, 2, 3) the prepared fundamental matrices and conditioned
+ * epipoles of the K pairs (i < j, in order), pair_ok (K uint8) whether each pair's centres are
+ * distinct; X (N, 4) and status (N uint8) receive each row's point and VIEW_* status. dlt (N, 4)
+ * or None: the rows' DLT points. left (L, 2) int64 receives (row, pair) of each further start
+ * of the multi-start that the Polynomial fast path did not finish, left_n (1 int64) their
+ * number (beyond L: not written, their rows VIEW_FALLBACK).
  */
 PyObject *py_views(PyObject *self, PyObject *args)
 {
     (void)self;
-    Py_buffer P, C, xs, F, E, ok, X, status, dlt = {0};
+    Py_buffer P, C, xs, F, E, ok, X, status, dlt = {0}, left = {0}, left_n = {0};
     int optimal, threads = 1;
     double max_pixel;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*idw*w*|iz*", &P, &C, &xs, &F, &E, &ok, &optimal,
-                          &max_pixel, &X, &status, &threads, &dlt))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*idw*w*|iz*w*w*", &P, &C, &xs, &F, &E, &ok,
+                          &optimal, &max_pixel, &X, &status, &threads, &dlt, &left, &left_n))
         return NULL;
-    Py_buffer *all[] = {&P, &C, &xs, &F, &E, &ok, &X, &status, &dlt};
+    Py_buffer *all[] = {&P, &C, &xs, &F, &E, &ok, &X, &status, &dlt, &left, &left_n};
     PyObject *result = NULL;
     Py_ssize_t V = P.len / 96, n = status.len, K = V * (V - 1) / 2;
     if (V < 2 || V > VIEWS_MAX || P.len != 96 * V) {
@@ -747,9 +773,13 @@ PyObject *py_views(PyObject *self, PyObject *args)
     } else if (check_len(&C, 4 * V, 8, "C") && check_len(&xs, 2 * V * n, 8, "xs") &&
                check_len(&F, 9 * K, 8, "F") && check_len(&E, 6 * K, 8, "E") &&
                check_len(&ok, K, 1, "pair_ok") && check_len(&X, 4 * n, 8, "X") &&
-               (dlt.buf == NULL || check_len(&dlt, 4 * n, 8, "dlt"))) {
-        views_args a = {(int)V, optimal != 0, n,       max_pixel, P.buf, C.buf,  xs.buf,
-                        F.buf,  E.buf,        ok.buf,  dlt.buf,   X.buf, status.buf};
+               (dlt.buf == NULL || check_len(&dlt, 4 * n, 8, "dlt")) &&
+               (left.buf == NULL || check_len(&left_n, 1, 8, "left_n"))) {
+        views_args a = {(int)V,  optimal != 0, n,         max_pixel, P.buf,    C.buf,
+                        xs.buf,  F.buf,        E.buf,     ok.buf,    dlt.buf,  X.buf,
+                        status.buf, left.buf, left.len / 16, left_n.buf};
+        if (a.left != NULL)
+            *a.left_n = 0;
         Py_BEGIN_ALLOW_THREADS
         parallel_blocks(views_range, &a, n, threads);
         Py_END_ALLOW_THREADS
