@@ -307,7 +307,7 @@ def views(
     n = xs.shape[1]
     X = np.empty((n, 4))
     status = np.empty(n, dtype=np.uint8)
-    left = np.empty((max(n, VIEWS_LEFT_MIN), 2), dtype=np.int64)
+    left = np.empty((max(n, VIEWS_LEFT_MIN) if optimal else 0, 2), dtype=np.int64)
     left_n = np.zeros(1, dtype=np.int64)
     _module.views(
         _c(Ps),

@@ -366,6 +366,22 @@ PyObject *py_pair_frames(PyObject *self, PyObject *args);
 
 /* ---- multiview.c ------------------------------------------------------------------------ */
 
+/* Index of the pair (i, j), i < j, of V views in the order (0, 1), (0, 2), ..., (V-2, V-1). */
+static inline int pair_index(int V, int i, int j)
+{
+    return i * V - i * (i + 1) / 2 + (j - i - 1);
+}
+
+/* The views (i, j) of pair k of V views (pair_index's inverse). */
+static inline void pair_views(Py_ssize_t V, Py_ssize_t k, Py_ssize_t *i, Py_ssize_t *j)
+{
+    Py_ssize_t first = 0;
+    while (k >= V - 1 - first)
+        k -= V - 1 - first++;
+    *i = first;
+    *j = first + 1 + k;
+}
+
 /* Most views views() takes, as many cameras as the pipeline takes (the caller's numpy solves
  * rigs of more). Its buffers are sized by each call's V, not by VIEWS_MAX. */
 #define VIEWS_MAX 255

@@ -290,12 +290,6 @@ ALWAYS_INLINE void lm_chunk(const double *P, int V, lm_rows *s, int n, double *r
     }
 }
 
-/* Index of the pair (i, j), i < j, of V views in the order (0, 1), (0, 2), ..., (V-2, V-1). */
-static int pair_index(int V, int i, int j)
-{
-    return i * V - i * (i + 1) / 2 + (j - i - 1);
-}
-
 /* The unit direction C4 X[:3] - X4 C[:3] from the centre c to the point X (homogeneous). */
 ALWAYS_INLINE void ray_direction(const double *c, double X0, double X1, double X2, double X3,
                                  double d[3])
@@ -471,15 +465,15 @@ static void pairs_chunk(const views_args *a, int m, chunk_state *s)
         ++count;
     }
     for (int q = 0; q < count; ++q) {
-        int k = (int)named[q], rows[CHUNK], n = 0, i0 = 0, rest = k;
+        int k = (int)named[q], rows[CHUNK], n = 0;
         if (!a->pair_ok[k])
             continue; /* shared centre: no two-view point (NaN), the DLT starts */
-        while (rest >= V - 1 - i0) /* pair k is (i0, j0) */
-            rest -= V - 1 - i0++;
+        Py_ssize_t i0, j0;
+        pair_views(V, k, &i0, &j0);
         for (int i = 0; i < m; ++i)
             if (s->pair[i] == k)
                 rows[n++] = i;
-        pair_polynomial(a, s, i0, i0 + 1 + rest, k, rows, n, s->poly, NULL);
+        pair_polynomial(a, s, (int)i0, (int)j0, k, rows, n, s->poly, NULL);
     }
 }
 

@@ -325,10 +325,8 @@ static void pair_frames_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
     }
     double *ua = buf, *va = buf + m, *ub = buf + 2 * m, *vb = buf + 3 * m, *ds = buf + 4 * m;
     Py_ssize_t *both = (Py_ssize_t *)(buf + 5 * m);
-    Py_ssize_t i = 0, rest = lo;
-    while (rest >= V - 1 - i) /* pair lo is (i, i + 1 + rest) */
-        rest -= V - 1 - i++;
-    Py_ssize_t j = i + 1 + rest;
+    Py_ssize_t i, j;
+    pair_views(V, lo, &i, &j);
     for (Py_ssize_t k = lo; k < hi; ++k) {
         double *out = a->frames + 6 * k;
         Py_ssize_t count = 0, taken = 0;
