@@ -171,6 +171,45 @@ def _optimal_numpy(
     return X, ok, converged
 
 
+def polynomial_rows(
+    P0: Array, P1: Array, F: Array, e0: Array, e1: Array, x0: Array, x1: Array
+) -> tuple[Array, NDArray[np.bool_]]:
+    """Run the numpy Polynomial method (full root set) on rows that each have their own pair.
+
+    Parameters
+    ----------
+    P0, P1 : ndarray, shape (N, 3, 4)
+        Each row's cameras.
+    F : ndarray, shape (N, 3, 3)
+        Their prepared fundamental matrices.
+    e0, e1 : ndarray, shape (N, 3)
+        Their conditioned unit epipoles.
+    x0, x1 : ndarray, shape (N, 2)
+        Finite pixels.
+
+    Returns
+    -------
+    X : ndarray, shape (N, 4)
+        Homogeneous points (not normalised): row by row the numbers of :func:`_optimal_numpy`
+        on that row's pair, so that the rows many pairs leave to numpy run in one batch.
+    ok : ndarray of bool, shape (N,)
+        A defined optimum.
+    """
+    Fc = F.transpose(1, 2, 0)
+    u0, v0 = np.ascontiguousarray(x0[:, 0]), np.ascontiguousarray(x0[:, 1])
+    u1, v1 = np.ascontiguousarray(x1[:, 0]), np.ascontiguousarray(x1[:, 1])
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # as in triangulate
+        c0, d0, c1, d1, good, _ = correct_columns(Fc, u0, v0, u1, v1, epipoles=(e0.T, e1.T))
+        X, degenerate = intersect_corrected(
+            P0.transpose(1, 2, 0), P1.transpose(1, 2, 0), Fc, c0, d0, c1, d1
+        )
+    finite = np.isfinite(c0) & np.isfinite(d0) & np.isfinite(c1) & np.isfinite(d1)
+    for r in np.flatnonzero(degenerate & finite):  # as triangulate_corrected: linearly
+        x0r, x1r = np.array([[c0[r], d0[r]]]), np.array([[c1[r], d1[r]]])
+        X[r] = _linear.linear_eigen(P0[r], P1[r], x0r, x1r)[0]
+    return X, good
+
+
 def _solve(
     P0: Array,
     P1: Array,

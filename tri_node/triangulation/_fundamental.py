@@ -64,7 +64,10 @@ def fundamental_raw(P0: NDArray[np.float64], P1: NDArray[np.float64]) -> NDArray
     blocks = np.empty((3, 3, 4, 4))  # [j, i]
     blocks[:, :, :2] = A[_OTHER_ROWS][None, :]
     blocks[:, :, 2:] = B[_OTHER_ROWS][:, None]
-    F: NDArray[np.float64] = _SIGNS * np.linalg.det(blocks)
+    # A singular block (a zero pivot in its LU factors) has determinant 0, which numpy reports
+    # with a divide-by-zero warning: the value is exact, the warning noise.
+    with np.errstate(divide="ignore"):
+        F: NDArray[np.float64] = _SIGNS * np.linalg.det(blocks)
     return F
 
 

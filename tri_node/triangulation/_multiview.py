@@ -25,11 +25,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _accel
-from ._core import MAX_PIXEL, triangulate
+from ._core import MAX_PIXEL, polynomial_rows, triangulate
 from ._fundamental import fundamental_raw, shares_centre
 from ._linear import linear_eigen_views
 from ._polynomial import (
     SAMPLE,
+    conditioned_epipoles,
     epipole_table,
     image_frame,
     prepare_fundamental,
@@ -299,32 +300,43 @@ def _kernel_views(
         dlt=dlt,
     )
     if left.shape[0]:
-        _further_starts(cameras, points, X, status, left)
+        _further_starts(cameras, points, X, status, left, E)
     return X, status, np.flatnonzero(status == _accel.VIEW_FALLBACK)
 
 
 def _further_starts(
-    Ps: Array, xs: Array, X: Array, status: NDArray[np.uint8], left: NDArray[np.int64]
+    Ps: Array,
+    xs: Array,
+    X: Array,
+    status: NDArray[np.uint8],
+    left: NDArray[np.int64],
+    epipoles: Array,
 ) -> None:
     """Refine rows from the further starts the kernel left them, in place of X and status.
 
     ``left`` holds ``(row, pair)``: the multi-start's start from that pair's Polynomial point,
-    which the fast path did not finish. The full root set finds it (:func:`triangulate`), the
-    kernel refines from it, and a lower cost replaces the row's point, as in
-    :func:`_multi_start`. Rows left whole to numpy (``VIEW_FALLBACK``) are skipped.
+    which the fast path did not finish with the rig's ``epipoles``. The full root set finds it
+    (:func:`_pairwise_polynomial`, every start in one batch), the kernel refines from it, and a
+    lower cost replaces the row's point, as in :func:`_multi_start`. Rows left whole to numpy
+    (``VIEW_FALLBACK``) are skipped.
     """
     left = left[status[left[:, 0]] != _accel.VIEW_FALLBACK]
+    if not left.shape[0]:
+        return
     first, second = np.triu_indices(Ps.shape[0], 1)
-    for k in np.unique(left[:, 1]):
-        rows = left[left[:, 1] == k, 0]
-        i, j = int(first[k]), int(second[k])
-        start = triangulate(Ps[i], Ps[j], xs[i, rows], xs[j, rows], method="polynomial").points_h
-        sub = xs[:, rows]
-        seen = np.asarray(np.isfinite(sub).all(axis=2), dtype=bool)
-        found, done = _refine(Ps, sub, seen, start)
-        better = reprojection_cost(Ps, sub, seen, found) < reprojection_cost(Ps, sub, seen, X[rows])
-        X[rows[better]] = found[better]
-        status[rows[better]] = np.where(done[better], _accel.VIEW_DONE, _accel.VIEW_NOT_CONVERGED)
+    rows, pair = left[:, 0], left[:, 1]
+    starts = _pairwise_polynomial(
+        Ps, xs[:, rows], np.stack((first[pair], second[pair]), axis=1), epipoles
+    )
+    sub = xs[:, rows]
+    seen = np.asarray(np.isfinite(sub).all(axis=2), dtype=bool)
+    found, done = _refine(Ps, sub, seen, starts)
+    found_cost = reprojection_cost(Ps, sub, seen, found)
+    order = np.lexsort((pair, found_cost, rows))  # each row's lowest, its earliest pair
+    lead = order[np.r_[True, rows[order[1:]] != rows[order[:-1]]]]
+    better = lead[found_cost[lead] < reprojection_cost(Ps, sub, seen, X[rows])[lead]]
+    X[rows[better]] = found[better]
+    status[rows[better]] = np.where(done[better], _accel.VIEW_DONE, _accel.VIEW_NOT_CONVERGED)
 
 
 def _uncertified(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArray]:
@@ -523,36 +535,79 @@ def _widest_pairs(Ps: Array, observed: BoolArray, X: Array) -> NDArray[np.intp]:
 
     The direction of the line from centre ``C`` to ``X`` (homogeneous) is
     ``C4 X[:3] - X4 C[:3]``, which also holds for centres or points at infinity. Returns (N, 2)
-    view indices; rows with non-finite X get their first two observing views.
+    view indices, the first such pair in order; rows with non-finite X get their first two
+    observing views.
     """
     V, n = observed.shape
-    centres = np.empty((V, 4))
-    for v in range(V):
-        centres[v] = np.linalg.svd(Ps[v])[2][3]
+    centres = _rig(Ps.tobytes(), V)[0]
     dirs = centres[:, None, 3:4] * X[None, :, :3] - X[None, :, 3:4] * centres[:, None, :3]
     with np.errstate(divide="ignore", invalid="ignore"):
         dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
     order = np.argsort(~observed, axis=0, kind="stable")  # observing views first
     best = np.stack((order[0], order[1]), axis=1)
     best_cos = np.full(n, np.inf)
-    for i in range(V):
-        for j in range(i + 1, V):
-            cos = np.abs(np.einsum("nk,nk->n", dirs[i], dirs[j]))
-            cos = np.where(observed[i] & observed[j] & np.isfinite(cos), cos, np.inf)
-            wider = cos < best_cos
-            best[wider] = (i, j)
-            best_cos = np.minimum(best_cos, cos)
+    for i in range(V - 1):  # the pairs (i, j > i) at once: V steps, not V^2 / 2
+        cos = np.abs(np.einsum("nk,mnk->mn", dirs[i], dirs[i + 1 :]))
+        cos = np.where(observed[i] & observed[i + 1 :] & np.isfinite(cos), cos, np.inf)
+        j = np.argmin(cos, axis=0)  # the first widest partner after i
+        top = cos[j, np.arange(n)]
+        wider = top < best_cos
+        best[wider, 0] = i
+        best[wider, 1] = i + 1 + j[wider]
+        best_cos = np.minimum(best_cos, top)
     return best
 
 
-def _pairwise_polynomial(Ps: Array, xs: Array, pairs: NDArray[np.intp]) -> Array:
-    """Solve each point by the two-view Polynomial method on its pair of views; (N, 4)."""
-    n = xs.shape[1]
+def _pairwise_polynomial(
+    Ps: Array, xs: Array, pairs: NDArray[np.intp], epipoles: Array | None = None
+) -> Array:
+    """Solve each point by the two-view Polynomial method on its own pair of views.
+
+    ``pairs`` (N, 2) holds view indices i < j. Returns unit points (N, 4) with w >= 0, NaN where
+    the pair has no point: the ``points_h`` of :func:`triangulate` on each pair's rows, each
+    pair's epipoles conditioned on its rows, or taken from the rig's table ``epipoles``
+    (K, 2, 3). Each pair's rows take the compiled fast path; the rows it leaves, of every pair,
+    are solved by numpy in one batch.
+    """
+    V, n = Ps.shape[0], xs.shape[1]
+    _, F, has = _rig(Ps.tobytes(), V)
+    first, second = pairs[:, 0], pairs[:, 1]
+    k = first * V - first * (first + 1) // 2 + (second - first - 1)
     X = np.full((n, 4), np.nan)
-    for i, j in {(int(a), int(b)) for a, b in pairs}:
-        rows = np.flatnonzero((pairs[:, 0] == i) & (pairs[:, 1] == j))
-        result = triangulate(Ps[i], Ps[j], xs[i, rows], xs[j, rows], method="polynomial")
-        X[rows] = result.points_h
+    ok = np.zeros(n, dtype=bool)
+    E = np.zeros((n, 2, 3))
+    order = np.argsort(k, kind="stable")
+    named, begin = np.unique(k[order], return_index=True)
+    left = []
+    for pair, rows in zip(named.tolist(), np.split(order, begin[1:]), strict=True):
+        if not has[pair]:
+            continue  # a shared centre: no two-view point
+        i, j = int(first[rows[0]]), int(second[rows[0]])
+        x0, x1 = xs[i, rows], xs[j, rows]
+        if epipoles is None:
+            e0, e1 = conditioned_epipoles(F[pair], x0[:, 0], x0[:, 1], x1[:, 0], x1[:, 1])
+        else:
+            e0, e1 = epipoles[pair]
+        E[rows, 0], E[rows, 1] = e0, e1
+        if not _accel.enabled():
+            left.append(rows)
+            continue
+        X[rows], status = _accel.polynomial(F[pair], e0, e1, Ps[i], Ps[j], x0, x1)
+        ok[rows] = status != _accel.UNUSABLE
+        left.append(rows[status == _accel.FALLBACK])
+    rest = np.concatenate(left) if left else np.zeros(0, dtype=np.intp)
+    if rest.size:
+        a, b = first[rest], second[rest]
+        X[rest], ok[rest] = polynomial_rows(
+            Ps[a], Ps[b], F[k[rest]], E[rest, 0], E[rest, 1], xs[a, rest], xs[b, rest]
+        )
+    # As build_result scales triangulate's points.
+    x, y, z, w = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        norm = np.sqrt(x * x + y * y + z * z + w * w)
+        scale = np.copysign(1.0 / norm, w)
+        X *= scale[:, None]
+    X[~(ok & np.isfinite(scale) & (norm > 0))] = np.nan
     return X
 
 
@@ -587,18 +642,27 @@ def _widest_partners(Ps: Array, observed: BoolArray, X: Array) -> NDArray[np.int
     (the first such view; -1 where no angle is finite). The directions and their products are
     summed and scaled in the kernel's order.
     """
-    V = observed.shape[0]
-    centres = np.array([np.linalg.svd(P)[2][3] for P in Ps])
+    V, n = observed.shape
+    centres = _rig(Ps.tobytes(), V)[0]
     d = centres[:, None, 3:4] * X[None, :, :3] - X[None, :, 3:4] * centres[:, None, :3]
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / np.sqrt((x * x + y * y) + z * z)
         x, y, z = x * inv, y * inv, z * inv
-        cos = np.abs((x[:, None] * x[None] + y[:, None] * y[None]) + z[:, None] * z[None])
-    both = observed[:, None] & observed[None, :] & ~np.eye(V, dtype=bool)[..., None]
-    cos = np.where(both & np.isfinite(cos), cos, np.inf)
-    partner = np.argmin(cos, axis=1)  # the first smallest
-    return np.where(np.isfinite(np.min(cos, axis=1)), partner, -1)
+    partner = np.full((V, n), -1, dtype=np.intp)
+    for w in range(V):  # (V, N) at a time: a large rig's (V, V, N) would not fit
+        with np.errstate(invalid="ignore"):
+            cos = np.abs((x[w] * x + y[w] * y) + z[w] * z)
+        both = observed[w] & observed
+        both[w] = False
+        cos = np.where(both & np.isfinite(cos), cos, np.inf)
+        best = np.argmin(cos, axis=0)  # the first smallest
+        partner[w] = np.where(np.isfinite(cos[best, np.arange(n)]), best, -1)
+    return partner
+
+
+#: Rows of the multi-start whose candidate pairs are listed at once (pairs x rows booleans).
+MULTI_START_CELLS = 1 << 22
 
 
 def _multi_start(
@@ -614,26 +678,44 @@ def _multi_start(
 
     The pairs: every pair of observing views for a point seen by at most
     :data:`MULTI_START_ALL_PAIRS` views, else the pairs of each observing view and its widest
-    partner (:func:`_widest_partners` at the DLT).
+    partner (:func:`_widest_partners` at the DLT). The starts are taken in that order (the DLT,
+    then the pairs in order); a start's end replaces the point where its cost is lower than
+    that of every earlier one.
     """
-    V = Ps.shape[0]
+    V, n = observed.shape
     every = observed.sum(axis=0) <= MULTI_START_ALL_PAIRS
     partner = _widest_partners(Ps, observed, dlt) if not every.all() else None
-    starts = [dlt]
-    for i in range(V):
-        for j in range(i + 1, V):
-            use = observed[i] & observed[j]
-            if partner is not None:
-                use &= every | (partner[i] == j) | (partner[j] == i)
-            rows = np.flatnonzero(use)
-            if rows.size:
-                poly = np.full_like(dlt, np.nan)
-                poly[rows] = _pairwise_polynomial(Ps, xs[:, rows], np.tile([i, j], (rows.size, 1)))
-                starts.append(poly)
+    first, second = np.triu_indices(V, 1)
+    rows_of, pairs_of = [np.arange(n)], [np.full(n, -1)]  # the DLT first
+    step = max(1, MULTI_START_CELLS // first.size)
+    for lo in range(0, n, step):
+        seen = observed[:, lo : lo + step]
+        use = seen[first] & seen[second]  # (K, rows)
+        if partner is not None:
+            p = partner[:, lo : lo + step]
+            use &= (
+                every[lo : lo + step]
+                | (p[first] == second[:, None])
+                | (p[second] == first[:, None])
+            )
+        pair, row = np.nonzero(use)
+        rows_of.append(row + lo)
+        pairs_of.append(pair)
+    rows, pair = np.concatenate(rows_of), np.concatenate(pairs_of)
+    starts = np.empty((rows.size, 4))
+    starts[:n] = dlt
+    starts[n:] = _pairwise_polynomial(
+        Ps, xs[:, rows[n:]], np.stack((first[pair[n:]], second[pair[n:]]), axis=1)
+    )
+    sub_x, sub_seen = xs[:, rows], observed[:, rows]
+    found, done = _refine(Ps, sub_x, sub_seen, starts)
+    found_cost = reprojection_cost(Ps, sub_x, sub_seen, found)
+    # Each row's lowest cost, the earliest start among equals (the DLT sorts first: pair -1).
+    order = np.lexsort((pair, found_cost, rows))
+    lead = order[np.r_[True, rows[order[1:]] != rows[order[:-1]]]]
     X, converged, cost = X.copy(), converged.copy(), cost.copy()
-    for start in starts:
-        found, done = _refine(Ps, xs, observed, start)
-        found_cost = reprojection_cost(Ps, xs, observed, found)
-        better = found_cost < cost
-        X[better], converged[better], cost[better] = found[better], done[better], found_cost[better]
+    better = lead[found_cost[lead] < cost[rows[lead]]]
+    X[rows[better]] = found[better]
+    converged[rows[better]] = done[better]
+    cost[rows[better]] = found_cost[better]
     return X, converged, cost

@@ -310,6 +310,9 @@ def correct_columns(
 ) -> tuple[Array, Array, Array, Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """Optimal correction on coordinate columns, each shape (N,); the core of :func:`correct`.
 
+    ``F`` is (3, 3), or (3, 3, N) for rows of different pairs (then ``epipoles`` is required,
+    each (3, N)): the same numbers, row by row, as a call per pair.
+
     Returns
     -------
     u0, v0, u1, v1 : ndarray, shape (N,)
@@ -320,6 +323,7 @@ def correct_columns(
         Answer from the certified fast path (L2 only).
     """
     e0, e1 = conditioned_epipoles(F, u0, v0, u1, v1) if epipoles is None else epipoles
+    per_row = F.ndim == 3
     with np.errstate(invalid="ignore", over="ignore"):
         finite = np.isfinite(u0) & np.isfinite(v0) & np.isfinite(u1) & np.isfinite(v1)
         # Each epipole relative to its point: (ex, ey) = e_xy - e_z x. The image where the point
@@ -348,11 +352,12 @@ def correct_columns(
         if not rows.any():
             continue
         idx = np.flatnonzero(rows)
+        Fr, e0r, e1r = (F[..., idx], e0[:, idx], e1[:, idx]) if per_row else (F, e0, e1)
         if flip:
             ua, va, ub, vb, cert = _solve(
-                F.T,
-                e1,
-                e0,
+                np.swapaxes(Fr, 0, 1),
+                e1r,
+                e0r,
                 uA=u1[idx],
                 vA=v1[idx],
                 uB=u0[idx],
@@ -365,9 +370,9 @@ def correct_columns(
             parts = (ub, vb, ua, va)
         else:
             ua, va, ub, vb, cert = _solve(
-                F,
-                e0,
-                e1,
+                Fr,
+                e0r,
+                e1r,
                 uA=u0[idx],
                 vA=v0[idx],
                 uB=u1[idx],
