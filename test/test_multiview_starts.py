@@ -1,8 +1,11 @@
-"""Tests of the starts of the N-view optimal method, solved in batches across pairs of views.
+"""Tests of what the N-view methods compute for all pairs of views at once.
 
-The two-view Polynomial points that start Levenberg-Marquardt (each row's widest pair, and the
-pairs of the multi-start) are solved for all pairs at once; the rows the compiled fast path
-leaves go to the numpy root set in one batch. Here they are checked against ``triangulate``
+A rig's pair tables (each pair's F, whether it shares a centre, its prepared F and its line
+matrix for the validity tests) come from batches over the pairs: here they are checked against
+the two-view functions called pair by pair, in rigs with shared and infinite centres. The
+two-view Polynomial points that start Levenberg-Marquardt (each row's widest pair, and the
+pairs of the multi-start) are solved for all pairs at once, the rows the compiled fast path
+leaves going to the numpy root set in one batch: they are checked against ``triangulate``
 called pair by pair, and the multi-start against the same starts taken one at a time.
 """
 
@@ -13,10 +16,70 @@ import pytest
 from numpy.typing import NDArray
 from test_multiview import multi_view_scene
 
-from tri_node.triangulation import _accel, _core, _multiview, _polynomial, triangulate
+from tri_node.triangulation import (
+    _accel,
+    _core,
+    _fundamental,
+    _multiview,
+    _polynomial,
+    _validity,
+    triangulate,
+)
 from tri_node.triangulation.records import use_kernel
 
 Array = NDArray[np.float64]
+
+
+def _awkward_rigs() -> list[Array]:
+    """Rigs of 2 to 14 cameras in frames of any scale, some with shared or infinite centres."""
+    rng = np.random.default_rng(11)
+    rigs = []
+    for k in range(24):
+        V = int(rng.integers(2, 15))
+        Ps = multi_view_scene(rng, views=V, n=1)[0] * np.exp(rng.uniform(-8.0, 8.0, (V, 1, 1)))
+        if k % 3 == 0:
+            Ps[1] = -2.5 * Ps[0]  # one centre
+        if k % 4 == 0:
+            Ps[-1, :, :3] = Ps[-1, :, :3] @ np.diag([1.0, 1.0, 1e-30])  # a far centre
+            Ps[-1, :, 3] = rng.standard_normal(3)
+            Ps[-1, :, 2] = 0.0  # its centre at infinity: (0, 0, 1, 0)
+        rigs.append(Ps)
+    return rigs
+
+
+def test_the_rigs_pair_tables_are_the_two_view_functions_pair_by_pair() -> None:
+    shared_seen = infinite_seen = 0
+    for Ps in _awkward_rigs():
+        V = Ps.shape[0]
+        F, shared = _fundamental.distinct_pairs(Ps)
+        centres = np.array([_fundamental.camera_centre(P) for P in Ps])
+        first, second = np.triu_indices(V, 1)
+        lines, tol2 = _validity._pair_lines(centres, first, second)
+        prepared = _polynomial.prepare_fundamentals(F[~shared])
+        kept = 0
+        for k, (i, j) in enumerate(zip(first, second, strict=True)):
+            F_ij = _fundamental.fundamental_raw(Ps[i], Ps[j])
+            np.testing.assert_array_equal(F[k], F_ij)
+            assert shared[k] == _fundamental.shares_centre(Ps[i], Ps[j], F_ij)
+            pair = centres[[i, j]]
+            T, kappa = _validity.conditioning(pair)
+            np.testing.assert_array_equal(lines[k], _validity._frame(T, pair))
+            assert tol2[k] == (_validity.RAY_TOL * kappa) ** 2
+            if not shared[k]:
+                np.testing.assert_array_equal(prepared[kept], _polynomial.prepare_fundamental(F_ij))
+                kept += 1
+        shared_seen += int(shared.sum())
+        infinite_seen += int((np.abs(centres[:, 3]) <= _validity.CENTRE_INFINITY_TOL).sum())
+    assert shared_seen >= 8 and infinite_seen >= 6
+
+
+def test_prepare_fundamentals_raises_as_prepare_fundamental() -> None:
+    F = np.stack([np.diag([1.0, 0.5, 0.0]), np.eye(3)])  # the second has rank 3
+    with pytest.raises(ValueError, match="F must have rank 2") as batch:
+        _polynomial.prepare_fundamentals(F)
+    with pytest.raises(ValueError, match="F must have rank 2") as single:
+        _polynomial.prepare_fundamental(F[1])
+    assert str(batch.value) == str(single.value)
 
 
 def _rows_and_pairs(rng: np.random.Generator, views: int, n: int) -> tuple[Array, Array, Array]:

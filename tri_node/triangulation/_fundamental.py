@@ -115,6 +115,41 @@ def shares_centre(
     return _relative_size(P0, P1) <= SHARED_CENTRE_TOL
 
 
+#: Pairs whose 4x4 determinants are taken in one batch (9 x 16 float64 a pair).
+PAIR_BLOCK = 4096
+
+
+def distinct_pairs(Ps: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Return :func:`fundamental_raw` (K, 3, 3) of every pair i < j of a rig, and which share.
+
+    The pairs are in order, ``(0, 1), (0, 2), ..., (V - 2, V - 1)``; the second array tells
+    :func:`shares_centre` of each. The same numbers as pair by pair, from batches of
+    determinants: a rig of 255 cameras has 32,385 pairs.
+    """
+    V = Ps.shape[0]
+    first, second = np.triu_indices(V, 1)
+    unit = np.empty((V, 3, 4))
+    for v in range(V):  # as _unit_cameras scales each camera
+        A = Ps[v] / np.abs(Ps[v]).max()
+        unit[v] = A / np.linalg.norm(A)
+    others = unit[:, _OTHER_ROWS]  # (V, 3, 2, 4): the rows of each camera other than row i
+    F = np.empty((first.size, 3, 3))
+    for lo in range(0, first.size, PAIR_BLOCK):
+        a, b = first[lo : lo + PAIR_BLOCK], second[lo : lo + PAIR_BLOCK]
+        blocks = np.empty((a.size, 3, 3, 4, 4))  # [k, j, i]
+        blocks[:, :, :, :2] = others[a][:, None]
+        blocks[:, :, :, 2:] = others[b][:, :, None]
+        with np.errstate(divide="ignore"):  # see fundamental_raw
+            F[lo : lo + PAIR_BLOCK] = _SIGNS * np.linalg.det(blocks)
+    # ||F|| is at most BASELINE_TOL only for the pairs below twice it in any summation order;
+    # shares_centre decides those.
+    small = np.sqrt(np.einsum("kij,kij->k", F, F)) <= 2.0 * BASELINE_TOL
+    shared = np.zeros(first.size, dtype=bool)
+    for k in np.flatnonzero(small):
+        shared[k] = shares_centre(Ps[first[k]], Ps[second[k]], F[k])
+    return F, shared
+
+
 def normalise_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
     """Scale ``F`` to unit Frobenius norm with its largest-magnitude entry positive.
 

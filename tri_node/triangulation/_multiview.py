@@ -26,14 +26,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _accel
 from ._core import MAX_PIXEL, polynomial_rows, triangulate
-from ._fundamental import fundamental_raw, shares_centre
+from ._fundamental import distinct_pairs
 from ._linear import linear_eigen_views
 from ._polynomial import (
     SAMPLE,
     conditioned_epipoles,
     epipole_table,
     image_frame,
-    prepare_fundamental,
+    prepare_fundamentals,
 )
 from ._result import Triangulation, build_result, build_views
 from ._validate import as_cameras
@@ -216,13 +216,11 @@ def _rig(cameras: bytes, views: int) -> tuple[Array, Array, BoolArray]:
     """Return unit centres (V, 4), the pairs' prepared F (K, 3, 3) and which pairs have one (K,)."""
     Ps = np.frombuffer(cameras).reshape(views, 3, 4)
     centres = np.array([np.linalg.svd(P)[2][3] for P in Ps])
-    pairs = [(i, j) for i in range(views) for j in range(i + 1, views)]
-    F = np.zeros((len(pairs), 3, 3))
-    has = np.zeros(len(pairs), dtype=bool)
-    for k, (i, j) in enumerate(pairs):
-        F_raw = fundamental_raw(Ps[i], Ps[j])
-        if not shares_centre(Ps[i], Ps[j], F_raw):
-            F[k], has[k] = prepare_fundamental(F_raw), True
+    F_raw, shared = distinct_pairs(Ps)
+    has = ~shared
+    F = np.zeros_like(F_raw)
+    if has.any():
+        F[has] = prepare_fundamentals(F_raw[has])
     for array in (centres, F, has):
         array.flags.writeable = False
     return centres, F, has

@@ -96,6 +96,27 @@ def prepare_fundamental(F: NDArray[np.float64]) -> NDArray[np.float64]:
     return normalise_fundamental(F)
 
 
+def prepare_fundamentals(F: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`prepare_fundamental` of a stack of matrices (K, 3, 3): the same numbers, batched.
+
+    Raises
+    ------
+    ValueError
+        As :func:`prepare_fundamental`, for the first F far from rank 2.
+    """
+    F = F / np.abs(F).max(axis=(1, 2), keepdims=True)
+    U, s, Vt = np.linalg.svd(F)
+    far = (s[:, 2] > F_RANK_TOL * s[:, 0]) | ~(s[:, 1] > 64 * _EPS * s[:, 0])
+    if far.any():
+        prepare_fundamental(F[int(np.argmax(far))])  # raises, naming its singular values
+    out = F.copy()
+    for r in np.flatnonzero(s[:, 2] > 1e-13 * s[:, 0]):
+        out[r] = (U[r] * np.array([s[r, 0], s[r, 1], 0.0])) @ Vt[r]
+    for k in range(out.shape[0]):
+        out[k] = normalise_fundamental(out[k])
+    return out
+
+
 def correct_matches(
     F: ArrayLike, x0: ArrayLike, x1: ArrayLike, *, cost: Cost = "l2"
 ) -> tuple[Array, Array]:

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ._fundamental import shares_centre
+from ._fundamental import distinct_pairs
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -154,22 +154,58 @@ def _frame(T: Array, vectors: Array) -> Array:
     return out
 
 
+def _pair_lines(
+    centres: Array, first: NDArray[np.intp], second: NDArray[np.intp]
+) -> tuple[Array, Array]:
+    """Return each pair's line matrix (K, 4, 4) and ``(RAY_TOL * kappa)^2`` (K,).
+
+    :func:`_frame` of :func:`conditioning` of the pair's two centres, pair by pair the same
+    numbers; the pairs of two finite centres in one batch (a rig of 255 cameras has 32,385).
+    """
+    K = first.size
+    lines, tol2 = np.empty((K, 4, 4)), np.empty(K)
+    finite = np.abs(centres[:, 3]) > CENTRE_INFINITY_TOL
+    c = np.zeros((centres.shape[0], 3))
+    c[finite] = centres[finite, :3] / centres[finite, 3:]
+    both = finite[first] & finite[second]
+    a, b = first[both], second[both]
+    if a.size:
+        # conditioning() of two finite centres, step by step.
+        m = (c[a] + c[b]) / 2.0
+        d = np.sqrt((((c[a] - m) ** 2).sum(axis=1) + ((c[b] - m) ** 2).sum(axis=1)) / 2.0)
+        d = np.where((d > 0) & np.isfinite(d), d, 1.0)
+        T = np.zeros((a.size, 4, 4))
+        T[:, [0, 1, 2], [0, 1, 2]] = (1.0 / d)[:, None]
+        T[:, :3, 3] = -m / d[:, None]
+        T[:, 3, 3] = 1.0
+        # Norms one at a time, of fresh copies: np.linalg.norm sums in BLAS's order, which can
+        # depend on where in memory the vector starts.
+        kappa = [
+            1.0 + float(np.linalg.norm(mk.copy())) / float(dk) for mk, dk in zip(m, d, strict=True)
+        ]
+        T /= np.array([np.linalg.norm(t.copy()) for t in T]).reshape(-1, 1, 1)
+        # _frame() of the pair.
+        spans = np.stack((centres[a], centres[b]), axis=1) @ T.transpose(0, 2, 1)
+        Q, _ = np.linalg.qr(spans.transpose(0, 2, 1), mode="complete")
+        basis = np.concatenate((Q[:, :, 2:], Q[:, :, :2]), axis=2)
+        lines[both] = basis.transpose(0, 2, 1) @ T
+        tol2[both] = [(RAY_TOL * k) ** 2 for k in kappa]  # Python's power, as conditioning's users
+    for k in np.flatnonzero(~both):  # a centre at infinity: as conditioning() takes it
+        pair = centres[[first[k], second[k]]]
+        Tk, kappa_k = conditioning(pair)
+        lines[k] = _frame(Tk, pair)
+        tol2[k] = (RAY_TOL * kappa_k) ** 2
+    return lines, tol2
+
+
 def rig_geometry(cameras: Array, centres: Array) -> RigGeometry:
     """Build the :class:`RigGeometry` of cameras (V, 3, 4) with unit centres (V, 4)."""
     V = cameras.shape[0]
-    pairs = [
-        (i, j)
-        for i in range(V)
-        for j in range(i + 1, V)
-        if not shares_centre(cameras[i], cameras[j])
-    ]
-    lines = np.zeros((len(pairs), 4, 4))
-    line_tol2 = np.zeros(len(pairs))
-    for k, (i, j) in enumerate(pairs):
-        pair = centres[[i, j]]
-        T, kappa = conditioning(pair)
-        lines[k] = _frame(T, pair)
-        line_tol2[k] = (RAY_TOL * kappa) ** 2
+    first, second = np.triu_indices(V, 1)
+    distinct = ~distinct_pairs(cameras)[1]
+    first, second = first[distinct], second[distinct]
+    lines, line_tol2 = _pair_lines(centres, first, second)
+    pairs = np.stack((first, second), axis=1)
     T, kappa = conditioning(centres)
     rows = np.array([_frame(T, centres[v : v + 1]) for v in range(V)])
     conditioned = cameras @ np.linalg.inv(T)
@@ -186,7 +222,7 @@ def rig_geometry(cameras: Array, centres: Array) -> RigGeometry:
         depth_screen=SCREEN_MARGIN * margin**2,
         frame=lines[0] if two else rows[0],
         frame_off=2 if two else 3,
-        pairs=np.array(pairs, dtype=np.intp).reshape(-1, 2),
+        pairs=pairs.astype(np.intp),
         lines=lines,
         line_tol2=line_tol2,
         centres=rows,
