@@ -665,20 +665,30 @@ def test_kernel_derived_fields_reject_bad_facts() -> None:
         _accel.views_finish(Ps, wrong, xs, X, status)
 
 
+def _numpy_image_frames(sample: Array, seen: NDArray[np.bool_]) -> list[Any]:
+    """Each image's frame by numpy: an even sample of at most SAMPLE of the rows it saw."""
+    frames = []
+    with use_kernel(False):
+        for x, saw in zip(sample, seen, strict=True):
+            x = x[saw] if saw.any() else np.zeros((1, 2))
+            x = x[:: -(-x.shape[0] // _polynomial.SAMPLE)]
+            frames.append(_polynomial.image_frame(x[:, 0], x[:, 1]))
+    return frames
+
+
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
-@pytest.mark.parametrize("layout", ["every-row-seen", "missing", "long", "pair-never-seen"])
-def test_kernel_epipoles_are_conditioned_on_the_rows_both_views_saw(
+@pytest.mark.parametrize("layout", ["every-row-seen", "missing", "long", "camera-sees-none"])
+def test_kernel_epipoles_are_conditioned_in_each_images_frame(
     layout: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Each pair's epipoles are those of conditioned_epipoles on every row (of the even sample
-    # of EPIPOLE_ROWS) that both its views observed, however the rows are passed to it.
+    # Each pair's epipoles are those of conditioned_epipoles in its two images' frames, each
+    # from the rows (of the even sample of EPIPOLE_ROWS) that its own camera observed.
     n = 20_000 if layout == "long" else 900
     Ps, xs, _ = multi_view_scene(np.random.default_rng(83), views=4, n=n, sigma=0.5)
     if layout != "every-row-seen":
         xs[np.random.default_rng(84).random(xs.shape[:2]) < 0.3] = np.nan
-    if layout == "pair-never-seen":
-        xs[2, : n // 2] = np.nan
-        xs[3, n // 2 :] = np.nan
+    if layout == "camera-sees-none":
+        xs[3] = np.nan
     seen_E = []
     real = _accel.views
 
@@ -692,77 +702,67 @@ def test_kernel_epipoles_are_conditioned_on_the_rows_both_views_saw(
     assert result.valid.mean() > 0.5
     sample = xs[:, :: -(-n // _multiview.EPIPOLE_ROWS)]
     plausible = np.abs(np.nan_to_num(sample, nan=np.inf)) <= _multiview.MAX_PIXEL
-    seen = np.asarray(plausible.all(axis=2), dtype=bool)
+    frames = _numpy_image_frames(sample, np.asarray(plausible.all(axis=2), dtype=bool))
     F = _multiview._rig(Ps.tobytes(), 4)[1]
     pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
     for k, (i, j) in enumerate(pairs):
-        rows = np.flatnonzero(seen[i] & seen[j])
-        a, b = (sample[i, rows], sample[j, rows]) if rows.size else (np.zeros((1, 2)),) * 2
-        expected = _polynomial.conditioned_epipoles(F[k], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+        expected = _polynomial._epipoles_in_frame(F[k].tobytes(), frames[i], frames[j])
         np.testing.assert_array_equal(seen_E[0][k], np.stack(expected))
-    if layout == "pair-never-seen":
-        assert not (seen[2] & seen[3]).any()
 
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
 @pytest.mark.parametrize("rows", [0, 1, 255, 257, 3000])
-def test_pair_frames_are_numpys_frames_of_the_rows_both_views_saw(rows: int) -> None:
-    # The kernel's frames of every pair against numpy's medians (the kernel off) of an even
-    # sample of at most SAMPLE of the rows both views saw; (0, 0) for a pair that shares none.
+def test_image_frames_are_numpys_frames_of_the_rows_each_view_saw(rows: int) -> None:
+    # The kernel's frames of every image against numpy's medians (the kernel off) of an even
+    # sample of at most SAMPLE of the rows its view saw; (0, 0) for a view that saw none.
     rng = np.random.default_rng(rows)
-    views = 5
-    xs = rng.uniform(-50.0, 700.0, (views, rows, 2))
-    seen = rng.random((views, rows)) < 0.7
-    seen[3, : rows // 2] = False
-    seen[4, rows // 2 :] = False  # views 3 and 4 share no row
-    frames = _accel.pair_frames(xs, seen, _polynomial.SAMPLE)
-    pairs = [(i, j) for i in range(views) for j in range(i + 1, views)]
-    assert frames.shape == (len(pairs), 2, 3)
-    with use_kernel(False):
-        for k, (i, j) in enumerate(pairs):
-            both = np.flatnonzero(seen[i] & seen[j])
-            both = both[:: max(1, -(-both.size // _polynomial.SAMPLE))]
-            a, b = (xs[i, both], xs[j, both]) if both.size else (np.zeros((1, 2)),) * 2
-            expected = [_polynomial.image_frame(x[:, 0], x[:, 1]) for x in (a, b)]
-            np.testing.assert_array_equal(frames[k], expected, err_msg=str((i, j)))
+    xs = rng.uniform(-50.0, 700.0, (5, rows, 2))
+    seen = rng.random((5, rows)) < 0.7
+    seen[3] = True
+    seen[4] = False
+    frames = _accel.image_frames(xs, seen, _polynomial.SAMPLE)
+    assert frames.shape == (5, 3)
+    np.testing.assert_array_equal(frames, _numpy_image_frames(xs, seen))
 
 
 @pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
-def test_pair_frames_split_over_threads_are_the_same() -> None:
-    # 30 views: 435 pairs, enough to split; every pair starts a thread's range somewhere.
-    rng = np.random.default_rng(30)
-    xs = rng.uniform(-50.0, 700.0, (30, 900, 2))
-    seen = rng.random((30, 900)) < 0.6
-    assert 30 * 29 // 2 >= _accel.PAIR_FRAMES_PARALLEL_MIN_PAIRS
-    with use_threads(1):
-        one = _accel.pair_frames(xs, seen, _polynomial.SAMPLE)
-    for threads in (2, 3, 8):
-        with use_threads(threads):
-            np.testing.assert_array_equal(_accel.pair_frames(xs, seen, _polynomial.SAMPLE), one)
-    with use_kernel(False):  # and they are numpy's, for the first and last pairs
-        for k, (i, j) in ((0, (0, 1)), (434, (28, 29))):
-            both = np.flatnonzero(seen[i] & seen[j])
-            both = both[:: max(1, -(-both.size // _polynomial.SAMPLE))]
-            expected = [_polynomial.image_frame(xs[v, both, 0], xs[v, both, 1]) for v in (i, j)]
-            np.testing.assert_array_equal(one[k], expected)
-
-
-@pytest.mark.skipif(not _accel.built(), reason="compiled kernel not built")
-def test_pair_frames_rejects_buffers_of_the_wrong_size() -> None:
+def test_image_frames_rejects_buffers_of_the_wrong_size() -> None:
     from tri_node.triangulation import _kernel
 
-    xs, seen, out = np.zeros((3, 10, 2)), np.ones((3, 10), np.uint8), np.empty((3, 2, 3))
-    _kernel.pair_frames(xs, seen, 3, 256, out)  # the right sizes
-    with pytest.raises(ValueError, match="V >= 2"):
-        _kernel.pair_frames(xs, seen, 1, 256, out)
+    xs, seen, out = np.zeros((3, 10, 2)), np.ones((3, 10), np.uint8), np.empty((3, 3))
+    _kernel.image_frames(xs, seen, 3, 256, out)  # the right sizes
+    with pytest.raises(ValueError, match="V >= 1"):
+        _kernel.image_frames(xs, seen, 0, 256, out)
     with pytest.raises(ValueError, match="sample >= 1"):
-        _kernel.pair_frames(xs, seen, 3, 0, out)
+        _kernel.image_frames(xs, seen, 3, 0, out)
     with pytest.raises(ValueError, match="xs: expected"):
-        _kernel.pair_frames(np.zeros((3, 9, 2)), seen, 3, 256, out)
+        _kernel.image_frames(np.zeros((3, 9, 2)), seen, 3, 256, out)
     with pytest.raises(ValueError, match="frames: expected"):
-        _kernel.pair_frames(xs, seen, 3, 256, out[:2])
-    with pytest.raises(ValueError, match="V >= 2"):  # seen not V x S
-        _kernel.pair_frames(xs, np.ones(29, np.uint8), 3, 256, out)
+        _kernel.image_frames(xs, seen, 3, 256, out[:2])
+    with pytest.raises(ValueError, match="V >= 1"):  # seen not V x S
+        _kernel.image_frames(xs, np.ones(29, np.uint8), 3, 256, out)
+
+
+def test_a_streams_epipole_table_is_the_table_computed_whole(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A rig's table is updated for the pairs of the images whose frame moved; the result is the
+    # table of those frames computed from nothing.
+    Ps = multi_view_scene(np.random.default_rng(85), views=7, n=1)[0]
+    rig = Ps.tobytes()
+    frames = [(2.0**-8, 320.0, 240.0)] * 7
+    moved = list(frames)
+    moved[2], moved[5] = (2.0**-7, 304.0, 240.0), (2.0**-8, 336.0, 224.0)
+    monkeypatch.setattr(_multiview, "_last_table", {})
+    _multiview._epipoles.cache_clear()
+    _multiview._epipoles(rig, 7, tuple(frames))
+    updated = _multiview._epipoles(rig, 7, tuple(moved))
+    monkeypatch.setattr(_multiview, "_last_table", {})
+    _multiview._epipoles.cache_clear()
+    whole = _multiview._epipoles(rig, 7, tuple(moved))
+    np.testing.assert_array_equal(updated, whole)
+    assert not np.array_equal(updated, _multiview._epipoles(rig, 7, tuple(frames)))
+    _multiview._epipoles.cache_clear()
 
 
 #: The head of ``CameraFacts.view_facts`` (kernel.h, VFACT_HEAD).

@@ -59,11 +59,6 @@ VIEWS_OPTIMAL_PARALLEL_MIN_ROWS = 512
 VIEWS_LINEAR_PARALLEL_MIN_ROWS = 8192
 
 
-#: Calls of :func:`pair_frames` for at least this many pairs of views (rigs of 23 cameras or
-#: more; a few microseconds a pair) split them over threads.
-PAIR_FRAMES_PARALLEL_MIN_PAIRS = 256
-
-
 def default_threads() -> int:
     """Threads the kernels use when ``TRI_NODE_THREADS`` is not set: the usable cores, at most 4."""
     try:
@@ -428,8 +423,8 @@ def frames(
     return f0, f1
 
 
-def pair_frames(xs: Array, seen: NDArray[np.bool_], sample: int) -> Array:
-    """:func:`frames` of every pair of views, each from the rows both of its views saw.
+def image_frames(xs: Array, seen: NDArray[np.bool_], sample: int) -> Array:
+    """:func:`frames` of every view's image, each from the rows that view saw.
 
     Parameters
     ----------
@@ -438,21 +433,18 @@ def pair_frames(xs: Array, seen: NDArray[np.bool_], sample: int) -> Array:
     seen : ndarray of bool, shape (V, S)
         Which view saw which row (its pixels plausible).
     sample : int
-        Rows (an even sample of those both views saw) that a pair's frames are taken from at
-        most; a pair that shares no row gets the frames of the pixel (0, 0).
+        Rows (an even sample of those the view saw) that an image's frame is taken from at
+        most; a view that saw no row gets the frame of the pixel (0, 0).
 
     Returns
     -------
-    ndarray, shape (K, 2, 3)
-        The frames ``(k, cu, cv)`` of both images of each pair (i, j), i < j, in order.
+    ndarray, shape (V, 3)
+        The frame ``(k, cu, cv)`` of each image.
     """
     assert _module is not None
     V = xs.shape[0]
-    K = V * (V - 1) // 2
-    out = np.empty((K, 2, 3))
-    seen8 = np.ascontiguousarray(seen, dtype=np.uint8)
-    threads = threads_for(K, PAIR_FRAMES_PARALLEL_MIN_PAIRS)
-    _module.pair_frames(_c(xs), seen8, V, int(sample), out, threads)
+    out = np.empty((V, 3))
+    _module.image_frames(_c(xs), np.ascontiguousarray(seen, dtype=np.uint8), V, int(sample), out)
     return out
 
 

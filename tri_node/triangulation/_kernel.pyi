@@ -48,13 +48,12 @@ def normalising(
 def frames(
     u0: ReadableBuffer, v0: ReadableBuffer, u1: ReadableBuffer, v1: ReadableBuffer, sample: int, /
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]: ...
-def pair_frames(
+def image_frames(
     xs: ReadableBuffer,
     seen: ReadableBuffer,
     V: int,
     sample: int,
     frames: WriteableBuffer,
-    threads: int = ...,
     /,
 ) -> None: ...
 def records(

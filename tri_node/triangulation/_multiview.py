@@ -32,7 +32,6 @@ from ._polynomial import (
     SAMPLE,
     conditioned_epipoles,
     epipole_table,
-    image_frame,
     prepare_fundamentals,
 )
 from ._result import Triangulation, build_result, build_views
@@ -206,9 +205,12 @@ def _as_observations(xs: ArrayLike, V: int) -> Array:
 # The compiled kernel
 # --------------------------------------------------------------------------------------------
 
-#: Rows (an even sample) whose observations condition the pairs' epipoles
-#: (``conditioned_epipoles`` samples 256 of those a pair's two views observed).
+#: Rows (an even sample) whose observations condition the epipoles: each image's frame is that
+#: of at most SAMPLE of them, evenly, of those its camera saw.
 EPIPOLE_ROWS = 8192
+#: Rigs whose last epipole table is kept, so that a frame recomputes only the pairs of the
+#: images whose frame changed.
+EPIPOLE_RIGS = 8
 
 
 @lru_cache(maxsize=32)
@@ -226,27 +228,38 @@ def _rig(cameras: bytes, views: int) -> tuple[Array, Array, BoolArray]:
     return centres, F, has
 
 
-@lru_cache(maxsize=8)
-def _epipoles(cameras: bytes, views: int, frames: bytes) -> Array:
-    """Return the pairs' conditioned epipoles (K, 2, 3) from their images' frames (K, 2, 3).
+Frames = tuple[tuple[float, float, float], ...]
+#: Per rig (its cameras' bytes): the images' frames and the epipole table of the last call.
+_last_table: dict[bytes, tuple[Frames, Array]] = {}
 
-    Zero for pairs that share a centre. Cached per rig and frames (quantised: a stream of one
-    rig's frames finds its epipoles here), and computed for every pair at once when not.
+
+@lru_cache(maxsize=8)
+def _epipoles(cameras: bytes, views: int, frames: Frames) -> Array:
+    """Return the pairs' conditioned epipoles (K, 2, 3), each image's frame serving its pairs.
+
+    ``frames`` holds each image's frame ``(k, cu, cv)`` (V of them). Zero for pairs that share a
+    centre. Cached per rig and frames (quantised: a stream of one rig's frames finds its
+    epipoles here); otherwise only the pairs of the images whose frame differs from the rig's
+    last table are computed (:func:`epipole_table` gives every pair the numbers of a call of
+    its own, so the table is the one computed whole).
     """
     _, F, has = _rig(cameras, views)
-    E = np.zeros((F.shape[0], 2, 3))
-    E[has] = epipole_table(F[has], np.frombuffer(frames).reshape(-1, 2, 3)[has])
+    first, second = np.triu_indices(views, 1)
+    last = _last_table.get(cameras)
+    if last is None:
+        E, todo = np.zeros((F.shape[0], 2, 3)), has
+    else:
+        moved = np.array([a != b for a, b in zip(frames, last[0], strict=True)])
+        E, todo = last[1].copy(), has & (moved[first] | moved[second])
+    if todo.any():
+        of = np.array(frames)
+        E[todo] = epipole_table(F[todo], np.stack((of[first[todo]], of[second[todo]]), axis=1))
     E.flags.writeable = False
+    _last_table.pop(cameras, None)
+    _last_table[cameras] = frames, E
+    while len(_last_table) > EPIPOLE_RIGS:  # the rig used longest ago
+        _last_table.pop(next(iter(_last_table)))
     return E
-
-
-@lru_cache(maxsize=8)
-def _epipoles_of_images(
-    cameras: bytes, views: int, frames: tuple[tuple[float, float, float], ...]
-) -> Array:
-    """:func:`_epipoles` where each image's frame (V of them) serves all its pairs."""
-    pairs = np.stack(np.triu_indices(views, 1), axis=1)  # (i, j), i < j, in order
-    return _epipoles(cameras, views, np.array(frames)[pairs].tobytes())
 
 
 @lru_cache(maxsize=8)
@@ -263,8 +276,8 @@ def _kernel_views(
     """Solve every row in the compiled kernel (from the given DLT points, if ``dlt``).
 
     Returns the points (N, 4), the rows' ``VIEW_*`` status (N,) and the rows left to the numpy
-    code. Each pair's epipoles are conditioned on (a sample of) the rows both of its views
-    observed.
+    code. Each pair's epipoles are conditioned in its images' frames, each from (a sample of)
+    the rows its camera observed.
     """
     V, n = cameras.shape[0], points.shape[1]
     rig = cameras.tobytes()
@@ -274,16 +287,10 @@ def _kernel_views(
         with np.errstate(invalid="ignore"):  # NaN pixels: not seen
             top = np.maximum(np.abs(sample[..., 0]), np.abs(sample[..., 1]))  # NaN stays NaN
             seen: BoolArray = top <= MAX_PIXEL
-        # conditioned_epipoles samples at most SAMPLE rows evenly: the frames are those of
-        # such a sample of the rows both views of a pair saw (of every row when every row is
-        # seen: then each view's frame serves all its pairs).
-        if seen.all():
-            step = -(-sample.shape[1] // SAMPLE)
-            E = _epipoles_of_images(
-                rig, V, tuple(image_frame(x[::step, 0], x[::step, 1]) for x in sample)
-            )
-        else:
-            E = _epipoles(rig, V, _accel.pair_frames(sample, seen, SAMPLE).tobytes())
+        # Each image's frame from an even sample of at most SAMPLE of the rows its camera
+        # saw, as conditioned_epipoles samples (of every row when every row is seen).
+        frames = _accel.image_frames(sample, seen, SAMPLE)
+        E = _epipoles(rig, V, tuple(tuple(f) for f in frames.tolist()))
     else:
         E = _no_epipoles(F.shape[0])
     X, status, left = _accel.views(

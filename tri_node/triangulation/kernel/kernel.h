@@ -18,7 +18,7 @@
  *   job.c         that pass on a worker thread (records_start, RecordsJob)
  *   pool.c        the worker threads that calls split their rows over
  *   select.c      selection: medians, the sample median, Hartley normalisation (and of
- *                 every pair of an N-view rig, pair_frames())
+ *                 every image of an N-view rig, image_frames())
  *   multiview.c   N-view triangulation: the DLT and the optimal method (views()), its DLT in
  *                 views_dlt.c, the derived fields of its result in views_finish.c
  *                 (views_finish()), its Levenberg-Marquardt from given starts in
@@ -362,7 +362,7 @@ double sample_median_of(const double *values, Py_ssize_t n, Py_ssize_t max_sampl
 PyObject *py_sample_median(PyObject *self, PyObject *args);
 PyObject *py_normalising(PyObject *self, PyObject *args);
 PyObject *py_frames(PyObject *self, PyObject *args);
-PyObject *py_pair_frames(PyObject *self, PyObject *args);
+PyObject *py_image_frames(PyObject *self, PyObject *args);
 
 /* ---- multiview.c ------------------------------------------------------------------------ */
 

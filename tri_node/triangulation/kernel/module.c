@@ -136,10 +136,10 @@ static PyMethodDef methods[] = {
     {"frames", py_frames, METH_VARARGS,
      "frames(u0, v0, u1, v1, sample) -> ((k, cu, cv), (k, cu, cv)): the quantised normalising\n"
      "frames of both images, _polynomial._quantised(*_normalising(u, v)) for each."},
-    {"pair_frames", py_pair_frames, METH_VARARGS,
-     "pair_frames(xs, seen, V, sample, frames[, threads]): the quantised frames of both images\n"
-     "of every pair of the V views of xs ((V, S, 2) float64), each from (a sample of at most\n"
-     "`sample` of) the rows both views saw (seen (V, S) uint8), into frames ((K, 2, 3) float64)."},
+    {"image_frames", py_image_frames, METH_VARARGS,
+     "image_frames(xs, seen, V, sample, frames): the quantised frame of each image of the V\n"
+     "views of xs ((V, S, 2) float64), from (a sample of at most `sample` of) the rows its view\n"
+     "saw (seen (V, S) uint8), into frames ((V, 3) float64)."},
     {"views", py_views, METH_VARARGS,
      "views(P, C, xs, F, E, pair_ok, optimal, max_pixel, X, status[, threads[, dlt[, left,\n"
      "left_n]]]): triangulation from V >= 2 views with missing observations, row by row: the\n"

@@ -1,8 +1,8 @@
 /*
  * Selection without sorting: the k-th smallest value and np.median of float64 values, used for
  * the sample median of a frame's reprojection errors (sample_median(), records()) and for the
- * Hartley normalisation of a batch of pixels (normalising(), frames(); pair_frames() for every
- * pair of views of an N-view rig).
+ * Hartley normalisation of a batch of pixels (normalising(), frames(); image_frames() for every
+ * view of an N-view rig).
  */
 #include "kernel.h"
 
@@ -303,93 +303,58 @@ done:
     return result;
 }
 
-/* The arguments of pair_frames() (its pairs split over threads by pair_frames_range). */
-typedef struct {
-    const double *x;  /* (V, S, 2) pixels */
-    const uint8_t *o; /* (V, S) seen */
-    Py_ssize_t V, S, sample, m;
-    double *frames; /* (K, 2, 3) out */
-    int no_memory;
-} pair_frames_args;
-
-/* The frames of the pairs [lo, hi) (in the order (0, 1), (0, 2), ..., (V-2, V-1)). */
-static void pair_frames_range(void *ctx, Py_ssize_t lo, Py_ssize_t hi)
-{
-    pair_frames_args *a = ctx;
-    const Py_ssize_t V = a->V, S = a->S, m = a->m;
-    double *buf = malloc((size_t)(5 * m) * sizeof(double) +
-                         (size_t)(S > 0 ? S : 1) * sizeof(Py_ssize_t));
-    if (!buf) {
-        __atomic_store_n(&a->no_memory, 1, __ATOMIC_RELAXED);
-        return;
-    }
-    double *ua = buf, *va = buf + m, *ub = buf + 2 * m, *vb = buf + 3 * m, *ds = buf + 4 * m;
-    Py_ssize_t *both = (Py_ssize_t *)(buf + 5 * m);
-    Py_ssize_t i, j;
-    pair_views(V, lo, &i, &j);
-    for (Py_ssize_t k = lo; k < hi; ++k) {
-        double *out = a->frames + 6 * k;
-        Py_ssize_t count = 0, taken = 0;
-        const uint8_t *oi = a->o + i * S, *oj = a->o + j * S;
-        for (Py_ssize_t r = 0; r < S; ++r) { /* branch-free: seen is unpredictable */
-            both[count] = r;
-            count += oi[r] & oj[r];
-        }
-        Py_ssize_t step = count > a->sample ? (count + a->sample - 1) / a->sample : 1;
-        for (Py_ssize_t q = 0; q < count; q += step, ++taken) {
-            const double *p = a->x + 2 * (i * S + both[q]), *pj = a->x + 2 * (j * S + both[q]);
-            ua[taken] = p[0];
-            va[taken] = p[1];
-            ub[taken] = pj[0];
-            vb[taken] = pj[1];
-        }
-        if (taken == 0) { /* no row uses this pair: any plausible frame will do */
-            ua[0] = va[0] = ub[0] = vb[0] = 0.0;
-            taken = 1;
-        }
-        normalise_sample(ua, va, ds, taken, out);
-        normalise_sample(ub, vb, ds, taken, out + 3);
-        quantise(out);
-        quantise(out + 3);
-        if (++j == V) {
-            ++i;
-            j = i + 1;
-        }
-    }
-    free(buf);
-}
-
 /*
- * pair_frames(xs, seen, V, sample, frames[, threads]): for each pair (i, j), i < j, of the V
- * views of xs ((V, S, 2) float64) in order, the quantised frames of both images from the rows
- * both views saw (seen: (V, S) uint8), as _multiview._kernel_views takes them: every
- * ceil(count / sample)-th such row, or the one pixel (0, 0) where there is none; into frames
- * ((K, 2, 3) float64, K = V (V - 1) / 2), the pairs split over up to `threads` threads.
+ * image_frames(xs, seen, V, sample, frames): for each of the V views of xs ((V, S, 2) float64)
+ * the quantised frame of its image from the rows it saw (seen: (V, S) uint8), as
+ * _multiview._image_frames takes them: every ceil(count / sample)-th such row, or the one pixel
+ * (0, 0) where there is none; into frames ((V, 3) float64).
  */
-PyObject *py_pair_frames(PyObject *self, PyObject *args)
+PyObject *py_image_frames(PyObject *self, PyObject *args)
 {
     (void)self;
     Py_buffer xs, seen, frames;
     Py_ssize_t V, sample;
-    int threads = 1;
-    if (!PyArg_ParseTuple(args, "y*y*nnw*|i", &xs, &seen, &V, &sample, &frames, &threads))
+    if (!PyArg_ParseTuple(args, "y*y*nnw*", &xs, &seen, &V, &sample, &frames))
         return NULL;
     Py_buffer *all[] = {&xs, &seen, &frames};
     PyObject *result = NULL;
-    Py_ssize_t S = V >= 2 ? seen.len / V : 0;
-    if (V < 2 || sample < 1 || seen.len != S * V) {
-        PyErr_SetString(PyExc_ValueError, "pair_frames: V >= 2 views of S rows and sample >= 1");
-    } else if (check_len(&xs, 2 * V * S, 8, "xs") &&
-               check_len(&frames, 6 * (V * (V - 1) / 2), 8, "frames")) {
-        pair_frames_args a = {xs.buf, seen.buf, V, S, sample,
-                              S < sample ? (S > 0 ? S : 1) : sample, /* values a sample holds */
-                              frames.buf, 0};
-        Py_BEGIN_ALLOW_THREADS
-        parallel_rows(pair_frames_range, &a, V * (V - 1) / 2, threads);
-        Py_END_ALLOW_THREADS
-        if (a.no_memory) {
+    Py_ssize_t S = V > 0 ? seen.len / V : 0;
+    if (V < 1 || sample < 1 || seen.len != V * S) {
+        PyErr_SetString(PyExc_ValueError, "image_frames: V >= 1 views of S rows and sample >= 1");
+    } else if (check_len(&xs, 2 * V * S, 8, "xs") && check_len(&frames, 3 * V, 8, "frames")) {
+        Py_ssize_t m = S < sample ? (S > 0 ? S : 1) : sample; /* values a sample holds */
+        double *buf = malloc((size_t)(3 * m) * sizeof(double) +
+                             (size_t)(S > 0 ? S : 1) * sizeof(Py_ssize_t));
+        if (buf == NULL) {
             PyErr_NoMemory();
         } else {
+            double *us = buf, *vs = buf + m, *ds = buf + 2 * m;
+            Py_ssize_t *rows = (Py_ssize_t *)(buf + 3 * m);
+            const double *x = xs.buf;
+            const uint8_t *o = seen.buf;
+            double *out = frames.buf;
+            Py_BEGIN_ALLOW_THREADS
+            for (Py_ssize_t v = 0; v < V; ++v) {
+                Py_ssize_t count = 0, taken = 0;
+                for (Py_ssize_t r = 0; r < S; ++r) { /* branch-free: seen is unpredictable */
+                    rows[count] = r;
+                    count += o[v * S + r] != 0;
+                }
+                Py_ssize_t step = count > sample ? (count + sample - 1) / sample : 1;
+                for (Py_ssize_t q = 0; q < count; q += step, ++taken) {
+                    const double *p = x + 2 * (v * S + rows[q]);
+                    us[taken] = p[0];
+                    vs[taken] = p[1];
+                }
+                if (taken == 0) { /* a camera that saw no row: any plausible frame will do */
+                    us[0] = vs[0] = 0.0;
+                    taken = 1;
+                }
+                normalise_sample(us, vs, ds, taken, out + 3 * v);
+                quantise(out + 3 * v);
+            }
+            Py_END_ALLOW_THREADS
+            free(buf);
             result = Py_None;
             Py_INCREF(result);
         }
