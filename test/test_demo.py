@@ -51,13 +51,20 @@ def image_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def spinning() -> Iterator[RosContext]:
     ros = RosContext()
-    thread = threading.Thread(target=ros.executor.spin, daemon=True)
+    stop = threading.Event()
+
+    def spin() -> None:  # stopped before the context closes: no handle is destroyed under it
+        while not stop.is_set():
+            ros.executor.spin_once(timeout_sec=0.05)
+
+    thread = threading.Thread(target=spin, daemon=True)
     thread.start()
     try:
         yield ros
     finally:
-        ros.close()
+        stop.set()
         thread.join(timeout=5.0)
+        ros.close()
 
 
 def raw_messages(bag: Path) -> dict[str, list[bytes]]:

@@ -187,6 +187,7 @@ def run_live(
     nodes: list[Any] = []
     recorder: BagRecorder | None = None
     spinner: threading.Thread | None = None
+    stop = threading.Event()
     try:
         triangulation = TriangulationNode(
             context=context,
@@ -228,7 +229,9 @@ def run_live(
             image_bag,
             topics=["left/camera_info", "right/camera_info", "left/image_rect", "right/image_rect"],
         )
-        spinner = threading.Thread(target=executor.spin, name="demo-executor", daemon=True)
+        spinner = threading.Thread(
+            target=_spin_until, args=(executor, stop), name="demo-executor", daemon=True
+        )
         spinner.start()
         if not _wait_connected(player, record_node, timeout):
             raise RuntimeError(f"the demo's nodes did not connect within {timeout:g} s")
@@ -253,9 +256,10 @@ def run_live(
     finally:
         if recorder is not None:
             recorder.abort()
-        executor.shutdown()
+        stop.set()  # the spinner leaves the executor before it is shut down
         if spinner is not None:
             spinner.join(timeout=5.0)
+        executor.shutdown()
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
@@ -275,6 +279,17 @@ def run_live(
         rgb_points=evaluation.xyz.shape[0],
         rgb_equal=evaluation.rgb_equal,
     )
+
+
+def _spin_until(executor: Any, stop: threading.Event) -> None:
+    """Spin ``executor`` until ``stop`` is set.
+
+    Unlike ``executor.spin()``, stopping this loop does not need ``executor.shutdown()``, which
+    destroys the executor's guard condition (and then the caller its nodes) while a spinning
+    thread may still be waiting on them: rclpy raises ``InvalidHandle`` in that thread.
+    """
+    while not stop.is_set():
+        executor.spin_once(timeout_sec=0.05)
 
 
 def _wait_connected(player: Any, graph: Any, timeout: float) -> bool:
