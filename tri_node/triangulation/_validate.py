@@ -89,9 +89,19 @@ def as_cameras(Ps: ArrayLike, name: str = "Ps") -> NDArray[np.float64]:
     cameras = _as_real_float64(Ps, name)
     if cameras.ndim != 3 or cameras.shape[1:] != (3, 4):
         raise ValueError(f"{name} must have shape (V, 3, 4), got {cameras.shape}")
+    key = cameras.tobytes()
+    if key in _VALID_RIGS:
+        return cameras  # checked before: a rig of more cameras than _VALID_CAMERAS holds too
     for index in range(cameras.shape[0]):
         as_camera(cameras[index], f"{name}[{index}]")
+    if len(_VALID_RIGS) >= 32:
+        _VALID_RIGS.clear()
+    _VALID_RIGS.add(key)
     return cameras
+
+
+#: Bytes of float64 (V, 3, 4) stacks that passed :func:`as_cameras` (bounded; cleared when full).
+_VALID_RIGS: set[bytes] = set()
 
 
 def as_points(x: ArrayLike, name: str = "x") -> NDArray[np.float64]:
