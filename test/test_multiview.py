@@ -682,7 +682,8 @@ def test_kernel_epipoles_are_conditioned_in_each_images_frame(
     layout: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Each pair's epipoles are those of conditioned_epipoles in its two images' frames, each
-    # from the rows (of the even sample of EPIPOLE_ROWS) that its own camera observed.
+    # from the rows (of the even sample of EPIPOLE_ROWS) that its own camera observed, its
+    # centre snapped to whole units of its scale.
     n = 20_000 if layout == "long" else 900
     Ps, xs, _ = multi_view_scene(np.random.default_rng(83), views=4, n=n, sigma=0.5)
     if layout != "every-row-seen":
@@ -702,7 +703,10 @@ def test_kernel_epipoles_are_conditioned_in_each_images_frame(
     assert result.valid.mean() > 0.5
     sample = xs[:, :: -(-n // _multiview.EPIPOLE_ROWS)]
     plausible = np.abs(np.nan_to_num(sample, nan=np.inf)) <= _multiview.MAX_PIXEL
-    frames = _numpy_image_frames(sample, np.asarray(plausible.all(axis=2), dtype=bool))
+    frames = [
+        (k, round(cu * k) / k, round(cv * k) / k)
+        for k, cu, cv in _numpy_image_frames(sample, np.asarray(plausible.all(axis=2), dtype=bool))
+    ]
     F = _multiview._rig(Ps.tobytes(), 4)[1]
     pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
     for k, (i, j) in enumerate(pairs):

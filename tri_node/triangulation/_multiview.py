@@ -262,6 +262,22 @@ def _epipoles(cameras: bytes, views: int, frames: Frames) -> Array:
     return E
 
 
+def _snapped_to_units(frames: Array) -> Array:
+    """Snap each frame's centre ``(cu, cv)`` to a whole multiple of its unit ``1 / k``, in place.
+
+    ``conditioned_epipoles`` snaps a frame's centre to an eighth of the unit, fine enough that a
+    stereo stream's frames rarely move. An N-view frame comes from a different sample of rows
+    every frame (the cameras that missed a point change), and at an eighth of the unit most
+    images' frames moved from one frame to the next; each moved image costs its table a row of
+    pairs. A centre off by half the unit leaves the normalised pixels within about 1.5 of the
+    origin, as well conditioned.
+    """
+    unit = 1.0 / frames[:, 0]
+    ok = np.isfinite(unit)  # a subnormal k keeps its frame, as _quantised does
+    frames[ok, 1:] = np.round(frames[ok, 1:] / unit[ok, None]) * unit[ok, None]
+    return frames
+
+
 @lru_cache(maxsize=8)
 def _no_epipoles(pairs: int) -> Array:
     """Return zeros (K, 2, 3): the epipoles the DLT of ``linear_eigen`` does not read."""
@@ -289,7 +305,7 @@ def _kernel_views(
             seen: BoolArray = top <= MAX_PIXEL
         # Each image's frame from an even sample of at most SAMPLE of the rows its camera
         # saw, as conditioned_epipoles samples (of every row when every row is seen).
-        frames = _accel.image_frames(sample, seen, SAMPLE)
+        frames = _snapped_to_units(_accel.image_frames(sample, seen, SAMPLE))
         E = _epipoles(rig, V, tuple(tuple(f) for f in frames.tolist()))
     else:
         E = _no_epipoles(F.shape[0])
