@@ -281,6 +281,28 @@ def test_bench_core_views_outliers_give_one_wrong_match_to_that_share_of_points(
     assert ((wrong >= 0) & (wrong <= (640.0, 480.0))).all()
 
 
+def test_bench_core_views_missing_is_a_stream_of_frames_each_point_seen_twice() -> None:
+    cameras, frames = bench.views_stream(3_000, 5, seed=7, missing=0.4)
+    np.testing.assert_array_equal(cameras, bench.views_scene(1, 5, seed=7)[0])
+    assert len(frames) == bench.STREAM_FRAMES
+    for k, xs in enumerate(frames):
+        seen = np.isfinite(xs).all(axis=2)
+        assert (seen.sum(axis=0) >= 2).all()  # every point triangulable
+        assert 0.35 < 1.0 - seen.mean() < 0.45
+        full = bench.views_scene(3_000, 5, seed=7 + k)[1]
+        np.testing.assert_array_equal(xs[seen], full[seen])  # frame k's scene, minus some
+    assert not np.array_equal(frames[0], frames[1], equal_nan=True)
+
+
+def test_bench_core_views_missing_runs_and_needs_views(capfd: pytest.CaptureFixture[str]) -> None:
+    argv = ["core", "--views", "3", "--sizes", "300", "--repeats", "2", "--missing", "0.2"]
+    assert bench_cli.main(argv) == 0
+    out = capfd.readouterr().out
+    assert "a stream of 8 frames with 20% of the observations missing" in out
+    assert bench_cli.main(["core", "--missing", "0.2"]) == 2
+    assert "--missing takes a share" in capfd.readouterr().err
+
+
 @pytest.mark.parametrize("argv", [["--outliers", "0.1"], ["--views", "3", "--outliers", "1.5"]])
 def test_bench_core_outliers_needs_views_and_a_share(
     argv: list[str], capfd: pytest.CaptureFixture[str]

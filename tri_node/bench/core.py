@@ -468,6 +468,31 @@ def views_scene(n: int, views: int, *, seed: int = 0, outliers: float = 0.0) -> 
     return cameras, np.ascontiguousarray(xs)
 
 
+#: Distinct frames that ``--missing`` cycles through, one a call.
+STREAM_FRAMES = 8
+
+
+def views_stream(
+    n: int, views: int, *, seed: int = 0, outliers: float = 0.0, missing: float = 0.0
+) -> tuple[Array, list[Array]]:
+    """Return the cameras and :data:`STREAM_FRAMES` frames of a stream on :func:`views_scene`.
+
+    Frame k is the scene of seed ``seed + k`` (new points, new noise, new wrong matches) with a
+    share ``missing`` of its observations dropped (NaN), at random; a point left with fewer
+    than two keeps cameras 0 and 1.
+    """
+    rng = np.random.default_rng([seed, 1])
+    cameras = views_scene(1, views, seed=seed)[0]
+    frames = []
+    for k in range(STREAM_FRAMES):
+        xs = views_scene(n, views, seed=seed + k, outliers=outliers)[1]
+        keep = rng.random((views, n)) >= missing
+        keep[:2, keep.sum(axis=0) < 2] = True
+        xs[~keep] = np.nan
+        frames.append(xs)
+    return cameras, frames
+
+
 def run_views_benchmark(
     sizes: Sequence[int],
     views: int,
@@ -476,17 +501,31 @@ def run_views_benchmark(
     max_seconds: float = DEFAULT_MAX_SECONDS,
     seed: int = 0,
     outliers: float = 0.0,
+    missing: float | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> list[CaseResult]:
-    """Time :data:`VIEW_CASES` at every size on the scene of :func:`views_scene`."""
+    """Time :data:`VIEW_CASES` at every size on the scene of :func:`views_scene`.
+
+    With ``missing`` (a share, 0 included) each call takes the next frame of
+    :func:`views_stream` instead of the same frame every time, as a node's stream does.
+    """
     sizes = sorted(sizes)
-    cameras, xs = views_scene(sizes[-1], views, seed=seed, outliers=outliers)
+    if missing is None:
+        cameras, xs = views_scene(sizes[-1], views, seed=seed, outliers=outliers)
+        frames = [xs]
+    else:
+        cameras, frames = views_stream(
+            sizes[-1], views, seed=seed, outliers=outliers, missing=missing
+        )
 
     def runner(case: str, n: int) -> Callable[[], float]:
         method = "optimal" if case.startswith("optimal") else "linear_eigen"
-        sub = xs[:, :n]
+        subs = [xs[:, :n] for xs in frames]
+        calls = [0]
 
         def run() -> float:
+            sub = subs[calls[0] % len(subs)]
+            calls[0] += 1
             with use_kernel(not case.endswith("_numpy")):
                 result = triangulate_views(cameras, sub, method=method)  # type: ignore[arg-type]
             return float(result.valid.mean())
@@ -615,6 +654,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --views: the share of points with one wrong match, uniform in the image "
         "(default 0)",
     )
+    parser.add_argument(
+        "--missing",
+        type=float,
+        default=None,
+        metavar="F",
+        help="with --views: a stream, each call the next of 8 frames (new points, noise and "
+        "wrong matches) with a share F of the observations missing (default: the same frame, "
+        "every point seen)",
+    )
     add_json_option(parser)
     return parser
 
@@ -628,6 +676,7 @@ def _main_views(args: argparse.Namespace, sizes: Sequence[int]) -> int:
         max_seconds=args.max_seconds_per_case,
         seed=args.seed,
         outliers=args.outliers,
+        missing=args.missing,
         progress=lambda line: print(f"[bench] {line}", file=sys.stderr, flush=True),
     )
     print(format_view_tables(results, views=args.views, repeats=args.repeats))
@@ -638,6 +687,7 @@ def _main_views(args: argparse.Namespace, sizes: Sequence[int]) -> int:
                 "views": args.views,
                 "repeats": args.repeats,
                 "outliers": args.outliers,
+                "missing": args.missing,
             },
             "results": [
                 {"case": r.case, "n": r.n, "times_s": list(r.times_s), "note": r.note}
@@ -683,6 +733,8 @@ def main(argv: Sequence[str]) -> int:
     args = parser.parse_args(argv)
     if not 0.0 <= args.outliers <= 1.0 or (args.outliers and args.views <= 2):
         parser.error("--outliers takes a share from 0 to 1, with --views 3 or more")
+    if args.missing is not None and (not 0.0 <= args.missing < 1.0 or args.views <= 2):
+        parser.error("--missing takes a share from 0 to below 1, with --views 3 or more")
     if not threads_limited():
         return _rerun_with_thread_limits(argv)
     cv2.setNumThreads(1)
@@ -697,6 +749,12 @@ def main(argv: Sequence[str]) -> int:
         f"Scene: seed {args.seed}, f = 700 px, 640x480, baseline 0.2 m, depth 2-20 m, "
         "1 px noise"
         + (f", {args.outliers:.0%} of the points with a wrong match" if args.outliers else "")
+        + (
+            f", a stream of {STREAM_FRAMES} frames with {args.missing:.0%} of the observations "
+            "missing"
+            if args.missing is not None
+            else ""
+        )
         + "\n"
     )
     sys.stdout.flush()
