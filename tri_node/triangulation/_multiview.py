@@ -325,6 +325,16 @@ def _kernel_views(
     return X, status, np.flatnonzero(status == _accel.VIEW_FALLBACK)
 
 
+def _lowest(rows: NDArray[np.intp], order: NDArray[np.intp], cost: Array) -> NDArray[np.intp]:
+    """Return, of entries (row, start order, cost), each row's entry of lowest cost.
+
+    The earliest start among equals: what refining the starts one at a time, a strictly lower
+    cost replacing the point, keeps.
+    """
+    ranked = np.lexsort((order, cost, rows))
+    return ranked[np.r_[True, rows[ranked[1:]] != rows[ranked[:-1]]]]
+
+
 def _further_starts(
     Ps: Array,
     xs: Array,
@@ -353,8 +363,7 @@ def _further_starts(
     seen = np.asarray(np.isfinite(sub).all(axis=2), dtype=bool)
     found, done = _refine(Ps, sub, seen, starts)
     found_cost = reprojection_cost(Ps, sub, seen, found)
-    order = np.lexsort((pair, found_cost, rows))  # each row's lowest, its earliest pair
-    lead = order[np.r_[True, rows[order[1:]] != rows[order[:-1]]]]
+    lead = _lowest(rows, pair, found_cost)
     better = lead[found_cost[lead] < reprojection_cost(Ps, sub, seen, X[rows])[lead]]
     X[rows[better]] = found[better]
     status[rows[better]] = np.where(done[better], _accel.VIEW_DONE, _accel.VIEW_NOT_CONVERGED)
@@ -731,9 +740,7 @@ def _multi_start(
     sub_x, sub_seen = xs[:, rows], observed[:, rows]
     found, done = _refine(Ps, sub_x, sub_seen, starts)
     found_cost = reprojection_cost(Ps, sub_x, sub_seen, found)
-    # Each row's lowest cost, the earliest start among equals (the DLT sorts first: pair -1).
-    order = np.lexsort((pair, found_cost, rows))
-    lead = order[np.r_[True, rows[order[1:]] != rows[order[:-1]]]]
+    lead = _lowest(rows, pair, found_cost)  # the DLT sorts first among equals: pair -1
     X, converged, cost = X.copy(), converged.copy(), cost.copy()
     better = lead[found_cost[lead] < cost[rows[lead]]]
     X[rows[better]] = found[better]
