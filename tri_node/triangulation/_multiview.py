@@ -257,8 +257,9 @@ def _epipoles(cameras: bytes, views: int, frames: Frames) -> Array:
     E.flags.writeable = False
     _last_table.pop(cameras, None)
     _last_table[cameras] = frames, E
-    while len(_last_table) > EPIPOLE_RIGS:  # the rig used longest ago
-        _last_table.pop(next(iter(_last_table)))
+    # The rigs used longest ago go; list() and pop(key, None) are safe beside another thread.
+    for old in list(_last_table)[:-EPIPOLE_RIGS]:
+        _last_table.pop(old, None)
     return E
 
 
