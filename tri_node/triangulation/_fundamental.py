@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -124,9 +126,17 @@ def distinct_pairs(Ps: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArra
 
     The pairs are in order, ``(0, 1), (0, 2), ..., (V - 2, V - 1)``; the second array tells
     :func:`shares_centre` of each. The same numbers as pair by pair, from batches of
-    determinants: a rig of 255 cameras has 32,385 pairs.
+    determinants: a rig of 255 cameras has 32,385 pairs. Cached per rig (the N-view solver's
+    tables and the validity tests both ask); both arrays are read-only.
     """
-    V = Ps.shape[0]
+    cameras = np.ascontiguousarray(Ps, dtype=np.float64)
+    return _distinct_pairs(cameras.tobytes(), cameras.shape[0])
+
+
+@lru_cache(maxsize=16)
+def _distinct_pairs(cameras: bytes, V: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`distinct_pairs` of V (3, 4) float64 cameras given as bytes."""
+    Ps = np.frombuffer(cameras).reshape(V, 3, 4)
     first, second = np.triu_indices(V, 1)
     unit = np.empty((V, 3, 4))
     for v in range(V):  # as _unit_cameras scales each camera
@@ -147,6 +157,8 @@ def distinct_pairs(Ps: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArra
     shared = np.zeros(first.size, dtype=bool)
     for k in np.flatnonzero(small):
         shared[k] = shares_centre(Ps[first[k]], Ps[second[k]], F[k])
+    F.flags.writeable = False
+    shared.flags.writeable = False
     return F, shared
 
 
