@@ -10,6 +10,7 @@ the point-layout cache of ``read_points``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -245,6 +246,66 @@ def test_params_file_overrides_the_qos_of_both_topics_of_the_node(tmp_path: Path
         ]
         == "best_effort"
     )
+
+
+def test_versus_stereo_measures_both_rigs_with_the_ratios_of_their_own_figures(
+    tmp_path: Path,
+) -> None:
+    stdout, report = _run(
+        ["node", "--quick", "--sizes", "100", "--cameras", "3", "--versus-stereo"], tmp_path
+    )
+    section = stdout.split("### 3 cameras against stereo")[1]
+    rows = {r[1]: r for r in _rows(section, 9)}
+    assert set(rows) == {"node", "glue"}, stdout
+    stereo = {r["target"]: r for r in report["stereo"]}  # type: ignore[attr-defined]
+    rig = {r["target"]: r for r in report["results"]}  # type: ignore[attr-defined]
+    for target, row in rows.items():
+        s, r = stereo[target], rig[target]
+        assert s["lost"] == r["lost"] == 0 and s["frames"] >= 2 * bench_node.MIN_FRAMES
+        assert _number(row[2]) == pytest.approx(s["latency_p50_ms"], abs=0.006)
+        assert _number(row[3]) == pytest.approx(r["latency_p50_ms"], abs=0.006)
+        ratio = r["latency_p50_ms"] / s["latency_p50_ms"]
+        assert _number(row[4]) == pytest.approx(ratio, abs=0.006)
+        assert row[8].endswith(": met" if ratio <= 1.3 else ": NOT met")
+    assert report["settings"]["cameras"] == 3 and report["settings"]["method"] == "optimal"  # type: ignore[index]
+
+
+def test_versus_stereo_alternates_the_rigs_and_joins_their_rounds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[int] = []
+
+    def fake_run(settings: driver.Settings, **_: object) -> list[driver.SizeResult]:
+        calls.append(settings.cameras)
+        assert settings.rounds == 1 and settings.camera_info == (settings.cameras == 2)
+        assert settings.method == ("polynomial" if settings.cameras == 2 else "linear_eigen")
+        phase = driver.Phase("node", 10, 1, len(calls), len(calls), 0, 0, 1.0, (0.001,), 0.0, 0.0)
+        return [driver.SizeResult(t, 10, (phase,), (phase,)) for t in ("node", "glue")]
+
+    monkeypatch.setattr(bench_node, "run_benchmark", fake_run)
+    settings = driver.Settings(
+        sizes=(10,), window=1, duration=0.1, rounds=3, reliable=True, depth=10,
+        method="linear_eigen", seed=0, cameras=4,
+    )  # fmt: skip
+    stereo, rig = bench_node.run_versus_stereo(settings)
+    assert calls == [2, 4, 4, 2, 2, 4]
+    assert [(r.target, [p.sent for p in r.throughput]) for r in stereo] == [
+        ("node", [1, 4, 5]),
+        ("glue", [1, 4, 5]),
+    ]
+    assert [[p.sent for p in r.throughput] for r in rig] == [[2, 3, 6], [2, 3, 6]]
+    with pytest.raises(ValueError, match="3 or more cameras"):
+        bench_node.run_versus_stereo(dataclasses.replace(settings, cameras=2))
+
+
+@pytest.mark.parametrize(
+    "extra", [[], ["--cameras", "3", "--only", "node"], ["--cameras", "3", "--bound"]]
+)
+def test_versus_stereo_rejects_what_it_cannot_compare(
+    extra: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert bench_cli.main(["node", "--versus-stereo", *extra]) == 2
+    assert "--versus-stereo needs --cameras 3 or more" in capsys.readouterr().err
 
 
 def test_bad_options_are_usage_errors() -> None:

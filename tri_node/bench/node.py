@@ -45,6 +45,9 @@ triangulates the frames of ``u0, v0, ..., u{N-1}, v{N-1}`` with the N-view metho
 unless ``--method`` says ``linear_eigen``); the relay gets the same matches. ``--camera-info``
 does the same for a stereo rig (``left/camera_info``, ``right/camera_info``): the baseline of
 the cost of camera_info traffic.
+``--versus-stereo`` (with ``--cameras N``, N >= 3) measures that rig's node and glue against
+the stereo rig of its first two cameras publishing camera_info with every frame, the two rigs
+alternating round by round (:func:`run_versus_stereo`): the ratios of latency and CPU.
 
 ``--loss-test`` instead publishes open loop at ``--rate`` Hz for ``--loss-duration`` seconds
 (10,000 matches at 30 Hz for 60 s by default) to the node with reliable QoS and the node's
@@ -104,6 +107,7 @@ from tri_node.bench.node_report import (
     format_callbacks,
     format_loss,
     format_results,
+    format_versus_stereo,
     header_lines,
     json_phase,
     json_result,
@@ -120,6 +124,7 @@ __all__ = [
     "main",
     "run_benchmark",
     "run_loss_test",
+    "run_versus_stereo",
 ]
 
 DEFAULT_SIZES = (100, 1_000, 2_000, 10_000, 100_000)
@@ -214,6 +219,58 @@ def run_benchmark(
                 for r in results
             ]
     return results
+
+
+def run_versus_stereo(
+    settings: Settings, *, progress: Callable[[str], None] | None = None
+) -> tuple[list[SizeResult], list[SizeResult]]:
+    """Measure a rig of ``settings.cameras`` against the stereo rig of its first two cameras.
+
+    Both rigs publish a camera_info per camera with every frame; the stereo node triangulates
+    with ``polynomial`` (the two-view optimum), the rig with ``settings.method``. Each rig's
+    node and glue (the node without its triangulation) are measured, the two rigs alternating
+    round by round (stereo first in even rounds, the rig first in odd ones), each round a
+    :func:`run_benchmark` of its own processes.
+
+    Parameters
+    ----------
+    settings : Settings
+        The rig's settings (``cameras`` >= 3); ``rounds`` rounds of each rig.
+    progress : callable, optional
+        Called with a line of text after each loop.
+
+    Returns
+    -------
+    stereo, rig : list of SizeResult
+        Each rig's node and glue at each size, the loops of every round together.
+    """
+    if settings.cameras < 3:
+        raise ValueError(
+            f"a rig of 3 or more cameras is compared with stereo, got {settings.cameras}"
+        )
+    one = dataclasses.replace(settings, rounds=1)
+    stereo = dataclasses.replace(one, cameras=2, camera_info=True, method="polynomial")
+    runs: dict[str, list[SizeResult]] = {"stereo": [], "rig": []}
+    for k in range(settings.rounds):
+        order = [("stereo", stereo), ("rig", one)]
+        for name, rig in order if k % 2 == 0 else order[::-1]:
+            if progress is not None:
+                progress(f"round {k + 1}: {rig.cameras} cameras")
+            runs[name] += run_benchmark(rig, targets=("node", GLUE), progress=progress)
+    return _merged(runs["stereo"]), _merged(runs["rig"])
+
+
+def _merged(results: Sequence[SizeResult]) -> list[SizeResult]:
+    """Join the loops of results of the same process and size (in their order)."""
+    loops: dict[tuple[Target, int], tuple[list[Phase], list[Phase]]] = {}
+    for r in results:
+        thr, lat = loops.setdefault((r.target, r.n), ([], []))
+        thr += r.throughput
+        lat += r.latency
+    return [
+        SizeResult(target, n, tuple(thr), tuple(lat))
+        for (target, n), (thr, lat) in sorted(loops.items(), key=lambda kv: kv[0][1])
+    ]
 
 
 def extra_cameras(
@@ -454,6 +511,13 @@ def build_parser() -> argparse.ArgumentParser:
         "ratio the node could reach with a free triangulation",
     )
     parser.add_argument(
+        "--versus-stereo",
+        action="store_true",
+        help="with --cameras 3 or more: measure the rig's node and glue against the stereo rig "
+        "of its first two cameras, both publishing camera_info with every frame, alternated "
+        "round by round (the ratios of latency and CPU)",
+    )
+    parser.add_argument(
         "--profile",
         type=Path,
         metavar="DIR",
@@ -557,6 +621,8 @@ def _benchmark(args: argparse.Namespace) -> int:
         camera_info=args.camera_info,
         threads=args.threads,
     )
+    if args.versus_stereo:
+        return _versus_stereo(args, settings)
     targets: tuple[Target, ...] = (args.only,) if args.only else TARGETS
     if args.bound and not args.only:
         targets = (*targets, GLUE)
@@ -574,6 +640,41 @@ def _benchmark(args: argparse.Namespace) -> int:
         print(format_callbacks(results))
     if args.json is not None:
         payload = {"settings": asdict(settings), "results": [json_result(r) for r in results]}
+        write_json(args.json, payload)
+    return 0
+
+
+def _versus_stereo(args: argparse.Namespace, settings: Settings) -> int:
+    """Run and print ``--versus-stereo``; return 0, or 2 for options it does not take."""
+    unsupported = [
+        flag
+        for flag, given in (
+            ("--cameras 2", settings.cameras < 3),
+            ("--camera-info", args.camera_info),
+            ("--only", args.only is not None),
+            ("--bound", args.bound),
+            ("--profile", args.profile is not None),
+            ("--callback-timing", args.callback_timing),
+        )
+        if given
+    ]
+    if unsupported:
+        print(
+            f"tri_node bench node: --versus-stereo needs --cameras 3 or more and does not take "
+            f"{', '.join(unsupported)}",
+            file=sys.stderr,
+        )
+        return 2
+    stereo, rig = run_versus_stereo(settings, progress=_progress)
+    print("# tri_node bench node --versus-stereo\n")
+    print("\n".join(header_lines(settings)) + "\n")
+    print(format_versus_stereo(stereo, rig, settings))
+    if args.json is not None:
+        payload = {
+            "settings": asdict(settings),
+            "stereo": [json_result(r) for r in stereo],
+            "results": [json_result(r) for r in rig],
+        }
         write_json(args.json, payload)
     return 0
 

@@ -20,9 +20,11 @@ from tri_node.bench.harness import GLUE, TARGETS
 
 __all__ = [
     "RATIO_TARGETS",
+    "RIG_TARGET",
     "format_callbacks",
     "format_loss",
     "format_results",
+    "format_versus_stereo",
     "header_lines",
     "json_phase",
     "json_result",
@@ -30,6 +32,9 @@ __all__ = [
 
 #: Throughput targets: node fps / relay fps at least this at these sizes.
 RATIO_TARGETS = {2_000: 0.8, 100_000: 0.5}
+#: Latency target of a rig of three or more cameras, each publishing camera_info with every
+#: frame: its median latency at most this many times the stereo rig's (``--versus-stereo``).
+RIG_TARGET = 1.3
 
 
 def _fmt(value: float, digits: int = 2) -> str:
@@ -129,6 +134,51 @@ def format_results(results: Sequence[SizeResult], settings: Settings) -> str:
                 f"| {_fmt(glue.cpu_ms_per_frame - relay.cpu_ms_per_frame)} "
                 f"| {_fmt(node.cpu_ms_per_frame - glue.cpu_ms_per_frame)} |"
             )
+    return "\n".join(lines) + "\n"
+
+
+def format_versus_stereo(
+    stereo: Sequence[SizeResult], rig: Sequence[SizeResult], settings: Settings
+) -> str:
+    """Render ``--versus-stereo`` as a Markdown table: each process of the rig against stereo.
+
+    Parameters
+    ----------
+    stereo, rig : sequence of SizeResult
+        From :func:`tri_node.bench.node.run_versus_stereo`.
+    settings : Settings
+        The rig's settings.
+
+    Returns
+    -------
+    str
+        One row per size and process (node, glue): both rigs' median latency and CPU per
+        frame, their ratios, and whether the latency ratio is within :data:`RIG_TARGET`.
+    """
+    v = settings.cameras
+    lines = [
+        f"### {v} cameras against stereo, every camera publishing camera_info with every frame",
+        "",
+        f"Stereo: polynomial; {v} cameras: {settings.method}. glue: the node without its "
+        "triangulation (the cost of the messages and of the rig's assembly).",
+        "",
+        f"| matches/frame | process | stereo p50 [ms] | {v} cameras p50 [ms] | p50 ratio "
+        f"| stereo CPU [ms/frame] | {v} cameras CPU [ms/frame] | CPU ratio | target |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    base = {(r.target, r.n): r for r in stereo}
+    for r in rig:
+        s = base.get((r.target, r.n))
+        if s is None:
+            continue
+        ratio = _ratio(r.p50_ms, s.p50_ms)
+        verdict = "met" if ratio <= RIG_TARGET else "NOT met"
+        lines.append(
+            f"| {r.n:,} | {r.target} | {_fmt(s.p50_ms)} | {_fmt(r.p50_ms)} | {_fmt(ratio)} "
+            f"| {_fmt(s.cpu_ms_per_frame)} | {_fmt(r.cpu_ms_per_frame)} "
+            f"| {_fmt(_ratio(r.cpu_ms_per_frame, s.cpu_ms_per_frame))} "
+            f"| ≤ {RIG_TARGET:g}: {verdict} |"
+        )
     return "\n".join(lines) + "\n"
 
 
