@@ -95,6 +95,18 @@ ALWAYS_INLINE int64_t solve_spd3(double m00, double m10, double m11, double m20,
     return (m00 > 0) & (d1 > 0) & (d2 > 0) & FINITE(x[0]) & FINITE(x[1]) & FINITE(x[2]);
 }
 
+/* Packed row i stops: its unit point, whether it converged and its cost go to its row. */
+static inline void lm_leave(const lm_rows *s, int i, double *restrict X_out,
+                            int64_t *restrict conv, double *restrict cost_out,
+                            const int64_t *finished)
+{
+    int row = s->row[i];
+    for (int k = 0; k < 4; ++k)
+        X_out[4 * row + k] = s->X[k][i];
+    conv[row] = finished[i];
+    cost_out[row] = s->cost[i];
+}
+
 /* Copy row `from` of the packed rows to `to` (to <= from). */
 static void lm_move(lm_rows *s, int V, int to, int from)
 {
@@ -270,21 +282,20 @@ ALWAYS_INLINE void lm_chunk(const double *P, int V, lm_rows *s, int n, double *r
         }
         if (!any_stop)
             continue;
-        /* The rows that stop leave the packed set. */
-        int kept = 0;
-        for (int i = 0; i < n; ++i) {
-            if (stop[i] || it == LM_MAX_ITER - 1) {
-                int row = s->row[i];
-                UNROLL
-                for (int k = 0; k < 4; ++k)
-                    X_out[4 * row + k] = s->X[k][i];
-                conv[row] = finished[i];
-                cost_out[row] = s->cost[i];
-            } else {
-                if (kept != i)
-                    lm_move(s, V, kept, i);
-                ++kept;
+        /* The rows that stop leave the packed set, each hole filled by the last row still
+         * going: a row's steps do not depend on its place, and with many views a row's pixels
+         * are many cache lines to move. */
+        int last = it == LM_MAX_ITER - 1, kept = n;
+        for (int i = 0; i < kept; ++i) {
+            if (!(stop[i] | last))
+                continue;
+            lm_leave(s, i, X_out, conv, cost_out, finished);
+            while (kept - 1 > i && (stop[kept - 1] | last)) {
+                --kept;
+                lm_leave(s, kept, X_out, conv, cost_out, finished);
             }
+            if (--kept > i) /* a row still going */
+                lm_move(s, V, i, kept);
         }
         n = kept;
     }
