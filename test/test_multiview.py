@@ -847,6 +847,33 @@ def test_rows_whose_dlt_the_kernel_does_not_certify_are_solved_from_an_svd_as_nu
     np.testing.assert_allclose(c_ours[finite], c_numpy[finite], rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.skipif(not _accel.built(), reason="the compiled kernel is not built")
+def test_uncertified_rows_are_solved_with_the_epipole_table_of_their_frame(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Conditioned in the frames of those few rows, the rig's table would move there and back
+    # every frame of a stream: the frame's one table serves both kernel calls.
+    Ps, xs, _ = _rig(np.random.default_rng(64), 4, 2500, 0.02, 0.1)
+    assert _multiview._kernel_views(Ps, xs, "optimal")[2].size >= 10
+    tables: list[tuple[object, ...]] = []
+    real = _multiview._epipoles
+
+    def spy(rig: bytes, V: int, frames: tuple[tuple[float, ...], ...]) -> Array:
+        tables.append(frames)
+        return real(rig, V, frames)
+
+    monkeypatch.setattr(_multiview, "_epipoles", spy)
+    result = triangulate_views(Ps, xs)
+    assert len(tables) == 1
+    monkeypatch.setattr(_multiview, "_epipoles", real)
+    np.testing.assert_array_equal(result.points_h, triangulate_views(Ps, xs).points_h)
+    seen = np.asarray(np.isfinite(xs).all(axis=2), dtype=bool)
+    numpy_X, _ = _multiview._optimal(Ps, xs, seen)
+    ours, theirs = cost(Ps, xs, result.points_h), cost(Ps, xs, numpy_X)
+    finite = np.isfinite(theirs)
+    assert (ours[finite] <= theirs[finite] * (1 + 1e-9) + 1e-9).all()
+
+
 #: Allowed excess of a row's cost over the brute force's minimum: relative, and absolute (px^2).
 GLOBAL_RTOL = 1e-9
 GLOBAL_ATOL = 1e-9

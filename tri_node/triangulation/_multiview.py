@@ -157,7 +157,8 @@ def triangulate_views(
     n = points.shape[1]
     if n and _accel.enabled() and V <= _accel.VIEWS_MAX:
         # The compiled kernel; the rows it flags are solved by the numpy code.
-        X, status, rows = _kernel_views(cameras, points, method)
+        E = _frame_epipoles(cameras, points) if method == "optimal" else None
+        X, status, rows = _kernel_views(cameras, points, method, epipoles=E)
         converged = np.asarray(status != _accel.VIEW_NOT_CONVERGED, dtype=bool)
         if rows.size:
             sub_x = points[:, rows]
@@ -167,7 +168,7 @@ def triangulate_views(
             if method == "linear_eigen":
                 X[rows] = linear_eigen_views(cameras, sub_x, sub_seen, svd=True)
             else:
-                X[rows], converged[rows] = _uncertified(cameras, sub_x, sub_seen)
+                X[rows], converged[rows] = _uncertified(cameras, sub_x, sub_seen, E)
         return build_views(cameras, points, X, status, converged=converged, sigma_px=sigma_px)
     observed = np.asarray(np.isfinite(points).all(axis=2), dtype=bool)
     enough = np.asarray(observed.sum(axis=0) >= 2, dtype=bool)
@@ -287,29 +288,42 @@ def _no_epipoles(pairs: int) -> Array:
     return E
 
 
+def _frame_epipoles(cameras: Array, points: Array) -> Array:
+    """Return the rig's epipole table (K, 2, 3) for the frame ``points`` (V, N, 2).
+
+    Each pair's epipoles are conditioned in its images' frames, each from an even sample of at
+    most SAMPLE of the rows its camera saw, as conditioned_epipoles samples (of every row when
+    every row is seen).
+    """
+    V, n = cameras.shape[0], points.shape[1]
+    sample = points[:, :: -(-n // EPIPOLE_ROWS)]
+    with np.errstate(invalid="ignore"):  # NaN pixels: not seen
+        top = np.maximum(np.abs(sample[..., 0]), np.abs(sample[..., 1]))  # NaN stays NaN
+        seen: BoolArray = top <= MAX_PIXEL
+    frames = _snapped_to_units(_accel.image_frames(sample, seen, SAMPLE))
+    return _epipoles(cameras.tobytes(), V, tuple(tuple(f) for f in frames.tolist()))
+
+
 def _kernel_views(
-    cameras: Array, points: Array, method: str, dlt: Array | None = None
+    cameras: Array,
+    points: Array,
+    method: str,
+    dlt: Array | None = None,
+    epipoles: Array | None = None,
 ) -> tuple[Array, NDArray[np.uint8], NDArray[np.intp]]:
     """Solve every row in the compiled kernel (from the given DLT points, if ``dlt``).
 
     Returns the points (N, 4), the rows' ``VIEW_*`` status (N,) and the rows left to the numpy
-    code. Each pair's epipoles are conditioned in its images' frames, each from (a sample of)
-    the rows its camera observed.
+    code. ``optimal`` uses the epipole table ``epipoles``, by default the frame's own
+    (:func:`_frame_epipoles`).
     """
-    V, n = cameras.shape[0], points.shape[1]
+    V = cameras.shape[0]
     rig = cameras.tobytes()
     centres, F, has = _rig(rig, V)
-    if method == "optimal":
-        sample = points[:, :: -(-n // EPIPOLE_ROWS)]
-        with np.errstate(invalid="ignore"):  # NaN pixels: not seen
-            top = np.maximum(np.abs(sample[..., 0]), np.abs(sample[..., 1]))  # NaN stays NaN
-            seen: BoolArray = top <= MAX_PIXEL
-        # Each image's frame from an even sample of at most SAMPLE of the rows its camera
-        # saw, as conditioned_epipoles samples (of every row when every row is seen).
-        frames = _snapped_to_units(_accel.image_frames(sample, seen, SAMPLE))
-        E = _epipoles(rig, V, tuple(tuple(f) for f in frames.tolist()))
-    else:
+    if method != "optimal":
         E = _no_epipoles(F.shape[0])
+    else:
+        E = _frame_epipoles(cameras, points) if epipoles is None else epipoles
     X, status, left = _accel.views(
         cameras,
         centres,
@@ -370,14 +384,18 @@ def _further_starts(
     status[rows[better]] = np.where(done[better], _accel.VIEW_DONE, _accel.VIEW_NOT_CONVERGED)
 
 
-def _uncertified(Ps: Array, xs: Array, observed: BoolArray) -> tuple[Array, BoolArray]:
+def _uncertified(
+    Ps: Array, xs: Array, observed: BoolArray, epipoles: Array | None = None
+) -> tuple[Array, BoolArray]:
     """:func:`_optimal` of rows whose DLT the kernel did not certify: the kernel's, from an SVD.
 
-    Rows the kernel still leaves (a pair the Polynomial fast path does not finish, a DLT that
-    is not finite) are solved by numpy.
+    ``epipoles``: the epipole table of the frame the rows came from (their own by default): a
+    few rows would condition the images' frames anew, and the rig's table would follow them
+    there and back every frame. Rows the kernel still leaves (a pair the Polynomial fast path
+    does not finish, a DLT that is not finite) are solved by numpy.
     """
     X, status, rows = _kernel_views(
-        Ps, xs, "optimal", linear_eigen_views(Ps, xs, observed, svd=True)
+        Ps, xs, "optimal", linear_eigen_views(Ps, xs, observed, svd=True), epipoles
     )
     converged = np.asarray(status != _accel.VIEW_NOT_CONVERGED, dtype=bool)
     if rows.size:
